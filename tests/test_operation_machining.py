@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 from numpy.testing import assert_allclose
 
-from amb_analysis.drilling import DrillingProcess, drilling_force_q
+from amb_plant_sim.drilling import DrillingProcess, drilling_force_q
 from amb_plant_sim.machining import (
     Drilling,
     MachiningProgram,

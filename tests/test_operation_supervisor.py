@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 from numpy.testing import assert_allclose
 
-from amb_actuators.landing import holding_force_q
+from amb_model import holding_force_q
 from amb_controller.supervisor import (
     MachineState,
     Supervisor,

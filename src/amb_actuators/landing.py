@@ -33,20 +33,10 @@ import math
 import numpy as np
 from scipy.integrate import quad
 
-from amb_model import TableModel
+from amb_model import TableModel, holding_force_q
 from amb_model import force_law as fl
 
-__all__ = ["LandingCurrents", "holding_force_q", "landing_currents"]
-
-
-def holding_force_q(model: TableModel, q=None) -> np.ndarray:
-    """Generalised coil force (5,) (N, N m) that holds the rotor at rest at pose q (default 0)
-    with no bearing contact: ``-(F_g + A^T F_hyb(0, d(q)))`` (8); the coils' share beyond the
-    permanent magnets, in the units of the controller output and the allocator input."""
-    q = np.zeros(5) if q is None else np.asarray(q, dtype=float).reshape(5)
-    d = model.actuator_gap(q)
-    magnets = model.A_actuators.T @ fl.hybrid_force(0.0, d, model.a, model.h0, model.k1, model.k2)
-    return -(np.asarray(model.gravity_q, dtype=float) + magnets)
+__all__ = ["LandingCurrents", "landing_currents"]
 
 
 class LandingCurrents:

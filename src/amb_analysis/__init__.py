@@ -5,7 +5,7 @@
 - :mod:`amb_analysis.offline`: excitation of the offline closed loop of the cores (reference,
   disturbance force, injection at the controller input): closed-loop matrix, compliance and
   sensitivity per axis;
-- :mod:`amb_analysis.drilling`: a small drilling force model (Fig. 14);
+- :mod:`amb_plant_sim.drilling`: a small drilling force model (Fig. 14);
 - :mod:`amb_analysis.figures`: the simulated analogues of the paper's figures (`amb figures`);
 - :mod:`amb_analysis.recording`: MCAP recording of a running graph and reading it back;
 - :mod:`amb_analysis.plot`: the usual figures of a recording (`amb plot`);

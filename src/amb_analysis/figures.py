@@ -34,12 +34,13 @@ import scipy.signal
 from amb_bringup import sim
 
 from . import offline
-from .drilling import DrillingProcess, drilling_force_q
+from amb_model.configs import DEFAULT_CONFIG
+from amb_plant_sim.drilling import DrillingProcess, drilling_force_q
 from .frf import ISO_14839_3_ZONE_LIMITS, FrequencyResponse, Multisine, db
 
 __all__ = ["FIGURES", "FigureResult", "make_figures"]
 
-CONFIG_DIR = Path(__file__).resolve().parents[2] / "config"
+CONFIG_DIR = DEFAULT_CONFIG.parent
 RTP1 = CONFIG_DIR / "rtp1.yaml"
 RTP2 = CONFIG_DIR / "rtp2.yaml"
 STEP_M = 40e-6  # Fig. 9, 11

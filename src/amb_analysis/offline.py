@@ -23,7 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
-from amb_actuators.landing import holding_force_q
+from amb_model import holding_force_q
 from amb_bringup import sim
 from amb_controller.core import Controller
 from amb_controller.parameters import ControllerSettings

@@ -24,6 +24,7 @@ import rclpy
 from rclpy.executors import SingleThreadedExecutor
 from std_msgs.msg import Float64MultiArray
 
+from amb_model.configs import DEFAULT_CONFIG
 from amb_bringup.run import RunOptions, child_command, make_nodes, stop_children, NODE_MODULES
 from amb_msgs_py import STATE
 from amb_ros.common import MONITOR_QOS
@@ -145,7 +146,7 @@ def add_bench_parser(subparsers) -> None:
         "bench", help="control-path benchmark (cycles/s, compute time, late samples), JSON",
         description=__doc__.split("\n\n")[0])
     p.add_argument("--config", type=Path,
-                   default=Path(__file__).resolve().parents[2] / "config" / "rtp1.yaml")
+                   default=DEFAULT_CONFIG)
     p.add_argument("--seconds", type=float, default=5.0, help="lockstep measuring window (s)")
     p.add_argument("--realtime-seconds", type=float, default=10.0,
                    help="length of the realtime run (s)")

@@ -37,7 +37,7 @@ from scipy.integrate import solve_ivp
 
 from amb_actuators.core import ActuatorAllocator
 from amb_actuators.landing import LandingCurrents
-from amb_analysis.drilling import DrillingProcess
+from amb_plant_sim.drilling import DrillingProcess
 from amb_controller.core import Controller
 from amb_controller.parameters import ControllerSettings
 from amb_controller.supervisor import MachineState, Supervisor, SupervisorSettings
@@ -50,7 +50,7 @@ from amb_sensors.core import SensorTransform
 __all__ = ["FAULTS", "OperationLoop", "OperationResult", "Payload", "Touch", "TouchdownMeter",
            "demo_program", "run_demo", "run_fault", "run_lift_and_land"]
 
-DEFAULT_CONFIG = Path(__file__).resolve().parents[2] / "config" / "rtp1.yaml"
+from amb_model.configs import DEFAULT_CONFIG  # noqa: E402
 STATES = tuple(MachineState)
 FAULTS = ("displacement", "saturation", "sensor_silence", "controller_silence")
 
@@ -444,7 +444,7 @@ def run_lift_and_land(config=DEFAULT_CONFIG, payload: Payload | None = None, *,
 
 def demo_program(start_s: float, drill_at_m=(0.30, 0.10, 0.25), mill_at_m=(-0.35, 0.20, 0.25),
                  drill_s: float = 2.0, mill_s: float = 2.0) -> MachiningProgram:
-    """Drill (30 mm, `amb_analysis.drilling`) for drill_s at drill_at_m, then face-mill for
+    """Drill (30 mm, `amb_plant_sim.drilling`) for drill_s at drill_at_m, then face-mill for
     mill_s at mill_at_m, 0.2 s apart, from start_s."""
     drill = DrillingProcess(hole_position_m=tuple(drill_at_m), entry_s=0.1)
     mill = MillingProcess(position_m=tuple(mill_at_m))
@@ -604,7 +604,7 @@ def measure(seeds=(0, 1, 2, 3, 4), configs=("rtp1", "rtp2")) -> list[dict]:
     """The numbers of docs/operation.md: lift-off overshoot and touchdown speeds with the
     heaviest payload (per seed of the sensor noise, and once without noise), a 15 % lighter
     known workpiece, the faults, the landing currents. Speeds in mm/s, overshoot in um/urad."""
-    root = Path(__file__).resolve().parents[2] / "config"
+    root = DEFAULT_CONFIG.parent
     rows = []
     for name in configs:
         model = load_table(root / f"{name}.yaml")

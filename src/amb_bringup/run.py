@@ -42,7 +42,7 @@ NODE_MODULES = {  # node name -> module with main()
     "controller": "amb_controller.node",
     "actuators": "amb_actuators.node",
 }
-DEFAULT_CONFIG = Path(__file__).resolve().parents[2] / "config" / "rtp1.yaml"
+from amb_model.configs import DEFAULT_CONFIG  # noqa: E402
 
 
 @dataclass(frozen=True)

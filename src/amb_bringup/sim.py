@@ -25,7 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
-from amb_actuators.landing import holding_force_q
+from amb_model import holding_force_q
 from amb_controller.core import Controller
 from amb_controller.parameters import ControllerSettings
 from amb_controller.reference_plant import LinearPlant
@@ -36,7 +36,7 @@ __all__ = ["AXES", "DEFAULT_CONFIG", "PLANTS", "Scenario", "SimResult", "frequen
 
 AXES = ("dx", "dy", "dz", "phi_x", "phi_y")
 PLANTS = ("full", "ideal", "linear")
-DEFAULT_CONFIG = Path(__file__).resolve().parents[2] / "config" / "rtp1.yaml"
+from amb_model.configs import DEFAULT_CONFIG  # noqa: E402
 
 
 @dataclass(frozen=True)

@@ -19,7 +19,7 @@ from rclpy.parameter import Parameter
 from std_msgs.msg import Float64MultiArray
 from std_srvs.srv import Trigger
 
-from amb_actuators.landing import holding_force_q
+from amb_model import holding_force_q
 from amb_controller.core import Controller
 from amb_controller.parameters import CONTROLLER_PARAMETERS, MODES, ControllerSettings
 from amb_controller.records import FaultRecorder

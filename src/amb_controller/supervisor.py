@@ -53,7 +53,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from amb_actuators.landing import holding_force_q
+from amb_model import holding_force_q
 
 from .trajectory import SetpointError, TrajectoryGenerator
 

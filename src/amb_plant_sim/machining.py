@@ -19,7 +19,7 @@ and the workpiece feels the opposite, plus the axial force pressing it down (-z)
 revolution of a full slot (phi 0..pi) the mean force on the cutter is
 ``(-z a_p f_z K_r k_c / 4, z a_p f_z k_c / 4)`` (feed, normal): the closed form the tests use.
 
-Drilling: the model of :mod:`amb_analysis.drilling` (`DrillingProcess`, Fig. 14), reused through
+Drilling: the model of :mod:`amb_plant_sim.drilling` (`DrillingProcess`, Fig. 14), reused through
 `Drilling`, not written twice.
 
 `MachiningProgram` runs processes one after another, e.g. drill for 2 s at p1, then mill for 2 s
@@ -36,7 +36,7 @@ from typing import Protocol
 
 import numpy as np
 
-from amb_analysis.drilling import DrillingProcess, drilling_force_q
+from amb_plant_sim.drilling import DrillingProcess, drilling_force_q
 
 __all__ = ["Drilling", "MachiningForce", "MachiningProgram", "MachiningStep", "MillingProcess",
            "generalised_force_q"]
@@ -179,7 +179,7 @@ class MillingProcess:
 
 @dataclass(frozen=True)
 class Drilling:
-    """`amb_analysis.drilling.DrillingProcess` behind the common ``force_q(t)`` interface."""
+    """`amb_plant_sim.drilling.DrillingProcess` behind the common ``force_q(t)`` interface."""
 
     process: DrillingProcess = field(default_factory=DrillingProcess)
 
