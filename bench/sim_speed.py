@@ -5,7 +5,7 @@ Usage: python bench/sim_speed.py [config.yaml] [samples]
 1. `Controller.update` per sample (us, p50 / p99 / max), each mode with the default observer
    and with the direct estimate, fed with the measured positions of a levitating run (so the
    laws see realistic signals); each call timed on its own.
-2. The whole offline loop (`amb_bringup.sim.simulate`, full plant): simulated seconds per wall
+2. The whole offline loop (`amb_loop.sim.simulate`, full plant): simulated seconds per wall
    second.
 """
 
@@ -22,7 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
-from amb_bringup.sim import simulate
+from amb_loop.sim import simulate
 from amb_controller.core import Controller
 from amb_controller.parameters import MODES, ControllerSettings
 from amb_model import load_table

@@ -80,7 +80,7 @@ class Graph:
     @property
     def k(self) -> int:
         """Samples the plant has integrated."""
-        return self.plant_node._plant.k
+        return self.plant_node.plant.k
 
     def run_until(self, condition, timeout_s: float = 30.0) -> None:
         deadline = time.monotonic() + timeout_s

@@ -12,7 +12,7 @@ from amb_analysis.graph import graph_frf, graph_step, run_probe
 from amb_analysis.offline import compliance_frf, default_multisine
 from amb_analysis.plot import plot_recording
 from amb_analysis.recording import read_recording
-from amb_bringup import sim
+from amb_loop import sim
 from amb_bringup.run import RunOptions, make_nodes
 
 
@@ -50,7 +50,7 @@ def test_graph_step_summary_matches_amb_sim(graph, rtp1_config):
 def test_graph_compliance_matches_offline_loop(graph, rtp1_config):
     """Disturbance FRF of d_z through plant_sim/disturbance equals the offline loop's."""
     context, namespace, nodes = graph
-    model = sim._load(rtp1_config)
+    model = sim.load_model(rtp1_config)
     ms = default_multisine(model, 0.02 * np.asarray(model.force_limit_q), period_s=0.25,
                            f_min_hz=4.0, f_max_hz=100.0, n_lines=8)
     on_graph = graph_frf(context, namespace, ms, "disturbance", inputs=[2], nodes=nodes)

@@ -14,14 +14,14 @@ from amb_analysis.offline import (
     sensitivity_frf,
     sensitivity_peaks,
 )
-from amb_bringup import sim
+from amb_loop import sim
 
 T_SIGMA = 5e-3
 
 
 @pytest.fixture(scope="module")
 def model():
-    return sim._load(RTP1)
+    return sim.load_model(RTP1)
 
 
 @pytest.fixture(scope="module")

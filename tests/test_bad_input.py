@@ -80,7 +80,7 @@ def test_malformed_messages_are_dropped_and_nothing_is_lost(graph, topic, msg):
     assert graph.loop.callback_errors == 0, "no exception escaped a callback"
     q = graph.truth.array()[-10:, :5]
     assert np.abs(q[:, :3]).max() < 5e-6, "the last safe output stayed in force"
-    assert graph.controller._supervisor.state.value in ("levitating", "ready")
+    assert graph.controller.side.supervisor.state.value in ("levitating", "ready")
 
 
 VALUES = st.one_of(
@@ -121,8 +121,8 @@ def test_random_references_keep_the_rotor_levitated(graph, target):
     graph.publish_reference(target)
     graph.run_samples(60)
     assert graph.loop.callback_errors == 0
-    sup = graph.controller._supervisor
+    sup = graph.controller.side.supervisor
     assert sup.state.value in ("levitating", "ready"), sup.fault_reasons
-    clearance = graph.plant_node._model.clearance_q_m
+    clearance = graph.plant_node.model.clearance_q_m
     q = graph.truth.array()[-60:, :5]
     assert np.all(np.abs(q) < 0.67 * clearance), "never near the safety bearings"

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 from std_msgs.msg import Float64MultiArray, MultiArrayDimension, MultiArrayLayout
 
-from amb_msgs_py import (ALL_LAYOUTS, COMMAND, POSITION, Arrival, LabelError, LayoutError,
+from amb_msgs_py import (ALL_LAYOUTS, COMMAND, DISTURBANCE, POSITION, Arrival, LabelError, LayoutError,
                          LengthError, NonFiniteError, SequenceMonitor)
 
 
@@ -21,23 +21,24 @@ def test_round_trip(layout):
 def test_labels_name_every_element_with_unit():
     assert POSITION.label.startswith("seq[1],t_sample[s],t_origin_wall[s],dx[m],dy[m],dz[m]")
     assert "phi_y[rad]" in POSITION.label and "v_phi_y[rad/s]" in POSITION.label
-    assert COMMAND.names == ("Fx", "Fy", "Fz", "Mx", "My")
+    assert DISTURBANCE.names == ("Fx", "Fy", "Fz", "Mx", "My")
+    assert COMMAND.names == ("Fx", "Fy", "Fz", "Mx", "My", "landing_currents")
 
 
 def test_wrong_length_is_refused_with_expected_and_actual():
-    msg = COMMAND.pack(np.zeros(5), 1, 0.0, 0.0)
+    msg = DISTURBANCE.pack(np.zeros(5), 1, 0.0, 0.0)
     msg.data = msg.data[:-1]
     with pytest.raises(LengthError, match="expected 8 elements .* got 7"):
-        COMMAND.unpack(msg)
+        DISTURBANCE.unpack(msg)
 
 
 def test_other_layout_is_refused():
-    msg = COMMAND.pack(np.zeros(5), 1, 0.0, 0.0)
+    msg = DISTURBANCE.pack(np.zeros(5), 1, 0.0, 0.0)
     msg.layout = MultiArrayLayout(dim=[MultiArrayDimension(label="x,y", size=8, stride=8)])
     with pytest.raises(LabelError, match="expected layout label"):
-        COMMAND.unpack(msg)
+        DISTURBANCE.unpack(msg)
     with pytest.raises(LabelError, match="no dim"):
-        COMMAND.unpack(Float64MultiArray(data=list(msg.data)))
+        DISTURBANCE.unpack(Float64MultiArray(data=list(msg.data)))
 
 
 @pytest.mark.parametrize("bad", [np.nan, np.inf, -np.inf])
@@ -45,12 +46,12 @@ def test_non_finite_is_refused_and_named(bad):
     values = np.zeros(5)
     values[2] = bad
     with pytest.raises(NonFiniteError, match="Fz"):
-        COMMAND.unpack(COMMAND.pack(values, 1, 0.0, 0.0))
+        DISTURBANCE.unpack(DISTURBANCE.pack(values, 1, 0.0, 0.0))
 
 
 def test_pack_checks_shape():
     with pytest.raises(LengthError, match="expected 5 payload values"):
-        COMMAND.pack(np.zeros(4), 1, 0.0, 0.0)
+        DISTURBANCE.pack(np.zeros(4), 1, 0.0, 0.0)
 
 
 def test_sequence_monitor_classifies():
@@ -79,14 +80,14 @@ def test_serialized_path_reports_foreign_messages_precisely():
     from rclpy.serialization import serialize_message
     short = serialize_message(Float64MultiArray(data=[1.0, 2.0]))
     with pytest.raises(LengthError, match="expected 8 elements"):
-        COMMAND.unpack_serialized(short)
+        DISTURBANCE.unpack_serialized(short)
     other = Float64MultiArray(layout=MultiArrayLayout(dim=[MultiArrayDimension(
         label="x", size=8, stride=8)]), data=[0.0] * 8)
     with pytest.raises(LabelError):
-        COMMAND.unpack_serialized(serialize_message(other))
+        DISTURBANCE.unpack_serialized(serialize_message(other))
     with pytest.raises(LengthError):
-        COMMAND.unpack_serialized(serialize_message(POSITION.pack(np.zeros(10), 1, 0, 0)))
+        DISTURBANCE.unpack_serialized(serialize_message(POSITION.pack(np.zeros(10), 1, 0, 0)))
     with pytest.raises(NonFiniteError):
-        COMMAND.unpack_serialized(COMMAND.serialize(np.array([0, 0, np.nan, 0, 0.]), 1, 0, 0))
+        DISTURBANCE.unpack_serialized(DISTURBANCE.serialize(np.array([0, 0, np.nan, 0, 0.]), 1, 0, 0))
     with pytest.raises(LayoutError):
-        COMMAND.unpack_serialized(b"\x00\x01garbage")
+        DISTURBANCE.unpack_serialized(b"\x00\x01garbage")

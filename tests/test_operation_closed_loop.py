@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from amb_actuators.landing import LandingCurrents
-from amb_bringup.operation import Payload, run_demo, run_fault, run_lift_and_land
+from amb_loop.operation import Payload, run_demo, run_fault, run_lift_and_land
 from amb_controller.supervisor import MachineState
 from amb_model import load_table
 

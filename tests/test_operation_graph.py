@@ -27,8 +27,9 @@ LANDING_CURRENTS_TOUCHDOWN_M_S = 40e-3
 
 
 class Operated(Graph):
-    def __init__(self, config, tmp_path, initial_state="landed"):
-        super().__init__(config, initial_state=initial_state, record_dir=tmp_path)
+    def __init__(self, config, tmp_path, initial_state="landed", timing="lockstep"):
+        super().__init__(config, timing=timing, initial_state=initial_state,
+                         record_dir=tmp_path)
         self.machine = []
         self.probe.create_subscription(Float64MultiArray, "controller/machine_state",
                                        self._on_machine, LATCHED_QOS, raw=True)
@@ -59,7 +60,7 @@ class Operated(Graph):
     def touchdown_speeds(self, since_seq: int) -> np.ndarray:
         """Contact-normal speed of each pair at its first touch of a safety bearing (lower or
         upper) after since_seq (from plant_sim/truth), NaN where it did not touch."""
-        model = self.plant_node._model
+        model = self.plant_node.model
         seq = np.array(self.truth.seq)
         rows = self.truth.array()[seq >= since_seq]
         d = model.d_op_m + rows[:, :5] @ model.A_actuators.T
@@ -75,7 +76,7 @@ class Operated(Graph):
 
     def at_rest_on_bearings(self) -> bool:
         """The rotor is still and every pair is within its bearings (no tunnelling)."""
-        model = self.plant_node._model
+        model = self.plant_node.model
         last = self.truth.array()[-50:]
         d = model.d_op_m + last[:, :5] @ model.A_actuators.T
         inside = np.all(d >= model.d_lower_m - 5e-6) and np.all(d <= model.d_upper_m + 5e-6)
@@ -111,7 +112,7 @@ def _events(graph) -> list[str]:
 
 def test_lift_off_ready_and_landing_with_the_heaviest_workpiece(landed):
     g = landed
-    g.load(g.plant_node._model.max_payload_kg)
+    g.load(g.plant_node.model.max_payload_kg)
     assert g.machine_state == "landed"
     response = g.trigger("levitate")
     assert response.success, response.message
@@ -142,7 +143,7 @@ def test_displacement_trip_lands_and_records(levitating):
     start = g.k
     g.publish_disturbance([0, 0, -4000.0, 0, 0])  # pushes beyond 2/3 of the clearance
     g.wait_state("fault")
-    g.run_until(lambda: g.controller._supervisor.fault_landed, 60)
+    g.run_until(lambda: g.controller.side.supervisor.fault_landed, 60)
     g.publish_disturbance([0, 0, 0, 0, 0])
     speeds = g.touchdown_speeds(start)
     assert np.nanmax(speeds) < CONTROLLED_TOUCHDOWN_M_S, speeds
@@ -175,16 +176,49 @@ def test_untrusted_samples_hand_the_landing_to_the_actuators(levitating, offset)
     assert np.nanmax(g.touchdown_speeds(start)) < LANDING_CURRENTS_TOUCHDOWN_M_S
 
 
-def test_silent_controller_actuators_land_on_their_own(levitating):
-    g = levitating
-    start = g.k
-    silent = [n for n in g.nodes if n is not g.controller] + [g.probe]
+def _without_controller(g):
     g.loop.destroy()
-    g.loop = ControlLoop(silent, g.context)  # the controller gets no more turns
-    g.run_until(lambda: g.actuators.landing, 30)
-    g.run_samples(1500)
-    assert g.at_rest_on_bearings()
-    assert np.nanmax(g.touchdown_speeds(start)) < LANDING_CURRENTS_TOUCHDOWN_M_S
+    g.loop = ControlLoop([n for n in g.nodes if n is not g.controller] + [g.probe], g.context)
+
+
+def _with_everyone(g):
+    g.loop.destroy()
+    g.loop = ControlLoop(g.nodes + [g.probe], g.context)
+
+
+def test_a_stalled_controller_in_lockstep_freezes_time_and_faults_nothing(levitating):
+    """Lockstep: while the controller gets no turns (a debugger, a busy machine), the plant
+    waits and re-sends its sample; simulated time stands still, so no watchdog may fire. When
+    the controller is back the run carries on, still ready."""
+    g = levitating
+    _without_controller(g)
+    resent = g.plant_node.resends
+    g.run_until(lambda: g.plant_node.resends > resent, 30)  # the cycle in flight has ended
+    k = g.k
+    g.run_until(lambda: g.plant_node.resends >= resent + 5, 30)  # about 1 s of wall time
+    assert g.k == k and not g.actuators.landing
+    _with_everyone(g)
+    g.run_samples(400)
+    assert not g.actuators.landing
+    assert g.machine_state == "ready" and g.controller.side.supervisor.fault_reasons == ()
+
+
+def test_silent_controller_in_realtime_actuators_land_on_their_own(rtp1_config, tmp_path):
+    """Realtime: samples go on without commands; after command_timeout_samples the actuators
+    drive the landing currents."""
+    g = Operated(rtp1_config, tmp_path, initial_state="levitating", timing="realtime")
+    try:
+        g.loop.set_periodic(g.plant_node.sample_time_s, g.plant_node.tick)
+        g.run_samples(400)
+        start = g.k
+        _without_controller(g)
+        g.loop.set_periodic(g.plant_node.sample_time_s, g.plant_node.tick)
+        g.run_until(lambda: g.actuators.landing, 30)
+        g.run_samples(1500)
+        assert g.at_rest_on_bearings()
+        assert np.nanmax(g.touchdown_speeds(start)) < LANDING_CURRENTS_TOUCHDOWN_M_S
+    finally:
+        g.close()
 
 
 def test_cnc_demo_runs_end_to_end(tmp_path):

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from amb_bringup import cli
-from amb_bringup.sim import simulate, step_metrics
+from amb_loop.sim import simulate, step_metrics
 
 
 def run_cli(capsys, *args):

@@ -1,6 +1,6 @@
 """The controller on the full-fidelity plant (nonlinear force law (8), current loop (9), sensor
 filter T_F, sampling, one sample of computation delay, sensor noise and quantisation), through
-the offline loop of amb_bringup.sim in the order of DESIGN.md."""
+the offline loop of amb_loop.sim in the order of DESIGN.md."""
 
 import itertools
 from pathlib import Path
@@ -8,7 +8,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from amb_bringup.sim import frequency_response, is_stable, run_scenario, simulate
+from amb_analysis.frf import Multisine
+from amb_analysis.offline import closed_loop_frf
+from amb_loop.sim import is_stable, run_scenario, simulate
 from amb_controller.parameters import MODES, T_SIGMA_MAX_S, ControllerParameterError, t_sigma_min_s
 from amb_model import load_table
 
@@ -85,7 +87,10 @@ def test_decoupled_mode_lowers_the_cross_coupling(rtp1):
     """Figs. 15 vs 18 on RTP1 (Table 2 offsets in the mass matrix), T_sigma = 5 ms: reference
     multisine in all five DOF, off-diagonal peaks of the matrix frequency response. The full
     mass matrix in the velocity loop lowers every coupling, the largest ones by > 10 dB."""
-    peaks = {mode: frequency_response(rtp1, mode=mode, t_sigma_s=5e-3).off_diagonal_peaks_db()
+    excitation = Multisine.log_spaced(rtp1.sample_time_s, 0.5, 2.0, 200.0, n_lines=12,
+                                      amplitude=(2e-6,) * 5, n_inputs=5, simultaneous=True)
+    peaks = {mode: closed_loop_frf(excitation, model=rtp1, mode=mode, t_sigma_s=5e-3,
+                                   noise=False).off_diagonal_peaks_db()
              for mode in ("cascade", "decoupled")}
     off = ~np.eye(5, dtype=bool)
     gain = peaks["cascade"][off] - peaks["decoupled"][off]

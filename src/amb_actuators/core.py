@@ -18,13 +18,17 @@ class ActuatorAllocator:
     (clamped to the safety-bearing range): the closed-form root of
     ``alpha i^2 + beta i = F_A,j`` (see :func:`amb_model.force_law.current_for_force_increment`).
 
+    With ``linear=True`` the current is ``F_A,j / k_i,j`` (the linearised force law (13) at the
+    operating point): the allocation of the paper's ideal plant (16), for the linear force law.
+
     Attributes
     ----------
     force_pair_n : ndarray (10,)
         Pair forces F_A of the last call (N).
     """
 
-    def __init__(self, model: TableModel) -> None:
+    def __init__(self, model: TableModel, *, linear: bool = False) -> None:
+        self.linear = bool(linear)
         self.set_model(model)
         self.force_pair_n = np.zeros(10)
 
@@ -39,6 +43,7 @@ class ActuatorAllocator:
         self._k1 = np.array(model.k1)
         self._k2 = np.array(model.k2)
         self._limit = np.array(model.current_limit_a)
+        self._k_i = np.array(model.k_i_pair)
 
     def currents(self, f_q, q):
         """Coil current references and which coils saturate.
@@ -64,6 +69,11 @@ class ActuatorAllocator:
             raise ValueError(f"ActuatorAllocator.currents: expected 5 finite forces and 5 finite "
                              f"pose values, got f_q={f_q!r}, q={q!r}")
         force = self._j_baf @ f_q                                            # (3)
+        if self.linear:
+            current = force / self._k_i                                      # (13)
+            saturated = np.abs(current) > self._limit
+            self.force_pair_n = force
+            return np.clip(current, -self._limit, self._limit), saturated
         d = np.minimum(np.maximum(self._d_op + self._a_act @ q, self._d_lo), self._d_hi)
         inv_upper = np.maximum(self._k1 - d, MIN_GAP_M) ** -2
         inv_lower = np.maximum(self._k2 + d, MIN_GAP_M) ** -2

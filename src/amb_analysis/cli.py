@@ -127,13 +127,13 @@ def _run_probe(args) -> int:
     import numpy as np
     import rclpy
 
-    from amb_bringup import sim
+    from amb_loop import sim
 
     from . import graph, offline
 
     os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
     config = Path(args.config) if args.config else sim.DEFAULT_CONFIG
-    model = sim._load(config)
+    model = sim.load_model(config)
     progress = _Progress("amb probe")
     context = rclpy.Context()
     rclpy.init(context=context)

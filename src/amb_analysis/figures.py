@@ -1,6 +1,6 @@
 """The simulated analogues of the paper's figures (`amb figures OUTDIR`).
 
-Each figure function runs the offline closed loop of the cores (amb_bringup.sim, full plant:
+Each figure function runs the offline closed loop of the cores (amb_loop.sim, full plant:
 nonlinear force law, current loops, sensor filter and noise, sampling, one sample of delay),
 draws a PNG with the paper's quantities, units and cases, and returns a :class:`FigureResult`
 with the plotted data and a JSON-friendly summary, so tests can check the content.
@@ -31,7 +31,7 @@ from pathlib import Path
 import numpy as np
 import scipy.signal
 
-from amb_bringup import sim
+from amb_loop import sim
 
 from . import offline
 from amb_model.configs import DEFAULT_CONFIG
@@ -156,7 +156,7 @@ def _metrics(result):
 # -- Fig. 8 ---------------------------------------------------------------------------------------
 def fig08(outdir=None, quick=False, cache=None) -> FigureResult:
     """Control and disturbance step responses for T_sigma = 4, 6, 8 ms (RTP1, d_z)."""
-    model = sim._load(RTP1)
+    model = sim.load_model(RTP1)
     m = model.mass_kg
     fig = _figure(9.0, 3.6)
     ax_c, ax_d = fig.subplots(1, 2)
@@ -194,7 +194,7 @@ def fig08(outdir=None, quick=False, cache=None) -> FigureResult:
 
 # -- Fig. 9-12 ------------------------------------------------------------------------------------
 def _mass_cases(mode: str, kind: str, adapted: bool):
-    model = sim._load(RTP1)
+    model = sim.load_model(RTP1)
     heavy = model.with_payload(ADDED_KG)
     cases = [("nominal (1867 kg)", dict(model=model)),
              ("+1000 kg", dict(model=model, added_mass_kg=ADDED_KG))]
@@ -285,7 +285,7 @@ DRILL_T_SIGMA_S = 12e-3
 
 def fig14(outdir=None, quick=False, cache=None) -> FigureResult:
     """d_y and i_y (coil M10, the y centering pair) while drilling with a 30 mm drill (RTP2)."""
-    model = sim._load(RTP2).with_payload(DRILL_WORKPIECE_KG)
+    model = sim.load_model(RTP2).with_payload(DRILL_WORKPIECE_KG)
     duration = 1.2 if quick else 2.5
     process = DrillingProcess(start_s=0.2, entry_s=0.2)
     n = round(duration / model.sample_time_s)
@@ -364,7 +364,7 @@ def _matrices(quick: bool, cache: dict | None, progress=None) -> dict[str, Frequ
     key = ("matrices", quick)
     if cache is not None and key in cache:
         return cache[key]
-    model = sim._load(RTP1)
+    model = sim.load_model(RTP1)
     excitation, n_periods = _matrix_excitation(model, quick)
     out = {}
     # Sensor noise off (quantisation stays): with the 0.5 um RMS noise the couplings, 15-40 dB
@@ -493,7 +493,7 @@ def _floor_peaks(frf: FrequencyResponse) -> np.ndarray:
 
 def fig_sens(outdir=None, quick=False, cache=None, progress=None) -> FigureResult:
     """|S| per axis, injection at the controller input, cascade and decoupled, T_sigma = 5 ms."""
-    model = sim._load(RTP1)
+    model = sim.load_model(RTP1)
     if quick:
         ms = offline.default_multisine(model, 0.02 * np.asarray(model.clearance_q_m), period_s=0.5,
                                        f_min_hz=2.0, f_max_hz=200.0, n_lines=20)

@@ -16,7 +16,7 @@ which shifts the phase by up to w T_S (magnitudes are unaffected).
 :func:`run_probe` spins the probe (with any in-process graph nodes, e.g. a composed graph in a
 test) on a :class:`amb_ros.executor.ControlLoop` until the excitation has been played;
 :func:`graph_frf` measures a frequency-response matrix, :func:`graph_step` runs a step and
-returns the JSON summary of `amb sim` (same keys, from amb_bringup.sim.summarise).
+returns the JSON summary of `amb sim` (same keys, from amb_loop.sim.summarise).
 """
 
 from __future__ import annotations
@@ -32,7 +32,7 @@ from rclpy.parameter import Parameter
 from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
 from std_msgs.msg import Float64MultiArray
 
-from amb_bringup import sim
+from amb_loop import sim
 from amb_msgs_py import (
     COMMAND,
     DISTURBANCE,
@@ -328,7 +328,7 @@ def graph_step(context, namespace: str, *, config=sim.DEFAULT_CONFIG, model=None
     back). "plant" is "graph"; contact and saturation are judged from the truth (a pair gap at
     a safety-bearing limit, a coil current at its limit).
     """
-    model = model if model is not None else sim._load(config)
+    model = model if model is not None else sim.load_model(config)
     if axis not in sim.AXES:
         raise ValueError(f"axis: expected one of {', '.join(sim.AXES)}, got {axis!r}")
     j = sim.AXES.index(axis)

@@ -1,7 +1,7 @@
-"""Excite the offline closed loop of the cores (amb_bringup.sim) and measure what it does.
+"""Excite the one closed loop (`amb_loop`) and measure what it does.
 
-`run_excited` runs the loop of `amb sim` (plant -> sensors -> controller -> actuators, in the order
-of DESIGN.md, from the same equilibrium start) with arbitrary per-sample signals:
+`run_excited` runs the loop of `amb sim` (`amb_loop.sim.run_signals`: from the same equilibrium
+start, references as given) with arbitrary per-sample signals:
 
 - ``q_ref`` (n, 5): position reference (m, rad) -- the closed-loop matrix, Fig. 15/17/18;
 - ``f_dist`` (n, 5): disturbance force on the plant (N, N m) -- compliance, Fig. 10/14;
@@ -11,22 +11,19 @@ of DESIGN.md, from the same equilibrium start) with arbitrary per-sample signals
 - ``f_inject`` (n, 5): added to the controller output (the input sensitivity, same peak per axis
   for a decoupled loop).
 
-Every array is sampled at t_k = k T_S (the true pose before the step from t_k), so input and
-response share their instants.
+Every array follows the loop's time convention: row k is sample k at t_k = k T_S (the true pose
+before the step from t_k), so input and response share their instants.
 """
 
 from __future__ import annotations
 
-import time
-from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
-from amb_model import holding_force_q
-from amb_bringup import sim
-from amb_controller.core import Controller
 from amb_controller.parameters import ControllerSettings
+from amb_loop import sim
+from amb_loop.closed_loop import LoopRecord
 
 from .frf import (
     FrequencyResponse,
@@ -36,46 +33,10 @@ from .frf import (
     sensitivity_peak,
 )
 
-__all__ = ["AXES", "ExcitedRun", "closed_loop_frf", "compliance_frf", "default_multisine",
+__all__ = ["AXES", "closed_loop_frf", "compliance_frf", "default_multisine",
            "run_excited", "sensitivity_frf", "sensitivity_peaks"]
 
 AXES = sim.AXES
-
-
-@dataclass
-class ExcitedRun:
-    """Time series of an excited run, one row per sample at t_k = k T_S (after the settling).
-
-    q (n, 5) true pose; q_controller (n, 5) what the controller got (measured + injection);
-    q_ref, f_dist, f_command (n, 5) (the command includes `f_inject`); coil_current (n, 10);
-    saturated, contact (n,) bool.
-    """
-
-    t: np.ndarray
-    q: np.ndarray
-    q_controller: np.ndarray
-    q_ref: np.ndarray
-    f_dist: np.ndarray
-    f_command: np.ndarray
-    coil_current: np.ndarray
-    saturated: np.ndarray
-    contact: np.ndarray
-    sample_time_s: float
-    wall_s: float
-
-
-class _InjectingController:
-    """Wraps a Controller: adds n to its measured input and f to its output (loop breaking)."""
-
-    def __init__(self, controller: Controller):
-        self.controller = controller
-        self.q_inject = np.zeros(5)
-        self.f_inject = np.zeros(5)
-        self.q_input = np.zeros(5)
-
-    def update(self, q_meas, q_ref):
-        self.q_input = np.asarray(q_meas, dtype=float) + self.q_inject
-        return self.controller.update(self.q_input, q_ref) + self.f_inject
 
 
 def run_excited(*, config: str | Path = sim.DEFAULT_CONFIG, model=None,
@@ -83,8 +44,9 @@ def run_excited(*, config: str | Path = sim.DEFAULT_CONFIG, model=None,
                 t_sigma_s=5e-3, reference_prefilter: bool = True, plant: str = "full",
                 added_mass_kg: float = 0.0, adapt_mass: bool = False, n_samples: int | None = None,
                 q_ref=None, f_dist=None, q_inject=None, f_inject=None, settle_s: float = 0.1,
-                seed: int = 0, noise: bool = True) -> ExcitedRun:
-    """Run the offline loop with per-sample excitation (arrays (n, 5), None for zero).
+                seed: int = 0, noise: bool = True) -> LoopRecord:
+    """Run the loop with per-sample excitation (arrays (n, 5), None for zero); the record of
+    the measured part (`amb_loop.closed_loop.LoopRecord`, k from 0).
 
     Parameters
     ----------
@@ -102,48 +64,17 @@ def run_excited(*, config: str | Path = sim.DEFAULT_CONFIG, model=None,
     n = n_samples or next((len(s) for s in signals if s is not None), None)
     if n is None:
         raise ValueError("run_excited: give n_samples or at least one excitation array")
-    q_ref, f_dist, q_inject, f_inject = (sim.signal_array(s, n, name) for s, name in
-                                         zip(signals, ("q_ref", "f_dist", "q_inject", "f_inject")))
-    nominal = model if model is not None else sim._load(config)
+    nominal = model if model is not None else sim.load_model(config)
     plant_model = nominal.with_payload(added_mass_kg) if added_mass_kg else nominal
-    controller_model = plant_model if adapt_mass else nominal
     scenario = sim.Scenario(config=config, mode=mode, t_sigma_s=t_sigma_s, plant=plant, seed=seed,
                             noise=noise, reference_prefilter=reference_prefilter,
-                            settings=settings, settle_s=settle_s)
-    settings = scenario.controller_settings()
-    sample_time = scenario.sample_time_s if plant == "linear" else None
-    controller = Controller(controller_model, settings, sample_time_s=sample_time)
-    loop_cls = sim._LinearLoop if plant == "linear" else sim._CoreLoop
-    loop = loop_cls(controller_model, plant_model, scenario)
-    loop.reset()
-    controller.reset(f_hold_q=holding_force_q(plant_model) if plant != "linear" else None)
-    wrapped = _InjectingController(controller)
-    t_s = float(sample_time or nominal.sample_time_s)
-    zeros = np.zeros(5)
-    for _ in range(round(settle_s / t_s)):
-        loop.step(wrapped, zeros, zeros)
-    n_act = loop.n_act
-    out = dict(q=np.zeros((n, 5)), q_controller=np.zeros((n, 5)), q_ref=np.zeros((n, 5)),
-               f_dist=np.zeros((n, 5)), f_command=np.zeros((n, 5)),
-               coil_current=np.zeros((n, n_act)), saturated=np.zeros(n, bool),
-               contact=np.zeros(n, bool))
-    t0 = time.perf_counter()
-    for k in range(n):
-        ref_k = zeros if q_ref is None else q_ref[k]
-        dist_k = zeros if f_dist is None else f_dist[k]
-        wrapped.q_inject = zeros if q_inject is None else q_inject[k]
-        wrapped.f_inject = zeros if f_inject is None else f_inject[k]
-        out["q"][k] = loop.q
-        out["coil_current"][k] = loop.coil_current
-        out["contact"][k] = loop.in_contact
-        _, f, _, sat = loop.step(wrapped, ref_k, dist_k)
-        out["q_controller"][k] = wrapped.q_input
-        out["q_ref"][k] = ref_k
-        out["f_dist"][k] = dist_k
-        out["f_command"][k] = f
-        out["saturated"][k] = sat
-    return ExcitedRun(t=np.arange(n) * t_s, sample_time_s=t_s, wall_s=time.perf_counter() - t0,
-                      **out)
+                            settings=settings)
+    record, _wall = sim.run_signals(
+        plant_model if adapt_mass else nominal, n_samples=n,
+        settings=scenario.controller_settings(), plant=plant, plant_model=plant_model,
+        seed=seed, noise=noise, settle_s=settle_s, q_ref=q_ref, f_dist=f_dist,
+        q_inject=q_inject, f_inject=f_inject)
+    return record
 
 
 # -- frequency responses --------------------------------------------------------------------------
@@ -158,7 +89,7 @@ def default_multisine(model, amplitude, *, period_s: float = 1.0, f_min_hz: floa
 
 def _frf(channel: str, response: str, excitation: Multisine | None, default_amplitude,
          n_periods: int, progress, options) -> FrequencyResponse:
-    model = options.get("model") or sim._load(options.get("config", sim.DEFAULT_CONFIG))
+    model = options.get("model") or sim.load_model(options.get("config", sim.DEFAULT_CONFIG))
     options = dict(options, model=model)
     excitation = excitation or default_multisine(model, default_amplitude(model))
 

@@ -1,4 +1,4 @@
-"""The `amb` command: subcommands for the offline simulator (and, later, run / bench).
+"""The `amb` command: the offline simulator, the node graph, benchmarks, analysis, tools.
 
 Each subcommand is registered by an `add_<name>_parser(subparsers)` function that sets
 `func` on its parser; `main` dispatches. Add a subcommand by writing such a pair and listing it
@@ -19,20 +19,26 @@ import sys
 
 from amb_analysis.cli import add_parsers as add_analysis_parsers
 from amb_controller.parameters import ESTIMATORS, MODES, SLIDING_LAWS, STIFFNESS_COMPENSATIONS
+from amb_loop.sim import AXES, DEFAULT_CONFIG, EXIT_CODES, PLANTS, Scenario, run_scenario
 
 from .bench import add_bench_parser
 from .cnc_demo import add_cnc_demo_parser
 from .run import add_run_parser
 from .tools import add_tool_parsers
-from .sim import AXES, DEFAULT_CONFIG, PLANTS, Scenario, run_scenario
+
+SIM_EPILOG = ("exit status: 0 stable, 3 bearing contact (the amplitude reached a safety bearing), "
+              "4 unstable (diverging), 2 invalid arguments, settings or config; the JSON "
+              "summary's \"outcome\" says the same")
 
 
 def add_sim_parser(subparsers) -> None:
     p = subparsers.add_parser(
         "sim", help="offline closed loop of the cores (no ROS), prints a JSON summary",
-        description="Closed loop plant -> sensors -> controller -> actuators in the order of "
-                    "DESIGN.md, from an equilibrium start. Prints a JSON summary.")
-    p.add_argument("--config", default=str(DEFAULT_CONFIG), help="table config (ROS 2 params file)")
+        description="The one closed loop plant -> sensors -> controller side -> actuator side "
+                    "(amb_loop), from an equilibrium start. Prints a JSON summary.",
+        epilog=SIM_EPILOG)
+    p.add_argument("--config", default=str(DEFAULT_CONFIG),
+                   help="table config: a ROS 2 params file, or a shipped one by name (rtp1, rtp2)")
     p.add_argument("--mode", choices=MODES, default="cascade")
     p.add_argument("--t-sigma", type=float, default=5e-3, metavar="S", help="T_sigma (s)")
     p.add_argument("--axis", choices=AXES, default="dz", help="DOF of the steps")
@@ -46,7 +52,10 @@ def add_sim_parser(subparsers) -> None:
     p.add_argument("--added-mass", type=float, default=0.0, metavar="KG",
                    help="workpiece the plant carries while the controller keeps the nominal model")
     p.add_argument("--duration", type=float, default=0.3, metavar="S")
-    p.add_argument("--plant", choices=PLANTS, default="full")
+    p.add_argument("--plant", choices=PLANTS, default="full",
+                   help="full: nonlinear force law, current loops, sensor filter, delay, noise; "
+                        "ideal: the paper's (16), linear force law and allocation, no small "
+                        "time constants, no delay, no noise; linear: (16)/(17) in q coordinates")
     p.add_argument("--estimator", choices=ESTIMATORS, default=None,
                    help="default: observer on the full plant, direct otherwise")
     p.add_argument("--no-prefilter", action="store_true",
@@ -83,7 +92,7 @@ def _run_sim(args) -> int:
     summary = run_scenario(scenario, csv_path=args.csv)
     json.dump(summary, sys.stdout, indent=2)
     sys.stdout.write("\n")
-    return 0 if summary["stable"] else 1
+    return EXIT_CODES[summary["outcome"]]
 
 
 SUBCOMMANDS = (add_sim_parser, add_run_parser, add_bench_parser, add_tool_parsers,
@@ -100,11 +109,11 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv=None) -> int:
-    """Entry point of `amb`; returns the exit status (1 if a simulated loop was unstable)."""
+    """Entry point of `amb`; returns the exit status (`amb sim`: see SIM_EPILOG)."""
     args = build_parser().parse_args(argv)
     try:
         return int(args.func(args))
-    except ValueError as err:  # invalid settings (ControllerParameterError), config errors
+    except (ValueError, FileNotFoundError) as err:  # invalid settings, config errors
         print(f"amb {args.command}: {err}", file=sys.stderr)
         return 2
 

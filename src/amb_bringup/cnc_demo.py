@@ -18,7 +18,7 @@ from rclpy.parameter import Parameter
 from std_msgs.msg import Float64MultiArray
 from std_srvs.srv import Trigger
 
-from amb_bringup.operation import Payload, demo_program
+from amb_loop.operation import Payload, demo_program
 from amb_msgs_py import (DISTURBANCE, MACHINE_STATE, MACHINE_STATES, POSITION, VIBRATION,
                          WORKPIECE, LayoutError)
 from amb_ros.common import CONTROL_QOS, LATCHED_QOS, MONITOR_QOS

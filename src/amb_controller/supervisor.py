@@ -317,10 +317,14 @@ class Supervisor:
         The model the controller uses (with the workpiece it knows): clearances, mass matrix,
         force law for the lift-off equilibrium, sample time.
     settings : SupervisorSettings, optional
+    trips : bool
+        False: no displacement and saturation trips, for offline studies of a tuning's own
+        stability (`amb sim`), where a diverging loop must be seen diverging; never in a node.
     """
 
-    def __init__(self, model, settings: SupervisorSettings | None = None):
+    def __init__(self, model, settings: SupervisorSettings | None = None, *, trips: bool = True):
         self.settings = settings or SupervisorSettings()
+        self.trips = bool(trips)
         self.set_model(model)
         self._state = MachineState.LANDED
         self._events: list[str] = []
@@ -488,7 +492,8 @@ class Supervisor:
         a_ref = np.zeros(N_DOF)
         q_ref = self._q_ref
 
-        if state in (MachineState.LIFTING, MachineState.LEVITATING, MachineState.READY):
+        if self.trips and state in (MachineState.LIFTING, MachineState.LEVITATING,
+                                    MachineState.READY):
             self._check_saturation(sat, t_s)
             state = self._state
 
@@ -522,7 +527,8 @@ class Supervisor:
         elif state in (MachineState.LEVITATING, MachineState.READY):
             q_ref, v_ref, a_ref = self._cnc.step()
             self._check_ready(q_hat, q_ref, t_s)
-            self._check_trip(q_hat)
+            if self.trips:
+                self._check_trip(q_hat)
         elif state is MachineState.LANDING or (state is MachineState.FAULT
                                                  and self._estimate_valid):
             out = self._landing_step(q_hat, t_s)

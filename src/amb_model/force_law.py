@@ -61,6 +61,22 @@ def force_increment_coefficients(d, a, h0, k1, k2):
     return alpha, beta
 
 
+def force_increment_range(d, limit, a, h0, k1, k2):
+    """Smallest and largest force increment ``F_hyb(i, d) - F_hyb(0, d)`` (N) with
+    ``|i| <= limit`` (A), per pair: the increment ``alpha i^2 + beta i`` at ``i = -limit`` and
+    ``+limit`` (monotone there: ``beta`` dominates within the current limits).
+
+    Returns
+    -------
+    f_min, f_max : ndarray
+    """
+    alpha, beta = force_increment_coefficients(d, a, h0, k1, k2)
+    limit = np.asarray(limit, dtype=float)
+    square = alpha * limit * limit
+    ends = (square - beta * limit, square + beta * limit)
+    return np.minimum(*ends), np.maximum(*ends)
+
+
 def current_for_force_increment(f, d, a, h0, k1, k2):
     """Current ``i`` with ``F_hyb(i, d) - F_hyb(0, d) = f``: closed-form inverse of (8).
 

@@ -198,8 +198,11 @@ DISTURBANCE = TopicLayout("disturbance", _per(FORCE, FORCE_UNITS))
 POSITION = TopicLayout("position", _per(DOF, DOF_UNITS) + _per(DOF, VELOCITY_UNITS, "v_"))
 # User / CNC -> controller: position and tilt setpoints.
 REFERENCE = TopicLayout("reference", _per(DOF, DOF_UNITS))
-# Controller -> actuators: generalised force command F_q (the paper's k_i u).
-COMMAND = TopicLayout("command", _per(FORCE, FORCE_UNITS))
+# Controller -> actuators: generalised force command F_q (the paper's k_i u), and whether the
+# actuators must drive their landing currents instead (the estimate is not trusted): one sample,
+# one message, so the hand-over happens at the same sample in every process layout.
+COMMAND = TopicLayout("command", _per(FORCE, FORCE_UNITS)
+                      + (("landing_currents", "1=drive the landing currents"),))
 # Actuators -> plant simulator: coil current references of M1..M10.
 CURRENT_REF = TopicLayout("current_ref", _per(ACTUATORS, "A", "i_"))
 # Controller -> user: per DOF reference, feedback (estimate), error, output; mode; T_sigma per DOF.

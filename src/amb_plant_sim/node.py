@@ -20,6 +20,7 @@ from rclpy.node import Node
 from rosgraph_msgs.msg import Clock as ClockMsg
 from std_msgs.msg import Float64MultiArray
 
+from amb_model import TableModel
 from amb_model.schema import ParamSpec
 from amb_msgs_py import CURRENT_REF, DISTURBANCE, GAPS, TRUTH, WORKPIECE, LayoutError
 from amb_plant_sim.plant import Plant, PlantOptions
@@ -76,6 +77,9 @@ class PlantSimNode(Node):
         self._stats = LoopStatistics()
         self._last_progress = time.monotonic()
         self._truth_wanted = True
+        self.resends = 0  # lockstep: samples published again for want of an answer
+        #: (k, kind, value) of every input taken, with the sample whose step it acts on first
+        self.input_log: list[tuple[int, str, object]] = []
 
         group = FastPathGroup() if fast_path else None
         self._gaps_pub = self.create_publisher(Float64MultiArray, "plant_sim/gaps", CONTROL_QOS)
@@ -92,6 +96,16 @@ class PlantSimNode(Node):
             self.create_timer(self._resend_timeout, self._resend_if_stalled, clock=STEADY)
         self._diagnostics = Diagnostics(self, self._stats)
         self._publish_sample()
+
+    @property
+    def plant(self) -> Plant:
+        """The simulated table (its state is the ground truth)."""
+        return self._plant
+
+    @property
+    def model(self) -> TableModel:
+        """The table model without workpiece (from the parameters)."""
+        return self._model
 
     @property
     def sample_time_s(self) -> float:
@@ -123,6 +137,7 @@ class PlantSimNode(Node):
     def _resend_if_stalled(self) -> None:
         if time.monotonic() - self._last_progress >= self._resend_timeout:
             self._stats.count("resent")
+            self.resends += 1
             self._publish_sample()
 
     # -- realtime -------------------------------------------------------------------------------
@@ -161,6 +176,7 @@ class PlantSimNode(Node):
     def _on_disturbance(self, msg: bytes) -> None:
         try:
             self._f_dist = DISTURBANCE.unpack_serialized(msg).values.copy()
+            self.input_log.append((self._plant.k, "disturbance", self._f_dist))
         except LayoutError as err:
             self._stats.count("disturbance_rejected")
             self.get_logger().warning(f"disturbance dropped: {err}", throttle_duration_sec=1.0)
@@ -175,6 +191,7 @@ class PlantSimNode(Node):
             self.get_logger().warning(f"workpiece dropped: {err}")
             return
         self._plant.set_model(model)
+        self.input_log.append((self._plant.k, "workpiece", model))
         self.get_logger().info(f"workpiece on the table: {w[0]:.0f} kg")
 
     def _accept_parameters(self, parameters) -> None:

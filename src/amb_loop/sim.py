@@ -1,17 +1,20 @@
-"""Offline closed loop of the cores (no ROS): the `amb sim` command and its function API.
+"""`amb sim`: scenarios of the one closed loop (`amb_loop.closed_loop.ClosedLoop`), no ROS.
 
-Per sample, in the order of DESIGN.md (the node graph does the same):
+The table starts in equilibrium, levitating at the operating point: the controller's integrators
+and observer are preloaded with the static force the coils must supply (gravity of the plant's
+mass, including an added workpiece, against the permanent-magnet force at the operating point),
+then the loop settles for `settle_s` before the measured part begins at t = 0. References act
+as given (no reference shaping: a step is a step) and the supervisor's trips are off, so that a
+tuning's own stability is what the run shows.
 
-    x_s = plant.sample(); q, dq = sensors.update(x_s); F = controller.update(q, q_ref)
-    i_ref, sat = allocator.currents(F, q); plant.step(i_ref, f_dist)
+`run_signals` runs the loop with per-sample signals (reference, disturbance, injection at the
+controller's input and output); `simulate(scenario)` builds the signals of a scenario and returns
+its time series (`SimResult`), `run_scenario(**options)` the summary dict that `amb sim` prints as
+JSON. Time series follow the loop's one time convention: row k is sample k at t_k = k T_S.
 
-The table starts in equilibrium: the controller's integrators and observer are preloaded with
-the static force the coils must supply (gravity of the plant's mass, including an added
-workpiece, against the permanent-magnet force at the operating point), then the loop settles for
-`settle_s` before the measured part begins at t = 0.
-
-`simulate(scenario)` returns the time series (`SimResult`), `run_scenario(**options)` the
-summary dict that `amb sim` prints as JSON.
+Outcomes (`summary["outcome"]`, and the exit code of `amb sim`): "stable"; "contact" (the
+amplitude reached a safety bearing without a diverging oscillation before it); "unstable" (the
+motion diverged: not finite, growing, or not settling within a quarter of the clearance).
 """
 
 from __future__ import annotations
@@ -25,18 +28,21 @@ from pathlib import Path
 
 import numpy as np
 
-from amb_model import holding_force_q
-from amb_controller.core import Controller
 from amb_controller.parameters import ControllerSettings
-from amb_controller.reference_plant import LinearPlant
+from amb_model import holding_force_q, load_table
+from amb_model.configs import DEFAULT_CONFIG
+from amb_plant_sim.plant import PlantOptions
 
-__all__ = ["AXES", "DEFAULT_CONFIG", "PLANTS", "Scenario", "SimResult", "frequency_response",
-           "is_stable",
-           "run_scenario", "simulate", "stable_t_sigma_range", "step_metrics", "summarise"]
+from .closed_loop import PLANTS, ClosedLoop, LoopRecord
+
+__all__ = ["AXES", "DEFAULT_CONFIG", "EXIT_CODES", "OUTCOMES", "PLANTS", "Scenario", "SimResult",
+           "is_stable", "load_model", "run_scenario", "run_signals", "signal_array", "simulate",
+           "stable_t_sigma_range", "step_metrics", "summarise"]
 
 AXES = ("dx", "dy", "dz", "phi_x", "phi_y")
-PLANTS = ("full", "ideal", "linear")
-from amb_model.configs import DEFAULT_CONFIG  # noqa: E402
+OUTCOMES = ("stable", "contact", "unstable")
+#: exit codes of `amb sim` per outcome (1: an error, 2: bad arguments)
+EXIT_CODES = {"stable": 0, "contact": 3, "unstable": 4}
 
 
 @dataclass(frozen=True)
@@ -107,7 +113,7 @@ class Scenario:
 class SimResult:
     """Time series of a run (measured part, t >= 0), arrays with one row per sample.
 
-    t (n,), q (n, 5) true position after the step, q_meas (n, 5), q_ref (n, 5), f_q (n, 5)
+    t (n,) t_k = k T_S, q (n, 5) true position at t_k, q_meas (n, 5), q_ref (n, 5), f_q (n, 5)
     command, f_dist (n, 5), i_ref (n, 10), coil_current (n, 10), saturated (n,) any actuator at
     its current limit, contact (n,) safety bearing touched; summary: see `summarise`.
     """
@@ -143,83 +149,71 @@ class SimResult:
 
 
 # -- the loop -------------------------------------------------------------------------------------
-class _CoreLoop:
-    """plant -> sensors -> controller -> allocator, one sample per `step`."""
-
-    def __init__(self, model, plant_model, scenario: Scenario):
-        from amb_actuators.core import ActuatorAllocator
-        from amb_plant_sim.plant import Plant, PlantOptions
-        from amb_sensors.core import SensorTransform
-
-        if scenario.plant == "full":
-            options = PlantOptions(seed=scenario.seed)
-            if not scenario.noise:
-                options = dataclasses.replace(options, noise_std_m=0.0, quantisation_m=0.0)
-        else:
-            options = PlantOptions(current_loop="ideal", force_law="linear", sensor_filter=False,
-                                   command_delay_samples=0, noise_std_m=0.0, quantisation_m=0.0,
-                                   seed=scenario.seed)
-        self.plant = Plant(plant_model, options)
-        self.sensors = SensorTransform(model)
-        self.allocator = ActuatorAllocator(model)
-        self.n_act = len(np.asarray(model.k_i_pair))
-
-    def reset(self):
-        self.plant.reset()
-
-    def step(self, controller, q_ref, f_dist):
-        x_s = self.plant.sample()
-        q, _dq = self.sensors.update(x_s)
-        f = controller.update(q, q_ref)
-        i_ref, sat = self.allocator.currents(f, q)
-        self.plant.step(i_ref, f_dist)
-        return q, f, i_ref, bool(np.any(sat))
-
-    @property
-    def q(self):
-        return self.plant.q
-
-    @property
-    def coil_current(self):
-        return self.plant.coil_current
-
-    @property
-    def in_contact(self):
-        return bool(np.any(np.asarray(self.plant.contact_force_q) != 0.0))
+def load_model(config):
+    """The TableModel of a config path or shipped config name (or a TableModel as it is)."""
+    from amb_model import TableModel
+    from amb_model.configs import config_path
+    return config if isinstance(config, TableModel) else load_table(config_path(config))
 
 
-class _LinearLoop:
-    """LinearPlant (16)/(17) measured directly in q; the controller's force acts as F_q."""
-
-    def __init__(self, model, plant_model, scenario: Scenario):
-        self.plant = LinearPlant.from_model(
-            model, mass_matrix=plant_model.mass_matrix,
-            sample_time_s=scenario.sample_time_s or model.sample_time_s)
-        self.n_act = 0
-
-    def reset(self):
-        self.plant.reset()
-
-    def step(self, controller, q_ref, f_dist):
-        q = self.plant.measure()
-        f = controller.update(q, q_ref)
-        self.plant.step(f, f_dist)
-        return q, f, np.zeros(0), False
-
-    @property
-    def q(self):
-        return self.plant.q
-
-    @property
-    def coil_current(self):
-        return np.zeros(0)
-
-    in_contact = False
+def signal_array(values, n: int, name: str):
+    if values is None:
+        return None
+    values = np.asarray(values, dtype=float)
+    if values.shape != (n, 5):
+        raise ValueError(f"{name}: expected shape ({n}, 5) for {n} samples, got {values.shape}")
+    return values
 
 
-def _load(config):
-    from amb_model import load_table
-    return load_table(Path(config))
+def run_signals(model, *, n_samples: int, settings: ControllerSettings, plant: str = "full",
+                plant_model=None, seed: int = 0, noise: bool = True, settle_s: float = 0.1,
+                sample_time_s: float | None = None, q_ref=None, f_dist=None, q_inject=None,
+                f_inject=None, switch: tuple[int, ControllerSettings] | None = None
+                ) -> tuple[LoopRecord, float]:
+    """Settle `settle_s` levitating at the operating point, then run `n_samples` samples with
+    per-sample signals (arrays (n, 5) or None): the reference q_ref (m, rad, as given), the
+    disturbance f_dist (N, N m), q_inject / f_inject added at the controller's input / output;
+    `switch` = (sample, settings) changes the controller settings in the measured part.
+
+    `model` is what the controller and the actuators assume, `plant_model` what the plant
+    carries (default: the same). Returns the record of the measured part (k from 0) and its
+    wall time (s).
+    """
+    signals = {name: signal_array(v, n_samples, name) for name, v in
+               (("q_ref", q_ref), ("f_dist", f_dist), ("q_inject", q_inject),
+                ("f_inject", f_inject))}
+    plant_model = plant_model or model
+    options = None
+    if plant == "full":
+        options = PlantOptions(seed=seed)
+        if not noise:
+            options = dataclasses.replace(options, noise_std_m=0.0, quantisation_m=0.0)
+    elif plant == "ideal":
+        options = PlantOptions(seed=seed)
+    loop = ClosedLoop(model, plant=plant, plant_model=plant_model, plant_options=options,
+                      controller_settings=settings, initial_state="levitating",
+                      reference_shaping=False, trips=False,
+                      sample_time_s=sample_time_s if plant == "linear" else None,
+                      f_hold_q=np.zeros(5) if plant == "linear" else holding_force_q(plant_model))
+    for _ in range(round(settle_s / loop.sample_time_s)):
+        loop.step()
+    k0 = loop.k
+    if switch is not None:
+        loop.schedule(k0 + switch[0], "settings", switch[1])
+    zeros = np.zeros(5)
+    q_ref, f_dist, q_inject, f_inject = signals.values()
+    side = loop.side
+    t0 = time.perf_counter()
+    for k in range(n_samples):
+        side.set_target(zeros if q_ref is None else q_ref[k])
+        loop.step(None if f_dist is None else f_dist[k],
+                  q_inject=None if q_inject is None else q_inject[k],
+                  f_inject=None if f_inject is None else f_inject[k])
+    wall = time.perf_counter() - t0
+    record = loop.record().since(k0)
+    record.k = record.k - k0
+    record.t = record.t - k0 * loop.sample_time_s
+    return record, wall
 
 
 def simulate(scenario: Scenario | None = None, *, model=None, **options) -> SimResult:
@@ -237,110 +231,49 @@ def simulate(scenario: Scenario | None = None, *, model=None, **options) -> SimR
         raise ValueError(f"plant: expected one of {', '.join(PLANTS)}, got {scenario.plant!r}")
     if scenario.axis not in AXES:
         raise ValueError(f"axis: expected one of {', '.join(AXES)}, got {scenario.axis!r}")
-    model = model if model is not None else _load(scenario.config)
+    model = model if model is not None else load_model(scenario.config)
     plant_model = (model.with_payload(scenario.added_mass_kg) if scenario.added_mass_kg
                    else model)
     settings = scenario.controller_settings()
     switched = scenario.switched_settings(settings)
     if switched is not None:
         switched.validated(model)
-    sample_time = scenario.sample_time_s if scenario.plant == "linear" else None
-    controller = Controller(model, settings, sample_time_s=sample_time)
-    loop = (_LinearLoop if scenario.plant == "linear" else _CoreLoop)(model, plant_model, scenario)
-    loop.reset()
-    f_hold = holding_force_q(plant_model) if scenario.plant != "linear" else np.zeros(5)
-    controller.reset(f_hold_q=f_hold)
-    t_s = float(sample_time or model.sample_time_s)
-
-    axis = AXES.index(scenario.axis)
+    t_s = float(scenario.sample_time_s if scenario.plant == "linear" and scenario.sample_time_s
+                else model.sample_time_s)
     settle_s = scenario.settle_s
     if settle_s is None:
         settle_s = 0.05 + 25.0 * float(np.max(settings.t_sigma))
-    n_settle = round(settle_s / t_s)
     n = round(scenario.duration_s / t_s)
+    axis = AXES.index(scenario.axis)
     k_ref = round(scenario.ref_step_at_s / t_s) if scenario.ref_step else n + 1
     force_at = scenario.force_step_at_s
     if force_at is None:
         force_at = scenario.ref_step_at_s if not scenario.ref_step else scenario.duration_s / 2
     k_force = round(force_at / t_s) if scenario.force_step else n + 1
-    k_switch = (round(scenario.switch_at_s / t_s) if switched is not None else n + 1)
-
-    zeros5 = np.zeros(5)
-    t0 = time.perf_counter()
-    for _ in range(n_settle):
-        loop.step(controller, zeros5, zeros5)
-    shape_a = (n, loop.n_act)
-    out = dict(q=np.zeros((n, 5)), q_meas=np.zeros((n, 5)), q_ref=np.zeros((n, 5)),
-               f_q=np.zeros((n, 5)), f_dist=np.zeros((n, 5)), i_ref=np.zeros(shape_a),
-               coil_current=np.zeros(shape_a), saturated=np.zeros(n, bool),
-               contact=np.zeros(n, bool))
-    q_ref = zeros5.copy()
-    f_dist = zeros5.copy()
+    k_switch = round(scenario.switch_at_s / t_s) if switched is not None else n + 1
+    q_ref = np.zeros((n, 5))
+    q_ref[k_ref:, axis] = scenario.ref_step
+    f_dist = np.zeros((n, 5))
+    f_dist[k_force:, axis] = scenario.force_step
     ref_signal = signal_array(scenario.reference_signal, n, "reference_signal")
     dist_signal = signal_array(scenario.disturbance_signal, n, "disturbance_signal")
-    for k in range(n):
-        if k == k_ref:
-            q_ref = zeros5.copy()
-            q_ref[axis] = scenario.ref_step
-        if k == k_force:
-            f_dist = zeros5.copy()
-            f_dist[axis] = scenario.force_step
-        if k == k_switch:
-            controller.apply(switched)
-        q_ref_k = q_ref if ref_signal is None else q_ref + ref_signal[k]
-        f_dist_k = f_dist if dist_signal is None else f_dist + dist_signal[k]
-        q_meas, f, i_ref, sat = loop.step(controller, q_ref_k, f_dist_k)
-        out["q"][k] = loop.q
-        out["q_meas"][k] = q_meas
-        out["q_ref"][k] = q_ref_k
-        out["f_q"][k] = f
-        out["f_dist"][k] = f_dist_k
-        out["i_ref"][k] = i_ref
-        out["coil_current"][k] = loop.coil_current
-        out["saturated"][k] = sat
-        out["contact"][k] = loop.in_contact
-    wall = time.perf_counter() - t0
-    # the plant's state after step k is at t_{k+1}
-    t = (np.arange(n) + 1) * t_s
-    result = SimResult(scenario, t, clearance_q_m=np.asarray(model.clearance_q_m, dtype=float),
-                       wall_s=wall, **out)
+    if ref_signal is not None:
+        q_ref = q_ref + ref_signal
+    if dist_signal is not None:
+        f_dist = f_dist + dist_signal
+    record, wall = run_signals(
+        model, n_samples=n, settings=settings, plant=scenario.plant, plant_model=plant_model,
+        seed=scenario.seed, noise=scenario.noise, settle_s=settle_s,
+        sample_time_s=scenario.sample_time_s, q_ref=q_ref, f_dist=f_dist,
+        switch=(k_switch, switched) if switched is not None else None)
+    result = SimResult(scenario, record.t, q=record.q, q_meas=record.q_meas, q_ref=record.q_ref,
+                       f_q=record.f_q, f_dist=record.f_dist, i_ref=record.i_ref,
+                       coil_current=record.coil_current, saturated=record.saturated,
+                       contact=record.contact,
+                       clearance_q_m=np.asarray(model.clearance_q_m, dtype=float), wall_s=wall)
     result.summary = summarise(result, k_ref=k_ref, k_force=k_force, k_switch=k_switch,
-                               simulated_s=(n + n_settle) * t_s)
+                               simulated_s=(n + round(settle_s / t_s)) * t_s)
     return result
-
-
-def signal_array(values, n: int, name: str):
-    if values is None:
-        return None
-    values = np.asarray(values, dtype=float)
-    if values.shape != (n, 5):
-        raise ValueError(f"{name}: expected shape ({n}, 5) for {n} samples, got {values.shape}")
-    return values
-
-
-def frequency_response(model, *, excite: str = "reference", amplitude=(2e-6,) * 5,
-                       f_min_hz: float = 2.0, f_max_hz: float = 200.0, period_s: float = 0.5,
-                       n_lines: int = 12, n_periods: int = 2, **options):
-    """Closed-loop frequency-response matrix q_i / u_j of the offline loop (Figs. 15, 17, 18).
-
-    `excite` "reference" (u = q_ref, m or rad) or "force" (u = disturbance F_q, N or N m);
-    all five inputs at once on interleaved multisine lines (`amb_analysis.frf`), noise off
-    unless `noise=True` is given. Returns an `amb_analysis.frf.FrequencyResponse`.
-    """
-    from amb_analysis.frf import Multisine, measure_matrix
-
-    options.setdefault("noise", False)
-    t_s = float(model.sample_time_s)
-    excitation = Multisine.log_spaced(t_s, period_s, f_min_hz, f_max_hz, n_lines=n_lines,
-                                      amplitude=amplitude, n_inputs=5, simultaneous=True)
-    field = "reference_signal" if excite == "reference" else "disturbance_signal"
-
-    def run(u):
-        result = simulate(model=model, duration_s=u.shape[0] * t_s, **{field: u}, **options)
-        return result.q
-
-    return measure_matrix(run, excitation, n_periods=n_periods, input_names=AXES,
-                          output_names=AXES)
 
 
 # -- metrics --------------------------------------------------------------------------------------
@@ -378,6 +311,37 @@ def step_metrics(t, y, t_step, amplitude, t_end=None) -> dict:
     }
 
 
+def _growing(q) -> bool:
+    """A growing oscillation: the peak-to-peak motion of the last fifth more than twice that of
+    the fifth before (plus 5 um / 5 urad, so that noise-driven wander of soft settings passes)."""
+    n = len(q)
+    last, before = q[int(0.8 * n):], q[int(0.6 * n):int(0.8 * n)]
+    if len(last) < 2 or len(before) < 2:
+        return False
+    return bool(np.any(np.ptp(last, axis=0) > 2.0 * np.ptp(before, axis=0) + 5e-6))
+
+
+def classify(q, deviation, contact, clearance_q_m) -> str:
+    """"stable", "contact" or "unstable" (module docstring) of a run's q (n, 5), |q - q_ref|
+    (n, 5) and contact flags (n,)."""
+    if not np.all(np.isfinite(q)):
+        return "unstable"
+    touched = np.flatnonzero(contact)
+    if touched.size:  # diverging before the first contact, or pushed onto the bearing?
+        before = q[:touched[0]]
+        half = len(before) // 2
+        if half >= 2:
+            early = np.max(np.abs(before[:half] - before[0]), axis=0)
+            late = np.max(np.abs(before[half:] - before[0]), axis=0)
+            if np.any(late > 2.0 * early + 5e-6) and _growing(before):
+                return "unstable"
+        return "contact"
+    tail = deviation[int(0.75 * len(q)):]
+    if _growing(q) or not bool(np.all(tail < 0.25 * np.asarray(clearance_q_m))):
+        return "unstable"
+    return "stable"
+
+
 def summarise(result: SimResult, *, k_ref: int, k_force: int, k_switch: int,
               simulated_s: float) -> dict:
     """The JSON summary of a run (SI units: m, rad, N, N m, s)."""
@@ -386,24 +350,18 @@ def summarise(result: SimResult, *, k_ref: int, k_force: int, k_switch: int,
     t, q = result.t, result.q
     n = t.size
     dev = np.abs(q - result.q_ref)
-    tail = slice(int(0.75 * n), n)
-    finite = bool(np.all(np.isfinite(q)))
-    bounded = finite and bool(np.all(dev[tail] < 0.25 * result.clearance_q_m))
-    # a growing oscillation: the peak-to-peak motion of the last fifth more than twice that of
-    # the fifth before (plus 5 um / 5 urad, so that noise-driven wander of soft settings passes)
-    last, before = q[int(0.8 * n):], q[int(0.6 * n):int(0.8 * n)]
-    growing = finite and bool(np.any(np.ptp(last, axis=0) > 2.0 * np.ptp(before, axis=0) + 5e-6))
-    stable = bounded and not bool(np.any(result.contact)) and not growing
+    outcome = classify(q, dev, result.contact, result.clearance_q_m)
     summary = {
         "table": str(sc.config), "mode": sc.mode, "t_sigma_s": sc.t_sigma_s, "axis": sc.axis,
         "plant": sc.plant, "added_mass_kg": sc.added_mass_kg, "duration_s": sc.duration_s,
-        "stable": stable, "contact": bool(np.any(result.contact)),
+        "outcome": outcome, "stable": outcome == "stable",
+        "contact": bool(np.any(result.contact)),
         "actuator_saturated": bool(np.any(result.saturated)),
     }
     t_s = t[1] - t[0] if n > 1 else 0.0
     if sc.ref_step and k_ref < n:
         t_end = t[k_force - 1] if k_force < n and k_force > k_ref else t[-1]
-        summary.update(step_metrics(t, q[:, axis], t[k_ref] - t_s, sc.ref_step, t_end))
+        summary.update(step_metrics(t, q[:, axis], t[k_ref], sc.ref_step, t_end))
     if sc.force_step and k_force < n:
         sel = slice(k_force, n)
         pre = slice(max(k_force - int(0.01 / t_s), 0), k_force) if t_s else slice(0, k_force)
@@ -432,7 +390,7 @@ def run_scenario(scenario: Scenario | None = None, *, model=None, csv_path=None,
     with the old and with the new settings throughout.
     """
     scenario = dataclasses.replace(scenario or Scenario(), **options)
-    model = model if model is not None else _load(scenario.config)
+    model = model if model is not None else load_model(scenario.config)
     result = simulate(scenario, model=model)
     summary = dict(result.summary)
     switched = scenario.switched_settings(scenario.controller_settings())

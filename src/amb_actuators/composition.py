@@ -1,0 +1,158 @@
+"""The actuator side of the loop, composed once (no rclpy): allocation, landing currents and the
+controller watchdog.
+
+`ActuatorSide` is what the ``actuators`` node runs and what every offline loop (`amb_loop`)
+runs, per sample k::
+
+    on_position(k, q)            -> landing currents while the controller is silent, else None
+    on_command(k, F_q, landing)  -> i_ref (10,) for sample k, or None (no answer)
+
+The current for command k is allocated at the pose of position sample k (the one the command was
+computed from), kept by sequence number, whichever of the two messages arrives first.
+
+Watchdog: once armed by the first command, a position sample more than `timeout_samples` past
+the newest command means the controller is silent: the open-loop landing currents
+(`LandingCurrents`) take over. Silence is counted in samples, never on a wall clock: in lockstep
+the samples stop while a node stalls, so a stall is not a fault there. A command whose
+``landing`` flag is set (the controller no longer trusts its estimate) starts them as well.
+While they run, every position sample is answered with them (whatever the controller does with
+the sample) and commands that still ask for them get no answer of their own; a command without
+the flag hands the coils back to the controller.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from amb_model import TableModel
+from amb_msgs_py.sequence import Arrival, SequenceMonitor
+
+from .core import ActuatorAllocator
+from .landing import LandingCurrents
+
+__all__ = ["BACK", "ActuatorSide"]
+
+#: `ActuatorSide.on_command`'s note when commands take over from the landing currents again
+BACK = "commands are back: following the controller again"
+
+_POSES_KEPT = 8  # position samples kept by seq for the allocation of their command
+
+
+class ActuatorSide:
+    """Allocator + landing currents + controller watchdog (module docstring).
+
+    Parameters
+    ----------
+    model : TableModel
+        With the workpiece the table carries (sizes the landing currents).
+    timeout_samples : int
+        Position samples without a newer command before the controller counts as silent.
+    linear : bool
+        Linear current law i = F_A / k_i (the ideal plant (16)) instead of inverting (8).
+    """
+
+    def __init__(self, model: TableModel, timeout_samples: int = 4, *, linear: bool = False):
+        if int(timeout_samples) < 1:
+            raise ValueError(f"timeout_samples: expected >= 1, got {timeout_samples!r}")
+        self.allocator = ActuatorAllocator(model, linear=linear)
+        self.landing = LandingCurrents(model)
+        self.timeout_samples = int(timeout_samples)
+        self.sequence = SequenceMonitor()
+        self.counts: dict[str, int] = {}
+        self.landing_since: int | None = None   # seq at which the landing currents started
+        self.asked = False                      # ... because the controller asked for them
+        self.last_currents: np.ndarray | None = None
+        self.saturated = np.zeros(10, bool)
+        self._poses: dict[int, np.ndarray] = {}
+        self._q = np.zeros(5)
+        self._position_seq = -1
+        self._command_seq = -1
+
+    @property
+    def landing_active(self) -> bool:
+        return self.landing_since is not None
+
+    def set_model(self, model: TableModel) -> None:
+        """The workpiece changed: allocation and landing currents for the new weight."""
+        self.allocator.set_model(model)
+        landing = self.landing
+        self.landing = LandingCurrents(model, down_force_fraction=landing.down_force_fraction,
+                                       radial_force_fraction=landing.radial_force_fraction,
+                                       fall_s=landing.fall_s, release_s=landing.release_s)
+
+    def _count(self, name: str) -> None:
+        self.counts[name] = self.counts.get(name, 0) + 1
+
+    def _landing_currents(self, seq: int) -> np.ndarray:
+        elapsed = (seq - self.landing_since) * self.landing.model.sample_time_s
+        self.last_currents = self.landing.current_ref(max(elapsed, 0.0))
+        return self.last_currents
+
+    def _start_landing(self, seq: int, why: str, asked: bool) -> str:
+        self.landing_since = seq
+        self.asked = asked
+        self._count("landing_currents")
+        return why
+
+    def _watchdog(self, seq: int) -> str | None:
+        if (not self.landing_active and self._command_seq >= 0
+                and seq > self._command_seq + self.timeout_samples):
+            return self._start_landing(
+                seq, f"no command for {seq - self._command_seq} samples", asked=False)
+        return None
+
+    def on_position(self, seq: int, q) -> tuple[np.ndarray | None, str | None]:
+        """Position sample `seq`. Returns (landing currents or None, reason if the watchdog
+        fired now)."""
+        seq = int(seq)
+        fired = self._watchdog(seq)
+        if seq > self._position_seq:
+            self._position_seq = seq
+            self._q = np.array(q, dtype=float)
+            self._poses[seq] = self._q
+            if len(self._poses) > _POSES_KEPT:
+                del self._poses[min(self._poses)]
+        if self.landing_active:
+            return self._landing_currents(seq), fired
+        return None, fired
+
+    def check_silence(self, expected_seq: int) -> tuple[np.ndarray | None, str | None]:
+        """The own sample clock says sample `expected_seq` is due and nothing came (realtime):
+        the same watchdog as `on_position`, and the landing currents for that sample."""
+        fired = self._watchdog(int(expected_seq))
+        if self.landing_active:
+            return self._landing_currents(int(expected_seq)), fired
+        return None, fired
+
+    def on_command(self, seq: int, f_q, landing: bool = False) -> tuple[np.ndarray | None, str]:
+        """Command of sample `seq`. Returns (i_ref (10,) or None for no answer, note) where the
+        note says what changed ("" if nothing)."""
+        seq = int(seq)
+        arrival = self.sequence.check(seq)
+        self._command_seq = max(self._command_seq, seq)
+        note = ""
+        if arrival is Arrival.OUT_OF_ORDER:
+            self._count("command_out_of_order")
+            return None, note
+        if arrival is Arrival.REPEATED:
+            return self.last_currents, note
+        if landing:
+            if self.landing_active:  # answered on the position samples (the same fall goes on)
+                self.asked = True
+                return None, note
+            note = self._start_landing(seq, "the controller asks for them", asked=True)
+            return self._landing_currents(seq), note
+        if self.landing_active:
+            self.landing_since = None
+            self.asked = False
+            self._count("controller_back")
+            note = BACK
+        q = self._poses.get(seq)
+        if q is None:  # the command overtook its position sample: the newest pose
+            self._count("pose_not_matched")
+            q = self._q
+        currents, self.saturated = self.allocator.currents(f_q, q)
+        if self.saturated.any():
+            self._count("current_saturated")
+        self.last_currents = currents
+        return currents, note

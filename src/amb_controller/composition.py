@@ -1,0 +1,317 @@
+"""The controller side of the loop, composed once (no rclpy): sequence checks, supervisor,
+controller, vibration monitor, reference shaping.
+
+`ControllerSide` is what the ``controller`` node runs per position sample and what every offline
+loop (`amb_loop`) runs per sample, so the two cannot drift apart. Per sample k (`step`)::
+
+    arrival = sequence check of k        (repeated: answer again; out of order or too many
+                                          missed: the sensors are not trusted -> fault)
+    take the inputs accepted since k-1   (settings, workpiece model)
+    out = supervisor.update(q, dq, saturated[k-1], cnc_target)
+    F   = out.force_scale * controller.update(q, q_ref, v_ref, f_ref)   (if enabled)
+    vibration.push(q)
+
+Inputs that arrive between samples (operator requests, CNC targets, parameter changes) take
+effect at the next sample; each is written to `input_log` as ``(seq, kind, value)`` with the
+sample at which it took effect, so a run of the graph can be replayed offline sample for sample
+(`replay`).
+
+The saturation input of the supervisor's trip, the same in the graph and offline, is per DOF:
+the controller's own force limit (`Controller.last.saturated`), or a coil that carries a
+substantial share of the DOF's force (J_BAF) would need more than its current limit at the
+estimated gap (`amb_model.force_law.force_increment_range`: the actuators' allocation, checked
+here only when a pair force comes within half of its capacity at the operating gap).
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import numpy as np
+
+from amb_model import TableModel, holding_force_q
+from amb_model.force_law import force_increment_range
+from amb_msgs_py.sequence import Arrival, SequenceMonitor
+
+from .core import Controller
+from .parameters import ControllerSettings
+from .supervisor import MachineState, Supervisor, SupervisorOutput, SupervisorSettings
+from .trajectory import SetpointError
+from .vibration import VibrationMonitor
+
+__all__ = ["INITIAL_STATES", "ControllerSide", "SampleOutcome"]
+
+INITIAL_STATES = ("levitating", "landed")
+_AIRBORNE = (MachineState.LEVITATING, MachineState.READY)
+
+
+class SampleOutcome(NamedTuple):
+    """What one position sample produced.
+
+    command : ndarray (5,) or None
+        Generalised force command F_q (N, N m); None for a sample that gets no answer (out of
+        order).
+    landing_currents : bool
+        The actuators must drive their open-loop landing currents (estimate not trusted).
+    arrival : Arrival
+        How the sample's sequence number arrived.
+    output : SupervisorOutput or None
+        The supervisor's output of this sample (None if the sample was not processed).
+    entered_fault : bool
+        This sample took the machine into fault.
+    changed : bool
+        The machine state changed or the supervisor reported events.
+    """
+
+    command: np.ndarray | None
+    landing_currents: bool
+    arrival: Arrival
+    output: SupervisorOutput | None
+    entered_fault: bool
+    changed: bool
+
+
+class ControllerSide:
+    """Supervisor + controller + vibration monitor, one `step` per position sample.
+
+    Parameters
+    ----------
+    model : TableModel
+        The model with the workpiece the controller knows.
+    settings : ControllerSettings, optional
+        Validated against `model` here.
+    supervisor_settings : SupervisorSettings, optional
+    initial_state : {"landed", "levitating"}
+        "levitating": in equilibrium at the operating point (the plant starts there): the
+        controller is preloaded with the holding force `f_hold_q` (default: the one of `model`).
+    reference_shaping : bool
+        True: CNC targets go through the supervisor's trajectory generator (pre-steering v_ref,
+        f_ref); False: while levitating / ready the target acts as given (a step is a step).
+    vibration_window_s : float
+        Window of the vibration monitor (s).
+    max_missed_samples : int
+        Position samples missing in a row before the sensors are no longer trusted.
+    sample_time_s : float, optional
+        The controller's sample time if not the model's (offline studies only).
+    f_hold_q : array_like (5,), optional
+        Preload of a levitating start (default: the holding force of `model`).
+    trips : bool
+        The supervisor's displacement and saturation trips (`Supervisor`; offline studies only
+        switch them off).
+    """
+
+    def __init__(self, model: TableModel, settings: ControllerSettings | None = None,
+                 supervisor_settings: SupervisorSettings | None = None, *,
+                 initial_state: str = "landed", reference_shaping: bool = True,
+                 vibration_window_s: float = 0.2, max_missed_samples: int = 4,
+                 sample_time_s: float | None = None, f_hold_q=None, trips: bool = True):
+        if initial_state not in INITIAL_STATES:
+            raise ValueError(f"initial_state: expected one of {', '.join(INITIAL_STATES)}, "
+                             f"got {initial_state!r}")
+        if int(max_missed_samples) < 1:
+            raise ValueError(f"max_missed_samples: expected >= 1, got {max_missed_samples!r}")
+        self.model = model
+        self.settings = (settings or ControllerSettings()).validated(model)
+        self.controller = Controller(model, self.settings, sample_time_s=sample_time_s)
+        self.supervisor = Supervisor(model, supervisor_settings, trips=trips)
+        self.vibration = VibrationMonitor(model.sample_time_s, vibration_window_s,
+                                          model.clearance_q_m)
+        self.reference_shaping = bool(reference_shaping)
+        self.max_missed_samples = int(max_missed_samples)
+        self.sequence = SequenceMonitor()
+        self.cnc_target = np.zeros(5)
+        self.q_ref = np.zeros(5)  # the reference the controller got in the last sample
+        self.trusted = True
+        self.input_log: list[tuple[int, str, object]] = []
+        self.last: SampleOutcome | None = None
+        self._saturated = np.zeros(5, bool)
+        self._pending_settings: ControllerSettings | None = None
+        self._pending_model: TableModel | None = None
+        self._coil_limits(model)
+        if initial_state == "levitating":
+            # In equilibrium at the operating point: the coils hold what the permanent magnets
+            # do not (the rotor's cog moment), so the first samples do not let it tilt.
+            self.supervisor.assume_levitating()
+            self.controller.reset(f_hold_q=holding_force_q(model) if f_hold_q is None
+                                  else np.asarray(f_hold_q, dtype=float))
+
+    # -- state -----------------------------------------------------------------------------------
+    @property
+    def state(self) -> MachineState:
+        return self.supervisor.state
+
+    @property
+    def next_seq(self) -> int:
+        """The sample at which an input given now takes effect."""
+        last = self.sequence.last
+        return 0 if last is None else last + 1
+
+    @property
+    def pending_settings(self) -> ControllerSettings:
+        """The settings the next sample will use."""
+        return self._pending_settings or self.settings
+
+    def _log(self, kind: str, value) -> None:
+        self.input_log.append((self.next_seq, kind, value))
+
+    # -- inputs between samples --------------------------------------------------------------------
+    def request(self, command: str) -> tuple[bool, str]:
+        """Operator / CNC command (levitate, land, emergency_land, reset_fault)."""
+        accepted, message = self.supervisor.request(command)
+        if accepted:
+            self._log("request", command)
+            if command == "reset_fault":
+                self.trusted = True
+        return accepted, message
+
+    def set_target(self, target) -> None:
+        """The CNC's pose target (5,) (m, rad); raises SetpointError outside the accepted range
+        (the previous target stays)."""
+        target = np.array(target, dtype=float).reshape(-1)
+        lo, hi = self.supervisor.cnc_range_q_m
+        if target.shape != (5,) or not np.all(np.isfinite(target)):
+            raise SetpointError(f"reference: expected 5 finite values, got {target!r}")
+        if np.any(target < lo) or np.any(target > hi):
+            raise SetpointError(f"reference outside the accepted range [{_fmt(lo)}] .. "
+                                f"[{_fmt(hi)}] (m, rad): [{_fmt(target)}]")
+        if not np.array_equal(target, self.cnc_target):
+            self.cnc_target = target
+            self._log("target", target.copy())
+
+    def apply(self, settings: ControllerSettings) -> None:
+        """New controller settings (validated here), taken bumplessly at the next sample."""
+        self._pending_settings = settings.validated(self._pending_model or self.model)
+        self._log("settings", self._pending_settings)
+
+    def set_model(self, model: TableModel) -> None:
+        """The workpiece the controller knows changed (taken at the next sample)."""
+        self.pending_settings.validated(model)
+        self._pending_model = model
+        self._log("model", model)
+
+    def set_reference_shaping(self, enabled: bool) -> None:
+        if bool(enabled) != self.reference_shaping:
+            self.reference_shaping = bool(enabled)
+            self._log("reference_shaping", self.reference_shaping)
+
+    def report_fault(self, reason: str, estimate_valid: bool = False) -> None:
+        """A fault detected outside the composition."""
+        self._log("fault", (reason, bool(estimate_valid)))
+        self.supervisor.report_fault(reason, estimate_valid=estimate_valid)
+
+    def replay(self, kind: str, value) -> None:
+        """Apply one `input_log` entry of another run (offline replay of a graph run)."""
+        if kind == "request":
+            self.request(value)
+        elif kind == "target":
+            self.set_target(value)
+        elif kind == "settings":
+            self.apply(value)
+        elif kind == "model":
+            self.set_model(value)
+        elif kind == "reference_shaping":
+            self.set_reference_shaping(value)
+        elif kind == "fault":
+            self.report_fault(*value)
+        else:
+            raise ValueError(f"replay: unknown input kind {kind!r}")
+
+    def check_silence(self, expected_seq: int) -> bool:
+        """The sample clock says sample `expected_seq` is due: if `max_missed_samples` or more
+        before it never came, the sensors are no longer trusted. Returns True if this call
+        raised the fault."""
+        last = self.sequence.last
+        missed = expected_seq - (-1 if last is None else last) - 1
+        if missed >= self.max_missed_samples and self.trusted:
+            self._distrust(f"sensor watchdog: {missed} position samples missing before "
+                           f"seq {expected_seq}")
+            return True
+        return False
+
+    def _distrust(self, reason: str) -> None:
+        if self.trusted:
+            self.trusted = False
+            self.report_fault(reason, estimate_valid=False)
+
+    # -- per sample --------------------------------------------------------------------------------
+    def step(self, seq: int, q, dq) -> SampleOutcome:
+        """Process position sample `seq`: q, dq (5,) (m, rad; m/s, rad/s)."""
+        previous = self.sequence.last
+        arrival = self.sequence.check(int(seq))
+        if arrival is Arrival.REPEATED:  # lockstep re-send: answer again, integrate nothing
+            last = self.last
+            command = None if last is None else last.command
+            return SampleOutcome(command, bool(last and last.landing_currents), arrival, None,
+                                 False, False)
+        if arrival is Arrival.OUT_OF_ORDER:  # older than one already used: stale
+            self._distrust(f"sensor watchdog: stale sample {seq} after {previous}")
+            return SampleOutcome(None, False, arrival, None, False, False)
+        if arrival is Arrival.GAP and seq - previous - 1 >= self.max_missed_samples:
+            self._distrust(f"sensor watchdog: {seq - previous - 1} position samples missed "
+                           f"before seq {seq}")
+        self._take_pending()
+        sup = self.supervisor
+        before = sup.state
+        out = sup.update(q, dq, self._saturated, self.cnc_target)
+        if out.controller_reset is not None:
+            f_hold, q0 = out.controller_reset
+            self.controller.reset(f_hold_q=f_hold, q=q0)
+        if out.controller_enabled and not out.use_landing_currents:
+            q_ref, v_ref, f_ref = out.q_ref, out.v_ref, out.f_ref
+            if not self.reference_shaping and out.state in _AIRBORNE:
+                q_ref, v_ref, f_ref = self.cnc_target, None, None  # as given: a step is a step
+            self.q_ref = q_ref
+            command = out.force_scale * self.controller.update(
+                q, q_ref, v_ref, f_ref, reference_limit_q=out.reference_limit_q)
+            self._saturated = self.controller.last.saturated | self._coil_saturated(command, q)
+        else:
+            command = np.zeros(5)
+            self._saturated = np.zeros(5, bool)
+            self.q_ref = out.q_ref
+        self.vibration.push(q)
+        entered_fault = out.state is MachineState.FAULT and before is not MachineState.FAULT
+        outcome = SampleOutcome(command, out.use_landing_currents, arrival, out, entered_fault,
+                                bool(out.events) or out.state is not before)
+        self.last = outcome
+        return outcome
+
+    # -- coil saturation -----------------------------------------------------------------------------
+    def _coil_limits(self, model: TableModel) -> None:
+        self._j_baf = np.array(model.J_BAF, dtype=float)
+        share = np.abs(self._j_baf)
+        # coil p counts for DOF j if it carries a substantial share of j's force (J_BAF also
+        # couples, e.g., the supporting coils into d_x through the centering pairs' tilt arm)
+        self._sat_pattern = share > 0.2 * share.max(axis=0)              # (10, 5) pair -> DOF
+        self._law = (model.a, model.h0, model.k1, model.k2)
+        self._limit = np.array(model.current_limit_a, dtype=float)
+        lo, hi = force_increment_range(model.d_op_m, self._limit, *self._law)
+        self._near = 0.5 * np.minimum(-lo, hi)
+        self._gap = (np.array(model.d_op_m), np.array(model.A_actuators), np.array(model.d_lower_m),
+                     np.array(model.d_upper_m))
+
+    def _coil_saturated(self, command, q) -> np.ndarray:
+        """DOF (5,) bool whose coils cannot make `command` at the estimated pose q."""
+        f_pair = self._j_baf @ command                                          # (3)
+        if not (np.abs(f_pair) > self._near).any():
+            return np.zeros(5, bool)
+        d_op, a_act, d_lo, d_hi = self._gap
+        d = np.clip(d_op + a_act @ np.asarray(q, dtype=float), d_lo, d_hi)
+        lo, hi = force_increment_range(d, self._limit, *self._law)
+        over = (f_pair < lo) | (f_pair > hi)
+        return (over @ self._sat_pattern) > 0
+
+    def _take_pending(self) -> None:
+        """Swap in what was accepted since the last sample."""
+        if self._pending_model is not None:
+            model, self._pending_model = self._pending_model, None
+            self.model = model
+            self.controller.set_model(model)
+            self.supervisor.set_model(model)
+            self._coil_limits(model)
+        if self._pending_settings is not None:
+            self.controller.apply(self._pending_settings)
+            self.settings, self._pending_settings = self._pending_settings, None
+
+
+def _fmt(values) -> str:
+    return ", ".join(f"{v:.3g}" for v in values)
