@@ -15,7 +15,7 @@ from std_msgs.msg import Float64MultiArray
 from amb_analysis.recording import (
     FLOAT64_MULTI_ARRAY,
     McapRecorder,
-    _cdr_float64_multiarray,
+    decode_float64_multiarray,
     read_recording,
 )
 from amb_msgs_py import STATE, TRUTH
@@ -121,6 +121,6 @@ def test_file_format_is_ros2_mcap(tmp_path):
         assert channel.message_encoding == "cdr"
         (_, _, record), = list(reader.iter_messages())
         assert record.log_time == 123
-    labels, values = _cdr_float64_multiarray(serialize_message(msg))
+    labels, values = decode_float64_multiarray(serialize_message(msg))
     assert labels == [TRUTH.label]
     np.testing.assert_array_equal(values, np.frombuffer(msg.data, dtype=float))

@@ -29,7 +29,7 @@ import numpy as np
 __all__ = [  # noqa: F822
     "AMB_TOPICS", "DIAGNOSTIC_ARRAY", "FLOAT64_MULTI_ARRAY", "McapRecorder", "Recorder",
     "Recording", "RecordingError", "TopicRecord", "TopicSamples", "message_definition",
-    "read_recording"]
+    "decode_float64_multiarray", "read_recording"]
 
 FLOAT64_MULTI_ARRAY = "std_msgs/msg/Float64MultiArray"
 DIAGNOSTIC_ARRAY = "diagnostic_msgs/msg/DiagnosticArray"
@@ -313,13 +313,13 @@ class _SeqStats:
 def _cdr_seq(data: bytes) -> int | None:
     """seq (data[0]) of a CDR Float64MultiArray, without deserialising the rest."""
     try:
-        values = _cdr_float64_multiarray(data)[1]
+        values = decode_float64_multiarray(data)[1]
     except (ValueError, IndexError):
         return None
     return int(values[0]) if values.size else None
 
 
-def _cdr_float64_multiarray(data: bytes) -> tuple[list[str], np.ndarray]:
+def decode_float64_multiarray(data: bytes) -> tuple[list[str], np.ndarray]:
     """(dim labels, data) of a little-endian CDR std_msgs/Float64MultiArray."""
     buf = memoryview(data)
     if len(buf) < 4 or buf[1] != 1:  # encapsulation: CDR_LE

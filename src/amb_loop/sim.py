@@ -30,7 +30,7 @@ import numpy as np
 
 from amb_controller.parameters import ControllerSettings
 from amb_model import holding_force_q, load_table
-from amb_model.configs import DEFAULT_CONFIG
+from amb_model.configs import DEFAULT_CONFIG, config_path
 from amb_plant_sim.plant import PlantOptions
 
 from .closed_loop import PLANTS, ClosedLoop, LoopRecord
@@ -152,7 +152,6 @@ class SimResult:
 def load_model(config):
     """The TableModel of a config path or shipped config name (or a TableModel as it is)."""
     from amb_model import TableModel
-    from amb_model.configs import config_path
     return config if isinstance(config, TableModel) else load_table(config_path(config))
 
 
@@ -311,6 +310,13 @@ def step_metrics(t, y, t_step, amplitude, t_end=None) -> dict:
     }
 
 
+def _config_file(config) -> str:
+    try:
+        return str(config_path(config))
+    except (FileNotFoundError, TypeError):
+        return str(config)
+
+
 def _growing(q) -> bool:
     """A growing oscillation: the peak-to-peak motion of the last fifth more than twice that of
     the fifth before (plus 5 um / 5 urad, so that noise-driven wander of soft settings passes)."""
@@ -352,7 +358,7 @@ def summarise(result: SimResult, *, k_ref: int, k_force: int, k_switch: int,
     dev = np.abs(q - result.q_ref)
     outcome = classify(q, dev, result.contact, result.clearance_q_m)
     summary = {
-        "table": str(sc.config), "mode": sc.mode, "t_sigma_s": sc.t_sigma_s, "axis": sc.axis,
+        "table": _config_file(sc.config), "mode": sc.mode, "t_sigma_s": sc.t_sigma_s, "axis": sc.axis,
         "plant": sc.plant, "added_mass_kg": sc.added_mass_kg, "duration_s": sc.duration_s,
         "outcome": outcome, "stable": outcome == "stable",
         "contact": bool(np.any(result.contact)),
