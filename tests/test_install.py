@@ -8,6 +8,7 @@ installed into the new venv, whose site-packages come first.
 
 import json
 import os
+import shutil
 import subprocess
 import sys
 import sysconfig
@@ -26,9 +27,14 @@ def test_non_editable_install_runs_amb_sim_from_another_folder(tmp_path):
                                capture_output=True, text=True).stdout.strip())
     deps = sysconfig.get_paths()["purelib"]
     (site / "borrowed_dependencies.pth").write_text(f"import site; site.addsitedir({deps!r})\n")
+    source = tmp_path / "source"  # setuptools builds in the source tree: a copy keeps it clean
+    shutil.copytree(ROOT / "src", source / "src",
+                    ignore=shutil.ignore_patterns("__pycache__", "*.egg-info"))
+    for name in ("pyproject.toml", "README.md"):
+        shutil.copy(ROOT / name, source / name)
     install = subprocess.run([sys.executable, "-m", "pip", "--python", str(python), "install",
                               "--quiet", "--no-deps", "--no-build-isolation", "--no-index",
-                              str(ROOT)], capture_output=True, text=True, timeout=300)
+                              str(source)], capture_output=True, text=True, timeout=300)
     assert install.returncode == 0, install.stdout + install.stderr
     elsewhere = tmp_path / "elsewhere"
     elsewhere.mkdir()
