@@ -3,7 +3,8 @@
 Measured in one run, on this machine, so the ratios are meaningful:
 
 - lockstep cycles/s with all nodes in one process (``--composed``) on the :class:`ControlLoop`;
-- the same graph driven by rclpy's default ``SingleThreadedExecutor`` (the baseline);
+- the same graph driven by rclpy's default ``SingleThreadedExecutor`` (the baseline), and on the
+  ControlLoop's public-API backend (``backend="public"``, what runs where the fast path is not);
 - lockstep cycles/s with one process per node;
 - controller compute time per sample (p50/p99);
 - realtime mode, composed, paced at T_S: the share of late samples and of samples the plant had
@@ -49,8 +50,12 @@ def _close(context, nodes, loop=None) -> None:
     rclpy.shutdown(context=context)
 
 
-def composed(config: Path, seconds: float, fast_path: bool, timing: str = "lockstep") -> dict:
-    """Run the composed graph for ``seconds`` of wall time after a warm-up."""
+def composed(config: Path, seconds: float, fast_path: bool, timing: str = "lockstep",
+             backend: str | None = None) -> dict:
+    """Run the composed graph for ``seconds`` of wall time after a warm-up.
+
+    ``backend``: of the ControlLoop (``fast_path``); None: ``$AMB_EXECUTOR``, else auto.
+    """
     context = _context(config)
     options = RunOptions(config=config, namespace=f"amb_bench_{os.getpid()}", timing=timing,
                          record_dir=_RECORDS)
@@ -60,7 +65,7 @@ def composed(config: Path, seconds: float, fast_path: bool, timing: str = "locks
     try:
         warmup = 0.5
         if fast_path:
-            loop = ControlLoop(nodes, context)
+            loop = ControlLoop(nodes, context, backend=backend)
             if timing == "realtime":
                 loop.set_periodic(plant.sample_time_s, plant.tick)
             t_end = time.monotonic() + warmup
@@ -85,7 +90,8 @@ def composed(config: Path, seconds: float, fast_path: bool, timing: str = "locks
         counters = {k: v - c0.get(k, 0) for k, v in plant._stats.counters.items()}
         p50, p99 = controller._stats.compute_percentiles_us()
         result = {"cycles_per_s": samples / elapsed, "samples": samples,
-                  "controller_compute_us_p50": p50, "controller_compute_us_p99": p99}
+                  "controller_compute_us_p50": p50, "controller_compute_us_p99": p99,
+                  "executor": loop.backend if loop is not None else "default"}
         if timing == "realtime":
             result.update({
                 "late_share": counters.get("late_samples", 0) / max(samples, 1),
@@ -133,6 +139,8 @@ def main(config: Path, seconds: float = 5.0, realtime_seconds: float = 10.0,
     report["lockstep_composed"] = fast
     report["lockstep_composed_default_executor"] = base
     report["speedup_vs_default_executor"] = fast["cycles_per_s"] / base["cycles_per_s"]
+    report["lockstep_composed_public_backend"] = composed(config, seconds, fast_path=True,
+                                                          backend="public")
     if with_processes:
         report["lockstep_processes"] = processes(config, seconds)
     report["realtime_composed"] = dict(composed(config, realtime_seconds, fast_path=True,

@@ -33,7 +33,7 @@ from std_msgs.msg import Float64MultiArray
 
 from amb_msgs_py import DOF, MODES, STATE, LayoutError
 from amb_ros.common import MONITOR_QOS, STEADY, stop_on_signals
-from amb_ros.executor import ControlLoop
+from amb_ros.executor import BACKEND_ENV, BACKENDS, ControlLoop
 
 _ERR = slice(STATE.index("err_dx"), STATE.index("err_dx") + 5)
 NODE_MODULES = {  # node name -> module with main()
@@ -56,6 +56,8 @@ class RunOptions:
     initial_state: str = "levitating"
     record: Path | None = None  # MCAP file of every amb topic and /diagnostics
     record_dir: Path = Path("amb_records")  # the controller's pre-fault buffers and event log
+    # ControlLoop backend of every process (auto, fast, public); None: $AMB_EXECUTOR, else auto
+    executor: str | None = None
 
 
 def node_overrides(name: str, options: RunOptions) -> dict[str, object]:
@@ -134,6 +136,14 @@ def child_command(name: str, options: RunOptions) -> list[str]:
     return cmd
 
 
+def child_env(options: RunOptions) -> dict[str, str]:
+    """The children's environment: this one, with ``AMB_EXECUTOR`` if ``--executor`` was given."""
+    env = dict(os.environ)
+    if options.executor is not None:
+        env[BACKEND_ENV] = options.executor
+    return env
+
+
 def stop_children(children: list[subprocess.Popen], grace_s: float = 5.0) -> None:
     """SIGINT, then SIGTERM, then SIGKILL; always reap."""
     for sig, wait_s in ((signal.SIGINT, grace_s), (signal.SIGTERM, 2.0), (signal.SIGKILL, 2.0)):
@@ -198,7 +208,7 @@ def run(options: RunOptions, extra_nodes=None, until=None) -> int:
         else:
             for name in NODE_MODULES:
                 children.append(subprocess.Popen(child_command(name, options),
-                                                 preexec_fn=_pdeathsig))
+                                                 preexec_fn=_pdeathsig, env=child_env(options)))
         monitor = Monitor(options.namespace, context=context)
         nodes.append(monitor)
         if extra_nodes is not None:
@@ -208,7 +218,7 @@ def run(options: RunOptions, extra_nodes=None, until=None) -> int:
             # In the fast path: a plain group would drop most of a 2 kHz graph's messages.
             nodes.append(Recorder(options.record, namespace=options.namespace, context=context,
                                   fast_path=True))
-        loop = ControlLoop(nodes, context)
+        loop = ControlLoop(nodes, context, backend=options.executor)
         if options.composed:
             plant = nodes[0]
             if not plant.lockstep:
@@ -277,8 +287,13 @@ def add_run_parser(subparsers) -> None:
                         "(ros2 bag and Foxglove open it; amb plot FILE OUTDIR draws it)")
     p.add_argument("--record-dir", type=Path, default=Path("amb_records"), metavar="DIR",
                    help="where the controller writes pre-fault buffers and its event log")
+    p.add_argument("--executor", choices=BACKENDS, default=None,
+                   help="control loop backend of every node process: fast (static wait set, "
+                        "private rclpy API checked for this rclpy version), public (public rclpy "
+                        "API only, a fraction of the rate), auto (fast if available, else public "
+                        f"with a warning); default: ${BACKEND_ENV}, else auto")
     p.set_defaults(func=lambda a: run(RunOptions(
         config=a.config, namespace=a.namespace, timing=a.timing, composed=a.composed,
         duration_s=a.duration, status=not a.no_status,
         initial_state="landed" if a.landed else "levitating", record=a.record,
-        record_dir=a.record_dir)))
+        record_dir=a.record_dir, executor=a.executor)))

@@ -120,7 +120,9 @@ def run_node(factory: Callable[..., Node], args=None,
              on_loop: Callable[[ControlLoop, Node], None] | None = None) -> int:
     """Entry point of one node: init, build, spin the control loop, clean up (Jazzy style).
 
-    ``on_loop(loop, node)`` may attach pacing to the loop before it spins.
+    ``on_loop(loop, node)`` may attach pacing to the loop before it spins.  The loop's backend
+    comes from ``AMB_EXECUTOR`` (``auto``, ``fast``, ``public``: :mod:`amb_ros.executor`); an
+    unknown or unavailable one is refused like a bad configuration (exit code 2).
     """
     rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
     node = None

@@ -1,56 +1,110 @@
 """The 2 kHz control path: a static wait set over the control-path subscriptions.
 
 rclpy's default executor rebuilds its wait set on every spin, which caps a 4-node ring at about
-500 cycles/s (../shared/FACTS.md).  :class:`ControlLoop` builds one wait set, once, over
+500 cycles/s (../shared/FACTS.md).  :class:`ControlLoop` has two backends:
 
-- the control-path subscriptions (those created in a :class:`FastPathGroup`), whose messages it
-  takes and hands to their callbacks itself, and
-- everything else the nodes wait on (services, including the parameter services behind
-  ``ros2 param set``, timers, other subscriptions, guard conditions), which it only watches:
-  when one of them is ready it lets an ordinary ``SingleThreadedExecutor`` handle it.
+- ``fast`` (the default where it is available): one wait set, built once, over
 
-So parameter and service traffic is answered while the loop runs, in the same thread as the
-control callbacks (no locks; a parameter change lands between two samples), and the loop costs
-one ``wait`` plus a ``take`` per message when nothing but control traffic is going on.
+  - the control-path subscriptions (those created in a :class:`FastPathGroup`), whose messages it
+    takes and hands to their callbacks itself, and
+  - everything else the nodes wait on (services, including the parameter services behind
+    ``ros2 param set``, timers, other subscriptions, guard conditions), which it only watches:
+    when one of them is ready it lets an ordinary ``SingleThreadedExecutor`` handle it.
+
+  So parameter and service traffic is answered while the loop runs, in the same thread as the
+  control callbacks (no locks; a parameter change lands between two samples), and the loop costs
+  one ``wait`` plus a ``take`` per message when nothing but control traffic is going on.  This
+  needs rclpy's private API, which only :mod:`amb_ros.rclpy_private` touches; it checks the rclpy
+  version it was written for (:func:`amb_ros.rclpy_private.available`).
+- ``public``: public rclpy API alone.  A ``SingleThreadedExecutor`` runs every entity, the
+  control path included (its :class:`FastPathGroup` s are made executable while the loop spins);
+  pacing spins it with a timeout until the next deadline.  Same behaviour, a fraction of the rate
+  (about the default executor's: a few hundred samples/s in lockstep).  Too slow for 2 kHz
+  realtime: pacing still works (late deadlines skipped), but the control path falls behind (in a
+  composed run here the plant ticked at about 1.4 kHz and a fault landed the rotor), so realtime
+  needs ``fast``.
+
+``backend="auto"`` (the default, or the environment variable ``AMB_EXECUTOR``) takes ``fast`` if
+it is available and otherwise ``public``, with one logged warning that says why.
 """
 
 from __future__ import annotations
 
 import gc
+import os
 import time
 import traceback
-from typing import Callable, Iterable
+from collections.abc import Callable, Iterable
 
 from rclpy.callback_groups import CallbackGroup
 from rclpy.context import Context
-from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+from rclpy.executors import (
+    ConditionReachedException,
+    ExternalShutdownException,
+    ShutdownException,
+    SingleThreadedExecutor,
+    TimeoutException,
+)
 from rclpy.guard_condition import GuardCondition
 from rclpy.logging import get_logger
-from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
 from rclpy.node import Node
-from rclpy.signals import SignalHandlerGuardCondition
 
+from amb_ros import rclpy_private
 
 _LOGGER = get_logger("amb_control_loop")
 #: Pacing wakes this much before a deadline and spins the rest (wait timeouts overshoot).
 PACING_LEAD_S = 150e-6
+#: Backend names of :class:`ControlLoop` (``--executor`` of ``amb run``, ``AMB_EXECUTOR``).
+BACKENDS = ("auto", "fast", "public")
+#: Environment variable read when no backend is given (every node's entry point, ``amb run``).
+BACKEND_ENV = "AMB_EXECUTOR"
 
 
 class FastPathGroup(CallbackGroup):
     """Callback group of control-path subscriptions.
 
     rclpy executors never execute its entities (``can_execute`` is False), so they are left out
-    of their wait sets; :class:`ControlLoop` takes their messages directly.
+    of their wait sets; a fast :class:`ControlLoop` takes their messages directly.  A public
+    :class:`ControlLoop` sets ``executable`` while it spins, so its executor runs them.
     """
 
+    def __init__(self) -> None:
+        super().__init__()
+        self.executable = False
+
     def can_execute(self, entity) -> bool:
-        return False
+        return self.executable
 
     def beginning_execution(self, entity) -> bool:
-        return False
+        return self.executable
 
     def ending_execution(self, entity) -> None:
         pass
+
+
+def resolve_backend(backend: str | None = None) -> tuple[str, str]:
+    """``(backend, reason)``: ``"fast"`` or ``"public"`` for ``auto``/``fast``/``public``.
+
+    ``None`` reads :data:`BACKEND_ENV` (default ``auto``).  ``auto`` falls back to ``public``
+    with one logged warning if the fast path is unavailable; ``fast`` then raises ValueError.
+    """
+    source = "" if backend is not None else f" (from {BACKEND_ENV})"
+    requested = (os.environ.get(BACKEND_ENV, "") if backend is None else backend).strip().lower()
+    requested = requested or "auto"
+    if requested not in BACKENDS:
+        raise ValueError(f"executor backend must be one of {', '.join(BACKENDS)}, "
+                         f"got {requested!r}{source}")
+    if requested == "public":
+        return "public", f"public backend requested{source}"
+    ok, reason = rclpy_private.available()
+    if ok:
+        return "fast", reason
+    if requested == "fast":
+        raise ValueError(f"executor backend 'fast'{source} unavailable: {reason}")
+    _LOGGER.warning(f"rclpy private fast path unavailable ({reason}): the control loop runs on "
+                    f"public rclpy API (a fraction of the rate); set {BACKEND_ENV}=public to "
+                    f"silence this", once=True)
+    return "public", reason
 
 
 def _entity_signature(nodes: Iterable[Node]) -> tuple:
@@ -66,18 +120,25 @@ class ControlLoop:
     nodes : the nodes of this process (one, or all of them with ``--composed``).
     context : their rclpy context.
     slow_period_s : how often the other entities (services, timers, ...) are checked; bounds the
-        extra latency of a ``ros2 param set`` answer.
+        extra latency of a ``ros2 param set`` answer (fast backend; the public backend's wait
+        timeout when nothing else bounds it).
+    backend : ``"auto"``, ``"fast"`` or ``"public"`` (module docstring); None reads
+        ``AMB_EXECUTOR``.  The one in use is :attr:`backend`, and why :attr:`backend_reason`.
     """
 
-    def __init__(self, nodes: list[Node], context: Context, slow_period_s: float = 0.01):
+    def __init__(self, nodes: list[Node], context: Context, slow_period_s: float = 0.01,
+                 backend: str | None = None):
+        self.backend, self.backend_reason = resolve_backend(backend)
         self._nodes = list(nodes)
         self._context = context
+        # fast: handles the other entities; public: runs everything.
         self._slow = SingleThreadedExecutor(context=context)
         for node in self._nodes:
             self._slow.add_node(node)
         self._slow_period = slow_period_s
         self._stop = GuardCondition(None, None, context=context)
-        self._sigint = SignalHandlerGuardCondition(context)
+        self._waits = (rclpy_private.FastWaitSets(context, self._stop)
+                       if self.backend == "fast" else None)
         self._stopping = False
         self._signature = None
         self._periodic: tuple[float, Callable[[], None]] | None = None
@@ -91,6 +152,11 @@ class ControlLoop:
         """Ask :meth:`spin` to return (thread-safe, wakes the wait)."""
         self._stopping = True
         self._stop.trigger()
+        if self.backend == "public":
+            self._slow.wake()
+
+    def _stop_requested(self) -> bool:
+        return self._stopping
 
     def set_periodic(self, period_s: float, callback: Callable[[float], None]) -> None:
         """Call ``callback(deadline_monotonic_s)`` every ``period_s`` of wall time (pacing).
@@ -109,52 +175,12 @@ class ControlLoop:
             timers.extend(node.timers)
             clients.extend(node.clients)
             guards.extend(node.guards)
-        with self._context.handle:
-            # rcl_wait clears the entries of entities that were not ready, so both sets are
-            # refilled before every wait (cheap: a few pointer copies).
-            self._fast_ws = _rclpy.WaitSet(len(fast), 2, 0, 0, 0, 0, self._context.handle)
-            self._slow_ws = _rclpy.WaitSet(len(slow_subs), len(guards), len(timers),
-                                           len(clients), len(services), 0, self._context.handle)
-        self._fast = [(s.handle, s.msg_type, s.raw, s.callback, s.handle.pointer) for s in fast]
-        self._fast_guards = (self._stop.handle, self._sigint.handle)
-        self._slow_entities = (slow_subs, guards, timers, clients, services)
+        self._fast = self._waits.build(fast, slow_subs, guards, timers, clients, services)
         self._signature = _entity_signature(self._nodes)
-
-    def _wait_fast(self, timeout_ns: int) -> None:
-        ws = self._fast_ws
-        ws.clear_entities()
-        for handle, _, _, _, _ in self._fast:
-            ws.add_subscription(handle)
-        for guard in self._fast_guards:
-            ws.add_guard_condition(guard)
-        ws.wait(timeout_ns)
-
-    def _slow_ready(self) -> bool:
-        slow_subs, guards, timers, clients, services = self._slow_entities
-        ws = self._slow_ws
-        ws.clear_entities()
-        for sub in slow_subs:
-            ws.add_subscription(sub.handle)
-        for guard in guards:
-            ws.add_guard_condition(guard.handle)
-        for tmr in timers:
-            ws.add_timer(tmr.handle)
-        for cli in clients:
-            ws.add_client(cli.handle)
-        for srv in services:
-            ws.add_service(srv.handle)
-        ws.wait(0)
-        ready_guards = ws.get_ready_entities("guard_condition")
-        for guard in guards:  # a guard condition is consumed by the wait that saw it: hand it on
-            if guard.handle.pointer in ready_guards:
-                guard.trigger()
-        return bool(ws.get_ready_entities("subscription") or ready_guards
-                    or ws.get_ready_entities("timer") or ws.get_ready_entities("client")
-                    or ws.get_ready_entities("service"))
 
     def _service_slow(self) -> None:
         for _ in range(16):  # bounded: each spin_once handles one ready entity
-            if not self._slow_ready():
+            if not self._waits.others_ready():
                 return
             self._slow.spin_once(timeout_sec=0.0)
             self.slow_spins += 1
@@ -166,12 +192,20 @@ class ControlLoop:
         Raises ExternalShutdownException if the context is shut down meanwhile (for example by
         rclpy's own SIGINT handler; the project's processes use ``stop_on_signals`` instead).
         """
-        self._build()
+        if self.backend == "fast":
+            self._build()
         if self._periodic and not self._frozen:
             # Realtime: what exists now lives as long as the loop; keeping it out of the cyclic
             # collector makes its pauses shorter (once per loop, not per spin call).
             gc.freeze()
             self._frozen = True
+        if self.backend == "public":
+            self._spin_public(until, rebuild_check_period_s)
+        else:
+            self._spin_fast(until, rebuild_check_period_s)
+
+    def _spin_fast(self, until: Callable[[], bool] | None, rebuild_check_period_s: float) -> None:
+        wait = self._waits.wait_control
         now = time.monotonic()
         next_slow = now + self._slow_period
         next_check = now + rebuild_check_period_s
@@ -180,7 +214,7 @@ class ControlLoop:
             timeout = next_slow - time.monotonic()
             if self._periodic:  # wake a little early: waits overshoot by about 100 us
                 timeout = min(timeout, next_tick - PACING_LEAD_S - time.monotonic())
-            self._wait_fast(max(0, int(timeout * 1e9)))
+            wait(max(0, int(timeout * 1e9)))
             self.iterations += 1
             if not self._context.ok():
                 break
@@ -189,15 +223,15 @@ class ControlLoop:
             # in a couple of passes without waiting again.
             for _ in range(self.max_passes):
                 took = False
-                for handle, msg_type, raw, callback, _ in self._fast:
-                    info = handle.take_message(msg_type, raw)
+                for take, msg_type, raw, callback, sub in self._fast:
+                    info = take(msg_type, raw)
                     while info is not None:
                         took = True
                         try:
                             callback(info[0])
                         except Exception:  # noqa: BLE001 - last resort, the loop must go on
-                            self._callback_failed(handle)
-                        info = handle.take_message(msg_type, raw)
+                            self._callback_failed(sub.topic_name, traceback.format_exc())
+                        info = take(msg_type, raw)
                 if not took:
                     break
             now = time.monotonic()
@@ -230,17 +264,87 @@ class ControlLoop:
         if not self._context.ok() and not self._stopping:
             raise ExternalShutdownException()
 
-    def _callback_failed(self, handle) -> None:
+    def _fast_groups(self) -> set[FastPathGroup]:
+        groups = set()
+        for node in self._nodes:
+            for entities in (node.subscriptions, node.timers, node.clients, node.services,
+                             node.guards, node.waitables):
+                for entity in entities:
+                    if isinstance(entity.callback_group, FastPathGroup):
+                        groups.add(entity.callback_group)
+        return groups
+
+    def _set_fast_groups_executable(self, executable: bool) -> None:
+        for group in self._fast_groups():
+            group.executable = executable
+
+    def _spin_public(self, until: Callable[[], bool] | None,
+                     rebuild_check_period_s: float) -> None:
+        self._set_fast_groups_executable(True)
+        try:
+            now = time.monotonic()
+            next_check = now + rebuild_check_period_s
+            next_tick = now + (self._periodic[0] if self._periodic else 0.0)
+            while not self._stopping and self._context.ok():
+                if self._periodic:  # wake a little early, as the fast backend does
+                    timeout = max(0.0, next_tick - PACING_LEAD_S - time.monotonic())
+                else:  # constant: the executor keeps its generator of ready callbacks
+                    timeout = self._slow_period
+                self._run_one_public(timeout)
+                self.iterations += 1
+                if not self._context.ok():
+                    break
+                now = time.monotonic()
+                if self._periodic and 0.0 < next_tick - now <= PACING_LEAD_S:
+                    while time.monotonic() < next_tick:  # the last few tens of us
+                        pass
+                    now = time.monotonic()
+                if self._periodic and now >= next_tick:
+                    period, tick = self._periodic
+                    if now - next_tick > period:  # missed whole periods: skip, do not bunch
+                        next_tick += period * int((now - next_tick) / period)
+                    tick(next_tick)
+                    next_tick += period
+                if now >= next_check:  # groups of entities created since
+                    next_check = now + rebuild_check_period_s
+                    self._set_fast_groups_executable(True)
+                if until is not None and until():
+                    return
+            if not self._context.ok() and not self._stopping:
+                raise ExternalShutdownException()
+        finally:
+            self._set_fast_groups_executable(False)
+
+    def _run_one_public(self, timeout_s: float) -> None:
+        """Wait up to ``timeout_s`` for one ready callback and run it (what ``spin_once`` does),
+        counting a control-path callback's exception as the fast backend does."""
+        try:
+            handler, entity, _ = self._slow.wait_for_ready_callbacks(
+                timeout_s, None, self._stop_requested)
+        except (TimeoutException, ShutdownException, ConditionReachedException):
+            return
+        handler()
+        error = handler.exception()
+        if error is None:
+            return
+        if isinstance(getattr(entity, "callback_group", None), FastPathGroup):
+            name = getattr(entity, "topic_name", type(entity).__name__)
+            self._callback_failed(name, "".join(traceback.format_exception(error)))
+        else:
+            raise error
+
+    def _callback_failed(self, topic: str, details: str) -> None:
         """A control-path callback raised: count it, log it (throttled), keep running.
 
         Nodes handle the errors they expect (bad messages, refused values) themselves and keep
         their last safe output; this only keeps an unexpected bug from stopping the process.
         """
         self.callback_errors += 1
-        _LOGGER.error(f"callback of {handle.get_topic_name()} raised (keeping the last output):\n"
-                      f"{traceback.format_exc()}", throttle_duration_sec=1.0)
+        _LOGGER.error(f"callback of {topic} raised (keeping the last output):\n{details}",
+                      throttle_duration_sec=1.0)
 
     def destroy(self) -> None:
-        self._sigint.destroy()
+        if self._waits is not None:
+            self._waits.destroy()
         self._stop.destroy()
         self._slow.shutdown(timeout_sec=0.0)

@@ -1,0 +1,229 @@
+"""The only place that touches rclpy's private API: the fast backend of the control loop.
+
+Written and checked against rclpy 7.1.5 (ROS 2 Jazzy; the PyPI wheel ``ros-rclpy`` 7.1.6 ships
+the rclpy 7.1.5 sources).  Accepted: rclpy ``>= 7.1.0, < 7.2.0`` (:data:`SUPPORTED`), the Jazzy
+series, whose patch releases keep the C extension's interface.  Anything else makes
+:func:`available` say no, and :class:`amb_ros.executor.ControlLoop` runs on public rclpy API
+(``backend="public"``) instead; after checking a new rclpy release against this module, widen
+:data:`SUPPORTED`.
+
+What is private here (none of it is in rclpy's documented API):
+
+- ``rclpy.impl.implementation_singleton.rclpy_implementation`` (the ``_rclpy`` C extension) and
+  its ``WaitSet`` (built once, reused for every wait, instead of the executor's rebuild per spin);
+- the ``.handle`` of contexts, subscriptions, guard conditions, timers, clients and services, and
+  ``.pointer`` of handles (to tell which entity a wait found ready);
+- ``Subscription.handle.take_message`` (take a message without an executor);
+- ``rclpy.signals.SignalHandlerGuardCondition`` (undocumented; wakes the wait on rclpy's SIGINT).
+
+The API the control loop uses: :func:`available`, :func:`check_version`, :func:`rclpy_version`
+and :class:`FastWaitSets`.
+"""
+
+from __future__ import annotations
+
+import functools
+import importlib.metadata
+import re
+import xml.etree.ElementTree as ET
+from collections.abc import Callable, Sequence
+from pathlib import Path
+
+import rclpy
+
+try:  # an rclpy without these names must not break the import: available() says why
+    from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
+    from rclpy.signals import SignalHandlerGuardCondition
+    _IMPORT_ERROR = ""
+except Exception as err:  # noqa: BLE001 - any failure means "not available"
+    _rclpy = None
+    SignalHandlerGuardCondition = None
+    _IMPORT_ERROR = f"{type(err).__name__}: {err}"
+
+#: rclpy versions this module was written and checked for: ``(lowest, first excluded)``.
+SUPPORTED = ((7, 1, 0), (7, 2, 0))
+#: The rclpy version it was checked on (see the module docstring).
+CHECKED_ON = "7.1.5"
+
+# The WaitSet methods this module calls (checked by available()).
+_WAIT_SET_METHODS = ("clear_entities", "add_subscription", "add_guard_condition", "add_timer",
+                     "add_client", "add_service", "wait", "get_ready_entities")
+
+
+def _range_text() -> str:
+    low, high = SUPPORTED
+    return f">={'.'.join(map(str, low))},<{'.'.join(map(str, high))}"
+
+
+def _package_xml_version(path: Path) -> str | None:
+    try:
+        node = ET.parse(path).getroot().find("version")
+    except (OSError, ET.ParseError):
+        return None
+    return node.text.strip() if node is not None and node.text else None
+
+
+def rclpy_version() -> tuple[str | None, str]:
+    """The version of the imported rclpy and where it was read: ``(version or None, source)``.
+
+    In order: the ``package.xml`` that belongs to the imported package (``<prefix>/share/rclpy``
+    next to ``<prefix>/lib/pythonX.Y/site-packages/rclpy``, as in /opt/ros/jazzy and in a venv
+    of the PyPI wheels), then the ``rclpy`` distribution's metadata if its files include the
+    imported module, then the wheels' distributions (``ros-rclpy``, ``ros-jazzy-rclpy``, whose
+    own version may be a packaging revision ahead of the sources).
+    """
+    module = Path(rclpy.__file__).resolve()
+    if len(module.parents) > 4:  # <prefix>/lib/pythonX.Y/site-packages/rclpy/__init__.py
+        path = module.parents[4] / "share" / "rclpy" / "package.xml"
+        version = _package_xml_version(path) if path.is_file() else None
+        if version:
+            return version, str(path)
+    for name in ("rclpy", "ros-rclpy", "ros-jazzy-rclpy"):
+        try:
+            dist = importlib.metadata.distribution(name)
+        except importlib.metadata.PackageNotFoundError:
+            continue
+        if name == "rclpy":
+            try:
+                if Path(dist.locate_file("rclpy/__init__.py")).resolve() != module:
+                    continue  # metadata of another install than the one imported
+            except (OSError, TypeError):
+                continue
+        return dist.version, f"distribution {name}"
+    return None, "no package.xml or distribution metadata found"
+
+
+def check_version(version: str | None) -> tuple[bool, str]:
+    """Whether ``version`` (e.g. ``"7.1.5"``) is in :data:`SUPPORTED`; ``(ok, reason)``."""
+    if not version:
+        return False, "rclpy version unknown"
+    match = re.match(r"^\s*(\d+)\.(\d+)\.(\d+)", str(version))
+    if match is None:
+        return False, f"rclpy version {version!r} not understood (expected X.Y.Z)"
+    parsed = tuple(int(g) for g in match.groups())
+    low, high = SUPPORTED
+    if not low <= parsed < high:
+        return False, (f"rclpy {version} is outside the range the private fast path was checked "
+                       f"for ({_range_text()}, checked on {CHECKED_ON})")
+    return True, f"rclpy {version} is in the checked range {_range_text()}"
+
+
+def _missing_attributes() -> list[str]:
+    missing = []
+    if _rclpy is None:
+        return [f"rclpy.impl.implementation_singleton ({_IMPORT_ERROR})"]
+    for name in ("WaitSet", "Subscription", "register_sigint_guard_condition"):
+        if not hasattr(_rclpy, name):
+            missing.append(f"_rclpy.{name}")
+    wait_set = getattr(_rclpy, "WaitSet", None)
+    if wait_set is not None:
+        missing += [f"_rclpy.WaitSet.{m}" for m in _WAIT_SET_METHODS if not hasattr(wait_set, m)]
+    subscription = getattr(_rclpy, "Subscription", None)
+    if subscription is not None:
+        missing += [f"_rclpy.Subscription.{m}" for m in ("take_message", "pointer")
+                    if not hasattr(subscription, m)]
+    from rclpy.context import Context
+    from rclpy.guard_condition import GuardCondition
+    from rclpy.subscription import Subscription
+    for cls in (Context, GuardCondition, Subscription):
+        if not hasattr(cls, "handle"):
+            missing.append(f"{cls.__module__}.{cls.__name__}.handle")
+    return missing
+
+
+@functools.lru_cache(maxsize=1)
+def available() -> tuple[bool, str]:
+    """Whether the private fast path can be used here: ``(ok, reason)``.
+
+    True only if the imported rclpy's version is in :data:`SUPPORTED` and every private name this
+    module calls exists.  Cached: the answer does not change within a process.
+    """
+    version, source = rclpy_version()
+    ok, reason = check_version(version)
+    if not ok:
+        return False, f"{reason} [version from {source}]"
+    missing = _missing_attributes()
+    if missing:
+        return False, f"rclpy {version}: private API missing: {', '.join(missing)}"
+    return True, f"{reason} [version from {source}]; private API present"
+
+
+class FastWaitSets:
+    """The fast backend's two static wait sets.
+
+    - the control wait set: the control-path subscriptions plus a stop guard condition and rclpy's
+      SIGINT guard condition; the loop waits on it and takes messages itself;
+    - the probe wait set: everything else the nodes wait on (other subscriptions, guard
+      conditions, timers, clients, services), only polled (timeout 0) to tell whether an ordinary
+      executor has work.
+
+    rcl_wait clears the entries of entities that were not ready, so both sets are refilled before
+    every wait (cheap: a few pointer copies).
+    """
+
+    def __init__(self, context, stop_guard) -> None:
+        ok, reason = available()
+        if not ok:
+            raise RuntimeError(f"rclpy private fast path unavailable: {reason}")
+        self._context = context
+        self._sigint = SignalHandlerGuardCondition(context)
+        self._guard_handles = (stop_guard.handle, self._sigint.handle)
+        self._control_handles: tuple = ()
+        self._others: tuple = ((), (), (), (), ())
+
+    def build(self, control: Sequence, slow_subs: Sequence, guards: Sequence,
+              timers: Sequence, clients: Sequence, services: Sequence
+              ) -> list[tuple[Callable, type, bool, Callable, object]]:
+        """(Re)build both sets; returns one ``(take, msg_type, raw, callback, subscription)`` per
+        control subscription, where ``take(msg_type, raw)`` returns ``(msg, info)`` or None."""
+        with self._context.handle:
+            self._control_ws = _rclpy.WaitSet(len(control), len(self._guard_handles), 0, 0, 0, 0,
+                                              self._context.handle)
+            self._others_ws = _rclpy.WaitSet(len(slow_subs), len(guards), len(timers),
+                                             len(clients), len(services), 0, self._context.handle)
+        self._control_handles = tuple(s.handle for s in control)
+        self._others = (tuple(s.handle for s in slow_subs), tuple(guards),
+                        tuple(t.handle for t in timers), tuple(c.handle for c in clients),
+                        tuple(s.handle for s in services))
+        return [(s.handle.take_message, s.msg_type, s.raw, s.callback, s) for s in control]
+
+    def wait_control(self, timeout_ns: int) -> None:
+        """Wait until a control subscription has a message, stop/SIGINT, or the timeout."""
+        ws = self._control_ws
+        ws.clear_entities()
+        for handle in self._control_handles:
+            ws.add_subscription(handle)
+        for handle in self._guard_handles:
+            ws.add_guard_condition(handle)
+        ws.wait(timeout_ns)
+
+    def others_ready(self) -> bool:
+        """Poll the other entities: True if an executor would find work.
+
+        A guard condition is consumed by the wait that saw it, so a ready one is triggered again
+        for the executor.
+        """
+        subs, guards, timers, clients, services = self._others
+        ws = self._others_ws
+        ws.clear_entities()
+        for handle in subs:
+            ws.add_subscription(handle)
+        for guard in guards:
+            ws.add_guard_condition(guard.handle)
+        for handle in timers:
+            ws.add_timer(handle)
+        for handle in clients:
+            ws.add_client(handle)
+        for handle in services:
+            ws.add_service(handle)
+        ws.wait(0)
+        ready_guards = ws.get_ready_entities("guard_condition")
+        for guard in guards:
+            if guard.handle.pointer in ready_guards:
+                guard.trigger()
+        return bool(ws.get_ready_entities("subscription") or ready_guards
+                    or ws.get_ready_entities("timer") or ws.get_ready_entities("client")
+                    or ws.get_ready_entities("service"))
+
+    def destroy(self) -> None:
+        self._sigint.destroy()
