@@ -1,9 +1,12 @@
-"""End to end: ``amb run`` as a user starts it, levitation seen from its topics, clean stop."""
+"""End to end: ``amb run`` as a user starts it, levitation seen from its topics, clean stop.
+
+Every wait is on a condition with a generous time-out (a loaded machine is slow, not wrong)."""
 
 import os
 import signal
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -32,6 +35,23 @@ def _processes_with(marker: str) -> list[int]:
     return pids
 
 
+def _wait_for(condition, timeout_s: float = 60.0, poll_s: float = 0.1) -> bool:
+    deadline = time.monotonic() + timeout_s
+    while not condition():
+        if time.monotonic() > deadline:
+            return False
+        time.sleep(poll_s)
+    return True
+
+
+def _lines_of(proc) -> list[str]:
+    """Collects the process's output lines in a thread (the pipe never fills)."""
+    lines: list[str] = []
+    threading.Thread(target=lambda: lines.extend(iter(proc.stdout.readline, "")),
+                     daemon=True).start()
+    return lines
+
+
 @pytest.mark.parametrize("composed", [False, True], ids=["processes", "composed"])
 def test_amb_run_levitates_and_stops_cleanly(rtp1_config, composed, tmp_path):
     namespace = f"amb_e2e_{os.getpid()}_{int(composed)}"
@@ -41,6 +61,7 @@ def test_amb_run_levitates_and_stops_cleanly(rtp1_config, composed, tmp_path):
     if composed:
         cmd += ["--composed", "--record", str(record)]
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    lines = _lines_of(proc)
     context = rclpy.Context()
     rclpy.init(context=context, domain_id=int(os.environ["ROS_DOMAIN_ID"]))
     probe = rclpy.create_node("e2e_probe", namespace=namespace, context=context)
@@ -49,23 +70,22 @@ def test_amb_run_levitates_and_stops_cleanly(rtp1_config, composed, tmp_path):
                               lambda m: truth.append(TRUTH.unpack(m)), MONITOR_QOS)
     loop = ControlLoop([probe], context)
     try:
-        started = time.monotonic()
-        deadline = started + 60.0
-        # enough samples, and a few status lines (the monitor must discover the controller)
-        loop.spin(until=lambda: (len(truth) >= 1500 and time.monotonic() > started + 5.0)
+        deadline = time.monotonic() + 120.0
+        # enough samples, and a status line (the monitor must discover the controller)
+        loop.spin(until=lambda: (len(truth) >= 1500 and any("mode=cascade" in x for x in lines))
                   or time.monotonic() > deadline or proc.poll() is not None)
-        assert proc.poll() is None, f"amb run exited early:\n{proc.stdout.read()}"
-        assert len(truth) >= 1500, "no levitation data on plant_sim/truth within 60 s"
+        assert proc.poll() is None, "amb run exited early:\n" + "".join(lines)
+        assert len(truth) >= 1500, "no levitation data on plant_sim/truth within 120 s"
         q = np.array([s.values[:5] for s in truth[-1000:]])
         assert np.abs(q[:, :3]).max() < 5e-6
         assert truth[-1].seq > 1000
         # Stop it as a user does (Ctrl-C) and check nothing is left behind.
         proc.send_signal(signal.SIGINT)
-        out, _ = proc.communicate(timeout=30)
+        proc.wait(timeout=60)
+        out = "".join(lines)
         assert proc.returncode == 0, out
         assert "mode=cascade" in out, out  # the live status was printed
-        time.sleep(0.5)
-        assert _processes_with(namespace) == []
+        assert _wait_for(lambda: _processes_with(namespace) == [], 30)
         if composed:  # --record: every sample of the run is in the file, in order
             truth = read_recording(record).samples("plant_sim/truth")
             assert truth.seq.size > 1000 and np.all(np.diff(truth.seq) == 1)
@@ -81,6 +101,24 @@ def test_amb_run_levitates_and_stops_cleanly(rtp1_config, composed, tmp_path):
         rclpy.shutdown(context=context)
 
 
+def _graph_runs(namespace: str) -> bool:
+    """A plant_sim/truth sample of the graph arrives within a few seconds."""
+    context = rclpy.Context()
+    rclpy.init(context=context, domain_id=int(os.environ["ROS_DOMAIN_ID"]))
+    probe = rclpy.create_node("e2e_term_probe", namespace=namespace, context=context)
+    got = []
+    probe.create_subscription(Float64MultiArray, "plant_sim/truth", got.append, MONITOR_QOS)
+    loop = ControlLoop([probe], context)
+    try:
+        deadline = time.monotonic() + 5.0
+        loop.spin(until=lambda: bool(got) or time.monotonic() > deadline)
+        return bool(got)
+    finally:
+        loop.destroy()
+        probe.destroy_node()
+        rclpy.shutdown(context=context)
+
+
 def test_sigterm_also_stops_everything(rtp1_config, tmp_path):
     namespace = f"amb_e2e_term_{os.getpid()}"
     proc = subprocess.Popen([sys.executable, "-m", "amb_bringup.cli", "run", "--config",
@@ -88,16 +126,13 @@ def test_sigterm_also_stops_everything(rtp1_config, tmp_path):
                              "--record-dir", str(tmp_path)],
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     try:
-        deadline = time.monotonic() + 30
-        while len(_processes_with(namespace)) < 5 and time.monotonic() < deadline:
-            time.sleep(0.2)
-        assert len(_processes_with(namespace)) == 5, "amb run and its four node processes expected"
-        time.sleep(2.0)
+        assert _wait_for(lambda: len(_processes_with(namespace)) == 5), \
+            "amb run and its four node processes expected"
+        assert _wait_for(lambda: _graph_runs(namespace)), "no sample from the graph"
         proc.send_signal(signal.SIGTERM)
-        out, _ = proc.communicate(timeout=30)
+        out, _ = proc.communicate(timeout=60)
         assert proc.returncode == 0, out
-        time.sleep(0.5)
-        assert _processes_with(namespace) == []
+        assert _wait_for(lambda: _processes_with(namespace) == [], 30)
     finally:
         if proc.poll() is None:
             proc.kill()
