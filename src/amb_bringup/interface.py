@@ -33,7 +33,7 @@ TOPICS = (
      "target, range-checked, shaped by the trajectory generator (v_ref, i_ref pre-steering)"),
     ("controller/workpiece", WORKPIECE, "CNC", "controller, actuators", "on change (latched): "
      "sets the `workpiece.*` parameters"),
-    ("controller/machine_state", MACHINE_STATE, "controller", "CNC, actuators", "on change "
+    ("controller/machine_state", MACHINE_STATE, "controller", "CNC", "on change "
      "(latched)"),
     ("controller/vibration", VIBRATION, "controller", "CNC", "every `vibration_decimation` "
      "samples"),
