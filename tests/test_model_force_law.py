@@ -34,7 +34,7 @@ def test_rtp1_yaml_numbers_reproduce_table1_within_1_percent():
     assert_allclose(m.magnet_force_q0[2], weight, rtol=0.01)
     assert_allclose(m.current_time_constant_q_s[2], TABLE1_RTP1["t_i_s"], rtol=0.01)
     assert_allclose(m.mass_kg, TABLE1_RTP1["mass_kg"])
-    # the open-loop pole of FACTS.md
+    # the open-loop pole sqrt(k_s / m) = 243 rad/s (38.7 Hz)
     assert_allclose(np.sqrt(m.stiffness_q[2, 2] / m.mass_kg), 243.4, rtol=0.005)
 
 

@@ -44,7 +44,7 @@ def test_t_sigma_under_the_bound_is_refused(model):
 
 def test_direct_estimate_does_not_levitate_the_full_plant(model):
     """Why the observer exists: measured q (lagging by T_F, sampling, delay) and a difference
-    velocity leave about K_s tau of negative damping (FACTS.md)."""
+    velocity leave about K_s tau of negative damping (docs/control.md)."""
     assert not is_stable(6e-3, model=model, mode="cascade", estimator="direct")
 
 

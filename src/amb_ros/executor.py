@@ -1,7 +1,7 @@
 """The 2 kHz control path: a static wait set over the control-path subscriptions.
 
 rclpy's default executor rebuilds its wait set on every spin, which caps a 4-node ring at about
-500 cycles/s (../shared/FACTS.md).  :class:`ControlLoop` has two backends:
+500 cycles/s (four nodes passing one Float64MultiArray on, on the project's 2-core machines).  :class:`ControlLoop` has two backends:
 
 - ``fast`` (the default where it is available): one wait set, built once, over
 
