@@ -1,7 +1,8 @@
 """The 2 kHz control path: a static wait set over the control-path subscriptions.
 
-rclpy's default executor rebuilds its wait set on every spin, which caps a 4-node ring at about
-500 cycles/s (four nodes passing one Float64MultiArray on, on the project's 2-core machines).  :class:`ControlLoop` has two backends:
+rclpy's default executor rebuilds its wait set on every spin, which caps a 4-node ring (four
+nodes passing one Float64MultiArray on) at about 500 cycles/s on the project's 2-core
+machines.  :class:`ControlLoop` has two backends:
 
 - ``fast`` (the default where it is available): one wait set, built once, over
 
@@ -234,19 +235,7 @@ class ControlLoop:
                         info = take(msg_type, raw)
                 if not took:
                     break
-            now = time.monotonic()
-            ticked = False
-            if self._periodic and 0.0 < next_tick - now <= PACING_LEAD_S:
-                while time.monotonic() < next_tick:  # the last few tens of us: bounded spin
-                    pass
-                now = time.monotonic()
-            if self._periodic and now >= next_tick:
-                period, tick = self._periodic
-                if now - next_tick > period:  # missed whole periods: skip, do not bunch
-                    next_tick += period * int((now - next_tick) / period)
-                tick(next_tick)
-                next_tick += period
-                ticked = True
+            now, next_tick, ticked = self._pace(next_tick)
             # With pacing, the other entities get only the idle time between the control path
             # and the next period (a parameter answer waits, a sample does not).
             if now >= next_slow and not ticked and (
@@ -263,6 +252,25 @@ class ControlLoop:
                 return
         if not self._context.ok() and not self._stopping:
             raise ExternalShutdownException()
+
+    def _pace(self, next_tick: float) -> tuple[float, float, bool]:
+        """Realtime pacing after a wait: spin the last few tens of us to the deadline, call the
+        periodic callback when it is due (skipping whole missed periods, never bunching).
+        Returns (now, the next deadline, whether it ticked)."""
+        now = time.monotonic()
+        if not self._periodic:
+            return now, next_tick, False
+        if 0.0 < next_tick - now <= PACING_LEAD_S:
+            while time.monotonic() < next_tick:  # bounded: at most PACING_LEAD_S
+                pass
+            now = time.monotonic()
+        if now < next_tick:
+            return now, next_tick, False
+        period, tick = self._periodic
+        if now - next_tick > period:  # missed whole periods: skip, do not bunch
+            next_tick += period * int((now - next_tick) / period)
+        tick(next_tick)
+        return now, next_tick + period, True
 
     def _fast_groups(self) -> set[FastPathGroup]:
         groups = set()
@@ -294,17 +302,7 @@ class ControlLoop:
                 self.iterations += 1
                 if not self._context.ok():
                     break
-                now = time.monotonic()
-                if self._periodic and 0.0 < next_tick - now <= PACING_LEAD_S:
-                    while time.monotonic() < next_tick:  # the last few tens of us
-                        pass
-                    now = time.monotonic()
-                if self._periodic and now >= next_tick:
-                    period, tick = self._periodic
-                    if now - next_tick > period:  # missed whole periods: skip, do not bunch
-                        next_tick += period * int((now - next_tick) / period)
-                    tick(next_tick)
-                    next_tick += period
+                now, next_tick, _ = self._pace(next_tick)
                 if now >= next_check:  # groups of entities created since
                     next_check = now + rebuild_check_period_s
                     self._set_fast_groups_executable(True)
