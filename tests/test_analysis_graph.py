@@ -12,8 +12,8 @@ from amb_analysis.graph import graph_frf, graph_step, run_probe
 from amb_analysis.offline import compliance_frf, default_multisine
 from amb_analysis.plot import plot_recording
 from amb_analysis.recording import read_recording
-from amb_loop import sim
 from amb_bringup.run import RunOptions, make_nodes
+from amb_loop import sim
 
 
 @pytest.fixture(scope="module")

@@ -9,6 +9,7 @@ import array
 
 import numpy as np
 import pytest
+from graph_harness import Graph
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from rcl_interfaces.msg import Parameter as ParameterMsg
@@ -20,7 +21,6 @@ from amb_controller.node import NODE_PARAMETERS
 from amb_controller.parameters import CONTROLLER_PARAMETERS
 from amb_msgs_py import ALL_LAYOUTS
 from amb_ros.common import CONTROL_QOS, LATCHED_QOS
-from graph_harness import Graph
 
 SUBSCRIBED = {  # topic -> (QoS, layout label it expects)
     "plant_sim/gaps": CONTROL_QOS, "sensors/position": CONTROL_QOS,

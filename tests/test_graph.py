@@ -2,9 +2,9 @@
 
 import numpy as np
 import pytest
+from graph_harness import Graph
 
 from amb_msgs_py import TRUTH
-from graph_harness import Graph
 
 DZ = TRUTH.index("dz")
 STEP_M = 40e-6  # Fig. 9

@@ -12,6 +12,7 @@ ends in the controlled fault landing.
 
 import numpy as np
 import pytest
+from graph_harness import Graph, Recording
 from std_msgs.msg import Float64MultiArray
 
 from amb_loop.closed_loop import ClosedLoop
@@ -20,7 +21,6 @@ from amb_plant_sim.drilling import DrillingProcess, drilling_force_q
 from amb_plant_sim.plant import PlantOptions
 from amb_ros.common import CONTROL_QOS
 from amb_ros.executor import FastPathGroup
-from graph_harness import Graph, Recording
 
 
 def _first_per_seq(rec: Recording) -> dict[int, np.ndarray]:
@@ -75,7 +75,7 @@ def test_graph_and_offline_loop_agree_sample_for_sample(graph_run):
                       max_missed_samples=side.max_missed_samples)
     for seq, kind, value in side.input_log:
         loop.schedule(seq, kind, value)
-    disturbance = dict((k, f) for k, kind, f in g.plant_node.input_log if kind == "disturbance")
+    disturbance = {k: f for k, kind, f in g.plant_node.input_log if kind == "disturbance"}
     f_dist = np.zeros(5)
     while loop.k <= end:
         f_dist = disturbance.get(loop.k, f_dist)

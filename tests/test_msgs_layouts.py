@@ -4,8 +4,18 @@ import numpy as np
 import pytest
 from std_msgs.msg import Float64MultiArray, MultiArrayDimension, MultiArrayLayout
 
-from amb_msgs_py import (ALL_LAYOUTS, COMMAND, DISTURBANCE, POSITION, Arrival, LabelError, LayoutError,
-                         LengthError, NonFiniteError, SequenceMonitor)
+from amb_msgs_py import (
+    ALL_LAYOUTS,
+    COMMAND,
+    DISTURBANCE,
+    POSITION,
+    Arrival,
+    LabelError,
+    LayoutError,
+    LengthError,
+    NonFiniteError,
+    SequenceMonitor,
+)
 
 
 @pytest.mark.parametrize("layout", ALL_LAYOUTS, ids=lambda layout: layout.name)

@@ -9,12 +9,12 @@ import sys
 
 import numpy as np
 import pytest
+from graph_harness import Graph
 from std_msgs.msg import Float64MultiArray
 
 from amb_msgs_py import MACHINE_STATE, MACHINE_STATES, POSITION, WORKPIECE
 from amb_ros.common import CONTROL_QOS, LATCHED_QOS
 from amb_ros.executor import ControlLoop
-from graph_harness import Graph
 
 # Contact-normal speed of any pair at its first touch: controlled landings ramp the gaps down
 # (docs/operation.md: about 1 mm/s); the actuators' open-loop landing currents let the rotor fall

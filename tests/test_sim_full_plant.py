@@ -10,8 +10,13 @@ import pytest
 
 from amb_analysis.frf import Multisine
 from amb_analysis.offline import closed_loop_frf
+from amb_controller.parameters import (
+    MODES,
+    T_SIGMA_MAX_S,
+    ControllerParameterError,
+    t_sigma_min_s,
+)
 from amb_loop.sim import is_stable, run_scenario, simulate
-from amb_controller.parameters import MODES, T_SIGMA_MAX_S, ControllerParameterError, t_sigma_min_s
 from amb_model import load_table
 
 CONFIG = Path(__file__).resolve().parents[1] / "config"

@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import time
 
-import numpy as np
 from rclpy.node import Node
 from std_msgs.msg import Float64MultiArray
 
@@ -21,8 +20,14 @@ from amb_actuators.composition import BACK, ActuatorSide
 from amb_model.schema import ParamSpec
 from amb_msgs_py import COMMAND, CURRENT_REF, POSITION, WORKPIECE, LayoutError
 from amb_ros import params
-from amb_ros.common import (CONTROL_QOS, DEFAULT_NAMESPACE, LATCHED_QOS, Diagnostics,
-                            LoopStatistics, run_node)
+from amb_ros.common import (
+    CONTROL_QOS,
+    DEFAULT_NAMESPACE,
+    LATCHED_QOS,
+    Diagnostics,
+    LoopStatistics,
+    run_node,
+)
 from amb_ros.executor import FastPathGroup
 
 NODE_PARAMETERS = (

@@ -32,10 +32,10 @@ import numpy as np
 import scipy.signal
 
 from amb_loop import sim
-
-from . import offline
 from amb_model.configs import DEFAULT_CONFIG
 from amb_plant_sim.drilling import DrillingProcess, drilling_force_q
+
+from . import offline
 from .frf import ISO_14839_3_ZONE_LIMITS, FrequencyResponse, Multisine, db
 
 __all__ = ["FIGURES", "FigureResult", "make_figures"]

@@ -27,9 +27,19 @@ import numpy as np
 
 # Recorder is built on first access (module __getattr__), so importing this needs no rclpy.
 __all__ = [  # noqa: F822
-    "AMB_TOPICS", "DIAGNOSTIC_ARRAY", "FLOAT64_MULTI_ARRAY", "McapRecorder", "Recorder",
-    "Recording", "RecordingError", "TopicRecord", "TopicSamples", "message_definition",
-    "decode_float64_multiarray", "read_recording"]
+    "AMB_TOPICS",
+    "DIAGNOSTIC_ARRAY",
+    "FLOAT64_MULTI_ARRAY",
+    "McapRecorder",
+    "Recorder",
+    "Recording",
+    "RecordingError",
+    "TopicRecord",
+    "TopicSamples",
+    "decode_float64_multiarray",
+    "message_definition",
+    "read_recording",
+]
 
 FLOAT64_MULTI_ARRAY = "std_msgs/msg/Float64MultiArray"
 DIAGNOSTIC_ARRAY = "diagnostic_msgs/msg/DiagnosticArray"

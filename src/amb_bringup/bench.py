@@ -25,12 +25,17 @@ import rclpy
 from rclpy.executors import SingleThreadedExecutor
 from std_msgs.msg import Float64MultiArray
 
+from amb_bringup.run import (
+    NODE_MODULES,
+    RunOptions,
+    child_command,
+    make_nodes,
+    stop_children,
+)
 from amb_model.configs import DEFAULT_CONFIG
-from amb_bringup.run import RunOptions, child_command, make_nodes, stop_children, NODE_MODULES
 from amb_msgs_py import STATE
 from amb_ros.common import MONITOR_QOS
 from amb_ros.executor import ControlLoop
-
 
 # The controller's event log of a benchmark run is of no use: keep it out of the working folder.
 _RECORDS = Path(tempfile.gettempdir()) / "amb_bench_records"

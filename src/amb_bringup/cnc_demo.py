@@ -19,8 +19,15 @@ from std_msgs.msg import Float64MultiArray
 from std_srvs.srv import Trigger
 
 from amb_loop.operation import Payload, demo_program
-from amb_msgs_py import (DISTURBANCE, MACHINE_STATE, MACHINE_STATES, POSITION, VIBRATION,
-                         WORKPIECE, LayoutError)
+from amb_msgs_py import (
+    DISTURBANCE,
+    MACHINE_STATE,
+    MACHINE_STATES,
+    POSITION,
+    VIBRATION,
+    WORKPIECE,
+    LayoutError,
+)
 from amb_ros.common import CONTROL_QOS, LATCHED_QOS, MONITOR_QOS
 from amb_ros.executor import FastPathGroup
 

@@ -42,7 +42,7 @@ NODE_MODULES = {  # node name -> module with main()
     "controller": "amb_controller.node",
     "actuators": "amb_actuators.node",
 }
-from amb_model.configs import DEFAULT_CONFIG  # noqa: E402
+from amb_model.configs import DEFAULT_CONFIG
 
 
 @dataclass(frozen=True)

@@ -23,16 +23,39 @@ from std_srvs.srv import Trigger
 from amb_controller.composition import INITIAL_STATES, ControllerSide
 from amb_controller.parameters import CONTROLLER_PARAMETERS, MODES, ControllerSettings
 from amb_controller.records import FaultRecorder
-from amb_controller.supervisor import SUPERVISOR_PARAMETERS, MachineState, SupervisorSettings
+from amb_controller.supervisor import (
+    SUPERVISOR_PARAMETERS,
+    MachineState,
+    SupervisorSettings,
+)
 from amb_controller.trajectory import SetpointError
 from amb_controller.vibration import ZONES
 from amb_model import TableModel
 from amb_model.schema import ParamSpec
-from amb_msgs_py import (COMMAND, DOF, FORCE, MACHINE_STATE, MACHINE_STATES, POSITION, REFERENCE,
-                         STATE, VIBRATION, WORKPIECE, Arrival, LayoutError)
+from amb_msgs_py import (
+    COMMAND,
+    DOF,
+    FORCE,
+    MACHINE_STATE,
+    MACHINE_STATES,
+    POSITION,
+    REFERENCE,
+    STATE,
+    VIBRATION,
+    WORKPIECE,
+    Arrival,
+    LayoutError,
+)
 from amb_ros import params
-from amb_ros.common import (CONTROL_QOS, DEFAULT_NAMESPACE, LATCHED_QOS, MONITOR_QOS,
-                            Diagnostics, LoopStatistics, run_node)
+from amb_ros.common import (
+    CONTROL_QOS,
+    DEFAULT_NAMESPACE,
+    LATCHED_QOS,
+    MONITOR_QOS,
+    Diagnostics,
+    LoopStatistics,
+    run_node,
+)
 from amb_ros.executor import FastPathGroup
 
 NODE_PARAMETERS = (

@@ -33,8 +33,8 @@ i_ref`); inputs of the controller side scheduled at a sample (`schedule`, e.g. a
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Callable
 
 import numpy as np
 

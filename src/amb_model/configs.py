@@ -18,7 +18,7 @@ def config_path(name: str | Path) -> Path:
     path = Path(name)
     if path.is_file():
         return path
-    stem = path.name[:-5] if path.name.endswith(".yaml") else path.name
+    stem = path.name.removesuffix(".yaml")
     if stem in CONFIG_NAMES and str(path.parent) in (".", "config"):
         return Path(str(_PACKAGE / f"{stem}.yaml"))
     raise FileNotFoundError(f"table config {str(name)!r}: no such file, and not one of the "

@@ -148,7 +148,7 @@ class TopicLayout:
                 raw[a:b] != prefix[a:b] for a, b in self._checked_spans):
             try:  # not ours: deserialize to say exactly what is wrong
                 msg = deserialize_message(raw, Float64MultiArray)
-            except Exception as err:  # noqa: BLE001 - any decoding failure is a layout error
+            except Exception as err:
                 raise LayoutError(f"{self.name}: not a Float64MultiArray ({err})") from err
             return self.unpack(msg, check_finite)
         data = np.frombuffer(raw, dtype=np.float64, offset=len(prefix))

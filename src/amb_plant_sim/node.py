@@ -25,9 +25,16 @@ from amb_model.schema import ParamSpec
 from amb_msgs_py import CURRENT_REF, DISTURBANCE, GAPS, TRUTH, WORKPIECE, LayoutError
 from amb_plant_sim.plant import Plant, PlantOptions
 from amb_ros import params
-from amb_ros.common import (CONTROL_QOS, DEFAULT_NAMESPACE, LATCHED_QOS, MONITOR_QOS, STEADY,
-                            Diagnostics,
-                            LoopStatistics, run_node)
+from amb_ros.common import (
+    CONTROL_QOS,
+    DEFAULT_NAMESPACE,
+    LATCHED_QOS,
+    MONITOR_QOS,
+    STEADY,
+    Diagnostics,
+    LoopStatistics,
+    run_node,
+)
 from amb_ros.executor import FastPathGroup
 
 TIMING_MODES = ("lockstep", "realtime")

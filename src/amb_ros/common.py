@@ -6,16 +6,16 @@ import contextlib
 import signal
 import sys
 import time
-from typing import Callable, Iterator
+from collections.abc import Callable, Iterator
 
 import numpy as np
 import rclpy
-from rclpy.signals import SignalHandlerOptions
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from rclpy.clock import Clock, ClockType
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+from rclpy.signals import SignalHandlerOptions
 
 from amb_ros.executor import ControlLoop
 
@@ -107,7 +107,7 @@ def stop_on_signals(loop: ControlLoop) -> Iterator[None]:
     Processes init rclpy with ``signal_handler_options=NO`` and use this instead: rclpy's own
     handler shuts the context down at once, in the middle of a sample, so the last publishes fail.
     """
-    handler = lambda signum, frame: loop.stop()  # noqa: E731
+    handler = lambda signum, frame: loop.stop()
     previous = {sig: signal.signal(sig, handler) for sig in (signal.SIGINT, signal.SIGTERM)}
     try:
         yield

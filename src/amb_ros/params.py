@@ -8,7 +8,7 @@ file (``--ros-args --params-file config/rtp1.yaml``); a missing one is reported 
 from __future__ import annotations
 
 import sys
-from typing import Iterable
+from collections.abc import Iterable
 
 from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
 from rclpy.exceptions import ParameterUninitializedException
@@ -100,7 +100,7 @@ def values_of(parameters: Iterable[Parameter]) -> dict[str, object]:
 
 def declare_table(node: Node):
     """Declare every table parameter (read-only) and build the node's TableModel from them."""
+    from amb_model import TableModel
     from amb_model.config import TableConfig
     from amb_model.schema import TABLE_PARAMETERS
-    from amb_model import TableModel
     return TableModel(TableConfig.from_parameters(declare(node, TABLE_PARAMETERS)))

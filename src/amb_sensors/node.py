@@ -15,7 +15,13 @@ from std_msgs.msg import Float64MultiArray
 
 from amb_msgs_py import GAPS, POSITION, Arrival, LayoutError, SequenceMonitor
 from amb_ros import params
-from amb_ros.common import CONTROL_QOS, DEFAULT_NAMESPACE, Diagnostics, LoopStatistics, run_node
+from amb_ros.common import (
+    CONTROL_QOS,
+    DEFAULT_NAMESPACE,
+    Diagnostics,
+    LoopStatistics,
+    run_node,
+)
 from amb_ros.executor import FastPathGroup
 from amb_sensors.core import SensorTransform
 
