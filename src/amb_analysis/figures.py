@@ -6,7 +6,7 @@ draws a PNG with the paper's quantities, units and cases, and returns a :class:`
 with the plotted data and a JSON-friendly summary, so tests can check the content.
 
 =========  ====================================================================================
-fig08      dz steps, cascade, T_sigma = 4, 6, 8 ms (RTP1): 40 um reference, 2 kN force; (21)/(22)
+fig08      dz steps, cascade, T_sigma = 4, 6, 8 ms (RTP1): 40 um reference, 1 kN force; (21)/(22)
 fig09      cascade, 40 um reference step without prefilter, nominal and +1000 kg (RTP1)
 fig10      cascade, 2 kN force step, nominal, +1000 kg, +1000 kg with the mass-adapted controller
 fig11      sliding mode, 40 um reference step, nominal and +1000 kg
