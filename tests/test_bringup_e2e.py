@@ -35,6 +35,15 @@ def _processes_with(marker: str) -> list[int]:
     return pids
 
 
+def _reap(proc, namespace: str) -> None:
+    """Whatever happened: the process and every node process of its namespace are gone."""
+    if proc.poll() is None:
+        proc.kill()
+        proc.wait()
+    for pid in _processes_with(namespace):
+        os.kill(pid, signal.SIGKILL)
+
+
 def _wait_for(condition, timeout_s: float = 60.0, poll_s: float = 0.1) -> bool:
     deadline = time.monotonic() + timeout_s
     while not condition():
@@ -91,11 +100,7 @@ def test_amb_run_levitates_and_stops_cleanly(rtp1_config, composed, tmp_path):
             assert truth.seq.size > 1000 and np.all(np.diff(truth.seq) == 1)
             assert np.abs(truth.values[-500:, :3]).max() < 5e-6
     finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()
-        for pid in _processes_with(namespace):
-            os.kill(pid, signal.SIGKILL)
+        _reap(proc, namespace)
         loop.destroy()
         probe.destroy_node()
         rclpy.shutdown(context=context)
@@ -134,11 +139,7 @@ def test_sigterm_also_stops_everything(rtp1_config, tmp_path):
         assert proc.returncode == 0, out
         assert _wait_for(lambda: _processes_with(namespace) == [], 30)
     finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()
-        for pid in _processes_with(namespace):
-            os.kill(pid, signal.SIGKILL)
+        _reap(proc, namespace)
 
 
 def test_minimal_cnc_example_against_amb_run(rtp1_config, tmp_path):
