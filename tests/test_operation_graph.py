@@ -176,9 +176,16 @@ def test_untrusted_samples_hand_the_landing_to_the_actuators(levitating, offset)
     assert np.nanmax(g.touchdown_speeds(start)) < LANDING_CURRENTS_TOUCHDOWN_M_S
 
 
-def _without_controller(g):
+def _without(g, node):
+    """The loop goes on without `node` (it gets no more turns: stalled, or silent)."""
     g.loop.destroy()
-    g.loop = ControlLoop([n for n in g.nodes if n is not g.controller] + [g.probe], g.context)
+    g.loop = ControlLoop([n for n in g.nodes if n is not node] + [g.probe], g.context)
+    if not g.plant_node.lockstep:
+        g.loop.set_periodic(g.plant_node.sample_time_s, g.plant_node.tick)
+
+
+def _without_controller(g):
+    _without(g, g.controller)
 
 
 def _with_everyone(g):
@@ -212,13 +219,44 @@ def test_silent_controller_in_realtime_actuators_land_on_their_own(rtp1_config, 
         g.run_samples(400)
         start = g.k
         _without_controller(g)
-        g.loop.set_periodic(g.plant_node.sample_time_s, g.plant_node.tick)
         g.run_until(lambda: g.actuators.landing, 30)
         g.run_samples(1500)
         assert g.at_rest_on_bearings()
         assert np.nanmax(g.touchdown_speeds(start)) < LANDING_CURRENTS_TOUCHDOWN_M_S
     finally:
         g.close()
+
+
+def test_silent_sensors_in_realtime_fault_and_land(rtp1_config, tmp_path):
+    """Realtime: the sensors stop (their node gets no turns) while the plant goes on: the
+    controller's and the actuators' wall-clock watchdogs (position_silence_s) take the table
+    out of ready with the reason, and the actuators' landing currents land it."""
+    g = Operated(rtp1_config, tmp_path, initial_state="levitating", timing="realtime")
+    try:
+        g.loop.set_periodic(g.plant_node.sample_time_s, g.plant_node.tick)
+        g.run_samples(400)
+        start = g.k
+        _without(g, g.sensors)
+        g.run_until(lambda: g.actuators.landing and g.machine_state == "fault", 30)
+        assert any("no position sample" in r for r in g.controller.side.supervisor.fault_reasons)
+        g.run_samples(1500)
+        assert g.at_rest_on_bearings()
+        assert np.nanmax(g.touchdown_speeds(start)) < LANDING_CURRENTS_TOUCHDOWN_M_S
+    finally:
+        g.close()
+
+
+def test_a_lost_position_stream_takes_the_table_out_of_ready(levitating):
+    """Lockstep: the sensors node is gone (its process died): no publisher on
+    sensors/position; simulated time has stopped, but the CNC must not go on machining: the
+    controller faults with the reason."""
+    g = levitating
+    _without(g, g.sensors)
+    g.sensors.destroy_node()
+    g.probe.destroy_publisher(g.position_pub)  # the test's own publisher on the topic
+    g.nodes = [n for n in g.nodes if n is not g.sensors]
+    g.run_until(lambda: g.machine_state == "fault", 30)
+    assert any("position stream lost" in r for r in g.controller.side.supervisor.fault_reasons)
 
 
 def test_cnc_demo_runs_end_to_end(tmp_path):

@@ -26,6 +26,7 @@ from amb_ros.common import (
     LATCHED_QOS,
     Diagnostics,
     LoopStatistics,
+    StreamWatch,
     run_node,
 )
 from amb_ros.executor import FastPathGroup
@@ -35,6 +36,9 @@ NODE_PARAMETERS = (
               "periods: the controller counts as silent and the landing currents take over "
               "(counted in position samples, never on a wall clock)",
               default=4, min=1, max=10000),
+    ParamSpec("position_silence_s", "double", "s", "realtime only: no position sample for this "
+              "long (wall clock) and the sensors count as silent: the landing currents take over (lockstep counts samples "
+              "only: a stalled node stops simulated time)", default=0.01, min=0.001, max=1.0),
 )
 
 
@@ -56,6 +60,11 @@ class ActuatorsNode(Node):
         self.create_subscription(Float64MultiArray, "controller/workpiece", self._on_workpiece,
                                  LATCHED_QOS, raw=True)
         self._diagnostics = Diagnostics(self, self._stats)
+        # realtime: the position samples' silence on the wall clock (the coils must not hold
+        # the last current while nobody measures); both timings: their process gone
+        self._positions = StreamWatch(self, "sensors/position", self._table.sample_time_s,
+                                      values["position_silence_s"], self._on_position_silence,
+                                      self._on_stream_lost)
 
     @property
     def landing(self) -> bool:
@@ -82,12 +91,29 @@ class ActuatorsNode(Node):
         except LayoutError as err:
             self._drop("position", err)
             return
+        self._positions.arrived(sample.seq)
         currents, fired = self._side.on_position(sample.seq, sample.values[:5])
         if fired:
             self.get_logger().error(f"driving the landing currents: {fired}")
             self._sync_counts()
         if currents is not None:
             self._publish(currents, sample)
+
+    def _on_position_silence(self, due_seq: int) -> None:
+        currents, fired = self._side.check_silence(due_seq)
+        if fired:
+            self.get_logger().error(f"driving the landing currents: no position sample, {fired}")
+            self._sync_counts()
+        if currents is not None:
+            self._pub.publish(CURRENT_REF.serialize(currents, due_seq,
+                                                    due_seq * self._table.sample_time_s,
+                                                    time.time()))
+
+    def _on_stream_lost(self, topic: str) -> None:
+        self._stats.count("position_stream_lost")
+        self.get_logger().error(f"no publisher on {topic} any more"
+                                + ("" if self._positions.realtime else
+                                   " (lockstep: simulated time has stopped with it)"))
 
     def _on_command(self, msg: bytes) -> None:
         try:

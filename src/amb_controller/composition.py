@@ -223,12 +223,14 @@ class ControllerSide:
         last = self.sequence.last
         missed = expected_seq - (-1 if last is None else last) - 1
         if missed >= self.max_missed_samples and self.trusted:
-            self._distrust(f"sensor watchdog: {missed} position samples missing before "
-                           f"seq {expected_seq}")
+            self.distrust(f"sensor watchdog: {missed} position samples missing before "
+                          f"seq {expected_seq}")
             return True
         return False
 
-    def _distrust(self, reason: str) -> None:
+    def distrust(self, reason: str) -> None:
+        """The position samples can no longer be trusted (silence, a lost stream): fault, and
+        the actuators' landing currents from the next sample on."""
         if self.trusted:
             self.trusted = False
             self.report_fault(reason, estimate_valid=False)
@@ -244,10 +246,10 @@ class ControllerSide:
             return SampleOutcome(command, bool(last and last.landing_currents), arrival, None,
                                  False, False)
         if arrival is Arrival.OUT_OF_ORDER:  # older than one already used: stale
-            self._distrust(f"sensor watchdog: stale sample {seq} after {previous}")
+            self.distrust(f"sensor watchdog: stale sample {seq} after {previous}")
             return SampleOutcome(None, False, arrival, None, False, False)
         if arrival is Arrival.GAP and seq - previous - 1 >= self.max_missed_samples:
-            self._distrust(f"sensor watchdog: {seq - previous - 1} position samples missed "
+            self.distrust(f"sensor watchdog: {seq - previous - 1} position samples missed "
                            f"before seq {seq}")
         self._take_pending()
         sup = self.supervisor

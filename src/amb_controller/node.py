@@ -54,6 +54,7 @@ from amb_ros.common import (
     MONITOR_QOS,
     Diagnostics,
     LoopStatistics,
+    StreamWatch,
     run_node,
 )
 from amb_ros.executor import FastPathGroup
@@ -75,6 +76,9 @@ NODE_PARAMETERS = (
     ParamSpec("max_missed_samples", "integer", "samples", "position samples missing in a row "
               "before the sensors are no longer trusted (fault, actuators' landing currents)",
               default=4, min=1, max=10000),
+    ParamSpec("position_silence_s", "double", "s", "realtime only: no position sample for this "
+              "long (wall clock) and the sensors count as silent: fault, actuators' landing currents (lockstep counts samples "
+              "only: a stalled node stops simulated time)", default=0.01, min=0.001, max=1.0),
     ParamSpec("record_dir", "string", "", "directory of the pre-fault buffers and the event log "
               "(events.jsonl)", default="amb_records"),
     ParamSpec("pre_fault_s", "double", "s", "length of the pre-fault buffer", default=2.0,
@@ -142,6 +146,12 @@ class ControllerNode(Node):
             self.create_service(Trigger, f"~/{command}",
                                 lambda req, resp, c=command: self._command_service(c, resp))
         self._diagnostics = Diagnostics(self, self._stats, self._diagnostic_status)
+        # realtime: the sensors' silence on the wall clock; both timings: their process gone
+        silence = values["position_silence_s"]
+        self._positions = StreamWatch(self, "sensors/position", model.sample_time_s, silence,
+                                      self._on_position_silence, self._on_stream_lost)
+        self._gaps = StreamWatch(self, "plant_sim/gaps", model.sample_time_s, silence,
+                                 lambda due: None, self._on_stream_lost)  # the table's I/O
         self._publish_machine_state()
         settings = self._side.settings
         self._recorder.event("controller started", state=self._side.state.value,
@@ -163,6 +173,7 @@ class ControllerNode(Node):
             self._refuse("position", err)
             return
         t0 = time.perf_counter()
+        self._positions.arrived(sample.seq)
         trusted = self._side.trusted
         result = self._side.step(sample.seq, sample.values[:5], sample.values[5:])
         if trusted and not self._side.trusted:
@@ -207,6 +218,31 @@ class ControllerNode(Node):
             reasons = "; ".join(self._side.supervisor.fault_reasons)
             path = self._recorder.dump(reasons, sample.seq)
             self.get_logger().error(f"fault ({reasons}): pre-fault buffer written to {path}")
+        self._publish_machine_state()
+
+    def _on_position_silence(self, due_seq: int) -> None:
+        if self._side.trusted:
+            last = self._positions.last_seq
+            silent_ms = (due_seq - last) * self._side.model.sample_time_s * 1e3
+            self._side.distrust(f"sensor watchdog: no position sample for {silent_ms:.1f} ms "
+                                f"(realtime) after seq {last}")
+            self._fault_between_samples()
+
+    def _on_stream_lost(self, topic: str) -> None:
+        before = self._side.state
+        self._side.distrust(f"position stream lost: no publisher on {topic} any more")
+        if self._side.state is not before:
+            self._fault_between_samples()
+
+    def _fault_between_samples(self) -> None:
+        """A fault raised by a watchdog between samples: log, count, dump, tell the CNC."""
+        self._stats.count("sensor_watchdog")
+        self._stats.count("faults")
+        seq = self._side.sequence.last or 0
+        reasons = "; ".join(self._side.supervisor.fault_reasons)
+        self._recorder.event(f"fault: {reasons}", seq=seq)
+        path = self._recorder.dump(reasons, seq)
+        self.get_logger().error(f"fault ({reasons}): pre-fault buffer written to {path}")
         self._publish_machine_state()
 
     def _publish_state(self, sample) -> None:

@@ -100,6 +100,61 @@ class Diagnostics:
         self._pub.publish(msg)
 
 
+class StreamWatch:
+    """Watches one control-path input stream of a node for silence and for loss.
+
+    - Silence (realtime only, i.e. ``use_sim_time`` false): every `period_s` of wall time,
+      once no sample has come for `timeout_s`, the sample the wall clock says is due,
+      ``last seq + elapsed / T_S``, is handed to ``on_silence(due_seq)``. The time-out is longer
+      than a few samples on purpose: a late plant period is not a silent sensor. In lockstep
+      (sim time) the samples stop while any node stalls and simulated time stands still with
+      them, so there is no silence to detect: nothing is checked on the wall clock there.
+    - Loss (both timings): once a second, if the topic had a publisher and has none now (its
+      process died), ``on_lost(topic)`` is called once, until a publisher is back.
+
+    Armed by the first sample (`arrived`), so start-up is not silence.
+    """
+
+    def __init__(self, node: Node, topic: str, sample_time_s: float, timeout_s: float,
+                 on_silence: Callable[[int], None], on_lost: Callable[[str], None],
+                 period_s: float = 0.002):
+        self._node = node
+        self.topic = node.resolve_topic_name(topic)
+        self._t_s = float(sample_time_s)
+        self._timeout_s = float(timeout_s)
+        self._on_silence = on_silence
+        self._on_lost = on_lost
+        self.realtime = not node.get_parameter("use_sim_time").value
+        self.last_seq: int | None = None
+        self._last_wall = 0.0
+        self._had_publisher = False
+        self.lost = False
+        if self.realtime:
+            node.create_timer(period_s, self._check_silence, clock=STEADY)
+        node.create_timer(1.0, self._check_publishers, clock=STEADY)
+
+    def arrived(self, seq: int) -> None:
+        """A sample of the stream arrived (call from the callback; cheap)."""
+        self.last_seq = seq
+        self._last_wall = time.monotonic()
+        self._had_publisher = True
+
+    def _check_silence(self) -> None:
+        if self.last_seq is None:
+            return
+        silent_s = time.monotonic() - self._last_wall
+        if silent_s >= self._timeout_s:
+            self._on_silence(self.last_seq + int(silent_s / self._t_s))
+
+    def _check_publishers(self) -> None:
+        count = self._node.count_publishers(self.topic)
+        if count:
+            self._had_publisher, self.lost = True, False
+        elif self._had_publisher and not self.lost:
+            self.lost = True
+            self._on_lost(self.topic)
+
+
 @contextlib.contextmanager
 def stop_on_signals(loop: ControlLoop) -> Iterator[None]:
     """SIGINT and SIGTERM ask ``loop`` to stop after the current sample (restored on exit).
