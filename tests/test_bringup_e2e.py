@@ -2,6 +2,7 @@
 
 Every wait is on a condition with a generous time-out (a loaded machine is slow, not wrong)."""
 
+import contextlib
 import os
 import signal
 import subprocess
@@ -166,3 +167,63 @@ def test_minimal_cnc_example_against_amb_run(rtp1_config, tmp_path):
         except subprocess.TimeoutExpired:
             graph.kill()
             graph.wait()
+
+
+def test_a_stopped_node_in_lockstep_faults_nothing(rtp1_config, tmp_path):
+    """Lockstep, one process per node: the controller is stopped (SIGSTOP, as a debugger or an
+    overloaded machine does) for 3 s and continued. Simulated time waits for it; no watchdog
+    fires on the wall clock, the run carries on levitating, not in fault."""
+    from amb_msgs_py import MACHINE_STATE, MACHINE_STATES
+    from amb_ros.common import LATCHED_QOS
+
+    namespace = f"amb_e2e_stop_{os.getpid()}"
+    proc = subprocess.Popen([sys.executable, "-m", "amb_bringup.cli", "run", "--config",
+                             str(rtp1_config), "--namespace", namespace, "--no-status",
+                             "--record-dir", str(tmp_path)],
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    lines = _lines_of(proc)
+    context = rclpy.Context()
+    rclpy.init(context=context, domain_id=int(os.environ["ROS_DOMAIN_ID"]))
+    probe = rclpy.create_node("e2e_stop_probe", namespace=namespace, context=context)
+    truth, states = [], []
+    probe.create_subscription(Float64MultiArray, "plant_sim/truth",
+                              lambda m: truth.append(TRUTH.unpack(m)), MONITOR_QOS)
+    probe.create_subscription(
+        Float64MultiArray, "controller/machine_state",
+        lambda m: states.append(MACHINE_STATES[int(MACHINE_STATE.unpack(m).values[0])]),
+        LATCHED_QOS)
+    loop = ControlLoop([probe], context)
+
+    def spin_until(condition, timeout_s=120.0):
+        deadline = time.monotonic() + timeout_s
+        loop.spin(until=lambda: condition() or time.monotonic() > deadline
+                  or proc.poll() is not None)
+        return condition()
+
+    try:
+        assert spin_until(lambda: len(truth) >= 1000 and states[-1:] == ["ready"]), \
+            "".join(lines)
+        controller = [pid for pid in _processes_with(namespace)
+                      if "amb_controller.node" in Path(f"/proc/{pid}/cmdline").read_text()]
+        assert len(controller) == 1
+        os.kill(controller[0], signal.SIGSTOP)
+        try:
+            spin_until(lambda: False, timeout_s=0.5)     # what was in flight arrives
+            stopped_at = truth[-1].seq
+            spin_until(lambda: False, timeout_s=2.5)     # wall time passes, nothing to wait for
+            assert truth[-1].seq == stopped_at           # simulated time waited
+        finally:
+            os.kill(controller[0], signal.SIGCONT)
+        assert spin_until(lambda: truth[-1].seq > stopped_at + 2000), "".join(lines)
+        q = np.array([s.values[:5] for s in truth[-1000:]])
+        assert np.abs(q[:, :3]).max() < 5e-6
+        assert "fault" not in states and "landing currents" not in "".join(lines)
+        assert proc.poll() is None
+    finally:
+        proc.send_signal(signal.SIGINT)
+        with contextlib.suppress(subprocess.TimeoutExpired):
+            proc.wait(timeout=60)
+        _reap(proc, namespace)
+        loop.destroy()
+        probe.destroy_node()
+        rclpy.shutdown(context=context)
