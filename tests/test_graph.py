@@ -104,3 +104,47 @@ def test_wrong_type_is_refused(graph):
     result = graph.set_controller_parameters(t_sigma="fast")[0]
     assert not result.successful
     assert graph.get_controller_parameter("t_sigma") != "fast"
+
+
+def test_every_refusal_is_logged_counted_and_in_the_event_log(graph):
+    """Refusals by rclpy itself (wrong type, read-only) and by the node's validation alike."""
+    import json
+
+    stats = graph.controller.statistics
+    before = stats.counters.get("parameter_refused", 0)
+    cases = {"t_sigma": "fast", "max_missed_samples": 7, "mode": "pid"}  # type, read-only, value
+    for name, value in cases.items():
+        assert not graph.set_controller_parameters(**{name: value})[0].successful
+    assert stats.counters.get("parameter_refused", 0) == before + len(cases)
+    events = [json.loads(line) for line in
+              (graph.record_dir / "events.jsonl").read_text().splitlines()]
+    refused = [e for e in events if e["event"] == "parameters refused"]
+    assert len(refused) == len(cases)
+    assert all(e["reason"] for e in refused)
+    assert [e["parameters"].split("=")[0] for e in refused] == list(cases)
+
+
+def test_a_refused_workpiece_changes_nothing(graph):
+    """Topic and parameters alike: a centre of gravity off the table refuses the whole
+    workpiece (all three fields or none)."""
+    from std_msgs.msg import Float64MultiArray
+
+    from amb_msgs_py import WORKPIECE
+    from amb_ros.common import LATCHED_QOS
+
+    pub = graph.probe.create_publisher(Float64MultiArray, "controller/workpiece", LATCHED_QOS)
+    pub.publish(WORKPIECE.serialize(np.array([500.0, 6.0, 0.0, 0.2, 10.0, 10.0, 0.0]), 0, 0, 0))
+    counters = graph.controller.statistics.counters
+    graph.run_until(lambda: counters.get("workpiece_rejected", 0) >= 1, 30)
+    assert graph.get_controller_parameter("workpiece.mass_kg") == 0.0
+    assert list(graph.get_controller_parameter("workpiece.cog_m")) == [0.0, 0.0, 0.0]
+    result = graph.set_controller_parameters(**{"workpiece.cog_m": [0.0, 6.0, 0.0]})[0]
+    assert not result.successful and "cog_limit_m" in result.reason
+
+
+def test_an_absurd_disturbance_is_refused(graph):
+    graph.publish_disturbance([0.0, 0.0, -1e7, 0.0, 0.0])  # no tool pushes 10 MN
+    counters = graph.plant_node.statistics.counters
+    graph.run_until(lambda: counters.get("disturbance_rejected", 0) >= 1, 30)
+    graph.run_samples(200)
+    assert np.abs(graph.truth.array()[-200:, :3]).max() < 5e-6

@@ -42,7 +42,7 @@ NODE_PARAMETERS = (
 )
 
 
-class ActuatorsNode(Node):
+class ActuatorsNode(params.RefusalsLogged, Node):
     def __init__(self, fast_path: bool = True, **kwargs):
         kwargs.setdefault("namespace", DEFAULT_NAMESPACE)
         super().__init__("actuators", **kwargs)

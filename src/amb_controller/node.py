@@ -96,7 +96,7 @@ _RECORD_COLUMNS = (("seq", "t_s") + tuple(f"q_{n}" for n in DOF) + tuple(f"ref_{
 _COMMANDS = ("levitate", "land", "emergency_land", "reset_fault")
 
 
-class ControllerNode(Node):
+class ControllerNode(params.RefusalsLogged, Node):
     """The 5-DOF controller of the paper's section 3, with the operating supervisor."""
 
     def __init__(self, fast_path: bool = True, **kwargs):
@@ -159,6 +159,11 @@ class ControllerNode(Node):
         self.get_logger().info(
             f"{model.name}: {self._side.state.value}, mode {settings.mode}, "
             f"T_sigma {settings.t_sigma_s[2] * 1e3:.2f} ms")
+
+    @property
+    def statistics(self) -> LoopStatistics:
+        """Rate, compute time and the counters /diagnostics reports."""
+        return self._stats
 
     @property
     def side(self) -> ControllerSide:
@@ -278,12 +283,13 @@ class ControllerNode(Node):
         except LayoutError as err:
             self._refuse("workpiece", err)
             return
-        result = self.set_parameters([
+        # all three or none: a refused workpiece changes nothing
+        result = self.set_parameters_atomically([
             Parameter("workpiece.mass_kg", value=float(w[0])),
             Parameter("workpiece.cog_m", value=[float(v) for v in w[1:4]]),
             Parameter("workpiece.inertia_kgm2", value=[float(v) for v in w[4:7]])])
-        if not all(r.successful for r in result):
-            self._refuse("workpiece", ValueError("; ".join(r.reason for r in result if r.reason)))
+        if not result.successful:
+            self._refuse("workpiece", ValueError(result.reason))
 
     def _refuse(self, topic: str, err: Exception) -> None:
         self._stats.count(f"{topic}_rejected")
@@ -313,6 +319,11 @@ class ControllerNode(Node):
         for name in ("workpiece.cog_m", "workpiece.inertia_kgm2"):
             if len(values[name]) != 3:
                 raise ValueError(f"{name}: expected 3 values, got {values[name]!r}")
+        limit = self._table.payload_cog_limit_m
+        if np.any(np.abs(values["workpiece.cog_m"]) > limit):  # checked with or without mass
+            raise ValueError(f"workpiece.cog_m: expected |x|, |y|, |z| within "
+                             f"table.payload.cog_limit_m = {limit.tolist()} m, got "
+                             f"{list(values['workpiece.cog_m'])}")
         return self._with_workpiece(values)
 
     def _validate_parameters(self, parameters: list[Parameter]) -> SetParametersResult:
@@ -325,7 +336,6 @@ class ControllerNode(Node):
                 ControllerSettings.from_parameters(self._current(
                     [s.name for s in CONTROLLER_PARAMETERS], [])).validated(model)
         except ValueError as err:
-            self._stats.count("parameter_refused")
             return SetParametersResult(successful=False, reason=str(err))
         return SetParametersResult(successful=True)
 
@@ -345,6 +355,12 @@ class ControllerNode(Node):
         text = ", ".join(f"{p.name}={p.value}" for p in parameters)
         self.get_logger().info(f"parameters accepted: {text}")
         self._recorder.event("parameters set", parameters=text)
+
+    def _parameter_refused(self, parameter_list, reason: str) -> None:
+        super()._parameter_refused(parameter_list, reason)
+        if hasattr(self, "_recorder"):  # (not while the constructor declares)
+            self._recorder.event("parameters refused", reason=reason, parameters=", ".join(
+                f"{p.name}={p.value!r}" for p in parameter_list))
 
     def _set_mode_service(self, mode: str, response: Trigger.Response) -> Trigger.Response:
         before = self._side.pending_settings.mode

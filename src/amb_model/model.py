@@ -117,6 +117,7 @@ class TableModel:
         # mass: rotor plus optional payload (mass, cog, inertia about its cog)
         self.rotor_mass_kg = float(c["rotor.mass_kg"])
         self.max_payload_kg = float(c["payload.max_mass_kg"])
+        self.payload_cog_limit_m = _frozen(c["payload.cog_limit_m"])
         rotor_inertia = np.array([c["rotor.inertia_x_kgm2"], c["rotor.inertia_y_kgm2"],
                                   c["rotor.inertia_xy_kgm2"]])
         rotor_cog = np.array(c["rotor.cog_m"])
@@ -229,6 +230,12 @@ class TableModel:
         if not (np.all(np.isfinite(cog)) and np.all(np.isfinite(inertia))):
             raise ConfigError("payload cog_m / inertia_kgm2", "finite values",
                               (cog.tolist(), inertia.tolist()))
+        limit = self.payload_cog_limit_m
+        if np.any(np.abs(cog) > limit):
+            raise ConfigError("payload cog_m", f"|x|, |y|, |z| within table.payload.cog_limit_m "
+                              f"= {limit.tolist()} m (a workpiece on this table)", cog.tolist())
+        if inertia[0] < 0.0 or inertia[1] < 0.0:
+            raise ConfigError("payload inertia_kgm2", "J_x, J_y >= 0 kg m^2", inertia.tolist())
         mass, r_bc, j_b = combine_bodies(self.mass_kg, self.r_bc_m, self.inertia_kgm2,
                                          mass_kg, cog, inertia)
         if np.linalg.eigvalsh(mass_matrix(mass, r_bc, j_b)).min() <= 0.0:

@@ -184,6 +184,11 @@ TABLE_PARAMETERS: tuple[ParamSpec, ...] = (
               "heaviest workpiece the table is specified for (with_payload refuses more)",
               min=0.0, max=1e5, source="paper: +1000 kg (RTP1, Fig. 9/10), 1900 kg (RTP2, "
               "Fig. 13)"),
+    ParamSpec("table.payload.cog_limit_m", "double_array", "m",
+              "largest |x|, |y|, |z| of a workpiece's centre of gravity relative to B "
+              "(with_payload refuses a workpiece beyond: it is not on this table)",
+              min=0.0, max=5.0, source="assumption: the table's radius in x and y, 1 m above "
+              "and below B", length=3),
     *_sensor_fields(),
     *_actuator_fields(),
     ParamSpec("table.contact.stiffness_n_per_m", "double", "N/m",

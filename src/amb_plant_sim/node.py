@@ -51,10 +51,14 @@ NODE_PARAMETERS = (
     ParamSpec("initial_state", "string", "", "levitating: start at the operating point; landed: "
               "resting on the safety bearings", default="levitating"),
     ParamSpec("seed", "integer", "", "seed of the sensor noise", default=0, min=0),
+    ParamSpec("max_disturbance_fraction", "double", "1", "plant_sim/disturbance is refused (the "
+              "previous force stays) where a component exceeds this multiple of the table's "
+              "force limit in that DOF: a force the bearings cannot counter is not machining",
+              default=2.0, min=0.01, max=100.0),
 )
 
 
-class PlantSimNode(Node):
+class PlantSimNode(params.RefusalsLogged, Node):
     """The simulated table: what the real table's power amplifiers and sensors would be."""
 
     def __init__(self, fast_path: bool = True, **kwargs):
@@ -81,6 +85,7 @@ class PlantSimNode(Node):
         self._current_ref = np.zeros(10)
         self._command_seq = -1
         self._f_dist = np.zeros(5)
+        self._max_disturbance = values["max_disturbance_fraction"] * self._model.force_limit_q
         self._stats = LoopStatistics()
         self._last_progress = time.monotonic()
         self._truth_wanted = True
@@ -103,6 +108,11 @@ class PlantSimNode(Node):
             self.create_timer(self._resend_timeout, self._resend_if_stalled, clock=STEADY)
         self._diagnostics = Diagnostics(self, self._stats)
         self._publish_sample()
+
+    @property
+    def statistics(self) -> LoopStatistics:
+        """Rate, compute time and the counters /diagnostics reports."""
+        return self._stats
 
     @property
     def plant(self) -> Plant:
@@ -182,11 +192,19 @@ class PlantSimNode(Node):
 
     def _on_disturbance(self, msg: bytes) -> None:
         try:
-            self._f_dist = DISTURBANCE.unpack_serialized(msg).values.copy()
-            self.input_log.append((self._plant.k, "disturbance", self._f_dist))
-        except LayoutError as err:
+            force = DISTURBANCE.unpack_serialized(msg).values
+            over = np.flatnonzero(np.abs(force) > self._max_disturbance)
+            if over.size:
+                j = int(over[0])
+                raise ValueError(f"{DISTURBANCE.names[j]} = {force[j]:.4g} beyond "
+                                 f"max_disturbance_fraction x the force limit "
+                                 f"({self._max_disturbance[j]:.4g})")
+        except (LayoutError, ValueError) as err:
             self._stats.count("disturbance_rejected")
             self.get_logger().warning(f"disturbance dropped: {err}", throttle_duration_sec=1.0)
+            return
+        self._f_dist = force.copy()
+        self.input_log.append((self._plant.k, "disturbance", self._f_dist))
 
     def _on_workpiece(self, msg: bytes) -> None:
         """A workpiece is put on (or taken off) the simulated table."""

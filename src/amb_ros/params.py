@@ -10,8 +10,9 @@ from __future__ import annotations
 import sys
 from collections.abc import Iterable
 
-from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
-from rclpy.exceptions import ParameterUninitializedException
+from rcl_interfaces.msg import (FloatingPointRange, IntegerRange, ParameterDescriptor,
+                                SetParametersResult)
+from rclpy.exceptions import ParameterNotDeclaredException, ParameterUninitializedException
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 
@@ -26,6 +27,34 @@ _TYPES = {
     "bool_array": Parameter.Type.BOOL_ARRAY,
     "double_or_double_array": Parameter.Type.DOUBLE,  # declared with dynamic typing
 }
+
+
+class RefusalsLogged:
+    """Node mixin: every refused parameter change is logged with its reason and counted.
+
+    ``ros2 param set`` (the SetParameters service), ``SetParametersAtomically`` and the node's
+    own ``set_parameters`` all end in ``set_parameters_atomically``; refusals by rclpy itself
+    (wrong type, out of the descriptor's range, read-only, undeclared) and by the node's on-set
+    callback alike. The node gives a ``LoopStatistics`` as ``self._stats`` and may override
+    `_parameter_refused` to log more (the controller writes its event log too).
+    """
+
+    def set_parameters_atomically(self, parameter_list) -> SetParametersResult:
+        try:
+            result = super().set_parameters_atomically(parameter_list)
+        except ParameterNotDeclaredException as err:
+            self._parameter_refused(parameter_list, f"not declared: {err}")
+            raise
+        if not result.successful:
+            self._parameter_refused(parameter_list, result.reason)
+        return result
+
+    def _parameter_refused(self, parameter_list, reason: str) -> None:
+        text = ", ".join(f"{p.name}={p.value!r}" for p in parameter_list)
+        stats = getattr(self, "_stats", None)
+        if stats is not None:
+            stats.count("parameter_refused")
+        self.get_logger().warning(f"parameter change refused: {text}: {reason}")
 
 
 class MissingParameterError(ValueError):

@@ -26,7 +26,7 @@ from amb_ros.executor import FastPathGroup
 from amb_sensors.core import SensorTransform
 
 
-class SensorsNode(Node):
+class SensorsNode(params.RefusalsLogged, Node):
     def __init__(self, fast_path: bool = True, **kwargs):
         kwargs.setdefault("namespace", DEFAULT_NAMESPACE)
         super().__init__("sensors", **kwargs)

@@ -20,6 +20,7 @@
         inertia_xy_kgm2: 36.0        # paper: Table 2
       payload:
         max_mass_kg: 1000.0          # paper: +1000 kg (Fig. 9, 10)
+        cog_limit_m: [0.75, 0.75, 1.0]   # assumption: table radius in x, y; 1 m in z
       # Geometry (assumption, Fig. 2 not legible): B on the rotation axis in the plane of the
       # supporting pole faces (z = 0). Axial sensors S1-S4 at r = 0.62 m on the axes, between the
       # supporting pairs; radial sensors S5 (x), S6 (y) at r = 0.70 m, 40 mm below B.

@@ -20,6 +20,7 @@
         inertia_xy_kgm2: 20.0        # assumption: same order as RTP1's Table 2
       payload:
         max_mass_kg: 1900.0          # paper: workpiece of about 1900 kg (Fig. 13)
+        cog_limit_m: [1.0, 1.0, 1.0]   # assumption: table radius in x, y; 1 m in z
       # Geometry (assumption, Fig. 2 not legible): B on the rotation axis in the plane of the
       # supporting pole faces (z = 0). Axial sensors S1-S4 at r = 0.82 m on the axes, between the
       # supporting pairs; radial sensors S5 (x), S6 (y) at r = 0.95 m, 50 mm below B.
