@@ -227,3 +227,30 @@ def test_a_stopped_node_in_lockstep_faults_nothing(rtp1_config, tmp_path):
         loop.destroy()
         probe.destroy_node()
         rclpy.shutdown(context=context)
+
+
+@pytest.mark.parametrize("timing", ["lockstep", "realtime"])
+def test_a_node_that_dies_is_named_and_the_rotor_comes_down(rtp1_config, tmp_path, timing):
+    """The controller process is killed: amb run keeps the others running until the rotor has
+    come to rest (realtime: the actuators' watchdog lands it; lockstep: simulated time stops
+    with the controller), then stops them all with a final line and exit code 3."""
+    namespace = f"amb_e2e_die_{os.getpid()}_{timing}"
+    proc = subprocess.Popen([sys.executable, "-m", "amb_bringup.cli", "run", "--config",
+                             str(rtp1_config), "--namespace", namespace, "--no-status",
+                             "--timing", timing, "--record-dir", str(tmp_path)],
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    lines = _lines_of(proc)
+    try:
+        assert _wait_for(lambda: len(_processes_with(namespace)) == 5)
+        assert _wait_for(lambda: _graph_runs(namespace)), "no sample from the graph"
+        controller = [pid for pid in _processes_with(namespace)
+                      if "amb_controller.node" in Path(f"/proc/{pid}/cmdline").read_text()]
+        os.kill(controller[0], signal.SIGKILL)
+        assert proc.wait(timeout=120) == 3, "".join(lines)
+        final = [line for line in lines if "died;" in line]
+        assert final and "controller (exit code -9) died" in final[-1], "".join(lines)
+        expected = "simulated time stopped" if timing == "lockstep" else "came to rest"
+        assert expected in final[-1], final[-1]
+        assert _wait_for(lambda: _processes_with(namespace) == [], 30)
+    finally:
+        _reap(proc, namespace)

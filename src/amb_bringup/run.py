@@ -13,6 +13,7 @@ The parent runs a small ``monitor`` node that prints one status line per second.
 
 from __future__ import annotations
 
+import collections
 import contextlib
 import ctypes
 import os
@@ -31,7 +32,7 @@ from rclpy.parameter import Parameter
 from rclpy.signals import SignalHandlerOptions
 from std_msgs.msg import Float64MultiArray
 
-from amb_msgs_py import DOF, MODES, STATE, LayoutError
+from amb_msgs_py import DOF, MODES, STATE, TRUTH, LayoutError
 from amb_ros.common import MONITOR_QOS, STEADY, stop_on_signals
 from amb_ros.executor import BACKEND_ENV, BACKENDS, ControlLoop
 
@@ -87,6 +88,20 @@ class Monitor(Node):
         self._err_n = 0
         self.rejected = 0
         self.last_rejection = ""
+        self.truth: collections.deque = collections.deque(maxlen=200)
+
+    def watch_truth(self) -> None:
+        """Follow the ground truth from now on (the plant publishes it only while someone
+        listens, so only after a node died)."""
+        self.create_subscription(Float64MultiArray, "plant_sim/truth",
+                                 lambda m: self.truth.append(TRUTH.unpack(m)), MONITOR_QOS)
+
+    def rotor_at_rest(self) -> bool:
+        """The last 0.1 s of samples: rotor still (every |v| < 0.1 mm/s, 0.1 mrad/s)."""
+        if len(self.truth) < self.truth.maxlen:
+            return False
+        v = np.array([s.values[5:10] for s in self.truth])
+        return bool(np.abs(v).max() < 1e-4)
 
     def _on_state(self, msg):
         try:
@@ -180,6 +195,49 @@ class _Stop(Exception):
     pass
 
 
+#: exit code of `amb run` when a node died (the final line says which and how the rotor ended)
+NODE_DIED = 3
+
+
+class _Aftermath:
+    """A node process died: the others keep running until the rotor has come to rest (realtime:
+    the actuators' watchdogs land it), then `amb run` stops with a final line that says which
+    node died and how the rotor came down."""
+
+    def __init__(self, monitor: Monitor, options: RunOptions, died: list[tuple[str, int]],
+                 timeout_s: float = 10.0):
+        self.monitor = monitor
+        self.died = died
+        self.started = time.monotonic()
+        self.timeout_s = timeout_s
+        names = {name for name, _ in died}
+        if options.timing == "lockstep":
+            self.outcome = ("lockstep: simulated time stopped with it; the rotor stays where it "
+                            "was")
+        elif "plant_sim" in names:
+            self.outcome = "the plant simulator is gone: no table left to land"
+        else:
+            self.outcome = None
+            monitor.watch_truth()
+
+    def finished(self) -> bool:
+        if self.outcome is not None:
+            return True
+        waited = time.monotonic() - self.started
+        if self.monitor.rotor_at_rest():
+            q = self.monitor.truth[-1].values[:5] * 1e6
+            self.outcome = (f"the rotor came to rest {waited:.1f} s later at dx, dy, dz = "
+                            f"{q[0]:.1f}, {q[1]:.1f}, {q[2]:.1f} um, phi_x, phi_y = {q[3]:.1f}, "
+                            f"{q[4]:.1f} urad")
+        elif waited > self.timeout_s:
+            self.outcome = f"the rotor was still moving {self.timeout_s:g} s later"
+        return self.outcome is not None
+
+    def final_line(self) -> str:
+        who = ", ".join(f"{name} (exit code {code})" for name, code in self.died)
+        return f"amb run: {who} died; {self.outcome}"
+
+
 def _raise_stop(signum, frame):
     raise _Stop()
 
@@ -229,24 +287,33 @@ def run(options: RunOptions, extra_nodes=None, until=None) -> int:
                                  clock=STEADY)
 
         next_check = [0.0]
+        names = {id(c): name for c, name in zip(children, NODE_MODULES)}
+        aftermath: list[_Aftermath] = []
 
         def done() -> bool:
             now = time.monotonic()
             if now < next_check[0]:
                 return False
             next_check[0] = now + 0.05
+            if aftermath:
+                return aftermath[0].finished()
             if until is not None and until():
                 return True
             if options.duration_s is not None and now - start >= options.duration_s:
                 return True
-            dead = [c for c in children if c.poll() is not None]
-            if dead:
-                codes = ", ".join(f"{c.args[2]} exited {c.returncode}" for c in dead)
-                raise RuntimeError(f"a node stopped: {codes}")
+            died = [(names[id(c)], c.returncode) for c in children if c.poll() is not None]
+            if died:
+                for name, code in died:
+                    print(f"amb run: {name} exited with code {code}; keeping the others "
+                          "until the rotor has come down", file=sys.stderr, flush=True)
+                aftermath.append(_Aftermath(monitor, options, died))
             return False
 
         with stop_on_signals(loop):
             loop.spin(until=done)
+        if aftermath:
+            print(aftermath[0].final_line(), file=sys.stderr, flush=True)
+            return NODE_DIED
         return 0
     except (KeyboardInterrupt, _Stop, ExternalShutdownException):
         return 0

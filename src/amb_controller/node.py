@@ -160,6 +160,10 @@ class ControllerNode(params.RefusalsLogged, Node):
             f"{model.name}: {self._side.state.value}, mode {settings.mode}, "
             f"T_sigma {settings.t_sigma_s[2] * 1e3:.2f} ms")
 
+    def destroy_node(self) -> None:
+        self._recorder.flush()  # pre-fault buffers still being written
+        super().destroy_node()
+
     @property
     def statistics(self) -> LoopStatistics:
         """Rate, compute time and the counters /diagnostics reports."""

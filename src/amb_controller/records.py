@@ -1,13 +1,16 @@
 """Pre-fault buffer and event log of the controller node (files; no rclpy).
 
 The buffer keeps the last ``seconds`` of samples in a ring (preallocated, no per-sample
-allocation); on a fault ``dump`` writes them, oldest first, as CSV with a header. The event log
-appends one JSON object per line (levitate, land, fault, reset, parameter changes, ...).
+allocation); on a fault ``dump`` takes a copy and writes it, oldest first, as CSV with a header,
+in a background thread, in chunks that let the control loop have the interpreter between them:
+a fault landing must not wait for a file (formatting 2 s of samples takes tens of ms). The event
+log appends one JSON object per line (levitate, land, fault, reset, parameter changes, ...).
 """
 
 from __future__ import annotations
 
 import json
+import threading
 import time
 from pathlib import Path
 
@@ -30,6 +33,8 @@ class FaultRecorder:
         self._rows = np.full((max(1, int(round(seconds / sample_time_s))), len(columns)), np.nan)
         self._n = 0
         self.dumps = 0
+        self._lock = threading.Lock()
+        self._writers: list[threading.Thread] = []
 
     def append(self, row: np.ndarray) -> None:
         self._rows[self._n % self._rows.shape[0]] = row
@@ -44,17 +49,38 @@ class FaultRecorder:
         return np.concatenate((self._rows[start:], self._rows[:start]))
 
     def event(self, text: str, **fields) -> None:
-        self.directory.mkdir(parents=True, exist_ok=True)
         record = {"wall_time": time.time(), "event": text, **fields}
-        with open(self.directory / "events.jsonl", "a", encoding="utf-8") as log:
-            log.write(json.dumps(record) + "\n")
+        with self._lock:
+            self.directory.mkdir(parents=True, exist_ok=True)
+            with open(self.directory / "events.jsonl", "a", encoding="utf-8") as log:
+                log.write(json.dumps(record) + "\n")
 
     def dump(self, reason: str, seq: int) -> Path:
-        """Write the pre-fault buffer; returns the file's path."""
-        self.directory.mkdir(parents=True, exist_ok=True)
+        """Write the pre-fault buffer (in the background); returns the file's path."""
         self.dumps += 1
         path = self.directory / f"fault_{self.dumps:03d}_seq{seq}.csv"
-        header = f"fault: {reason}\n" + ",".join(self.columns)
-        np.savetxt(path, self.rows(), delimiter=",", header=header, fmt="%.9g")
-        self.event("pre-fault buffer written", file=str(path), reason=reason, seq=seq)
+        header = f"# fault: {reason}\n# " + ",".join(self.columns) + "\n"
+        rows = self.rows()
+        writer = threading.Thread(target=self._write, args=(path, header, rows, reason, seq),
+                                  name=f"pre-fault buffer {self.dumps}", daemon=True)
+        self._writers = [w for w in self._writers if w.is_alive()] + [writer]
+        writer.start()
         return path
+
+    def _write(self, path: Path, header: str, rows: np.ndarray, reason: str, seq: int,
+               chunk: int = 100) -> None:
+        with self._lock:
+            self.directory.mkdir(parents=True, exist_ok=True)
+        partial = path.with_suffix(".csv.part")
+        with open(partial, "w", encoding="utf-8") as out:
+            out.write(header)
+            for start in range(0, len(rows), chunk):
+                np.savetxt(out, rows[start:start + chunk], delimiter=",", fmt="%.9g")
+                time.sleep(0.0005)  # hand the interpreter back to the control loop
+        partial.replace(path)     # whole or not there: a reader never sees half a file
+        self.event("pre-fault buffer written", file=str(path), reason=reason, seq=seq)
+
+    def flush(self, timeout_s: float = 10.0) -> None:
+        """Wait for the pre-fault buffers still being written (shutdown, tests)."""
+        for writer in self._writers:
+            writer.join(timeout_s)

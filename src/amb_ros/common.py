@@ -104,9 +104,11 @@ class StreamWatch:
     """Watches one control-path input stream of a node for silence and for loss.
 
     - Silence (realtime only, i.e. ``use_sim_time`` false): every `period_s` of wall time,
-      once no sample has come for `timeout_s`, the sample the wall clock says is due,
-      ``last seq + elapsed / T_S``, is handed to ``on_silence(due_seq)``. The time-out is longer
-      than a few samples on purpose: a late plant period is not a silent sensor. In lockstep
+      once no sample has come for `timeout_s`, confirmed by the next check (so that a sample
+      that waited while the node itself was busy is taken first), the sample the wall clock
+      says is due, ``last seq + elapsed / T_S``, is handed to ``on_silence(due_seq)``. The
+      time-out is longer than a few samples on purpose: a late plant period is not a silent
+      sensor. In lockstep
       (sim time) the samples stop while any node stalls and simulated time stands still with
       them, so there is no silence to detect: nothing is checked on the wall clock there.
     - Loss (both timings): once a second, if the topic had a publisher and has none now (its
@@ -128,6 +130,7 @@ class StreamWatch:
         self.last_seq: int | None = None
         self._last_wall = 0.0
         self._had_publisher = False
+        self._suspect = False
         self.lost = False
         if self.realtime:
             node.create_timer(period_s, self._check_silence, clock=STEADY)
@@ -138,13 +141,18 @@ class StreamWatch:
         self.last_seq = seq
         self._last_wall = time.monotonic()
         self._had_publisher = True
+        self._suspect = False
 
     def _check_silence(self) -> None:
         if self.last_seq is None:
             return
         silent_s = time.monotonic() - self._last_wall
-        if silent_s >= self._timeout_s:
-            self._on_silence(self.last_seq + int(silent_s / self._t_s))
+        if silent_s < self._timeout_s:
+            return
+        if not self._suspect:  # confirm after the loop has taken what is waiting
+            self._suspect = True
+            return
+        self._on_silence(self.last_seq + int(silent_s / self._t_s))
 
     def _check_publishers(self) -> None:
         count = self._node.count_publishers(self.topic)
