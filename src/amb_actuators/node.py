@@ -38,7 +38,7 @@ NODE_PARAMETERS = (
               default=4, min=1, max=10000),
     ParamSpec("position_silence_s", "double", "s", "realtime only: no position sample for this "
               "long (wall clock) and the sensors count as silent: the landing currents take over (lockstep counts samples "
-              "only: a stalled node stops simulated time)", default=0.01, min=0.001, max=1.0),
+              "only: a stalled node stops simulated time)", default=0.03, min=0.001, max=1.0),
 )
 
 

@@ -78,7 +78,7 @@ NODE_PARAMETERS = (
               default=4, min=1, max=10000),
     ParamSpec("position_silence_s", "double", "s", "realtime only: no position sample for this "
               "long (wall clock) and the sensors count as silent: fault, actuators' landing currents (lockstep counts samples "
-              "only: a stalled node stops simulated time)", default=0.01, min=0.001, max=1.0),
+              "only: a stalled node stops simulated time)", default=0.03, min=0.001, max=1.0),
     ParamSpec("record_dir", "string", "", "directory of the pre-fault buffers and the event log "
               "(events.jsonl)", default="amb_records"),
     ParamSpec("pre_fault_s", "double", "s", "length of the pre-fault buffer", default=2.0,

@@ -8,7 +8,14 @@ A thin adapter over :class:`amb_plant_sim.plant.Plant`, in one of two timing mod
   ``resend_timeout_s`` of wall time (start-up, a lost message) sample k is published again;
   the nodes answer a repeated sample with their cached output, so nothing is integrated twice.
 - ``realtime``: paced by the wall clock at T_S; each period the plant integrates with the newest
-  current references that arrived (the graph's own latency is the computation delay).
+  current references that arrived (the graph's own latency is the computation delay).  Start-up
+  handshake: the table stays as it lies (its state frozen, like a rotor resting or held before
+  the amplifiers are enabled) until every node of the control path is matched (sensors on
+  ``plant_sim/gaps``, controller and actuators on ``sensors/position``, actuators on
+  ``controller/command``, a publisher on ``actuators/current_ref``) and the controller has said
+  that it runs (its latched ``controller/machine_state``); only then does the clock start.  A
+  table that starts levitating starts with the coil currents that hold it at the operating
+  point, so the first periods before the first answer do not let it fall.
 """
 
 from __future__ import annotations
@@ -20,7 +27,8 @@ from rclpy.node import Node
 from rosgraph_msgs.msg import Clock as ClockMsg
 from std_msgs.msg import Float64MultiArray
 
-from amb_model import TableModel
+from amb_model import TableModel, holding_force_q
+from amb_model import force_law as fl
 from amb_model.schema import ParamSpec
 from amb_msgs_py import CURRENT_REF, DISTURBANCE, GAPS, TRUTH, WORKPIECE, LayoutError
 from amb_plant_sim.plant import Plant, PlantOptions
@@ -82,8 +90,12 @@ class PlantSimNode(params.RefusalsLogged, Node):
         self._truth_decimation = int(values["truth_decimation"])
         self._clock_every = max(1, round(values["clock_period_s"] / self._model.sample_time_s))
         self._resend_timeout = float(values["resend_timeout_s"])
-        self._current_ref = np.zeros(10)
+        levitating = values["initial_state"] == "levitating"
+        self._current_ref = holding_currents(self._model) if levitating else np.zeros(10)
         self._command_seq = -1
+        self._running = lockstep          # realtime: after the start-up handshake
+        self._controller_seen = False
+        self._next_handshake_check = 0.0
         self._f_dist = np.zeros(5)
         self._max_disturbance = values["max_disturbance_fraction"] * self._model.force_limit_q
         self._stats = LoopStatistics()
@@ -103,11 +115,15 @@ class PlantSimNode(params.RefusalsLogged, Node):
                                  CONTROL_QOS, callback_group=group, raw=True)
         self.create_subscription(Float64MultiArray, "plant_sim/workpiece", self._on_workpiece,
                                  LATCHED_QOS, raw=True)
+        if not lockstep:
+            self.create_subscription(Float64MultiArray, "controller/machine_state",
+                                     self._on_machine_state, LATCHED_QOS, raw=True)
         self.add_post_set_parameters_callback(self._accept_parameters)
         if lockstep:
             self.create_timer(self._resend_timeout, self._resend_if_stalled, clock=STEADY)
         self._diagnostics = Diagnostics(self, self._stats)
-        self._publish_sample()
+        if lockstep:
+            self._publish_sample()
 
     @property
     def statistics(self) -> LoopStatistics:
@@ -158,8 +174,37 @@ class PlantSimNode(params.RefusalsLogged, Node):
             self._publish_sample()
 
     # -- realtime -------------------------------------------------------------------------------
+    @property
+    def running(self) -> bool:
+        """Lockstep, or realtime after the start-up handshake."""
+        return self._running
+
+    def _on_machine_state(self, msg: bytes) -> None:
+        self._controller_seen = True
+
+    def _control_path_matched(self) -> bool:
+        needs = ((self.count_subscribers, "plant_sim/gaps", 1),
+                 (self.count_subscribers, "sensors/position", 2),
+                 (self.count_subscribers, "controller/command", 1),
+                 (self.count_publishers, "controller/command", 1),
+                 (self.count_publishers, "actuators/current_ref", 1))
+        return self._controller_seen and all(
+            count(self.resolve_topic_name(topic)) >= n for count, topic, n in needs)
+
     def tick(self, deadline: float) -> None:
         """One realtime period (called by the ControlLoop's pacing)."""
+        if not self._running:
+            now = time.monotonic()
+            if now < self._next_handshake_check:
+                return
+            self._next_handshake_check = now + 0.05  # graph queries cost: 20 a second
+            if not self._control_path_matched():
+                return
+            self._running = True
+            self.get_logger().info("control path matched and the controller runs: the table's "
+                                   "clock starts")
+            self._publish_sample()
+            return
         if time.monotonic() - deadline > 0.5 * self.sample_time_s:
             self._stats.count("late_samples")
         if self._command_seq < self._plant.k - 1:
@@ -223,6 +268,15 @@ class PlantSimNode(params.RefusalsLogged, Node):
         for p in parameters:
             if p.name == "truth_decimation":
                 self._truth_decimation = int(p.value)
+
+
+def holding_currents(model: TableModel) -> np.ndarray:
+    """Coil currents (10,) (A) that hold the rotor at rest at the operating point: the holding
+    force (8) allocated by J_BAF (3) and the inverse of the force law at the operating gaps."""
+    current, _ = fl.current_for_force_increment(model.J_BAF @ holding_force_q(model),
+                                                model.d_op_m, model.a, model.h0, model.k1,
+                                                model.k2)
+    return np.clip(current, -model.current_limit_a, model.current_limit_a)
 
 
 def attach(loop, node: PlantSimNode) -> None:
