@@ -26,14 +26,23 @@ from pathlib import Path
 
 import numpy as np
 import rclpy
+from diagnostic_msgs.msg import DiagnosticArray
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.signals import SignalHandlerOptions
 from std_msgs.msg import Float64MultiArray
 
-from amb_msgs_py import DOF, MODES, STATE, TRUTH, LayoutError
-from amb_ros.common import MONITOR_QOS, STEADY, stop_on_signals
+from amb_msgs_py import (
+    DOF,
+    MACHINE_STATE,
+    MACHINE_STATES,
+    MODES,
+    STATE,
+    TRUTH,
+    LayoutError,
+)
+from amb_ros.common import LATCHED_QOS, MONITOR_QOS, STEADY, stop_on_signals
 from amb_ros.executor import BACKEND_ENV, BACKENDS, ControlLoop
 
 _ERR = slice(STATE.index("err_dx"), STATE.index("err_dx") + 5)
@@ -74,14 +83,22 @@ def node_overrides(name: str, options: RunOptions) -> dict[str, object]:
 
 
 class Monitor(Node):
-    """Subscribes to the controller state (decimated) and formats the status line."""
+    """Subscribes to the controller state (decimated), the machine state and the plant's
+    diagnostics, and formats the status line."""
 
     def __init__(self, namespace: str, **kwargs):
         super().__init__("monitor", namespace=namespace, **kwargs)
         self.state = None
+        self.machine_state = "unknown"
         self._seq0 = None
         self.create_subscription(Float64MultiArray, "controller/state", self._on_state,
                                  MONITOR_QOS)
+        self.create_subscription(Float64MultiArray, "controller/machine_state",
+                                 self._on_machine_state, LATCHED_QOS)
+        self._plant_name = f"/{namespace}/plant_sim"
+        self.create_subscription(DiagnosticArray, "/diagnostics", self._on_diagnostics, 10)
+        self._plant_counts: dict[str, int] = {}
+        self._plant_counts_before: dict[str, int] = {}
         self._rate = (time.monotonic(), None)
         self.loop_rate_hz = 0.0
         self._err_sq = np.zeros(5)
@@ -114,6 +131,30 @@ class Monitor(Node):
         self._err_sq += err * err
         self._err_n += 1
 
+    def _on_machine_state(self, msg) -> None:
+        with contextlib.suppress(LayoutError, IndexError, ValueError):
+            self.machine_state = MACHINE_STATES[int(MACHINE_STATE.unpack(msg).values[0])]
+
+    def _on_diagnostics(self, msg) -> None:
+        for status in msg.status:
+            if status.name == self._plant_name:
+                with contextlib.suppress(ValueError):
+                    self._plant_counts = {kv.key: int(kv.value) for kv in status.values
+                                          if kv.key in ("samples", "late_samples",
+                                                        "command_missing")}
+
+    def _plant_shares(self) -> str:
+        """Realtime: the share of late samples and of samples without a fresh command since the
+        last status line (from the plant's diagnostics, once a second)."""
+        now, before = self._plant_counts, self._plant_counts_before
+        samples = now.get("samples", 0) - before.get("samples", 0)
+        self._plant_counts_before = dict(now)
+        if samples <= 0 or "late_samples" not in now and "command_missing" not in now:
+            return ""
+        late = now.get("late_samples", 0) - before.get("late_samples", 0)
+        missing = now.get("command_missing", 0) - before.get("command_missing", 0)
+        return f"  late={100.0 * late / samples:4.1f} %  no fresh command={100.0 * missing / samples:4.1f} %"
+
     def status_line(self) -> str:
         now = time.monotonic()
         t_prev, seq_prev = self._rate
@@ -132,8 +173,9 @@ class Monitor(Node):
         mode = MODES[int(v[STATE.index("mode")])]
         t_sigma = v[STATE.index("t_sigma_dz")]
         errors = " ".join(f"{n}={e * 1e6:5.2f}" for n, e in zip(DOF, rms))
-        return (f"t={self.state.t_sample:8.3f} s  mode={mode:<12s} T_sigma={t_sigma * 1e3:5.2f} ms"
-                f"  error RMS [um|urad] {errors}  loop={self.loop_rate_hz:6.0f} Hz")
+        return (f"t={self.state.t_sample:8.3f} s  {self.machine_state:<10s} mode={mode:<12s} "
+                f"T_sigma={t_sigma * 1e3:5.2f} ms  error RMS [um|urad] {errors}  "
+                f"loop={self.loop_rate_hz:6.0f} Hz{self._plant_shares()}")
 
 
 def _pdeathsig() -> None:  # runs in the child between fork and exec

@@ -145,6 +145,8 @@ class ControlLoop:
         self._periodic: tuple[float, Callable[[], None]] | None = None
         self.iterations = 0
         self.slow_spins = 0
+        self.slow_forced = 0  # turns of the other entities taken from a late control path
+        self.max_slow_wait_s = 0.05
         self.max_passes = 4
         self._frozen = False
         self.callback_errors = 0
@@ -238,8 +240,13 @@ class ControlLoop:
             now, next_tick, ticked = self._pace(next_tick)
             # With pacing, the other entities get only the idle time between the control path
             # and the next period (a parameter answer waits, a sample does not).
-            if now >= next_slow and not ticked and (
-                    not self._periodic or next_tick - now > 0.4 * self._periodic[0]):
+            # ... but never less than once per `max_slow_wait_s`: an overrunning loop still
+            # answers parameters, services and the status (the forced turns are counted).
+            idle = not ticked and (not self._periodic
+                                   or next_tick - now > 0.4 * self._periodic[0])
+            forced = now - next_slow >= self.max_slow_wait_s
+            if now >= next_slow and (idle or forced):
+                self.slow_forced += forced and not idle
                 next_slow = now + self._slow_period
                 self._service_slow()
                 if now >= next_check:
