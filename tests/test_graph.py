@@ -85,7 +85,7 @@ def test_mode_switches_are_bumpless(graph, via):
 
 
 @pytest.mark.parametrize("name, value, why", [
-    ("t_sigma", 0.001, "below"),
+    ("t_sigma", 0.001, "out of range"),  # below T_i + T_F + T_S, the descriptor's minimum
     ("t_sigma", -0.004, ""),
     ("mode", "pid", "expected one of"),
 ])
@@ -98,6 +98,25 @@ def test_invalid_values_are_refused_with_reason_and_change_nothing(graph, name, 
     assert graph.get_controller_parameter(name) == before
     q = graph.truth.array()[-200:, :3]
     assert np.abs(q).max() < 5e-6
+
+
+def test_parameters_tell_the_truth(graph):
+    """The descriptors show the real bounds and choices; an integer is a double where a double
+    is meant."""
+    from rcl_interfaces.srv import DescribeParameters
+
+    client = graph.probe.create_client(
+        DescribeParameters, f"/{graph.namespace}/controller/describe_parameters")
+    described = graph.call(client, DescribeParameters.Request(
+        names=["t_sigma", "mode", "workpiece.cog_m"])).descriptors
+    t_sigma, mode, cog = described
+    assert t_sigma.floating_point_range[0].from_value == pytest.approx(2.1e-3, rel=0.02)
+    assert "one per DOF" in t_sigma.additional_constraints
+    assert all(m in mode.additional_constraints for m in ("cascade", "sliding_mode", "decoupled"))
+    assert "each element" in cog.additional_constraints
+    assert graph.set_controller_parameters(**{"workpiece.mass_kg": 500})[0].successful
+    assert graph.get_controller_parameter("workpiece.mass_kg") == 500.0
+    assert graph.set_controller_parameters(**{"workpiece.mass_kg": 0})[0].successful
 
 
 def test_wrong_type_is_refused(graph):
@@ -138,8 +157,10 @@ def test_a_refused_workpiece_changes_nothing(graph):
     graph.run_until(lambda: counters.get("workpiece_rejected", 0) >= 1, 30)
     assert graph.get_controller_parameter("workpiece.mass_kg") == 0.0
     assert list(graph.get_controller_parameter("workpiece.cog_m")) == [0.0, 0.0, 0.0]
-    result = graph.set_controller_parameters(**{"workpiece.cog_m": [0.0, 6.0, 0.0]})[0]
+    result = graph.set_controller_parameters(**{"workpiece.cog_m": [0.0, 2.0, 0.0]})[0]
     assert not result.successful and "cog_limit_m" in result.reason
+    result = graph.set_controller_parameters(**{"workpiece.cog_m": [0.0, 6.0, 0.0]})[0]
+    assert not result.successful and "cog_m[1]" in result.reason  # each element's range
 
 
 def test_an_absurd_disturbance_is_refused(graph):

@@ -10,6 +10,7 @@ the start of the next sample, so every sample works from one consistent set of p
 
 from __future__ import annotations
 
+import dataclasses
 import time
 
 import numpy as np
@@ -21,7 +22,13 @@ from std_msgs.msg import Float64MultiArray
 from std_srvs.srv import Trigger
 
 from amb_controller.composition import INITIAL_STATES, ControllerSide
-from amb_controller.parameters import CONTROLLER_PARAMETERS, MODES, ControllerSettings
+from amb_controller.parameters import (
+    CONTROLLER_PARAMETERS,
+    MODES,
+    T_SIGMA,
+    ControllerSettings,
+    t_sigma_min_s,
+)
 from amb_controller.records import FaultRecorder
 from amb_controller.supervisor import (
     SUPERVISOR_PARAMETERS,
@@ -72,7 +79,7 @@ NODE_PARAMETERS = (
               default=0.2, min=0.001, max=60.0),
     ParamSpec("initial_state", "string", "", "levitating: start levitating at the operating "
               "point (the plant simulator started levitating); landed: wait for ~/levitate",
-              default="levitating"),
+              default="levitating", choices=("levitating", "landed")),
     ParamSpec("max_missed_samples", "integer", "samples", "position samples missing in a row "
               "before the sensors are no longer trusted (fault, actuators' landing currents)",
               default=4, min=1, max=10000),
@@ -103,7 +110,12 @@ class ControllerNode(params.RefusalsLogged, Node):
         kwargs.setdefault("namespace", DEFAULT_NAMESPACE)
         super().__init__("controller", **kwargs)
         self._table = params.declare_table(self)
-        values = params.declare(self, CONTROLLER_PARAMETERS + NODE_PARAMETERS)
+        # the descriptor shows the real lower bound of T_sigma on this table
+        t_min = t_sigma_min_s(self._table)
+        specs = tuple(dataclasses.replace(spec, min=t_min, description=spec.description + (
+            f" (this table: {t_min * 1e3:.2f} ms)")) if spec.name == T_SIGMA else spec
+            for spec in CONTROLLER_PARAMETERS + NODE_PARAMETERS)
+        values = params.declare(self, specs)
         supervision = params.declare(self, SUPERVISOR_PARAMETERS)
         if values["initial_state"] not in INITIAL_STATES:
             raise ValueError(f"initial_state: expected one of {', '.join(INITIAL_STATES)}, "

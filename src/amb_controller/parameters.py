@@ -240,7 +240,7 @@ _FIELD = {T_SIGMA: "t_sigma_s"}
 CONTROLLER_PARAMETERS: tuple[ParamSpec, ...] = (
     ParamSpec("mode", "string", "", "control law: cascade (19)-(20), sliding_mode (23)-(30) or "
               "decoupled (cascade with the full mass matrix (32))", default=_DEFAULT.mode,
-              read_only=False, source="paper section 3"),
+              read_only=False, source="paper section 3", choices=MODES),
     ParamSpec(T_SIGMA, "double_or_double_array", "s", "T_sigma: one value for all five DOF, or "
               "five (dx, dy, dz, phi_x, phi_y); sets the dynamic stiffness; at least "
               "T_i + T_F + T_S", default=_DEFAULT.t_sigma_s[2], min=0.0, max=T_SIGMA_MAX_S,
@@ -248,17 +248,19 @@ CONTROLLER_PARAMETERS: tuple[ParamSpec, ...] = (
     ParamSpec("estimator", "string", "", "state estimate for the laws: observer (Kalman filter of "
               "the signal chain, predicted to the instant the command acts) or direct (measured "
               "q, difference velocity; ideal plants only)", default=_DEFAULT.estimator,
-              read_only=False),
+              read_only=False, choices=ESTIMATORS),
     ParamSpec("reference_prefilter", "bool", "", "filter the position reference with "
               "1/(1 + 4 T_sigma s): closed loop (21) instead of 43 % overshoot",
               default=_DEFAULT.reference_prefilter, read_only=False, source="paper (21)"),
     ParamSpec("stiffness_compensation", "string", "", "feed-forward against the permanent "
               "magnets' negative stiffness: nonlinear (force law (8) at zero current at the "
               "estimated gaps) or linear (K_s q)", default=_DEFAULT.stiffness_compensation,
-              read_only=False, source="paper section 3.1, Fig. 6, (14)"),
+              read_only=False, source="paper section 3.1, Fig. 6, (14)",
+              choices=STIFFNESS_COMPENSATIONS),
     ParamSpec("sliding_law", "string", "", "switching term of the sliding mode (28): "
               "boundary_layer (sat(s/phi), chattering-reduced) or sign (sgn(s), the paper's)",
-              default=_DEFAULT.sliding_law, read_only=False, source="paper (24), (28)"),
+              default=_DEFAULT.sliding_law, read_only=False, source="paper (24), (28)",
+              choices=SLIDING_LAWS),
     ParamSpec("sliding_u_max_fraction", "double", "1", "sliding mode u_max (force units, k_i u_max) "
               "as a fraction of the force limit per DOF", default=_DEFAULT.sliding_u_max_fraction,
               min=0.0, max=1.0, read_only=False, source="paper (24), (28)"),

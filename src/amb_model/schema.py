@@ -44,6 +44,8 @@ class ParamSpec:
         "paper: ..." or "assumption: why".
     length : int or None
         Required number of elements of an array parameter (an addition to DESIGN.md's fields).
+    choices : tuple of str or None
+        The allowed values of a string parameter (shown in the descriptor's constraints).
     """
 
     name: str
@@ -56,6 +58,7 @@ class ParamSpec:
     read_only: bool = True
     source: str = ""
     length: int | None = None
+    choices: tuple | None = None
 
     def __post_init__(self) -> None:
         if self.type not in PARAM_TYPES:

@@ -49,7 +49,8 @@ TIMING_MODES = ("lockstep", "realtime")
 _SUBSCRIBER_CHECK = 200  # samples between checks whether plant_sim/truth has subscribers
 NODE_PARAMETERS = (
     ParamSpec("timing_mode", "string", "", "lockstep: integrate one sample per received command, "
-              "publish /clock; realtime: paced by the wall clock at T_S", default="lockstep"),
+              "publish /clock; realtime: paced by the wall clock at T_S", default="lockstep",
+              choices=TIMING_MODES),
     ParamSpec("clock_period_s", "double", "s", "lockstep: period of /clock in simulated time",
               default=0.05, min=0.0005, max=1.0),
     ParamSpec("resend_timeout_s", "double", "s", "lockstep: publish the current sample again "
@@ -57,7 +58,8 @@ NODE_PARAMETERS = (
     ParamSpec("truth_decimation", "integer", "samples", "publish plant_sim/truth every N samples",
               default=1, min=1, max=10000, read_only=False),
     ParamSpec("initial_state", "string", "", "levitating: start at the operating point; landed: "
-              "resting on the safety bearings", default="levitating"),
+              "resting on the safety bearings", default="levitating",
+              choices=("levitating", "landed")),
     ParamSpec("seed", "integer", "", "seed of the sensor noise", default=0, min=0),
     ParamSpec("max_disturbance_fraction", "double", "1", "plant_sim/disturbance is refused (the "
               "previous force stays) where a component exceeds this multiple of the table's "

@@ -10,9 +10,16 @@ from __future__ import annotations
 import sys
 from collections.abc import Iterable
 
-from rcl_interfaces.msg import (FloatingPointRange, IntegerRange, ParameterDescriptor,
-                                SetParametersResult)
-from rclpy.exceptions import ParameterNotDeclaredException, ParameterUninitializedException
+from rcl_interfaces.msg import (
+    FloatingPointRange,
+    IntegerRange,
+    ParameterDescriptor,
+    SetParametersResult,
+)
+from rclpy.exceptions import (
+    ParameterNotDeclaredException,
+    ParameterUninitializedException,
+)
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 
@@ -30,16 +37,32 @@ _TYPES = {
 
 
 class RefusalsLogged:
-    """Node mixin: every refused parameter change is logged with its reason and counted.
+    """Node mixin: parameter changes as a user expects them, and every refusal on record.
 
-    ``ros2 param set`` (the SetParameters service), ``SetParametersAtomically`` and the node's
-    own ``set_parameters`` all end in ``set_parameters_atomically``; refusals by rclpy itself
-    (wrong type, out of the descriptor's range, read-only, undeclared) and by the node's on-set
-    callback alike. The node gives a ``LoopStatistics`` as ``self._stats`` and may override
-    `_parameter_refused` to log more (the controller writes its event log too).
+    - An integer is accepted wherever a double is meant (``ros2 param set ... mass_kg 500``),
+      and integer arrays where double arrays are.
+    - Every element of an array parameter is checked against its spec's range (a ROS
+      descriptor's range covers only scalars).
+    - Every refused change is logged with its reason and counted: ``ros2 param set`` (the
+      SetParameters service), ``SetParametersAtomically`` and the node's own ``set_parameters``
+      all end in ``set_parameters_atomically``; refusals by rclpy itself (wrong type, out of
+      the descriptor's range, read-only, undeclared) and by the node's on-set callback alike.
+
+    The specs come from `declare`; the node gives a ``LoopStatistics`` as ``self._stats`` and
+    may override `_parameter_refused` to log more (the controller writes its event log too).
     """
 
+    def set_parameters(self, parameter_list):
+        return [self.set_parameters_atomically([p]) for p in parameter_list]
+
     def set_parameters_atomically(self, parameter_list) -> SetParametersResult:
+        specs = getattr(self, _SPECS, {})
+        parameter_list = [_coerced(specs.get(p.name), p) for p in parameter_list]
+        for p in parameter_list:
+            reason = _element_range_violation(specs.get(p.name), p)
+            if reason:
+                self._parameter_refused(parameter_list, reason)
+                return SetParametersResult(successful=False, reason=reason)
         try:
             result = super().set_parameters_atomically(parameter_list)
         except ParameterNotDeclaredException as err:
@@ -50,11 +73,36 @@ class RefusalsLogged:
         return result
 
     def _parameter_refused(self, parameter_list, reason: str) -> None:
-        text = ", ".join(f"{p.name}={p.value!r}" for p in parameter_list)
+        text = ", ".join(f"{p.name}={_plain(p.value)!r}" for p in parameter_list)
         stats = getattr(self, "_stats", None)
         if stats is not None:
             stats.count("parameter_refused")
         self.get_logger().warning(f"parameter change refused: {text}: {reason}")
+
+
+_SPECS = "_amb_parameter_specs"
+_DOUBLES = ("double", "double_or_double_array")
+
+
+def _coerced(spec, p: Parameter) -> Parameter:
+    if spec is None:
+        return p
+    if p.type_ == Parameter.Type.INTEGER and spec.type in _DOUBLES:
+        return Parameter(p.name, Parameter.Type.DOUBLE, float(p.value))
+    if p.type_ == Parameter.Type.INTEGER_ARRAY and spec.type in ("double_array",
+                                                                 "double_or_double_array"):
+        return Parameter(p.name, Parameter.Type.DOUBLE_ARRAY, [float(v) for v in p.value])
+    return p
+
+
+def _element_range_violation(spec, p: Parameter) -> str:
+    if spec is None or p.type_ != Parameter.Type.DOUBLE_ARRAY:
+        return ""
+    for k, v in enumerate(p.value):
+        if (spec.min is not None and v < spec.min) or (spec.max is not None and v > spec.max):
+            return (f"{p.name}[{k}] = {v!r}: expected a value in [{spec.min}, {spec.max}] "
+                    f"{spec.unit}".rstrip())
+    return ""
 
 
 class MissingParameterError(ValueError):
@@ -83,7 +131,12 @@ def descriptor(spec) -> ParameterDescriptor:
                 from_value=int(lo if lo is not None else -(2**63)),
                 to_value=int(hi if hi is not None else 2**63 - 1), step=1)]
         if lo is not None or hi is not None:
-            desc.additional_constraints = f"range [{lo}, {hi}]"
+            each = " (each element)" if "array" in spec.type else ""
+            desc.additional_constraints = f"range [{lo}, {hi}] {spec.unit}".rstrip() + each
+    if spec.choices:
+        desc.additional_constraints = "one of: " + ", ".join(spec.choices)
+    if spec.type == "double_or_double_array":
+        desc.additional_constraints += "; one value for every DOF, or one per DOF"
     return desc
 
 
@@ -102,7 +155,9 @@ def declare(node: Node, specs: Iterable) -> dict[str, object]:
     """
     values: dict[str, object] = {}
     missing = []
+    registered = node.__dict__.setdefault(_SPECS, {})
     for spec in specs:
+        registered[spec.name] = spec
         default = spec.default
         if isinstance(default, tuple):
             default = list(default)
