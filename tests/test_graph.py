@@ -140,7 +140,8 @@ def test_every_refusal_is_logged_counted_and_in_the_event_log(graph):
     refused = [e for e in events if e["event"] == "parameters refused"]
     assert len(refused) == len(cases)
     assert all(e["reason"] for e in refused)
-    assert [e["parameters"].split("=")[0] for e in refused] == list(cases)
+    assert [list(e["parameters"]) for e in refused] == [[name] for name in cases]
+    assert [e["parameters"][name] for e, name in zip(refused, cases)] == list(cases.values())
 
 
 def test_a_refused_workpiece_changes_nothing(graph):

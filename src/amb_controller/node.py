@@ -368,15 +368,16 @@ class ControllerNode(params.RefusalsLogged, Node):
             self._side.set_model(self._candidate_model(parameters))
         if names & _CONTROLLER_NAMES:
             self._side.apply(self._candidate(parameters))
-        text = ", ".join(f"{p.name}={p.value}" for p in parameters)
+        values = params.values_of(parameters)  # plain JSON values, not array('d', ...)
+        text = ", ".join(f"{name}={value}" for name, value in values.items())
         self.get_logger().info(f"parameters accepted: {text}")
-        self._recorder.event("parameters set", parameters=text)
+        self._recorder.event("parameters set", parameters=values)
 
     def _parameter_refused(self, parameter_list, reason: str) -> None:
         super()._parameter_refused(parameter_list, reason)
         if hasattr(self, "_recorder"):  # (not while the constructor declares)
-            self._recorder.event("parameters refused", reason=reason, parameters=", ".join(
-                f"{p.name}={p.value!r}" for p in parameter_list))
+            self._recorder.event("parameters refused", reason=reason,
+                                 parameters=params.values_of(parameter_list))
 
     def _set_mode_service(self, mode: str, response: Trigger.Response) -> Trigger.Response:
         before = self._side.pending_settings.mode
