@@ -1,0 +1,225 @@
+"""Per-stage compute time of one control sample, in one run, on this machine (JSON).
+
+Usage: python bench/per_sample.py [--config rtp1] [--samples 10000] [--modes cascade,...]
+                                  [--table]
+
+The control path of the node graph is emulated without rclpy: per sample k the same calls the
+nodes make, in the same order, on the same bytes, minus the DDS publish itself:
+
+    plant_sim   x_s = Plant.sample(); GAPS.serialize
+    sensors     GAPS.unpack_serialized; SensorTransform.update; POSITION.serialize
+    controller  POSITION.unpack_serialized; ControllerSide.step; COMMAND.serialize
+    actuators   POSITION.unpack_serialized; ActuatorSide.on_position;
+                COMMAND.unpack_serialized; ActuatorSide.on_command; CURRENT_REF.serialize
+    plant_sim   CURRENT_REF.unpack_serialized; Plant.step
+
+Each stage is timed on its own (perf_counter_ns); the cores inside a stage (Controller.update,
+Supervisor.update, VibrationMonitor.push, ActuatorAllocator.currents) through thin timing
+wrappers (about 0.2 us each, included in their stage). ``control_path`` is the sum of the
+sensors, controller and actuators stages of one sample: the compute the issue budgets at
+<= 100 us p99 (publish excluded; ``amb bench`` measures the nodes with it). The run starts
+levitating (as `amb run`), moves the CNC target 20 um in d_z after 1/4 of the samples and puts
+a 1 kN force step in d_z at 1/2 (so the trajectory generator and the laws see real signals).
+``closed_loop_step`` is `amb_loop.ClosedLoop.step` (what `amb sim` runs per sample) timed alone
+over the same scenario in cascade.
+
+Also: the serialize + unpack round trip of every control-path layout, alone.
+"""
+
+from __future__ import annotations
+
+import os
+
+# Small matrices: BLAS threads only add contention on a loaded 2-core machine.
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
+import argparse
+import json
+import sys
+import time
+
+import numpy as np
+
+from amb_actuators.composition import ActuatorSide
+from amb_controller.composition import ControllerSide
+from amb_controller.parameters import MODES, ControllerSettings
+from amb_loop.closed_loop import ClosedLoop
+from amb_model import load_table
+from amb_model.configs import config_path
+from amb_msgs_py import COMMAND, CURRENT_REF, GAPS, POSITION
+from amb_plant_sim.plant import Plant
+from amb_sensors.core import SensorTransform
+
+_ns = time.perf_counter_ns
+
+
+def _timed(fn, sink: list):
+    """fn, recording the ns of every call in sink."""
+    def wrapper(*args, **kwargs):
+        t0 = _ns()
+        out = fn(*args, **kwargs)
+        sink.append(_ns() - t0)
+        return out
+    return wrapper
+
+
+def _stats(ns) -> dict:
+    us = np.asarray(ns, dtype=float) * 1e-3
+    if us.size == 0:
+        return {"n": 0}
+    p50, p99 = np.percentile(us, [50, 99])
+    return {"p50_us": round(float(p50), 2), "p99_us": round(float(p99), 2),
+            "mean_us": round(float(us.mean()), 2), "n": int(us.size)}
+
+
+def graph_emulation(model, mode: str, samples: int) -> dict:
+    """Per-stage times (module docstring) of `samples` samples in `mode`."""
+    settings = ControllerSettings(mode=mode)
+    plant = Plant(model)
+    plant.reset()
+    sensors = SensorTransform(model)
+    side = ControllerSide(model, settings, initial_state="levitating", reference_shaping=True)
+    act = ActuatorSide(model)
+    inner = {name: [] for name in ("Controller.update", "Supervisor.update",
+                                   "VibrationMonitor.push", "ActuatorAllocator.currents")}
+    side.controller.update = _timed(side.controller.update, inner["Controller.update"])
+    side.supervisor.update = _timed(side.supervisor.update, inner["Supervisor.update"])
+    side.vibration.push = _timed(side.vibration.push, inner["VibrationMonitor.push"])
+    act.allocator.currents = _timed(act.allocator.currents, inner["ActuatorAllocator.currents"])
+    names = ("plant_sample", "sensors", "SensorTransform.update", "controller",
+             "ControllerSide.step", "actuators", "Plant.step", "control_path")
+    t = {name: np.zeros(samples, dtype=np.int64) for name in names}
+    f_dist = np.zeros(5)
+    t_s = model.sample_time_s
+    last_seq = None
+    for k in range(samples):
+        if k == samples // 4:
+            side.set_target([0.0, 0.0, 20e-6, 0.0, 0.0])
+        if k == samples // 2:
+            f_dist = np.array([0.0, 0.0, 1000.0, 0.0, 0.0])
+        # plant_sim: publish sample k
+        t0 = _ns()
+        raw_gaps = GAPS.serialize(plant.sample(), plant.k, plant.k * t_s, time.time())
+        t1 = _ns()
+        # sensors node callback
+        g = GAPS.unpack_serialized(raw_gaps)
+        since = 1 if last_seq is None else g.seq - last_seq
+        last_seq = g.seq
+        t2 = _ns()
+        q, dq = sensors.update(g.values, samples_since_last=since)
+        t3 = _ns()
+        raw_pos = POSITION.serialize(np.concatenate((q, dq)), g.seq, g.t_sample, g.t_origin_wall)
+        t4 = _ns()
+        # controller node callback
+        p = POSITION.unpack_serialized(raw_pos)
+        t5 = _ns()
+        result = side.step(p.seq, p.values[:5], p.values[5:])
+        t6 = _ns()
+        raw_cmd = COMMAND.serialize(np.append(result.command, float(result.landing_currents)),
+                                    p.seq, p.t_sample, p.t_origin_wall)
+        t7 = _ns()
+        # actuators node callbacks: the position sample, then the command
+        pa = POSITION.unpack_serialized(raw_pos)
+        currents, _ = act.on_position(pa.seq, pa.values[:5])
+        c = COMMAND.unpack_serialized(raw_cmd)
+        values = c.values
+        currents, _ = act.on_command(c.seq, values[:5], values[5] != 0.0)
+        raw_cur = CURRENT_REF.serialize(currents, c.seq, c.t_sample, c.t_origin_wall)
+        t8 = _ns()
+        # plant_sim: the current reference of sample k, one step
+        cur = CURRENT_REF.unpack_serialized(raw_cur)
+        plant.step(cur.values, f_dist)
+        t9 = _ns()
+        t["plant_sample"][k] = t1 - t0
+        t["sensors"][k] = t4 - t1
+        t["SensorTransform.update"][k] = t3 - t2
+        t["controller"][k] = t7 - t4
+        t["ControllerSide.step"][k] = t6 - t5
+        t["actuators"][k] = t8 - t7
+        t["Plant.step"][k] = t9 - t8
+        t["control_path"][k] = t8 - t1
+    if side.state.value not in ("levitating", "ready"):
+        raise RuntimeError(f"{mode}: the emulated graph ended in {side.state.value}")
+    out = {name: _stats(v) for name, v in t.items()}
+    out.update({name: _stats(v) for name, v in inner.items()})
+    return out
+
+
+def closed_loop(model, samples: int) -> dict:
+    loop = ClosedLoop(model, initial_state="levitating", reference_shaping=True)
+    times = np.zeros(samples, dtype=np.int64)
+    force = np.zeros(5)
+    for k in range(samples):
+        if k == samples // 4:
+            loop.side.set_target([0.0, 0.0, 20e-6, 0.0, 0.0])
+        if k == samples // 2:
+            force = np.array([0.0, 0.0, 1000.0, 0.0, 0.0])
+        t0 = _ns()
+        loop.step(force)
+        times[k] = _ns() - t0
+    return _stats(times)
+
+
+def round_trips(repeats: int = 20000) -> dict:
+    out = {}
+    for layout in (GAPS, POSITION, COMMAND, CURRENT_REF):
+        values = np.linspace(-1.0, 1.0, layout.size)
+        ser = np.zeros(repeats, dtype=np.int64)
+        unp = np.zeros(repeats, dtype=np.int64)
+        for k in range(repeats):
+            t0 = _ns()
+            raw = layout.serialize(values, k, k * 5e-4, 1.7e9)
+            t1 = _ns()
+            layout.unpack_serialized(raw)
+            ser[k], unp[k] = t1 - t0, _ns() - t1
+        out[layout.name] = {"serialize": _stats(ser), "unpack_serialized": _stats(unp),
+                            "round_trip": _stats(ser + unp)}
+    return out
+
+
+STAGE_ORDER = ("control_path", "sensors", "SensorTransform.update", "controller",
+               "ControllerSide.step", "Controller.update", "Supervisor.update",
+               "VibrationMonitor.push", "actuators", "ActuatorAllocator.currents",
+               "plant_sample", "Plant.step")
+
+
+def markdown(report: dict) -> str:
+    modes = list(report["graph"])
+    head = "| stage | " + " | ".join(f"{m} p50 / p99 (us)" for m in modes) + " |"
+    lines = [head, "| --- |" + " --- |" * len(modes)]
+    for stage in STAGE_ORDER:
+        cells = [f"{report['graph'][m][stage]['p50_us']:.1f} / "
+                 f"{report['graph'][m][stage]['p99_us']:.1f}" for m in modes]
+        lines.append(f"| {stage} | " + " | ".join(cells) + " |")
+    cl = report["closed_loop_step"]
+    lines.append(f"| ClosedLoop.step (amb sim, cascade) | {cl['p50_us']:.1f} / "
+                 f"{cl['p99_us']:.1f} | | |")
+    for name, rt in report["round_trip"].items():
+        lines.append(f"| {name} serialize + unpack | {rt['round_trip']['p50_us']:.1f} / "
+                     f"{rt['round_trip']['p99_us']:.1f} | | |")
+    return "\n".join(lines)
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--config", default="rtp1")
+    parser.add_argument("--samples", type=int, default=10000)
+    parser.add_argument("--modes", default=",".join(MODES))
+    parser.add_argument("--table", action="store_true", help="also a markdown table on stderr")
+    args = parser.parse_args(argv)
+    model = load_table(config_path(args.config))
+    report = {"config": args.config, "samples": args.samples, "cpu_count": os.cpu_count(),
+              "numpy": np.__version__, "graph": {}}
+    for mode in args.modes.split(","):
+        graph_emulation(model, mode, min(500, args.samples))      # warm-up (caches, imports)
+        report["graph"][mode] = graph_emulation(model, mode, args.samples)
+    report["closed_loop_step"] = closed_loop(model, args.samples)
+    report["round_trip"] = round_trips()
+    print(json.dumps(report, indent=1))
+    if args.table:
+        print(markdown(report), file=sys.stderr)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
