@@ -17,6 +17,7 @@ sign law, whose output is not affine, the running mean of its output is matched 
 
 from __future__ import annotations
 
+import math
 from typing import NamedTuple
 
 import numpy as np
@@ -29,6 +30,14 @@ __all__ = ["HANDOVER_AVERAGE_S", "Controller", "ControllerState"]
 
 _ZEROS = np.zeros(N_DOF)
 _ZEROS.flags.writeable = False
+_ZERO_LIST = [0.0] * N_DOF
+
+
+def _floats(values) -> list:
+    """5 floats of an array or sequence (a list of Python floats)."""
+    if type(values) is np.ndarray and values.dtype == np.float64 and values.shape == (N_DOF,):
+        return values.tolist()
+    return np.broadcast_to(np.asarray(values, dtype=float), (N_DOF,)).tolist()
 
 #: Time constant (s) of the running means the bumpless handover matches on.
 HANDOVER_AVERAGE_S = 20e-3
@@ -88,11 +97,23 @@ class Controller:
         """Law, limits and prefilter coefficient for (model, settings); no state touched."""
         t = settings.t_sigma
         stiffness = MagnetStiffness(model, settings.stiffness_compensation)
-        if stiffness.kind == "linear":
-            self._estimator.set_known_force(None)
-        else:
-            k_s = np.asarray(model.stiffness_q, dtype=float)
-            self._estimator.set_known_force(lambda q: stiffness(q) - k_s @ q)
+        # f_s(q) - K_s q: None for the linear kind, else folded into the observer's matrices
+        self._estimator.set_known_force(stiffness.known_force())
+        # the law's f_s(q_hat) from rows of the observer's output: the gaps at q_hat (then
+        # only the clip, the power and one product are left) or K_s q_hat itself
+        self._f_s_source = None
+        if isinstance(self._estimator, KalmanObserver):
+            rest = np.zeros((N_DOF, N_DOF))
+            if stiffness.gap_force is not None:
+                g = stiffness.gap_force
+                self._estimator.set_output_map(
+                    np.hstack([g.gap_matrix, np.zeros((len(g.gap_offset), N_DOF))]),
+                    g.gap_offset)
+                self._f_s_source = "gaps"
+            else:
+                self._estimator.set_output_map(np.hstack([stiffness.stiffness_q, rest]),
+                                               np.zeros(N_DOF))
+                self._f_s_source = "linear"
         # sliding mode: the disturbance estimate joins the equivalent control (28)
         self._disturbance_feedforward = (settings.mode == "sliding_mode"
                                          and settings.sliding_disturbance_feedforward)
@@ -114,7 +135,12 @@ class Controller:
         self._prefilter_alpha = (1.0 - np.exp(-self.sample_time_s / (4.0 * t))
                                  if settings.reference_prefilter else np.ones(N_DOF))
         self._sliding = isinstance(self._law, SlidingModeLaw)
-        self._average_alpha = 1.0 - np.exp(-self.sample_time_s / HANDOVER_AVERAGE_S)
+        self._average_alpha = float(1.0 - np.exp(-self.sample_time_s / HANDOVER_AVERAGE_S))
+        # per-sample constants as floats (lists of the 5 DOF): `update` does its 5-vector
+        # arithmetic on floats, where numpy's call overhead would dominate
+        self._alpha_list = np.broadcast_to(self._prefilter_alpha, (N_DOF,)).tolist()
+        self._position_limit_list = self._position_limit.tolist()
+        self._force_limit_list = self._force_limit.tolist()
 
     # -- run time -------------------------------------------------------------------------------
     def reset(self, f_hold_q=None, q=None) -> None:
@@ -129,17 +155,18 @@ class Controller:
         # a lift-off starts on the safety bearings, where f_s is ~11 kN on RTP1)
         d_hold = -(f_hold + self._law.stiffness(q0))
         self._estimator.reset(q0, f_hold, disturbance_q=d_hold)
-        self._q_filtered = q0.copy()
+        self._q_filtered = q0.tolist()
         # the observer starts with the disturbance d_hold; the sliding mode's feed-forward of
         # it then already makes f_hold, and its integrator holds nothing
         f_law = -d_hold if (self._disturbance_feedforward
                             and isinstance(self._estimator, KalmanObserver)) else zeros
-        self._z = self._law.integrator_for(f_hold, zeros, q0, zeros, zeros, f_law)
-        # running means of (e, q_hat, v_hat, v_ref, f_ref, output, d_hat) for the handover
-        self._means = np.array([zeros, q0, zeros, zeros, zeros, f_hold, d_hold])
-        self._sample = self._means.copy()
+        z = self._law.integrator_for(f_hold, zeros, q0, zeros, zeros, f_law)
+        self._z = z.tolist()
+        # running means of (e, q_hat, v_hat, v_ref, f_ref, output, d_hat) for the handover,
+        # one flat list of 7 x 5 floats
+        self._means = np.concatenate([zeros, q0, zeros, zeros, zeros, f_hold, d_hold]).tolist()
         self.last = ControllerState(q0, q0, zeros, f_hold, zeros, np.zeros(N_DOF, bool),
-                                    self._z.copy(), zeros)
+                                    z.copy(), zeros)
 
     def update(self, q_meas, q_ref, v_ref=None, f_ref=None, reference_limit_q=None) -> np.ndarray:
         """One sample: generalised force command F_q (5,) from the measured q (5,) and the
@@ -147,31 +174,68 @@ class Controller:
         `reference_limit_q` (5,), optional: the |q_ref| limit for this sample instead of
         position_limit_fraction x clearance (the supervisor's lift-off and landing paths run to
         the safety bearings)."""
-        limit = self._position_limit if reference_limit_q is None else reference_limit_q
-        q_ref = np.minimum(np.maximum(q_ref, -limit), limit)
-        self._q_filtered = self._q_filtered + self._prefilter_alpha * (q_ref - self._q_filtered)
-        v_ref = _ZEROS if v_ref is None else np.asarray(v_ref, dtype=float)
-        f_ref = _ZEROS if f_ref is None else np.asarray(f_ref, dtype=float)
+        limit = (self._position_limit_list if reference_limit_q is None
+                 else _floats(reference_limit_q))
+        v_ref = _ZERO_LIST if v_ref is None else _floats(v_ref)
+        f_ref = _ZERO_LIST if f_ref is None else _floats(f_ref)
         estimator = self._estimator
-        q_hat, v_hat = estimator.estimate(np.asarray(q_meas, dtype=float))
-        e = self._q_filtered - q_hat
+        q_hat, v_hat = estimator.estimate(q_meas)
+        law = self._law
+        source = self._f_s_source
+        if source == "gaps":
+            f_s = law.stiffness.from_gaps(estimator.extra).tolist()
+        elif source == "linear":
+            f_s = estimator.extra.tolist()
+        else:
+            f_s = law.stiffness(q_hat).tolist()
+        q_h = q_hat.tolist()
+        d_hat = estimator.disturbance.tolist()
+        # position reference: limited, then the prefilter 1/(1 + 4 T_sigma s) (21); e = q_ref - q_hat
+        q_filtered, e = [], []
+        for f, a, r, lim, q in zip(self._q_filtered, self._alpha_list, _floats(q_ref), limit, q_h):
+            # (conditional expressions: the min/max builtins cost ten times as much here)
+            f += a * ((lim if r > lim else (-lim if r < -lim else r)) - f)  # noqa: FURB136
+            q_filtered.append(f)
+            e.append(f - q)
         z = self._z
-        f_law = f_ref - estimator.disturbance if self._disturbance_feedforward else f_ref
-        force, hold = self._law.output(e, z, q_hat, v_hat, v_ref, f_law)
-        limit = self._force_limit
-        out = np.minimum(np.maximum(force, -limit), limit)
-        # anti-windup: no integration into a saturated output or velocity setpoint
-        hold = hold + np.sign(force - out)
-        integrate = hold * e <= 0.0
-        self._z = z + self.sample_time_s * e * integrate
-        estimator.commit(out)
-        sample = self._sample
-        sample[0], sample[1], sample[2], sample[3], sample[4], sample[5], sample[6] = (
-            e, q_hat, v_hat, v_ref, f_ref, out, estimator.disturbance)
-        self._means += self._average_alpha * (sample - self._means)
-        s = self._law.last_switching if self._sliding else _ZEROS
-        self.last = ControllerState(self._q_filtered, q_hat, e, out, v_hat, force != out, z, s)
-        return out
+        f_law = ([fr - d for fr, d in zip(f_ref, d_hat)] if self._disturbance_feedforward
+                 else f_ref)
+        v_h = v_hat.tolist()
+        force, hold = law.forces(e, z, v_h, v_ref, f_law, f_s)
+        # output limit; anti-windup: no integration into a saturated output or velocity setpoint
+        t_s = self.sample_time_s
+        out, z_next, saturated = [], [], []
+        for f, h, ej, zj, lim in zip(force, hold, e, z, self._force_limit_list):
+            if f > lim:
+                o = lim
+                h += 1.0
+            elif f < -lim:
+                o = -lim
+                h -= 1.0
+            else:
+                o = f
+                if math.isnan(f):
+                    h = f
+            out.append(o)
+            z_next.append(zj + t_s * ej * (1.0 if h * ej <= 0.0 else 0.0))
+            saturated.append(f != o)
+        self._z = z_next
+        self._q_filtered = q_filtered
+        output = np.array(out, float)
+        estimator.commit(output)
+        a = self._average_alpha
+        self._means = [m + a * (x - m) for m, x in zip(
+            self._means, e + q_h + v_h + v_ref + f_ref + out + d_hat)]
+        # the state's arrays: one conversion, rows of it (the record of this sample only)
+        if self._sliding:
+            reference, error, integrator, s = np.array(
+                (q_filtered, e, z, law.last_switch), float)
+        else:
+            reference, error, integrator = np.array((q_filtered, e, z), float)
+            s = _ZEROS
+        self.last = ControllerState(reference, q_hat, error, output, v_hat, np.array(saturated),
+                                    integrator, s)
+        return output
 
     # -- switching ------------------------------------------------------------------------------
     def apply(self, settings: ControllerSettings) -> None:
@@ -192,9 +256,10 @@ class Controller:
 
     def _switch(self, model, settings) -> None:
         old = self.settings
+        means = np.array(self._means).reshape(7, N_DOF)
         if settings.estimator != old.estimator:
             estimator = self._make_estimator(model, settings)
-            estimator.reset(self._means[1], self._means[5])
+            estimator.reset(means[1], means[5])
             if isinstance(estimator, DirectEstimator):
                 estimator._q_prev = self.last.feedback.copy()
             self._estimator = estimator
@@ -202,12 +267,12 @@ class Controller:
             self._estimator.design(model)
         self.model = model
         self.settings = settings
-        old_law, z, old_feedforward = self._law, self._z, self._disturbance_feedforward
-        e, q_hat, v_hat, v_ref, f_ref, out_mean, d_hat = self._means
+        old_law, z, old_feedforward = self._law, np.array(self._z), self._disturbance_feedforward
+        e, q_hat, v_hat, v_ref, f_ref, out_mean, d_hat = means
         if getattr(old_law, "law", None) != "sign":
             f_law = f_ref - d_hat if old_feedforward else f_ref
             out_mean = old_law.output(e, z, q_hat, v_hat, v_ref, f_law)[0]
         self._configure(model, settings)
         # the incoming law reproduces the outgoing output (running means, see module docstring)
         f_law = f_ref - d_hat if self._disturbance_feedforward else f_ref
-        self._z = self._law.integrator_for(out_mean, e, q_hat, v_hat, v_ref, f_law)
+        self._z = self._law.integrator_for(out_mean, e, q_hat, v_hat, v_ref, f_law).tolist()

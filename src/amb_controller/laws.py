@@ -11,17 +11,29 @@ All laws compensate the permanent magnets' negative stiffness by feed-forward of
 displacement estimate (Fig. 6), through a `MagnetStiffness`: linear, K_s q_hat, or the
 generalised force of (8) at zero current at the estimated gaps ("compensating the magnetic force
 in dependence of the air gap", section 3.1).
+
+Speed (docs/performance.md): a law's per-sample work is `forces`, plain float arithmetic on
+lists of the 5 DOF (numpy's call overhead, about 0.5 us per operation, dominates 5-vectors);
+`output` is the same computation on arrays (bumpless switching, tests), so both give the same
+numbers. `MagnetStiffness` evaluates (8) for all 10 pairs and both gaps in 6 numpy calls.
 """
 
 from __future__ import annotations
+
+import math
 
 import numpy as np
 
 from amb_model.force_law import hybrid_force
 
+from .observer import GapForce
 from .parameters import STIFFNESS_COMPENSATIONS
 
 __all__ = ["CascadeLaw", "MagnetStiffness", "SlidingModeLaw"]
+
+
+def _is_diagonal(matrix: np.ndarray) -> bool:
+    return not np.any(matrix - np.diag(np.diag(matrix)))
 
 
 class MagnetStiffness:
@@ -31,6 +43,11 @@ class MagnetStiffness:
     F_hyb(0, d_op)] with d = d_op + A q clamped to the safety-bearing range, (8) at i = 0; it
     equals K_s q to first order and stays exact where K_s changes with the gap (about 25 % over
     50 um on the configured tables).
+
+    The nonlinear form is evaluated on the 20 magnetic gaps at once (`gap_force`): upper
+    k1 - d = (k1 - d_op) - A q and lower k2 + d = (k2 + d_op) + A q, clamped to the gaps of the
+    safety-bearing range, then f_s = A^T a H0^2 [g_u^-2 - g_l^-2] - A^T F_hyb(0, d_op) as one
+    matrix on the squared reciprocals (rounding aside the same as clamping d).
 
     Parameters
     ----------
@@ -45,24 +62,56 @@ class MagnetStiffness:
         self.kind = kind
         self.stiffness_q = np.asarray(model.stiffness_q, dtype=float)
         if kind == "nonlinear":
-            self._a_act = np.asarray(model.A_actuators, dtype=float)
-            self._a_act_t = self._a_act.T.copy()
-            self._d_op = np.asarray(model.d_op_m, dtype=float)
-            self._d_lo = np.asarray(model.d_lower_m, dtype=float)
-            self._d_hi = np.asarray(model.d_upper_m, dtype=float)
+            a_act = np.asarray(model.A_actuators, dtype=float)
+            d_op = np.asarray(model.d_op_m, dtype=float)
+            d_lo = np.asarray(model.d_lower_m, dtype=float)
+            d_hi = np.asarray(model.d_upper_m, dtype=float)
             a, h0 = np.asarray(model.a, dtype=float), np.asarray(model.h0, dtype=float)
-            self._k1 = np.asarray(model.k1, dtype=float)
-            self._k2 = np.asarray(model.k2, dtype=float)
-            self._a_h0_sq = a * h0**2
-            self._f0 = hybrid_force(0.0, self._d_op, a, h0, self._k1, self._k2)
+            k1 = np.asarray(model.k1, dtype=float)
+            k2 = np.asarray(model.k2, dtype=float)
+            a_h0_sq = a * h0**2
+            f0 = hybrid_force(0.0, d_op, a, h0, k1, k2)
+            # (8) at i = 0: F = a H0^2 [1/(k1 - d)^2 - 1/(k2 + d)^2]
+            self.gap_force = GapForce(
+                gap_matrix=np.vstack([-a_act, a_act]),
+                gap_offset=np.concatenate([k1 - d_op, k2 + d_op]),
+                gap_min=np.concatenate([k1 - d_hi, k2 + d_lo]),
+                gap_max=np.concatenate([k1 - d_lo, k2 + d_hi]),
+                force_matrix=np.hstack([a_act.T * a_h0_sq, -(a_act.T * a_h0_sq)]),
+                force_offset=-(a_act.T @ f0),
+                linear=np.zeros((5, 5)))
+            g = self.gap_force
+            self._gap_matrix = np.ascontiguousarray(g.gap_matrix)
+            self._gap_offset, self._gap_min, self._gap_max = g.gap_offset, g.gap_min, g.gap_max
+            # [F-matrix | offset] on [g^-2 (20); 1]: the offset inside the one product
+            self._force_ext = np.ascontiguousarray(
+                np.hstack([g.force_matrix, g.force_offset[:, None]]))
+            self._r_ext = np.ones(g.gap_matrix.shape[0] + 1)
+            self._r = self._r_ext[:-1]
+        else:
+            self.gap_force = None
+
+    def known_force(self) -> GapForce | None:
+        """f_s(q) - K_s q, the part of the magnet force the linear chain model lacks (for the
+        observer's prediction, `KalmanObserver.set_known_force`); None for the linear kind."""
+        if self.gap_force is None:
+            return None
+        return self.gap_force._replace(linear=-self.stiffness_q)
 
     def __call__(self, q) -> np.ndarray:
-        if self.kind == "linear":
-            return self.stiffness_q @ q
-        d = np.minimum(np.maximum(self._d_op + self._a_act @ q, self._d_lo), self._d_hi)
-        # (8) at i = 0: a H0^2 [1/(k1 - d)^2 - 1/(k2 + d)^2], written out for speed
-        f = self._a_h0_sq * ((self._k1 - d) ** -2 - (self._k2 + d) ** -2)
-        return self._a_act_t @ (f - self._f0)
+        if self.gap_force is None:
+            return self.stiffness_q.dot(q)
+        w = self._gap_matrix.dot(q)
+        w += self._gap_offset
+        return self.from_gaps(w)
+
+    def from_gaps(self, gaps) -> np.ndarray:
+        """f_s from the 20 unclipped gaps (gap_matrix q + gap_offset), e.g. computed by the
+        observer with its estimate (`KalmanObserver.set_output_map`); clips them in place."""
+        np.maximum(gaps, self._gap_min, out=gaps)
+        np.minimum(gaps, self._gap_max, out=gaps)
+        np.power(gaps, -2.0, out=self._r)
+        return self._force_ext.dot(self._r_ext)
 
 
 class CascadeLaw:
@@ -95,14 +144,39 @@ class CascadeLaw:
         self._velocity_gain_inv = np.linalg.inv(self.velocity_gain)
         self.stiffness = stiffness
         self.velocity_limit = np.asarray(velocity_limit, dtype=float)
+        # per-sample constants as floats (lists of the 5 DOF)
+        self._p = self.p_q.tolist()
+        self._i = self.i_q.tolist()
+        self._vl = self.velocity_limit.tolist()
+        self._diagonal = _is_diagonal(self.velocity_gain)
+        self._vg = np.diag(self.velocity_gain).tolist()
+
+    def forces(self, e, z, v_hat, v_ref, f_ref, f_s):
+        """`output` on lists of the 5 DOF (floats), f_s = f_s(q_hat) given: (force, hold)."""
+        v_sat, hold = [], []
+        for p, i, lim, ej, zj, vr in zip(self._p, self._i, self._vl, e, z, v_ref):
+            v = p * ej + i * zj + vr                                  # v* (20)
+            if v > lim:
+                v_sat.append(lim)
+                hold.append(1.0)
+            elif v < -lim:
+                v_sat.append(-lim)
+                hold.append(-1.0)
+            else:
+                v_sat.append(v)
+                hold.append(v if math.isnan(v) else 0.0)
+        if self._diagonal:                                            # (19) per DOF
+            return [g * (vs - vh) - fs + fr for g, vs, vh, fs, fr in zip(
+                self._vg, v_sat, v_hat, f_s, f_ref)], hold
+        f_v = self.velocity_gain.dot([vs - vh for vs, vh in zip(v_sat, v_hat)])   # (32) coupled
+        return [fv - fs + fr for fv, fs, fr in zip(f_v.tolist(), f_s, f_ref)], hold
 
     def output(self, e, z, q_hat, v_hat, v_ref, f_ref):
         """Force (5,) before the output limit and the integrator-hold direction (5,) (+1: the
         velocity setpoint is at its upper limit, -1: lower, 0: free)."""
-        v_star = self.p_q * e + self.i_q * z + v_ref
-        v_sat = np.minimum(np.maximum(v_star, -self.velocity_limit), self.velocity_limit)
-        force = self.velocity_gain @ (v_sat - v_hat) - self.stiffness(q_hat) + f_ref
-        return force, np.sign(v_star - v_sat)
+        force, hold = self.forces(*_lists(e, z, v_hat, v_ref, f_ref),
+                                  self.stiffness(np.asarray(q_hat, dtype=float)).tolist())
+        return np.array(force), np.array(hold)
 
     def integrator_for(self, force, e, q_hat, v_hat, v_ref, f_ref):
         """z (5,) for which `output` gives `force` (as near as the velocity limit allows)."""
@@ -155,29 +229,46 @@ class SlidingModeLaw:
         self.k_z = 1.0 / (8.0 * t**2)  # (30) scaled: k1 / k3
         self.layer = self.u_max * t / (layer_gain * self.mass_q)  # phi (m/s, rad/s)
         self._m_d = self.mass_q * self.d_per_s
+        self.last_switching = np.zeros(len(t))
+        # per-sample constants as floats (lists of the 5 DOF)
+        self._consts = list(zip(self.mass_q.tolist(), self.k_e.tolist(), self.k_z.tolist(),
+                                self.u_max.tolist(), self._m_d.tolist(), self.layer.tolist()))
+        self._sign_law = law == "sign"
 
     def switching_function(self, e, z, v_hat, v_ref):
         """s (5,) in velocity units, (25) with (30)."""
         return (v_ref - v_hat) + self.k_e * e + self.k_z * z
 
-    def _switch(self, s):
-        if self.law == "sign":
-            return np.sign(s)  # (24)
-        return np.minimum(np.maximum(s / self.layer, -1.0), 1.0)
+    def forces(self, e, z, v_hat, v_ref, f_ref, f_s):
+        """`output` on lists of the 5 DOF (floats), f_s = f_s(q_hat) given: (force, hold); the
+        switching function s (list) is kept in `last_switch`."""
+        force, hold, switch = [], [], []
+        sign_law = self._sign_law
+        for (m, k_e, k_z, u, m_d, layer), ej, zj, vh, vr, fr, fs in zip(
+                self._consts, e, z, v_hat, v_ref, f_ref, f_s):
+            de = vr - vh
+            s = de + k_e * ej + k_z * zj                              # (25), (30)
+            f_eq = m * (k_e * de + k_z * ej) - fs                     # (28)
+            if sign_law:                                              # (24)
+                sw = 1.0 if s > 0.0 else (-1.0 if s < 0.0 else s * 0.0)
+                hold.append(0.0)
+            else:                                                     # boundary layer
+                sw = s / layer
+                sw = 1.0 if sw > 1.0 else (-1.0 if sw < -1.0 else sw)  # noqa: FURB136 (speed)
+                hold.append(1.0 if s > layer else (-1.0 if s < -layer else
+                                                   (s if math.isnan(s) else 0.0)))
+            force.append(f_eq + u * sw + m_d * s + fr)
+            switch.append(s)
+        self.last_switch = switch
+        return force, hold
 
     def output(self, e, z, q_hat, v_hat, v_ref, f_ref):
         """Force (5,) before the output limit, and the integrator-hold direction (5,) (+1 / -1
         when the boundary layer is left upwards / downwards, always 0 for the sign law)."""
-        de = v_ref - v_hat
-        s = de + self.k_e * e + self.k_z * z
-        self.last_switching = s
-        f_eq = self.mass_q * (self.k_e * de + self.k_z * e) - self.stiffness(q_hat)  # (28)
-        force = f_eq + self.u_max * self._switch(s) + self._m_d * s + f_ref
-        if self.law == "sign":
-            hold = np.zeros_like(s)
-        else:
-            hold = np.sign(s) * (np.abs(s) > self.layer)
-        return force, hold
+        force, hold = self.forces(*_lists(e, z, v_hat, v_ref, f_ref),
+                                  self.stiffness(np.asarray(q_hat, dtype=float)).tolist())
+        self.last_switching = np.array(self.last_switch)
+        return np.array(force), np.array(hold)
 
     def integrator_for(self, force, e, q_hat, v_hat, v_ref, f_ref):
         """z (5,) for which `output` gives `force` where the switching term can make it; for the
@@ -200,3 +291,7 @@ class SlidingModeLaw:
                 s_in = needed / (u / self.layer + md)
                 s_out = np.where(md > 0.0, (needed - u * sign) / md, sign * self.layer)
         return np.where(np.abs(needed) > u, s_out, s_in)
+
+
+def _lists(*arrays):
+    return [np.broadcast_to(np.asarray(a, dtype=float), (5,)).tolist() for a in arrays]

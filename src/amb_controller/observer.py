@@ -28,12 +28,13 @@ cutting force).
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 import scipy.linalg
 
-__all__ = ["ChainModel", "DirectEstimator", "KalmanObserver", "ObserverTuning", "chain_model",
-           "discretise"]
+__all__ = ["ChainModel", "DirectEstimator", "GapForce", "KalmanObserver", "ObserverTuning",
+           "chain_model", "discretise"]
 
 N_DOF = 5
 
@@ -158,6 +159,32 @@ class ObserverTuning:
     horizon: str = "force"
 
 
+class GapForce(NamedTuple):
+    """A force (5,) known as a function of q through the magnetic gaps (the permanent magnets'
+    force (8) at zero current, `laws.MagnetStiffness`):
+
+        f(q) = force_matrix @ clip(gap_matrix @ q + gap_offset, gap_min, gap_max) ** -2
+               + force_offset + linear @ q
+
+    gap_matrix (g, 5), gap_offset, gap_min, gap_max (g,), force_matrix (5, g), force_offset
+    (5,), linear (5, 5). The observer folds everything but the clip and the power into its
+    per-sample matrices.
+    """
+
+    gap_matrix: np.ndarray
+    gap_offset: np.ndarray
+    gap_min: np.ndarray
+    gap_max: np.ndarray
+    force_matrix: np.ndarray
+    force_offset: np.ndarray
+    linear: np.ndarray
+
+    def __call__(self, q) -> np.ndarray:
+        gaps = np.minimum(np.maximum(self.gap_matrix @ q + self.gap_offset, self.gap_min),
+                          self.gap_max)
+        return self.force_matrix @ gaps**-2 + self.force_offset + self.linear @ q
+
+
 class KalmanObserver:
     """Steady-state Kalman filter of the chain with prediction; 5 DOF at once.
 
@@ -170,6 +197,18 @@ class KalmanObserver:
     tuning : ObserverTuning
     noise_std_m : float, optional
         Standard deviation of one sensor signal (m); default the model's if it has one.
+
+    Notes
+    -----
+    Per sample (command delay D >= 1, no known force or a `GapForce`) the filter, the known
+    force's input, the D prediction steps and the output map are one affine map of the vector
+    ``X = [x_pred, u_1 .. u_D, y, 1, g^-2]`` (u_1 the oldest command still to act, y the
+    measurement, g^-2 the known force's squared reciprocal gaps), folded once per design into
+    two matrices: ``M1 X`` gives the known force's gaps at the filtered pose and the
+    disturbance estimate, ``M2 X`` (after the clip and the power) the next prediction and
+    (q_hat, v_hat). Two matrix-vector products instead of about 15 small numpy calls; the same
+    filter, rounding aside. Other cases (D = 0, a known force given as a plain function) run
+    the step by step form.
     """
 
     def __init__(self, model, *, sample_time_s=None, delay_samples=None,
@@ -181,6 +220,10 @@ class KalmanObserver:
                                  else delay_samples)
         self._noise_std_m = noise_std_m
         self._known_force = None
+        self._output_map = None
+        self._buffer = None
+        #: `set_output_map`'s rows at the last `estimate` (None without a map)
+        self.extra = None
         self.design(model)
         self.reset()
 
@@ -248,6 +291,65 @@ class KalmanObserver:
         self._out_x = ad_h[qv]
         self._out_u = bd_h[qv]
         self.n = n
+        self._build_per_sample()
+
+    def _build_per_sample(self) -> None:
+        """The state vector X and, where they apply, the folded per-sample matrices M1, M2
+        (class notes). Keeps the state and the commands in X."""
+        n, n_u = self.n, max(self.delay_samples, 1)
+        known = self._known_force if isinstance(self._known_force, GapForce) else None
+        n_g = 0 if known is None else known.gap_matrix.shape[0]
+        i_u, i_y = n, n + N_DOF * n_u
+        i_1 = i_y + N_DOF
+        i_g = i_1 + 1
+        size = i_g + n_g
+        old = self._buffer
+        x = np.zeros(size)
+        if old is not None and old.size >= i_g:
+            x[:i_g] = old[:i_g]
+        x[i_1] = 1.0
+        self._buffer = x
+        self._x_pred = x[:n]
+        self._cmd_views = [x[i_u + N_DOF * j:i_u + N_DOF * (j + 1)] for j in range(n_u)]
+        self._cmd_block = x[i_u:i_y]
+        self._y_view = x[i_y:i_1]
+        self._fast = self.delay_samples >= 1 and (self._known_force is None or known is not None)
+        if not self._fast:
+            return
+        eye = np.eye(size)
+        sel_p, sel_y, sel_g, one = eye[:n], eye[i_y:i_1], eye[i_g:], eye[i_1]
+        sel_u = [eye[i_u + N_DOF * j:i_u + N_DOF * (j + 1)] for j in range(n_u)]
+        x_f = sel_p + self.gain @ (sel_y - self.c @ sel_p)      # filtered state
+        rows = [x_f[self._d]]                                    # disturbance estimate
+        known_in = 0.0
+        if known is not None:
+            q_k = x_f[self._q] + (0.5 * self.sample_time_s) * x_f[self._v]
+            rows.insert(0, known.gap_matrix @ q_k + np.outer(known.gap_offset, one))
+            known_in = self._bd_known @ (known.force_matrix @ sel_g
+                                         + np.outer(known.force_offset, one) + known.linear @ q_k)
+        x_next = self.ad @ x_f + self.bd @ sel_u[0] + known_in  # prediction to the next sample
+        x_end = x_next
+        for u in sel_u[1:]:
+            x_end = self.ad @ x_end + self.bd @ u + known_in
+        out = self._out_x @ x_end + self._out_u @ sel_u[-1]
+        rows2 = [x_next, out]
+        if self._output_map is not None:
+            matrix, offset = self._output_map
+            rows2.append(matrix @ out + np.outer(offset, one))
+        self._m1 = np.ascontiguousarray(np.vstack(rows))
+        self._m2 = np.ascontiguousarray(np.vstack(rows2))
+        self._n_g = n_g
+        self._g_view = x[i_g:]
+        self._gap_limits = None if known is None else (known.gap_min, known.gap_max)
+
+    @property
+    def x_pred(self) -> np.ndarray:
+        """The predicted state at the next sample (copy)."""
+        return self._x_pred.copy()
+
+    @x_pred.setter
+    def x_pred(self, value) -> None:
+        self._x_pred[:] = value
 
     # -- run time --------------------------------------------------------------------------------
     def reset(self, q=None, f_hold_q=None, disturbance_q=None) -> None:
@@ -263,22 +365,53 @@ class KalmanObserver:
         d_hold = -f_hold if disturbance_q is None else np.asarray(disturbance_q, dtype=float)
         x[self.index["f"]] = f_hold
         x[self.index["d"]] = d_hold
-        self.x_pred = x
-        self._commands = [f_hold.copy() for _ in range(max(self.delay_samples, 1))]
+        self._x_pred[:] = x
+        for view in self._cmd_views:
+            view[:] = f_hold
         self._x_filt, self._kf = x.copy(), 0.0
         self.disturbance = d_hold.copy()
 
+    def set_output_map(self, matrix, offset) -> None:
+        """Also give ``matrix @ [q_hat, v_hat] + offset`` at every `estimate` (as `extra`),
+        folded into the per-sample matrices: e.g. the magnetic gaps at q_hat for the law's
+        stiffness feed-forward, at no extra numpy call. None: no extra rows."""
+        self._output_map = (None if matrix is None else
+                            (np.asarray(matrix, dtype=float), np.asarray(offset, dtype=float)))
+        self._build_per_sample()
+
     def set_known_force(self, known_force) -> None:
         """Force outside the linear model that the body feels and the controller knows, as a
-        function of q (5,) -> (5,) (the permanent magnets' force beyond K_s q), or None."""
+        function of q (5,) -> (5,) (the permanent magnets' force beyond K_s q), or None. A
+        `GapForce` is folded into the per-sample matrices; any other function is called."""
         self._known_force = known_force
+        self._build_per_sample()
 
     def estimate(self, q_meas) -> tuple[np.ndarray, np.ndarray]:
         """Filter the measurement of this sample and predict (q, dq) to the instant the command
         computed now acts. Call `commit` with that command afterwards."""
-        x = self.x_pred + self.gain @ (q_meas - self.x_pred[self._y])  # C selects y (or q)
+        if not self._fast:
+            return self._estimate_stepwise(np.asarray(q_meas, dtype=float))
+        x = self._buffer
+        self._y_view[:] = q_meas
+        h1 = self._m1.dot(x)            # fresh arrays: the views handed out stay valid
+        n_g = self._n_g
+        if n_g:  # the known force's gaps at the filtered pose, clipped, as g^-2 into X
+            gaps = h1[:n_g]
+            np.maximum(gaps, self._gap_limits[0], out=gaps)
+            np.minimum(gaps, self._gap_limits[1], out=gaps)
+            np.power(gaps, -2.0, out=self._g_view)
+        h2 = self._m2.dot(x)
+        n = self.n
+        self._x_pred[:] = h2[:n]
+        self.disturbance = h1[n_g:]
+        self.extra = h2[n + 2 * N_DOF:] if self._output_map is not None else None
+        return h2[n:n + N_DOF], h2[n + N_DOF:n + 2 * N_DOF]
+
+    def _estimate_stepwise(self, q_meas) -> tuple[np.ndarray, np.ndarray]:
+        x_pred = self._x_pred
+        x = x_pred + self.gain @ (q_meas - x_pred[self._y])  # C selects y (or q)
         self.disturbance = x[self._d]
-        cmds = self._commands
+        cmds = self._cmd_views
         # known force over the prediction, held at its value at the filtered pose
         kf = (self._bd_known @ self._known_force(x[self._q] + (0.5 * self.sample_time_s) * x[self._v])
               if self._known_force else 0.0)
@@ -286,18 +419,22 @@ class KalmanObserver:
             self._x_filt, self._kf = x, kf  # propagated in commit with the command
         else:
             x = self.ad @ x + self.bd @ cmds[0] + kf
-            self.x_pred = x
+            self._x_pred[:] = x
             for u in cmds[1:]:
                 x = self.ad @ x + self.bd @ u + kf
         out = self._out_x @ x + self._out_u @ cmds[-1]
+        if self._output_map is not None:
+            self.extra = self._output_map[0] @ out + self._output_map[1]
         return out[:N_DOF], out[N_DOF:]
 
     def commit(self, f_cmd) -> None:
         """Record the command computed from this sample (the force the controller sent)."""
-        f_cmd = np.array(f_cmd, dtype=float)
         if self.delay_samples == 0:
-            self.x_pred = self.ad @ self._x_filt + self.bd @ f_cmd + self._kf
-        self._commands = self._commands[1:] + [f_cmd]
+            f_cmd = np.array(f_cmd, dtype=float)
+            self._x_pred[:] = self.ad @ self._x_filt + self.bd @ f_cmd + self._kf
+        elif len(self._cmd_views) > 1:
+            self._cmd_block[:-N_DOF] = self._cmd_block[N_DOF:]
+        self._cmd_views[-1][:] = f_cmd
 
 
 class DirectEstimator:
