@@ -10,8 +10,8 @@ possibility of pre-steering all state variables, in case of using a trajectory g
     q_(k+1) = q_k + T v_(k+1),  a_ref = (v_(k+1) - v_k) / T
 
 where ``v_stop(e)`` is the largest speed towards the target from which braking at a_max in whole
-samples still stops at the target (`_stopping_speed`, exact for the discrete sequence, not the
-continuous sqrt(2 a e)). So a reachable target is approached without overshoot, |v| and |a| never
+samples still stops at the target (exact for the discrete sequence, not the continuous
+sqrt(2 a e)). So a reachable target is approached without overshoot, |v| and |a| never
 exceed their limits, and the target is met exactly. A new target behind a moving setpoint is
 reached by braking at a_max: it overshoots the new target, never the range.
 """
@@ -43,20 +43,6 @@ def _vector(value, n: int | None, what: str) -> np.ndarray:
     if not np.all(np.isfinite(arr)):
         raise ValueError(f"TrajectoryGenerator: {what} must be finite, got {value!r}")
     return arr
-
-
-def _stopping_speed(distance, accel_step, sample_time_s):
-    """Largest speed v >= 0 (per element) for which ``q += T v`` followed by braking
-    ``v -= a T`` every sample travels at most ``distance`` (>= 0) in total.
-
-    With m = floor(v / (a T)) full braking steps the travel is ``T [(m + 1) v - a T m (m + 1)/2]``;
-    ``m`` follows from the real root of ``a T^2 n (n + 1) / 2 = distance`` and then v from the
-    linear relation.
-    """
-    unit = accel_step * sample_time_s                 # a T^2: travel of one braking quantum
-    n_real = -0.5 + np.sqrt(0.25 + 2.0 * distance / unit)
-    m = np.floor(n_real)
-    return distance / (sample_time_s * (m + 1.0)) + 0.5 * accel_step * m
 
 
 class TrajectoryGenerator:
@@ -106,6 +92,9 @@ class TrajectoryGenerator:
         # rounding tolerance for "at the target" (far below any physical resolution)
         self._eps = 1e-12 * np.maximum(np.maximum(np.abs(q_min), np.abs(q_max)),
                                        np.maximum(q_max - q_min, 1e-300))
+        # per DOF constants of `step` as floats: (a T, v_max, a T^2, eps)
+        self._dof = list(zip(self._a_step.tolist(), v_max.tolist(),
+                             (self._a_step * t).tolist(), self._eps.tolist()))
         start = np.where((q_min <= 0.0) & (q_max >= 0.0), 0.0, 0.5 * (q_min + q_max))
         self.reset(start)
 
@@ -130,56 +119,74 @@ class TrajectoryGenerator:
     def reset(self, q) -> None:
         """Stand still at q (n,) with the target q; raises `SetpointError` outside the range."""
         q = self.check(q)
-        self._q = q.copy()
-        self._v = np.zeros(self.n)
-        self._a = np.zeros(self.n)
-        self._target = q.copy()
+        self._q = q.tolist()
+        self._v = [0.0] * self.n
+        self._a = [0.0] * self.n
+        self._target = q.tolist()
         self._resting = False
 
     def set_target(self, q) -> None:
         """New target (n,); raises `SetpointError` (and keeps the old target) if it is refused."""
-        self._target = self.check(q).copy()
+        self._target = self.check(q).tolist()
         self._resting = False
 
     # -- run time -----------------------------------------------------------------------------------
     def step(self):
         """Advance one sample; returns copies of (q_ref, v_ref, a_ref), each (n,)."""
-        q, v, target = self._q, self._v, self._target
         if self._resting:  # standing on the target: nothing to compute (the usual case)
-            return q.copy(), v.copy(), self._a.copy()
-        t, a_step, v_max = self.sample_time_s, self._a_step, self.v_max
-        e = target - q
-        direction = np.sign(e)
-        v_stop = _stopping_speed(np.abs(e), a_step, t)
-        v_wanted = direction * np.minimum(v_stop, v_max)
-        v_new = np.clip(v_wanted, v - a_step, v + a_step)
-        v_new = np.clip(v_new, -v_max, v_max)
-        q_new = q + t * v_new
-        # the exact stopping speed lands on the target; rounding may leave it a hair off
-        near = np.abs(target - q_new) <= self._eps
-        q_new = np.where(near, target, q_new)
-        self._a = (v_new - v) / t
-        self._q, self._v = q_new, v_new
-        self._resting = bool(np.all(q_new == target) and not v_new.any() and not self._a.any())
-        return self._q.copy(), self._v.copy(), self._a.copy()
+            q, v, a = self._rest
+            return q.copy(), v.copy(), a.copy()
+        t = self.sample_time_s
+        q_next, v_next, a_next = [], [], []
+        # per DOF in floats (numpy's call overhead would dominate these few values)
+        for q, v, target, (a_step, v_max, unit, eps) in zip(self._q, self._v, self._target,
+                                                             self._dof):
+            e = target - q
+            distance = abs(e)
+            # v_stop(e): the largest v >= 0 for which q += T v followed by braking v -= a T
+            # every sample travels at most |e|. With m = floor(v / (a T)) full braking steps the
+            # travel is T [(m + 1) v - a T m (m + 1) / 2]; m follows from the real root of
+            # a T^2 n (n + 1) / 2 = |e|, then v from the linear relation.
+            m = float(math.floor(-0.5 + math.sqrt(0.25 + 2.0 * distance / unit)))
+            v_stop = distance / (t * (m + 1.0)) + 0.5 * a_step * m
+            direction = 1.0 if e > 0.0 else (-1.0 if e < 0.0 else 0.0)
+            # (conditional expressions: the min/max builtins cost ten times as much here)
+            v_new = direction * (v_stop if v_stop < v_max else v_max)  # noqa: FURB136
+            lo, hi = v - a_step, v + a_step           # |a| <= a_max
+            v_new = hi if v_new > hi else (lo if v_new < lo else v_new)  # noqa: FURB136
+            v_new = v_max if v_new > v_max else (-v_max if v_new < -v_max else v_new)  # noqa: FURB136
+            q_new = q + t * v_new
+            # the exact stopping speed lands on the target; rounding may leave it a hair off
+            if abs(target - q_new) <= eps:
+                q_new = target
+            q_next.append(q_new)
+            v_next.append(v_new)
+            a_next.append((v_new - v) / t)
+        self._q, self._v, self._a = q_next, v_next, a_next
+        out = np.array(q_next, float), np.array(v_next, float), np.array(a_next, float)
+        self._resting = q_next == self._target and not any(v_next) and not any(a_next)
+        if self._resting:
+            self._rest = out
+            return out[0].copy(), out[1].copy(), out[2].copy()
+        return out
 
     @property
     def at_target(self) -> bool:
         """True when every DOF stands still on its target."""
-        return bool(np.all(self._q == self._target) and np.all(self._v == 0.0))
+        return self._resting or (self._q == self._target and not any(self._v))
 
     @property
     def q(self) -> np.ndarray:
-        return self._q.copy()
+        return np.array(self._q, float)
 
     @property
     def v(self) -> np.ndarray:
-        return self._v.copy()
+        return np.array(self._v, float)
 
     @property
     def a(self) -> np.ndarray:
-        return self._a.copy()
+        return np.array(self._a, float)
 
     @property
     def target(self) -> np.ndarray:
-        return self._target.copy()
+        return np.array(self._target, float)

@@ -1,7 +1,8 @@
 """Vibration monitor: sliding-window RMS and peak displacement per DOF, and the ISO 14839-2 zone
 against the safety-bearing clearance (no rclpy).
 
-Per sample, O(1) work per DOF and no re-summing of the window:
+Per sample, O(1) work per DOF and no re-summing of the window (plain float arithmetic per DOF:
+for 5 values numpy's call overhead would cost more than the sums; docs/performance.md):
 
 - mean and RMS from running sums of q and q^2 over a ring buffer (the sample leaving the window
   is subtracted; compensated (Kahan) summation keeps the drift at rounding level);
@@ -86,22 +87,15 @@ class VibrationMonitor:
 
     def reset(self) -> None:
         n, w = self.n, self.window_samples
-        self._buffer = np.zeros((w, n))
+        self._buffer = [[0.0] * n] * w   # ring of the window's samples (lists, replaced whole)
         self._count = 0          # samples seen
-        self._sum = np.zeros(n)
-        self._sum_c = np.zeros(n)      # Kahan compensation of _sum
-        self._sq = np.zeros(n)
-        self._sq_c = np.zeros(n)
+        self._sum = [0.0] * n
+        self._sum_c = [0.0] * n        # Kahan compensation of _sum
+        self._sq = [0.0] * n
+        self._sq_c = [0.0] * n
         # per DOF: deque of (index, |q|) with decreasing |q|: the window maximum is at the left
         self._peaks = [deque() for _ in range(n)]
         self._state_cache = None
-
-    @staticmethod
-    def _kahan(total, comp, value):
-        y = value - comp
-        t = total + y
-        comp[:] = (t - total) - y
-        total[:] = t
 
     def update(self, q) -> VibrationState:
         """Add one sample q (n,) (m, rad); returns the window statistics (also in `state`)."""
@@ -117,28 +111,39 @@ class VibrationMonitor:
 
     def push(self, q) -> None:
         """Add one sample q (n,) (m, rad) without computing the statistics (cheap)."""
-        q = np.asarray(q, dtype=float).reshape(-1)
-        if q.shape != (self.n,) or not np.all(np.isfinite(q)):
+        values = (q.tolist() if type(q) is np.ndarray and q.dtype == np.float64 and q.ndim == 1
+                  else np.asarray(q, dtype=float).reshape(-1).tolist())
+        if len(values) != self.n or not (math.isfinite(sum(values))
+                                         or all(map(math.isfinite, values))):
             raise ValueError(f"VibrationMonitor.update: expected {self.n} finite values, got {q!r}")
         k, w = self._count, self.window_samples
-        slot = k % w
-        old = self._buffer[slot]
-        if k >= w:                       # the oldest sample leaves the window
-            self._kahan(self._sum, self._sum_c, q - old)
-            self._kahan(self._sq, self._sq_c, q * q - old * old)
-        else:
-            self._kahan(self._sum, self._sum_c, q)
-            self._kahan(self._sq, self._sq_c, q * q)
-        self._buffer[slot] = q
-        magnitude = np.abs(q)
+        total, comp, total_sq, comp_sq = self._sum, self._sum_c, self._sq, self._sq_c
+        leaving = self._buffer[k % w] if k >= w else None   # the oldest sample leaves the window
         oldest = k - w + 1               # first index still in the window
-        for j, peaks in enumerate(self._peaks):
-            value = magnitude[j]
-            while peaks and peaks[-1][1] <= value:
+        for j, value in enumerate(values):
+            # Kahan sums of q and q^2 (plus this sample, minus the one leaving)
+            if leaving is None:
+                add, add_sq = value, value * value
+            else:
+                old = leaving[j]
+                add, add_sq = value - old, value * value - old * old
+            y = add - comp[j]
+            t = total[j] + y
+            comp[j] = (t - total[j]) - y
+            total[j] = t
+            y = add_sq - comp_sq[j]
+            t = total_sq[j] + y
+            comp_sq[j] = (t - total_sq[j]) - y
+            total_sq[j] = t
+            # window maximum of |q|: drop the candidates it dominates, and the one leaving
+            magnitude = abs(value)
+            peaks = self._peaks[j]
+            while peaks and peaks[-1][1] <= magnitude:
                 peaks.pop()
-            peaks.append((k, value))
+            peaks.append((k, magnitude))
             if peaks[0][0] < oldest:
                 peaks.popleft()
+        self._buffer[k % w] = values
         self._count = k + 1
         self._state_cache = None
 
@@ -147,8 +152,8 @@ class VibrationMonitor:
         if n_in == 0:
             zeros = np.zeros(self.n)
             return VibrationState(zeros, zeros, zeros, zeros, zeros, ("A",) * self.n, "A", False)
-        mean = self._sum / n_in
-        mean_sq = np.maximum(self._sq / n_in, 0.0)
+        mean = np.array(self._sum) / n_in
+        mean_sq = np.maximum(np.array(self._sq) / n_in, 0.0)
         rms = np.sqrt(mean_sq)
         rms_ac = np.sqrt(np.maximum(mean_sq - mean * mean, 0.0))
         peak = np.array([p[0][1] for p in self._peaks])
