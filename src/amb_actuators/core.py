@@ -1,7 +1,14 @@
 """Actuator core: pair forces F_A = J_BAF F_q (3) and coil currents by inverting the force law (8)
-at the measured gap, clipped to the current limits.  No rclpy."""
+at the measured gap, clipped to the current limits.  No rclpy.
+
+Per sample the linear parts are two matrix-vector products (pair forces and the 20 magnetic gaps
+from [F_q, q, 1]; alpha and beta of the quadratic from the gaps' inverse squares), the rest a
+few whole-vector operations: 17 numpy calls instead of about 35 (docs/performance.md).
+"""
 
 from __future__ import annotations
+
+import math
 
 import numpy as np
 
@@ -43,7 +50,30 @@ class ActuatorAllocator:
         self._k1 = np.array(model.k1)
         self._k2 = np.array(model.k2)
         self._limit = np.array(model.current_limit_a)
+        self._neg_limit = -self._limit
         self._k_i = np.array(model.k_i_pair)
+        # [F_A (3), 2 F_A, upper gaps k1 - d, lower gaps k2 + d] = M [F_q, q, 1], d = d_op + A q
+        n = self._j_baf.shape[0]
+        m = np.zeros((4 * n, 11))
+        m[:n, :5] = self._j_baf
+        m[n:2 * n, :5] = 2.0 * self._j_baf          # exact: a power of two
+        m[2 * n:3 * n, 5:10] = -self._a_act
+        m[2 * n:3 * n, 10] = self._k1 - self._d_op
+        m[3 * n:, 5:10] = self._a_act
+        m[3 * n:, 10] = self._k2 + self._d_op
+        self._m = m
+        self._u = np.zeros(11)
+        self._u[10] = 1.0
+        # gaps of d clamped to the safety-bearing range, then to MIN_GAP_M
+        self._gap_lo = np.maximum(np.concatenate([self._k1 - self._d_hi, self._k2 + self._d_lo]),
+                                  MIN_GAP_M)
+        self._gap_hi = np.maximum(np.concatenate([self._k1 - self._d_lo, self._k2 + self._d_hi]),
+                                  MIN_GAP_M)
+        # [4 alpha, beta] from the inverse squares [1/g_u^2, 1/g_l^2]:
+        # alpha = a (1/g_u^2 - 1/g_l^2), beta = 2 a H0 (1/g_u^2 + 1/g_l^2)
+        a4, b = np.diag(4.0 * self._a), np.diag(self._two_a_h0)
+        self._ab = np.block([[a4, -a4], [b, b]])
+        self._n = n
 
     def currents(self, f_q, q):
         """Coil current references and which coils saturate.
@@ -65,29 +95,44 @@ class ActuatorAllocator:
         f_q = np.asarray(f_q, dtype=float)
         q = np.asarray(q, dtype=float)
         if f_q.shape != (5,) or q.shape != (5,) or not (
-                np.isfinite(f_q).all() and np.isfinite(q).all()):
+                math.isfinite(sum(f_q.tolist()) + sum(q.tolist()))
+                or (np.isfinite(f_q).all() and np.isfinite(q).all())):
             raise ValueError(f"ActuatorAllocator.currents: expected 5 finite forces and 5 finite "
                              f"pose values, got f_q={f_q!r}, q={q!r}")
-        force = self._j_baf @ f_q                                            # (3)
         if self.linear:
+            force = self._j_baf @ f_q                                        # (3)
             current = force / self._k_i                                      # (13)
             saturated = np.abs(current) > self._limit
             self.force_pair_n = force
             return np.clip(current, -self._limit, self._limit), saturated
-        d = np.minimum(np.maximum(self._d_op + self._a_act @ q, self._d_lo), self._d_hi)
-        inv_upper = np.maximum(self._k1 - d, MIN_GAP_M) ** -2
-        inv_lower = np.maximum(self._k2 + d, MIN_GAP_M) ** -2
-        alpha = self._a * (inv_upper - inv_lower)
-        beta = self._two_a_h0 * (inv_upper + inv_lower)
-        disc = beta * beta + 4.0 * alpha * force
-        reachable = disc >= 0.0
-        current = 2.0 * force / (beta + np.sqrt(np.maximum(disc, 0.0)))   # inverse of (8)
-        if not reachable.all():
+        u = self._u
+        u[:5] = f_q
+        u[5:10] = q
+        h = self._m.dot(u)                         # F_A = J_BAF F_q (3), 2 F_A, the gaps of (8)
+        n = self._n
+        force, force2, gaps = h[:n], h[n:2 * n], h[2 * n:]
+        np.maximum(gaps, self._gap_lo, out=gaps)
+        np.minimum(gaps, self._gap_hi, out=gaps)
+        np.power(gaps, -2.0, out=gaps)
+        ab = self._ab.dot(gaps)
+        alpha4, beta = ab[:n], ab[n:]
+        # F_hyb(i, d) - F_hyb(0, d) = alpha i^2 + beta i = F_A: the root through i(0) = 0
+        disc = beta * beta
+        disc += alpha4 * force
+        limit = self._limit
+        if disc.min() >= 0.0:          # every pair reaches its force (the usual case)
+            current = force2 / (beta + np.sqrt(disc))                        # inverse of (8)
+            clipped = np.minimum(np.maximum(current, self._neg_limit), limit)
+            saturated = clipped != current
+        else:
             # unreachable: take the current of the extreme force in that direction (the vertex
             # of the quadratic, alpha != 0 here), which the clip below limits further
+            reachable = disc >= 0.0
+            current = force2 / (beta + np.sqrt(np.maximum(disc, 0.0)))
             with np.errstate(divide="ignore", invalid="ignore"):
-                vertex = -beta / (2.0 * alpha)
+                vertex = -beta / (0.5 * alpha4)
             current = np.where(reachable, current, vertex)
-        saturated = ~reachable | (np.abs(current) > self._limit)
+            saturated = ~reachable | (np.abs(current) > limit)
+            clipped = np.minimum(np.maximum(current, self._neg_limit), limit)
         self.force_pair_n = force
-        return np.clip(current, -self._limit, self._limit), saturated
+        return clipped, saturated

@@ -44,6 +44,9 @@ class SensorTransform:
         """Take J_SB and T_S from another model (the filter state is kept)."""
         self._j_sb = np.array(model.J_SB)
         self._ts = model.sample_time_s
+        # the filter factor of one sample spacing, the usual case (computed once)
+        self._alpha_1 = (math.exp(-self._ts / self.velocity_filter_s)
+                         if self.velocity_filter_s > 0.0 else 0.0)
 
     def reset(self) -> None:
         self._q_prev = None
@@ -68,21 +71,32 @@ class SensorTransform:
             Its rate (m/s, rad/s).
         """
         x = np.asarray(x_s, dtype=float)
-        if x.shape != (6,) or not np.isfinite(x).all():
+        # a sum is finite only if every element is (inf - inf is nan); the elementwise check
+        # only runs for sums that overflow
+        if x.shape != (6,) or not (math.isfinite(sum(x.tolist())) or np.isfinite(x).all()):
             raise SensorDataError(f"SensorTransform.update: expected 6 finite sensor signals "
                                   f"(m), got {x_s!r}")
-        q = self._j_sb @ x                                           # (2)
+        q = self._j_sb.dot(x)                                        # (2)
         if self._q_prev is None:
             self._dq = np.zeros(5)
         else:
-            if not (isinstance(samples_since_last, (int, np.integer)) and samples_since_last > 0):
+            if samples_since_last == 1 and type(samples_since_last) is int:
+                dt, alpha = self._ts, self._alpha_1
+            elif isinstance(samples_since_last, (int, np.integer)) and samples_since_last > 0:
+                dt = samples_since_last * self._ts
+                alpha = (math.exp(-dt / self.velocity_filter_s) if self.velocity_filter_s > 0.0
+                         else 0.0)
+            else:
                 raise SensorDataError("SensorTransform.update: samples_since_last must be an "
                                       f"int > 0, got {samples_since_last!r}")
-            dt = samples_since_last * self._ts
-            raw = (q - self._q_prev) / dt
+            raw = q - self._q_prev
+            raw /= dt
             if self.velocity_filter_s > 0.0:
-                alpha = math.exp(-dt / self.velocity_filter_s)
-                self._dq = alpha * self._dq + (1.0 - alpha) * raw
+                # dq_k = alpha dq_(k-1) + (1 - alpha) (q_k - q_(k-1)) / dt, in place
+                raw *= 1.0 - alpha
+                dq = self._dq
+                dq *= alpha
+                dq += raw
             else:
                 self._dq = raw
         self._q_prev = q
