@@ -18,10 +18,16 @@ linearly over the period: an exponential predictor-corrector with two force-law 
 step.  A period in which a contact starts or ends is marched in dyadic blocks, halved around
 each event down to T_S / 1024.
 See docs/model.md.
+
+Speed (docs/performance.md): the contact-free step, the usual one, works on one state buffer
+``U = [z, r2, f, z*, r2*]`` (state with the held inputs, squared field ratios, disturbance, and
+the same of the predicted state): the predictor and the corrector are one matrix-vector product
+each on U, the force law (8) two on z and z*; 13 numpy calls per step, no allocation.
 """
 
 from __future__ import annotations
 
+import math
 from collections import OrderedDict, deque
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -213,10 +219,12 @@ class Plant:
         self._offset = (np.array(model.sensor_offset_m) if opt.sensor_offset_m is None
                         else np.array(opt.sensor_offset_m, dtype=float))
         self._limit = np.array(model.current_limit_a)
+        self._neg_limit = -self._limit
         self._h = model.sample_time_s
         self._build_matrices()
         self._cache: OrderedDict[tuple[bytes, int], _Step] = OrderedDict()
         self._free = self._discretisation(self._no_contact, EVENT_UNITS)
+        self._build_free_step()
         if self._z is not None:
             self._sample_k = -1
 
@@ -232,6 +240,7 @@ class Plant:
         cur_cols = (np.arange(nz - 10, nz) if self._ideal
                     else np.arange(lay.current.start, lay.current.stop))
         self._cur_cols = cur_cols
+        self._cur_slice = slice(int(cur_cols[0]), int(cur_cols[-1]) + 1)
         const = n
         # K: [H0 + i (10), H0 - i (10), k1 - d (10), k2 + d (10)] from z = [x, 1, i_applied]
         K = np.zeros((40, nz))
@@ -267,6 +276,48 @@ class Plant:
         L[rows, cur_cols] = m.k_i_pair
         self._L = L
         self._f0_pair = L[:, const].copy()
+
+    def _build_free_step(self) -> None:
+        """The contact-free step on the buffer U (module docstring): U = [z (nz), r2 (20),
+        f (5), z* (nz), r2* (20)], z = [x, 1, i_applied]; predictor x* = P U (the first
+        nz + 25 entries), corrector x' = Q U, with ``Q = [Gamma_1 L_x | 0 | -Gamma_1 W | 0 |
+        I - Gamma_1 L_x | 0 | Gamma_1 W]`` (``_step_free``)."""
+        n, nz = self._n, self._nz
+        d = self._free
+        i_r2, i_f, i_zs = nz, nz + 20, nz + 25
+        i_r2s = i_zs + nz
+        size = i_r2s + 20
+        old = getattr(self, "_u", None)
+        if old is None or old.size != size:
+            self._u = np.zeros(size)
+            self._u[n] = 1.0
+            self._u[i_zs + n] = 1.0
+            if self._z is not None:                    # pragma: no cover - same options
+                self._u[:nz] = self._z
+        u = self._u
+        self._z = u[:nz]
+        self._zs = u[i_zs:i_r2s]
+        self._u_pred = u[:i_zs]
+        self._r2 = u[i_r2:i_f]
+        self._f_slot = u[i_f:i_zs]
+        self._zs_x = u[i_zs:i_zs + n]
+        self._zs_in = u[i_zs + n + 1:i_r2s]
+        self._r2s = u[i_r2s:]
+        self._p_free = np.ascontiguousarray(np.hstack([d.pz, d.pr, d.pf]))
+        q = np.zeros((n, size))
+        if self._nonlinear:
+            q[:, :n] = d.qx
+            q[:, i_r2:i_f] = -d.qr
+            q[:, i_zs:i_zs + n] = np.eye(n) - d.qx
+            q[:, i_r2s:] = d.qr
+        else:
+            q[:, i_zs:i_zs + n] = np.eye(n)
+        self._q_free = q
+        self._v = np.zeros(40)
+        self._v_ratio, self._v_gap = self._v[:20], self._v[20:]
+        self._x_next = np.zeros(n)
+        self._below = np.zeros(20, dtype=bool)
+        self._f_held = False
 
     def _continuous(self, contact: np.ndarray):
         """Linear part: ``xdot = Ac x + B_i i_applied + S_F F`` with the generalised force
@@ -372,14 +423,16 @@ class Plant:
             q = m.landed_q_m
         q = np.zeros(5) if q is None else np.asarray(q, dtype=float).reshape(5)
         dq = np.zeros(5) if dq is None else np.asarray(dq, dtype=float).reshape(5)
-        z = np.zeros(self._nz)
+        z = self._z
+        z[:] = 0.0
         z[lay.q] = q
         z[lay.dq] = dq
         if self._filtered:
             z[lay.sensor] = m.C_sensors @ q
         z[self._n] = 1.0
-        self._z = z
-        self._zs = z.copy()
+        self._zs[:] = z
+        self._f_slot[:] = 0.0
+        self._f_held = False
         self.k = 0
         pen, rate = self._penetration(z)
         self._active = self._contact_rule(pen, self._kc * pen + self._cc * rate, self._no_contact)
@@ -399,15 +452,15 @@ class Plant:
 
     @property
     def q(self) -> np.ndarray:
-        return self._z[self.layout.q].copy()
+        return self._z[:5].copy()
 
     @property
     def dq(self) -> np.ndarray:
-        return self._z[self.layout.dq].copy()
+        return self._z[5:10].copy()
 
     @property
     def coil_current(self) -> np.ndarray:
-        return self._z[self._cur_cols].copy()
+        return self._z[self._cur_slice].copy()
 
     @property
     def i_applied(self) -> np.ndarray:
@@ -415,6 +468,8 @@ class Plant:
 
     @property
     def contact_force_q(self) -> np.ndarray:
+        if not self._any_active:        # no contact: the usual case
+            return np.zeros(5)
         pen, rate = self._penetration(self._z)
         force = self._kc * pen + self._cc * rate
         return self._contact_gen @ np.where(self._active, np.maximum(force, 0.0), 0.0)
@@ -443,13 +498,16 @@ class Plant:
         if self._noise_std > 0.0:
             block, row = divmod(self.k, _NOISE_BLOCK)
             while self._noise_block_index < block:
-                self._noise = self._rng.standard_normal((_NOISE_BLOCK, 6))
+                # the block scaled once: the same products as per sample
+                self._noise = self._noise_std * self._rng.standard_normal((_NOISE_BLOCK, 6))
                 self._noise_block_index += 1
             if block < self._noise_block_index:   # pragma: no cover - only after manual k edits
                 raise RuntimeError("Plant.sample: noise sequence out of order")
-            xs = xs + self._noise_std * self._noise[row]
+            xs += self._noise[row]
         if self._quant > 0.0:
-            xs = np.round(xs / self._quant) * self._quant
+            xs /= self._quant
+            np.rint(xs, out=xs)                   # what np.round does for 0 decimals
+            xs *= self._quant
         self._sample = xs
         self._sample_k = self.k
         return xs.copy()
@@ -467,19 +525,20 @@ class Plant:
             Generalised disturbance force at B (N, N m), held over this period.
         """
         i_ref = np.asarray(i_ref, dtype=float)
-        if i_ref.shape != (10,) or not np.isfinite(i_ref).all():
+        # a sum is finite only if every element is (the elementwise check for overflowing sums)
+        if i_ref.shape != (10,) or not (math.isfinite(sum(i_ref.tolist()))
+                                        or np.isfinite(i_ref).all()):
             raise ValueError(f"Plant.step: i_ref must be 10 finite currents (A), got {i_ref!r}")
-        lim = self._limit
-        i_ref = np.minimum(np.maximum(i_ref, -lim), lim)
+        i_ref = np.minimum(np.maximum(i_ref, self._neg_limit), self._limit)
+        f = None
         if f_disturbance_q is not None:
             f = np.asarray(f_disturbance_q, dtype=float)
-            if f.shape != (5,) or not np.isfinite(f).all():
+            f_list = f.tolist() if f.shape == (5,) else None
+            if f_list is None or not (math.isfinite(sum(f_list)) or np.isfinite(f).all()):
                 raise ValueError("Plant.step: f_disturbance_q must be 5 finite values "
                                  f"(N, N m), got {f!r}")
-            if not f.any():
+            if not any(f_list):
                 f = None
-        else:
-            f = None
         z = self._z
         n = self._n
         if self._delay:
@@ -496,41 +555,43 @@ class Plant:
         """The period without bearing contact, if none is found at its start or at the predicted
         end (else False, nothing changed).  Predictor-corrector:
         ``x* = Phi x + Gamma u + Gamma_0 g(x)``, ``x' = x* + Gamma_1 (g(x*) - g(x))`` with
-        ``g = F_hyb - F_lin`` (folded into the matrices, see ``_discretise``)."""
+        ``g = F_hyb - F_lin`` (folded into the matrices, see ``_discretise``), on the buffer U
+        (``_build_free_step``)."""
         z = self._z
         n = self._n
-        d = self._free
         gap_limit = self._gap_limit
-        zs = self._zs
+        below = self._below
+        # the disturbance held over the period (zeros when there is none)
+        if f is not None:
+            self._f_slot[:] = f
+            self._f_held = True
+        elif self._f_held:
+            self._f_slot[:] = 0.0
+            self._f_held = False
         if self._nonlinear:
-            v = self._K @ z
-            if (v[20:] <= gap_limit).any():
+            v, ratio, gap = self._v, self._v_ratio, self._v_gap
+            self._K.dot(z, out=v)                 # [H0 + i, H0 - i, k1 - d, k2 + d] of (8)
+            if np.less_equal(gap, gap_limit, out=below).any():
                 return False
-            r2 = v[:20] / v[20:]
-            r2 *= r2
-            xs = d.pz @ z + d.pr @ r2
-            if f is not None:
-                xs += d.pf @ f
-            zs[:n] = xs
-            zs[n + 1:] = z[n + 1:]
-            vs = self._K @ zs
-            if (vs[20:] <= gap_limit).any():
+            np.divide(ratio, gap, out=self._r2)
+            np.square(self._r2, out=self._r2)
+            self._p_free.dot(self._u_pred, out=self._zs_x)             # predictor x*
+            self._zs_in[:] = z[n + 1:]
+            self._K.dot(self._zs, out=v)
+            if np.less_equal(gap, gap_limit, out=below).any():
                 return False
-            r2s = vs[:20] / vs[20:]
-            r2s *= r2s
-            r2s -= r2
-            xs += d.qr @ r2s - d.qx @ (xs - z[:n])
+            np.divide(ratio, gap, out=self._r2s)
+            np.square(self._r2s, out=self._r2s)
+            self._q_free.dot(self._u, out=self._x_next)                # corrector
+            z[:n] = self._x_next
         else:
             if (self._K_gap @ z <= gap_limit).any():
                 return False
-            xs = d.pz @ z
-            if f is not None:
-                xs += d.pf @ f
-            zs[:n] = xs
-            zs[n + 1:] = z[n + 1:]
-            if (self._K_gap @ zs <= gap_limit).any():
+            self._p_free.dot(self._u_pred, out=self._zs_x)
+            self._zs_in[:] = z[n + 1:]
+            if (self._K_gap @ self._zs <= gap_limit).any():
                 return False
-        z[:n] = xs
+            z[:n] = self._zs_x
         return True
 
     def _advance(self, z, disc: _Step, f):
