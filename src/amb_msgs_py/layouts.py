@@ -16,13 +16,16 @@ The control path uses the serialized form directly (``serialize`` / ``unpack_ser
 fixed layout the CDR bytes of a message are a constant prefix (encapsulation, ``layout``, data
 length) followed by the float64 data, so packing is one concatenation and validating is one
 prefix comparison.  The bytes are exactly what ``rclpy.serialization.serialize_message`` gives,
-so ordinary subscribers see ordinary messages.
+so ordinary subscribers see ordinary messages.  The header goes through ``struct`` (three floats
+are cheaper there than through a numpy array) and the finite check of a received message is one
+Python sum over its floats (docs/performance.md).
 """
 
 from __future__ import annotations
 
 import array
 import math
+import struct
 from dataclasses import dataclass, field
 from typing import NamedTuple
 
@@ -32,6 +35,7 @@ from std_msgs.msg import Float64MultiArray, MultiArrayDimension, MultiArrayLayou
 
 HEADER = (("seq", "1"), ("t_sample", "s"), ("t_origin_wall", "s"))
 HEADER_SIZE = len(HEADER)
+_HEADER_STRUCT = struct.Struct("<3d")      # CDR data is little endian (the prefix says so)
 
 DOF = ("dx", "dy", "dz", "phi_x", "phi_y")
 DOF_UNITS = ("m", "m", "m", "rad", "rad")
@@ -81,6 +85,9 @@ class TopicLayout:
     size: int = field(init=False)
     _prefix: bytes = field(init=False, repr=False)
     _checked_spans: tuple = field(init=False, repr=False)
+    _raw_size: int = field(init=False, repr=False)
+    _spans: tuple = field(init=False, repr=False)
+    _all: struct.Struct = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
         all_elements = HEADER + self.elements
@@ -104,6 +111,11 @@ class TopicLayout:
         object.__setattr__(self, "_prefix", prefix)
         object.__setattr__(self, "_checked_spans",
                            ((0, after_label), (after_label + pad4, after_counts)))
+        # the same for `unpack_serialized`: the expected bytes of each span and where it starts
+        object.__setattr__(self, "_raw_size", len(prefix) + 8 * n)
+        object.__setattr__(self, "_spans", tuple((prefix[a:b], a)
+                                                 for a, b in self._checked_spans))
+        object.__setattr__(self, "_all", struct.Struct(f"<{n}d"))
 
     @property
     def names(self) -> tuple[str, ...]:
@@ -137,22 +149,35 @@ class TopicLayout:
     def serialize(self, values: np.ndarray, seq: int, t_sample: float,
                   t_origin_wall: float) -> bytes:
         """CDR bytes of ``pack(values, ...)`` (what ``Publisher.publish`` accepts), fast."""
-        payload = self._payload(values)
-        header = np.array((seq, t_sample, t_origin_wall), dtype=np.float64)
-        return b"".join((self._prefix, header.tobytes(), payload.tobytes()))
+        if not (type(values) is np.ndarray and values.dtype == np.float64
+                and values.shape == (self.size,)):
+            values = self._payload(values)
+        return b"".join((self._prefix, _HEADER_STRUCT.pack(seq, t_sample, t_origin_wall),
+                         values.tobytes()))
 
     def unpack_serialized(self, raw: bytes, check_finite: bool = True) -> Sample:
         """Validate CDR bytes of a message of this layout and return its :class:`Sample`."""
-        prefix = self._prefix
-        if len(raw) != len(prefix) + 8 * (HEADER_SIZE + self.size) or any(
-                raw[a:b] != prefix[a:b] for a, b in self._checked_spans):
+        if type(raw) is not bytes:
+            raw = bytes(raw)
+        (label, at_label), (counts, at_counts) = self._spans
+        if (len(raw) != self._raw_size or not raw.startswith(label, at_label)
+                or not raw.startswith(counts, at_counts)):
             try:  # not ours: deserialize to say exactly what is wrong
                 msg = deserialize_message(raw, Float64MultiArray)
             except Exception as err:
                 raise LayoutError(f"{self.name}: not a Float64MultiArray ({err})") from err
             return self.unpack(msg, check_finite)
-        data = np.frombuffer(raw, dtype=np.float64, offset=len(prefix))
-        return self._checked(data, check_finite)
+        offset = len(self._prefix)
+        every = self._all.unpack_from(raw, offset)
+        # A sum is finite only if every element is (inf - inf is nan): the elementwise check
+        # (with the names of the bad elements) only when it is not.
+        if check_finite and not math.isfinite(sum(every)):
+            return self._checked(np.frombuffer(raw, dtype=np.float64, offset=offset), True)
+        seq, t_sample, t_origin = every[0], every[1], every[2]
+        if seq < 0 or seq != int(seq):
+            raise LayoutError(f"{self.name}: seq must be a non-negative integer, got {seq!r}")
+        return Sample(int(seq), t_sample, t_origin,
+                      np.frombuffer(raw, dtype=np.float64, offset=offset + 8 * HEADER_SIZE))
 
     def unpack(self, msg: Float64MultiArray, check_finite: bool = True) -> Sample:
         """Validate ``msg`` (length, labels, finite values) and return its :class:`Sample`."""
