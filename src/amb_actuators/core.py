@@ -74,6 +74,8 @@ class ActuatorAllocator:
         a4, b = np.diag(4.0 * self._a), np.diag(self._two_a_h0)
         self._ab = np.block([[a4, -a4], [b, b]])
         self._n = n
+        self._reachable = np.ones(n, dtype=bool)
+        self._all_reachable = self._reachable.tobytes()
 
     def currents(self, f_q, q):
         """Coil current references and which coils saturate.
@@ -120,7 +122,9 @@ class ActuatorAllocator:
         disc = beta * beta
         disc += alpha4 * force
         limit = self._limit
-        if disc.min() >= 0.0:          # every pair reaches its force (the usual case)
+        # every pair reaches its force (the usual case): disc >= 0 everywhere (the bytes of the
+        # bool array against all-true: a numpy reduction costs three times as much)
+        if np.greater_equal(disc, 0.0, out=self._reachable).tobytes() == self._all_reachable:
             current = force2 / (beta + np.sqrt(disc))                        # inverse of (8)
             clipped = np.minimum(np.maximum(current, self._neg_limit), limit)
             saturated = clipped != current

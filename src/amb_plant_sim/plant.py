@@ -317,6 +317,7 @@ class Plant:
         self._v_ratio, self._v_gap = self._v[:20], self._v[20:]
         self._x_next = np.zeros(n)
         self._below = np.zeros(20, dtype=bool)
+        self._no_contact_bytes = self._below.tobytes()
         self._f_held = False
 
     def _continuous(self, contact: np.ndarray):
@@ -568,17 +569,20 @@ class Plant:
         elif self._f_held:
             self._f_slot[:] = 0.0
             self._f_held = False
+        # "any gap at its bearing": the bytes of the bool array against zeros (a numpy
+        # reduction such as .any() costs three times as much for 20 values)
+        none = self._no_contact_bytes
         if self._nonlinear:
             v, ratio, gap = self._v, self._v_ratio, self._v_gap
             self._K.dot(z, out=v)                 # [H0 + i, H0 - i, k1 - d, k2 + d] of (8)
-            if np.less_equal(gap, gap_limit, out=below).any():
+            if np.less_equal(gap, gap_limit, out=below).tobytes() != none:
                 return False
             np.divide(ratio, gap, out=self._r2)
             np.square(self._r2, out=self._r2)
             self._p_free.dot(self._u_pred, out=self._zs_x)             # predictor x*
             self._zs_in[:] = z[n + 1:]
             self._K.dot(self._zs, out=v)
-            if np.less_equal(gap, gap_limit, out=below).any():
+            if np.less_equal(gap, gap_limit, out=below).tobytes() != none:
                 return False
             np.divide(ratio, gap, out=self._r2s)
             np.square(self._r2s, out=self._r2s)
