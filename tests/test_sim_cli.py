@@ -70,3 +70,27 @@ def test_ideal_plant_equilibrium_start_is_at_rest():
     """The equilibrium start: no step, no noise -> the table stays at the operating point."""
     r = simulate(plant="ideal", duration_s=0.1)
     assert np.max(np.abs(r.q)) < 0.05e-6
+
+
+@pytest.mark.parametrize("t_sigma", [4e-3, 6e-3, 8e-3])
+def test_ideal_plant_is_the_papers_16_like_the_linear_one(t_sigma):
+    """`--plant ideal` (the Plant with linear force law, linear allocation, no small time
+    constants, no delay, no noise) answers a step as `--plant linear` ((16) in q coordinates)
+    does: the same loop, so the same response, near (21)'s 8 % overshoot."""
+    runs = {plant: simulate(plant=plant, ref_step=40e-6, t_sigma_s=t_sigma, duration_s=0.25)
+            for plant in ("ideal", "linear")}
+    q = {plant: r.q[:, 2] / 40e-6 for plant, r in runs.items()}
+    assert np.sqrt(np.mean((q["ideal"] - q["linear"]) ** 2)) < 0.01
+    for r in runs.values():
+        assert r.summary["outcome"] == "stable"
+        assert 0.05 < r.summary["overshoot"] < 0.10
+
+
+@pytest.mark.parametrize("args, outcome, status", [
+    (["--ref-step", "20e-6"], "stable", 0),
+    (["--force-step", "-30000"], "contact", 3),     # pushed onto the bearing, the loop is stable
+    (["--estimator", "direct"], "unstable", 4),     # diverges on the full plant (docs/control.md)
+])
+def test_amb_sim_tells_the_three_outcomes_apart(args, outcome, status, capsys):
+    assert cli.main(["sim", *args]) == status
+    assert json.loads(capsys.readouterr().out)["outcome"] == outcome

@@ -13,8 +13,9 @@ its time series (`SimResult`), `run_scenario(**options)` the summary dict that `
 JSON. Time series follow the loop's one time convention: row k is sample k at t_k = k T_S.
 
 Outcomes (`summary["outcome"]`, and the exit code of `amb sim`): "stable"; "contact" (the
-amplitude reached a safety bearing without a diverging oscillation before it); "unstable" (the
-motion diverged: not finite, growing, or not settling within a quarter of the clearance).
+inputs pushed the rotor onto a safety bearing, while the same loop without them is stable);
+"unstable" (the motion diverged: not finite, a growing oscillation, not settling within a
+quarter of the clearance, or a bearing touched by the loop without any input).
 """
 
 from __future__ import annotations
@@ -272,6 +273,14 @@ def simulate(scenario: Scenario | None = None, *, model=None, **options) -> SimR
                        clearance_q_m=np.asarray(model.clearance_q_m, dtype=float), wall_s=wall)
     result.summary = summarise(result, k_ref=k_ref, k_force=k_force, k_switch=k_switch,
                                simulated_s=(n + round(settle_s / t_s)) * t_s)
+    if result.summary["outcome"] == "contact":
+        # pushed onto a bearing by the inputs, or diverging on its own? The same loop without
+        # any input tells: if it is not stable either, the loop is unstable.
+        quiet = dataclasses.replace(scenario, ref_step=0.0, force_step=0.0, switch_at_s=None,
+                                    reference_signal=None, disturbance_signal=None)
+        excited = quiet != scenario
+        if not excited or simulate(quiet, model=model).summary["outcome"] != "stable":
+            result.summary["outcome"] = "unstable"
     return result
 
 
@@ -328,19 +337,12 @@ def _growing(q) -> bool:
 
 
 def classify(q, deviation, contact, clearance_q_m) -> str:
-    """"stable", "contact" or "unstable" (module docstring) of a run's q (n, 5), |q - q_ref|
-    (n, 5) and contact flags (n,)."""
+    """"stable", "contact" or "unstable" of a run's q (n, 5), |q - q_ref| (n, 5) and contact
+    flags (n,), on this run alone: "contact" here means only that a bearing was touched;
+    `simulate` decides whether the loop itself is unstable (module docstring)."""
     if not np.all(np.isfinite(q)):
         return "unstable"
-    touched = np.flatnonzero(contact)
-    if touched.size:  # diverging before the first contact, or pushed onto the bearing?
-        before = q[:touched[0]]
-        half = len(before) // 2
-        if half >= 2:
-            early = np.max(np.abs(before[:half] - before[0]), axis=0)
-            late = np.max(np.abs(before[half:] - before[0]), axis=0)
-            if np.any(late > 2.0 * early + 5e-6) and _growing(before):
-                return "unstable"
+    if np.any(contact):
         return "contact"
     tail = deviation[int(0.75 * len(q)):]
     if _growing(q) or not bool(np.all(tail < 0.25 * np.asarray(clearance_q_m))):
