@@ -578,6 +578,23 @@ class Soak:
         self._confirm_state(lambda s: int(s.values[_MODE]) == index, kind, mode)
 
     def act_workpiece(self) -> None:
+        """A workpiece change as a machine does it: land, change, lift off again. (Set down on a
+        levitating table at once, a workpiece is a load step of its weight: with the cascade's
+        integrator alone a step F moves the table by about 1.62 F T_sigma^2 / m (22), which for
+        hundreds of kilograms trips the displacement limit.)"""
+        response = self.d.trigger("land", self.args.answer_timeout)
+        if not response.success:
+            self._refuse("workpiece", None, f"land refused: {response.message}")
+            return
+        if not self.d.spin_until(lambda: self.d.machine[0] == "landed", self.args.ready_timeout):
+            raise Abort(f"not landed within {self.args.ready_timeout:g} s for a workpiece change")
+        self._change_workpiece()
+        response = self.d.trigger("levitate", self.args.answer_timeout)
+        if not response.success:
+            raise Abort(f"levitate refused after a workpiece change: {response.message}")
+        self.wait_ready("after a workpiece change")
+
+    def _change_workpiece(self) -> None:
         rng = self.rng
         if rng.random() < 0.1:
             mass, cog, inertia = 0.0, [0.0, 0.0, 0.0], [0.0, 0.0, 0.0]
@@ -626,10 +643,6 @@ class Soak:
         self.accepted["workpiece"] += 1
         self.mass_kg = mass
         self.load = load
-        # The table must settle with it and be ready again (ready_hold_s is 0.2 s).
-        if not self.d.wait_sim(0.3, self.args.ready_timeout):
-            raise Abort("simulated time does not advance after a workpiece change")
-        self.wait_ready("after a workpiece change")
 
     def act_reference(self) -> None:
         clearance = self.model.clearance_q_m
@@ -833,6 +846,8 @@ def main(argv=None) -> int:
             if not response.success:
                 raise Abort(f"levitate refused: {response.message}")
             soak.wait_ready("after levitate")
+            if "workpiece" in args.actions:  # one landing before the memory baseline: the
+                soak.act_workpiece()         # plant caches the contact steps of its first ones
             _log(f"ready at t = {d.sim_t:.3f} s; soak for {args.minutes:g} min "
                  f"(memory warm-up {warmup_s:g} s)")
             memory.start()

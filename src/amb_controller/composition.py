@@ -13,8 +13,8 @@ loop (`amb_loop`) runs per sample, so the two cannot drift apart. Per sample k (
 
 Inputs that arrive between samples (operator requests, CNC targets, parameter changes) take
 effect at the next sample; each is written to `input_log` as ``(seq, kind, value)`` with the
-sample at which it took effect, so a run of the graph can be replayed offline sample for sample
-(`replay`).
+sample at which it took effect (the last `INPUT_LOG_LENGTH`), so a run of the graph can be
+replayed offline sample for sample (`replay`).
 
 The saturation input of the supervisor's trip, the same in the graph and offline, is per DOF:
 the controller's own force limit (`Controller.last.saturated`), or a coil that carries a
@@ -25,6 +25,7 @@ here only when a pair force comes within half of its capacity at the operating g
 
 from __future__ import annotations
 
+import collections
 from typing import NamedTuple
 
 import numpy as np
@@ -42,6 +43,7 @@ from .vibration import VibrationMonitor
 __all__ = ["INITIAL_STATES", "ControllerSide", "SampleOutcome"]
 
 INITIAL_STATES = ("levitating", "landed")
+INPUT_LOG_LENGTH = 20_000
 _AIRBORNE = (MachineState.LEVITATING, MachineState.READY)
 
 
@@ -122,7 +124,8 @@ class ControllerSide:
         self.cnc_target = np.zeros(5)
         self.q_ref = np.zeros(5)  # the reference the controller got in the last sample
         self.trusted = True
-        self.input_log: list[tuple[int, str, object]] = []
+        # the last INPUT_LOG_LENGTH inputs (bounded: a CNC may stream targets for hours)
+        self.input_log: collections.deque = collections.deque(maxlen=INPUT_LOG_LENGTH)
         self.last: SampleOutcome | None = None
         self._saturated = np.zeros(5, bool)
         self._pending_settings: ControllerSettings | None = None
