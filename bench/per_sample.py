@@ -23,7 +23,9 @@ a 1 kN force step in d_z at 1/2 (so the trajectory generator and the laws see re
 ``closed_loop_step`` is `amb_loop.ClosedLoop.step` (what `amb sim` runs per sample) timed alone
 over the same scenario in cascade.
 
-Also: the serialize + unpack round trip of every control-path layout, alone.
+Also: the serialize + unpack round trip of every control-path layout, alone; with
+``--primitives`` what single numpy and Python operations on 5-vectors cost here (the reasoning
+behind docs/performance.md).
 """
 
 from __future__ import annotations
@@ -37,6 +39,7 @@ import argparse
 import json
 import sys
 import time
+import timeit
 
 import numpy as np
 
@@ -177,6 +180,48 @@ def round_trips(repeats: int = 20000) -> dict:
     return out
 
 
+PRIMITIVES = (
+    ("a + b (5-vectors)", "a + b"),
+    ("np.add(a, b, out=c)", "np.add(a, b, out=c)"),
+    ("np.minimum(np.maximum(a, -b), b)", "np.minimum(np.maximum(a, lo), b)"),
+    ("np.clip(a, lo, b)", "np.clip(a, lo, b)"),
+    ("m5 @ a (matmul, 5x5)", "m5 @ a"),
+    ("np.dot(m5, a)", "np.dot(m5, a)"),
+    ("m5.dot(a)", "m5.dot(a)"),
+    ("m60.dot(x61) (60x61)", "m60.dot(x61)"),
+    ("bool20.any()", "bool20.any()"),
+    ("bool20.tobytes() != zeros20", "bool20.tobytes() != zeros20"),
+    ("a.sum()", "a.sum()"),
+    ("math.isfinite(sum(a.tolist()))", "math.isfinite(sum(a.tolist()))"),
+    ("np.isfinite(a).all()", "np.isfinite(a).all()"),
+    ("a.tolist()", "a.tolist()"),
+    ("np.array(list5, float)", "np.array(l5, float)"),
+    ("a.copy()", "a.copy()"),
+    ("c[:] = a", "c[:] = a"),
+    ("[x + y for x, y in zip(l5, m5l)]", "[x + y for x, y in zip(l5, m5l)]"),
+    ("min(max(x, -1.0), 1.0) (builtins)", "min(max(x, -1.0), 1.0)"),
+    ("1.0 if x > 1.0 else (-1.0 if x < -1.0 else x)", "1.0 if x > 1.0 else (-1.0 if x < -1.0 else x)"),
+    ("struct.pack('<3d', ...)", "st.pack(1.0, 2.0, 3.0)"),
+    ("np.array((1.0, 2.0, 3.0)).tobytes()", "np.array((1.0, 2.0, 3.0)).tobytes()"),
+)
+
+
+def primitives() -> dict:
+    import math
+    import struct
+    rng = np.random.default_rng(0)
+    env = {"np": np, "math": math, "a": rng.random(5), "b": rng.random(5) + 1.0,
+           "lo": -(rng.random(5) + 1.0), "c": np.zeros(5), "m5": rng.random((5, 5)),
+           "m60": rng.random((60, 61)), "x61": rng.random(61), "bool20": np.zeros(20, bool),
+           "zeros20": bytes(20), "l5": [0.1] * 5, "m5l": [0.2] * 5, "x": 0.3,
+           "st": struct.Struct("<3d")}
+    out = {}
+    for label, stmt in PRIMITIVES:
+        best = min(timeit.repeat(stmt, globals=env, number=20000, repeat=7)) / 20000
+        out[label] = round(best * 1e9)
+    return out
+
+
 STAGE_ORDER = ("control_path", "sensors", "SensorTransform.update", "controller",
                "ControllerSide.step", "Controller.update", "Supervisor.update",
                "VibrationMonitor.push", "actuators", "ActuatorAllocator.currents",
@@ -206,7 +251,13 @@ def main(argv=None) -> int:
     parser.add_argument("--samples", type=int, default=10000)
     parser.add_argument("--modes", default=",".join(MODES))
     parser.add_argument("--table", action="store_true", help="also a markdown table on stderr")
+    parser.add_argument("--primitives", action="store_true",
+                        help="only the cost of single operations (ns, best of 7)")
     args = parser.parse_args(argv)
+    if args.primitives:
+        print(json.dumps({"cpu_count": os.cpu_count(), "numpy": np.__version__,
+                          "primitives_ns": primitives()}, indent=1))
+        return 0
     model = load_table(config_path(args.config))
     report = {"config": args.config, "samples": args.samples, "cpu_count": os.cpu_count(),
               "numpy": np.__version__, "graph": {}}
