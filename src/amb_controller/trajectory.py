@@ -92,9 +92,10 @@ class TrajectoryGenerator:
         # rounding tolerance for "at the target" (far below any physical resolution)
         self._eps = 1e-12 * np.maximum(np.maximum(np.abs(q_min), np.abs(q_max)),
                                        np.maximum(q_max - q_min, 1e-300))
-        # per DOF constants of `step` as floats: (a T, v_max, a T^2, eps)
+        # per DOF constants of `step` as floats: (a T, v_max, a T^2, eps, q_min, q_max)
         self._dof = list(zip(self._a_step.tolist(), v_max.tolist(),
-                             (self._a_step * t).tolist(), self._eps.tolist()))
+                             (self._a_step * t).tolist(), self._eps.tolist(), q_min.tolist(),
+                             q_max.tolist()))
         start = np.where((q_min <= 0.0) & (q_max >= 0.0), 0.0, 0.5 * (q_min + q_max))
         self.reset(start)
 
@@ -139,8 +140,8 @@ class TrajectoryGenerator:
         t = self.sample_time_s
         q_next, v_next, a_next = [], [], []
         # per DOF in floats (numpy's call overhead would dominate these few values)
-        for q, v, target, (a_step, v_max, unit, eps) in zip(self._q, self._v, self._target,
-                                                             self._dof):
+        for q, v, target, (a_step, v_max, unit, eps, q_lo, q_hi) in zip(
+                self._q, self._v, self._target, self._dof):
             e = target - q
             distance = abs(e)
             # v_stop(e): the largest v >= 0 for which q += T v followed by braking v -= a T
@@ -159,6 +160,8 @@ class TrajectoryGenerator:
             # the exact stopping speed lands on the target; rounding may leave it a hair off
             if abs(target - q_new) <= eps:
                 q_new = target
+            # braking onto a target at the range's end can pass it by an ulp: never the range
+            q_new = q_hi if q_new > q_hi else (q_lo if q_new < q_lo else q_new)  # noqa: FURB136
             q_next.append(q_new)
             v_next.append(v_new)
             a_next.append((v_new - v) / t)
