@@ -7,6 +7,7 @@ file (``--ros-args --params-file config/rtp1.yaml``); a missing one is reported 
 
 from __future__ import annotations
 
+import math
 import sys
 from collections.abc import Iterable
 
@@ -41,8 +42,18 @@ class RefusalsLogged:
 
     - An integer is accepted wherever a double is meant (``ros2 param set ... mass_kg 500``),
       and integer arrays where double arrays are.
+    - A number that arrives as text is read as the number it spells where a double is meant:
+      ``ros2 param set`` and ``ros2 param load`` turn their text into a value by YAML 1.1,
+      which reads ``1e-06`` (Python's own spelling of 0.000001, so also ``ros2 param dump``'s)
+      as a string, and a list of such numbers as a string array or a string.  An empty list
+      (which they send as a bool array) is an empty array of the parameter's own type.
     - Every element of an array parameter is checked against its spec's range (a ROS
       descriptor's range covers only scalars).
+    - A read-only (start-up) parameter set to the value it already has is accepted and changes
+      nothing, so that ``ros2 param load`` of a ``ros2 param dump`` succeeds for every
+      parameter; any other value is refused with the reason and the value in force (it is set
+      at start-up: the params file or ``--ros-args -p``).  ``ros2 param describe`` still shows
+      it read-only.
     - Every refused change is logged with its reason and counted: ``ros2 param set`` (the
       SetParameters service), ``SetParametersAtomically`` and the node's own ``set_parameters``
       all end in ``set_parameters_atomically``; refusals by rclpy itself (wrong type, out of
@@ -58,19 +69,33 @@ class RefusalsLogged:
     def set_parameters_atomically(self, parameter_list) -> SetParametersResult:
         specs = getattr(self, _SPECS, {})
         parameter_list = [_coerced(specs.get(p.name), p) for p in parameter_list]
+        changes = []
         for p in parameter_list:
             reason = _element_range_violation(specs.get(p.name), p)
+            if not reason and self._read_only(p.name):
+                current = self.get_parameter(p.name)
+                if _same_value(current, p):
+                    continue  # a start-up parameter set to the value it has: nothing to do
+                reason = (f"{p.name} is read-only: it is set at start-up (params file or "
+                          f"--ros-args -p) and is {_plain(current.value)!r}; restart the node "
+                          "to change it")
             if reason:
                 self._parameter_refused(parameter_list, reason)
                 return SetParametersResult(successful=False, reason=reason)
+            changes.append(p)
+        if not changes:
+            return SetParametersResult(successful=True, reason=_UNCHANGED)
         try:
-            result = super().set_parameters_atomically(parameter_list)
+            result = super().set_parameters_atomically(changes)
         except ParameterNotDeclaredException as err:
             self._parameter_refused(parameter_list, f"not declared: {err}")
             raise
         if not result.successful:
             self._parameter_refused(parameter_list, result.reason)
         return result
+
+    def _read_only(self, name: str) -> bool:
+        return self.has_parameter(name) and self.describe_parameter(name).read_only
 
     def _parameter_refused(self, parameter_list, reason: str) -> None:
         text = ", ".join(f"{p.name}={_plain(p.value)!r}" for p in parameter_list)
@@ -84,15 +109,68 @@ _SPECS = "_amb_parameter_specs"
 _DOUBLES = ("double", "double_or_double_array")
 
 
+_UNCHANGED = "unchanged: read-only, set at start-up, and already this value"
+_ARRAYS = (Parameter.Type.BYTE_ARRAY, Parameter.Type.BOOL_ARRAY, Parameter.Type.INTEGER_ARRAY,
+           Parameter.Type.DOUBLE_ARRAY, Parameter.Type.STRING_ARRAY)
+
+
 def _coerced(spec, p: Parameter) -> Parameter:
+    """``p`` as the type its spec means, where it spells a value of that type (see above)."""
     if spec is None:
         return p
+    double_array = spec.type in ("double_array", "double_or_double_array")
+    if p.type_ in _ARRAYS and len(p.value) == 0 and spec.type.endswith("array"):
+        return Parameter(p.name, _TYPES[spec.type if spec.type != "double_or_double_array"
+                                        else "double_array"], [])
     if p.type_ == Parameter.Type.INTEGER and spec.type in _DOUBLES:
         return Parameter(p.name, Parameter.Type.DOUBLE, float(p.value))
-    if p.type_ == Parameter.Type.INTEGER_ARRAY and spec.type in ("double_array",
-                                                                 "double_or_double_array"):
+    if p.type_ == Parameter.Type.INTEGER_ARRAY and double_array:
         return Parameter(p.name, Parameter.Type.DOUBLE_ARRAY, [float(v) for v in p.value])
+    if p.type_ == Parameter.Type.STRING_ARRAY and double_array:
+        numbers = _numbers(p.value)
+        if numbers is not None:
+            return Parameter(p.name, Parameter.Type.DOUBLE_ARRAY, numbers)
+    if p.type_ == Parameter.Type.STRING:
+        text = p.value.strip()
+        if spec.type in _DOUBLES and _numbers([text]) is not None:
+            return Parameter(p.name, Parameter.Type.DOUBLE, float(text))
+        if double_array and text.startswith("[") and text.endswith("]"):
+            numbers = _numbers(text[1:-1].split(",")) if text[1:-1].strip() else []
+            if numbers is not None:
+                return Parameter(p.name, Parameter.Type.DOUBLE_ARRAY, numbers)
     return p
+
+
+def _numbers(texts) -> list[float] | None:
+    """The floats that ``texts`` spell (``1e-06``, ``-2``, ``.inf``), or None."""
+    out = []
+    for text in texts:
+        text = text.strip().lower()
+        text = {".inf": "inf", "+.inf": "inf", "-.inf": "-inf", ".nan": "nan"}.get(text, text)
+        if not text or "_" in text:
+            return None
+        try:
+            out.append(float(text))
+        except ValueError:
+            return None
+    return out
+
+
+def _same_value(current: Parameter, new: Parameter) -> bool:
+    """Whether ``new`` holds the value ``current`` has (NaN equal to NaN, empty to empty)."""
+    a, b = _plain(current.value), _plain(new.value)
+    if isinstance(a, list) and isinstance(b, list) and not a and not b:
+        return True
+    if current.type_ != new.type_:
+        return False
+    if isinstance(a, list):
+        return len(a) == len(b) and all(_same_scalar(x, y) for x, y in zip(a, b))
+    return _same_scalar(a, b)
+
+
+def _same_scalar(x, y) -> bool:
+    return x == y or (isinstance(x, float) and isinstance(y, float)
+                      and math.isnan(x) and math.isnan(y))
 
 
 def _element_range_violation(spec, p: Parameter) -> str:
