@@ -63,6 +63,7 @@ class ActuatorSide:
         self.asked = False                      # ... because the controller asked for them
         self.last_currents: np.ndarray | None = None
         self.saturated = np.zeros(10, bool)
+        self._none_saturated = bytes(self.allocator.force_pair_n.size)   # all False
         self._poses: dict[int, np.ndarray] = {}
         self._q = np.zeros(5)
         self._position_seq = -1
@@ -108,10 +109,14 @@ class ActuatorSide:
         fired = self._watchdog(seq)
         if seq > self._position_seq:
             self._position_seq = seq
-            self._q = np.array(q, dtype=float)
-            self._poses[seq] = self._q
-            if len(self._poses) > _POSES_KEPT:
-                del self._poses[min(self._poses)]
+            # a copy of the caller's array (ndarray.copy costs a third of np.array)
+            self._q = (q.copy() if type(q) is np.ndarray and q.dtype == np.float64
+                       else np.array(q, dtype=float))
+            poses = self._poses
+            poses[seq] = self._q
+            if len(poses) > _POSES_KEPT:
+                # seqs enter in increasing order: the first key is the oldest (no min())
+                del poses[next(iter(poses))]
         if self.landing_active:
             return self._landing_currents(seq), fired
         return None, fired
@@ -152,7 +157,9 @@ class ActuatorSide:
             self._count("pose_not_matched")
             q = self._q
         currents, self.saturated = self.allocator.currents(f_q, q)
-        if self.saturated.any():
+        # any coil saturated: the bytes of the bool array against all-false (a numpy
+        # reduction costs twenty times as much)
+        if self.saturated.tobytes() != self._none_saturated:
             self._count("current_saturated")
         self.last_currents = currents
         return currents, note

@@ -266,9 +266,14 @@ class ControllerSide:
             if not self.reference_shaping and out.state in _AIRBORNE:
                 q_ref, v_ref, f_ref = self.cnc_target, None, None  # as given: a step is a step
             self.q_ref = q_ref
-            command = out.force_scale * self.controller.update(
-                q, q_ref, v_ref, f_ref, reference_limit_q=out.reference_limit_q)
-            self._saturated = self.controller.last.saturated | self._coil_saturated(command, q)
+            command = self.controller.update(q, q_ref, v_ref, f_ref,
+                                             reference_limit_q=out.reference_limit_q)
+            scale = out.force_scale
+            if scale != 1.0:  # (x 1.0 is exact: the usual case skips the product)
+                command = scale * command
+            saturated = self.controller.last.saturated
+            coil = self._coil_saturated(command, q)
+            self._saturated = saturated if coil is None else saturated | coil
         else:
             command = np.zeros(5)
             self._saturated = np.zeros(5, bool)
@@ -291,14 +296,20 @@ class ControllerSide:
         self._limit = np.array(model.current_limit_a, dtype=float)
         lo, hi = force_increment_range(model.d_op_m, self._limit, *self._law)
         self._near = 0.5 * np.minimum(-lo, hi)
+        self._near_list = self._near.tolist()
         self._gap = (np.array(model.d_op_m), np.array(model.A_actuators), np.array(model.d_lower_m),
                      np.array(model.d_upper_m))
 
-    def _coil_saturated(self, command, q) -> np.ndarray:
-        """DOF (5,) bool whose coils cannot make `command` at the estimated pose q."""
-        f_pair = self._j_baf @ command                                          # (3)
-        if not (np.abs(f_pair) > self._near).any():
-            return np.zeros(5, bool)
+    def _coil_saturated(self, command, q) -> np.ndarray | None:
+        """DOF (5,) bool whose coils cannot make `command` at the estimated pose q; None when
+        no pair force comes within half of its capacity (the usual case, decided on floats:
+        a numpy reduction on 10 values costs more than the comparisons)."""
+        f_pair = self._j_baf.dot(command)                                       # (3)
+        for f, near in zip(f_pair.tolist(), self._near_list):
+            if f > near or f < -near:
+                break
+        else:
+            return None
         d_op, a_act, d_lo, d_hi = self._gap
         d = np.clip(d_op + a_act @ np.asarray(q, dtype=float), d_lo, d_hi)
         lo, hi = force_increment_range(d, self._limit, *self._law)

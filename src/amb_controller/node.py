@@ -101,6 +101,7 @@ NODE_PARAMETERS = (
 _RECORD_COLUMNS = (("seq", "t_s") + tuple(f"q_{n}" for n in DOF) + tuple(f"ref_{n}" for n in DOF)
                    + tuple(f"F_{n}" for n in FORCE) + ("state",))
 _COMMANDS = ("levitate", "land", "emergency_land", "reset_fault")
+_STATE_INDEX = {MachineState(name): index for index, name in enumerate(MACHINE_STATES)}
 
 
 class ControllerNode(params.RefusalsLogged, Node):
@@ -134,6 +135,8 @@ class ControllerNode(params.RefusalsLogged, Node):
                                        values["pre_fault_s"], _RECORD_COLUMNS)
         self._stats = LoopStatistics()
         self._last_command = None
+        self._command_payload = np.zeros(COMMAND.size)
+        self._record_row = np.zeros(len(_RECORD_COLUMNS))
 
         group = FastPathGroup() if fast_path else None
         self._command_pub = self.create_publisher(Float64MultiArray, "controller/command",
@@ -209,16 +212,22 @@ class ControllerNode(params.RefusalsLogged, Node):
             if result.output is None:
                 self._publish_machine_state()
             return
-        self._last_command = COMMAND.serialize(
-            np.append(result.command, float(result.landing_currents)), sample.seq,
-            sample.t_sample, sample.t_origin_wall)
+        payload = self._command_payload   # serialize copies it: one buffer serves every sample
+        payload[:5] = result.command
+        payload[5] = 1.0 if result.landing_currents else 0.0
+        self._last_command = COMMAND.serialize(payload, sample.seq, sample.t_sample,
+                                               sample.t_origin_wall)
         self._command_pub.publish(self._last_command)
         self._stats.record_compute(time.perf_counter() - t0)
         out = result.output
-        q = sample.values[:5]
-        self._recorder.append(np.concatenate(((sample.seq, sample.t_sample), q, out.q_ref,
-                                              result.command,
-                                              (MACHINE_STATES.index(out.state),))))
+        row = self._record_row            # the recorder copies it into its ring
+        row[0] = sample.seq
+        row[1] = sample.t_sample
+        row[2:7] = sample.values[:5]
+        row[7:12] = out.q_ref
+        row[12:17] = result.command
+        row[17] = _STATE_INDEX[out.state]
+        self._recorder.append(row)
         if result.changed:
             self._on_events(out, sample, entered_fault=result.entered_fault)
         if sample.seq % self._state_decimation == 0:

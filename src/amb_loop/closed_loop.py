@@ -52,6 +52,12 @@ __all__ = ["PLANTS", "STATES", "ClosedLoop", "LoopRecord", "ideal_plant_options"
 
 PLANTS = ("full", "ideal", "linear")
 STATES = tuple(MachineState)
+_STATE_INDEX = {state: index for index, state in enumerate(STATES)}
+# shared read-only rows of the record (a sample without a measurement or a command)
+_ZEROS = np.zeros(5)
+_ZEROS.flags.writeable = False
+_NANS = np.full(5, np.nan)
+_NANS.flags.writeable = False
 
 
 def ideal_plant_options(seed: int = 0) -> PlantOptions:
@@ -277,11 +283,12 @@ class ClosedLoop:
         plant, side, k = self.plant, self.side, self.plant.k
         for kind, value in self._scheduled.pop(k, ()):
             side.replay(kind, value)
-        f_dist = np.zeros(5) if f_dist is None else np.asarray(f_dist, dtype=float)
+        f_dist = _ZEROS if f_dist is None else np.asarray(f_dist, dtype=float)
         q_true, dq_true = plant.q, plant.dq
-        coil, contact = plant.coil_current, bool(np.any(plant.contact_force_q != 0.0))
-        q_c = np.full(5, np.nan)
-        f_q = np.zeros(5)
+        # any contact force (floats: a numpy reduction on 5 values costs ten times as much)
+        coil, contact = plant.coil_current, any(plant.contact_force_q.tolist())
+        q_c = _NANS
+        f_q = _ZEROS
         self._answered = False
         if self.sensor_silent:
             # nothing arrives; the nodes' own sample clocks notice (realtime watchdogs)
@@ -310,9 +317,10 @@ class ClosedLoop:
                     for text in out.output.events:
                         self._note(text)
         i_ref = self._i_ref if self.coil_fault is None else self.coil_fault(k, self._i_ref)
-        self._rows.append((k, STATES.index(side.state), q_true, dq_true, self._q_meas, q_c,
-                           side.q_ref, f_q, f_dist, self._i_ref.copy() if self.n_act else coil, coil, contact,
-                           bool(np.any(self.actuators.saturated))))
+        saturated = self.actuators.saturated
+        self._rows.append((k, _STATE_INDEX[side.state], q_true, dq_true, self._q_meas, q_c,
+                           side.q_ref, f_q, f_dist, self._i_ref.copy() if self.n_act else coil,
+                           coil, contact, saturated.tobytes() != bytes(saturated.size)))
         if self.meter is not None:
             self.meter.before()
         plant.step(i_ref, f_dist)
@@ -320,8 +328,8 @@ class ClosedLoop:
             for touch in self.meter.after(f_dist):
                 if touch.speed_m_s >= 1e-6:     # a resting contact re-closing is not an event
                     name = self.model.actuator_names[touch.pair]
-                    self.events.append((touch.t_s, f"touch {name} {touch.side} at "
-                                                   f"{touch.speed_m_s * 1e3:.3f} mm/s"))
+                    text = f"touch {name} {touch.side} at {touch.speed_m_s * 1e3:.3f} mm/s"
+                    self.events.append((touch.t_s, text))
 
     def _take(self, currents, note) -> None:
         if currents is not None and not self._answered:  # the first answer to a sample acts

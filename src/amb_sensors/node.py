@@ -35,6 +35,7 @@ class SensorsNode(params.RefusalsLogged, Node):
         self._stats = LoopStatistics()
         self._monitor = SequenceMonitor()
         self._last = None
+        self._payload = np.zeros(POSITION.size)
         self._pub = self.create_publisher(Float64MultiArray, "sensors/position", CONTROL_QOS)
         self.create_subscription(Float64MultiArray, "plant_sim/gaps", self._on_gaps, CONTROL_QOS,
                                  callback_group=FastPathGroup() if fast_path else None, raw=True)
@@ -61,8 +62,11 @@ class SensorsNode(params.RefusalsLogged, Node):
             self._stats.count("gaps_missed", since - 1)
         t0 = time.perf_counter()
         q, dq = self._core.update(sample.values, samples_since_last=since)
-        self._last = POSITION.serialize(np.concatenate((q, dq)), sample.seq, sample.t_sample,
-                                   sample.t_origin_wall)
+        payload = self._payload          # serialize copies it: one buffer serves every sample
+        payload[:5] = q
+        payload[5:] = dq
+        self._last = POSITION.serialize(payload, sample.seq, sample.t_sample,
+                                        sample.t_origin_wall)
         self._pub.publish(self._last)
         self._stats.record_compute(time.perf_counter() - t0)
 
