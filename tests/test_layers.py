@@ -1,14 +1,17 @@
 """The layers of docs/DESIGN.md, checked on the imports of every module (ast, nothing imported):
 
     1 messages and model   amb_msgs_py, amb_model
-    2 numerical cores      amb_plant_sim, amb_sensors, amb_actuators, amb_controller (not node.py)
+    2 numerical cores      amb_plant_sim, amb_sensors, amb_actuators, amb_controller (not node.py),
+                           amb_hardware (the driver contract, calibration, safety, UDP transport)
     3 the pure closed loop amb_loop        |  ROS glue  amb_ros     (neither imports the other)
+                           amb_hardware.sim, amb_hardware.emulator: the plant behind the contract
     4 node adapters        amb_<package>/node.py
     5 analysis             amb_analysis
     6 bringup and CLI      amb_bringup
 
 A module imports only from lower layers or from its own package; no ROS below the ROS glue
-(amb_msgs_py alone may use std_msgs and rclpy.serialization: it defines the messages); no
+and none in amb_loop or amb_hardware's pure modules (amb_msgs_py alone may use std_msgs and
+rclpy.serialization: it defines the messages); no
 private name (``_x``) of another package, in src or in the tests; no cycle between packages.
 """
 
@@ -21,13 +24,17 @@ ROOT = Path(__file__).resolve().parents[1]
 SRC = ROOT / "src"
 ROS = {"rclpy", "std_msgs", "std_srvs", "rcl_interfaces", "diagnostic_msgs", "rosgraph_msgs",
        "builtin_interfaces", "lifecycle_msgs", "sensor_msgs", "geometry_msgs", "action_msgs"}
-CORES = {"amb_plant_sim", "amb_sensors", "amb_actuators", "amb_controller"}
+CORES = {"amb_plant_sim", "amb_sensors", "amb_actuators", "amb_controller", "amb_hardware"}
+#: amb_hardware's implementations over the plant: pure, above the cores they compose
+HARDWARE_ON_PLANT = {"amb_hardware.sim", "amb_hardware.emulator"}
 LAYER = {"amb_msgs_py": 1, "amb_model": 1, "amb_loop": 3, "amb_ros": 3, "amb_analysis": 5,
          "amb_bringup": 6}
 
 
 def layer_of(module: str) -> int:
     package = module.split(".")[0]
+    if module in HARDWARE_ON_PLANT:
+        return 3
     if package in CORES:
         return 4 if module.endswith(".node") else 2
     return LAYER[package]
@@ -87,7 +94,8 @@ def violations():
         for target, names, line in imports(path, module):
             where = f"{path.relative_to(ROOT)}:{line}"
             top = target.split(".")[0]
-            if top in ROS and not (own >= 3 and package != "amb_loop"):
+            pure = package == "amb_loop" or module in HARDWARE_ON_PLANT
+            if top in ROS and not (own >= 3 and not pure):
                 allowed = package == "amb_msgs_py" and (top == "std_msgs"
                                                         or target == "rclpy.serialization")
                 if not allowed:
