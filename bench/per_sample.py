@@ -95,6 +95,8 @@ def graph_emulation(model, mode: str, samples: int) -> dict:
     f_dist = np.zeros(5)
     t_s = model.sample_time_s
     last_seq = None
+    position_payload = np.zeros(POSITION.size)
+    command_payload = np.zeros(COMMAND.size)
     for k in range(samples):
         if k == samples // 4:
             side.set_target([0.0, 0.0, 20e-6, 0.0, 0.0])
@@ -111,15 +113,18 @@ def graph_emulation(model, mode: str, samples: int) -> dict:
         t2 = _ns()
         q, dq = sensors.update(g.values, samples_since_last=since)
         t3 = _ns()
-        raw_pos = POSITION.serialize(np.concatenate((q, dq)), g.seq, g.t_sample, g.t_origin_wall)
+        position_payload[:5] = q                     # as the sensors node: one buffer
+        position_payload[5:] = dq
+        raw_pos = POSITION.serialize(position_payload, g.seq, g.t_sample, g.t_origin_wall)
         t4 = _ns()
         # controller node callback
         p = POSITION.unpack_serialized(raw_pos)
         t5 = _ns()
         result = side.step(p.seq, p.values[:5], p.values[5:])
         t6 = _ns()
-        raw_cmd = COMMAND.serialize(np.append(result.command, float(result.landing_currents)),
-                                    p.seq, p.t_sample, p.t_origin_wall)
+        command_payload[:5] = result.command         # as the controller node: one buffer
+        command_payload[5] = 1.0 if result.landing_currents else 0.0
+        raw_cmd = COMMAND.serialize(command_payload, p.seq, p.t_sample, p.t_origin_wall)
         t7 = _ns()
         # actuators node callbacks: the position sample, then the command
         pa = POSITION.unpack_serialized(raw_pos)

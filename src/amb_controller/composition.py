@@ -271,7 +271,7 @@ class ControllerSide:
             scale = out.force_scale
             if scale != 1.0:  # (x 1.0 is exact: the usual case skips the product)
                 command = scale * command
-            saturated = self.controller.last.saturated
+            saturated = self.controller.saturated
             coil = self._coil_saturated(command, q)
             self._saturated = saturated if coil is None else saturated | coil
         else:

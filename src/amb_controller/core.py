@@ -41,6 +41,12 @@ def _floats(values) -> list:
 
 #: Time constant (s) of the running means the bumpless handover matches on.
 HANDOVER_AVERAGE_S = 20e-3
+_MEAN_BLOCK = 256   # samples of law inputs kept before they are folded into the running means
+
+
+def _mean_weights(alpha: float, n: int) -> np.ndarray:
+    """Weights a (1 - a)^(n-1-k), k = 0 .. n-1, of n samples in an exponential running mean."""
+    return alpha * (1.0 - alpha) ** np.arange(n - 1, -1, -1, dtype=float)
 
 
 class ControllerState(NamedTuple):
@@ -136,6 +142,7 @@ class Controller:
                                  if settings.reference_prefilter else np.ones(N_DOF))
         self._sliding = isinstance(self._law, SlidingModeLaw)
         self._average_alpha = float(1.0 - np.exp(-self.sample_time_s / HANDOVER_AVERAGE_S))
+        self._mean_weights = _mean_weights(self._average_alpha, _MEAN_BLOCK)
         # per-sample constants as floats (lists of the 5 DOF): `update` does its 5-vector
         # arithmetic on floats, where numpy's call overhead would dominate
         self._alpha_list = np.broadcast_to(self._prefilter_alpha, (N_DOF,)).tolist()
@@ -164,9 +171,28 @@ class Controller:
         self._z = z.tolist()
         # running means of (e, q_hat, v_hat, v_ref, f_ref, output, d_hat) for the handover,
         # one flat list of 7 x 5 floats
-        self._means = np.concatenate([zeros, q0, zeros, zeros, zeros, f_hold, d_hold]).tolist()
-        self.last = ControllerState(q0, q0, zeros, f_hold, zeros, np.zeros(N_DOF, bool),
-                                    z.copy(), zeros)
+        self._means = np.concatenate([zeros, q0, zeros, zeros, zeros, f_hold, d_hold])
+        self._mean_rows = []
+        self._last = ControllerState(q0, q0, zeros, f_hold, zeros, np.zeros(N_DOF, bool),
+                                     z.copy(), zeros)
+        self._last_lists = None
+        self.saturated = self._last.saturated
+
+    @property
+    def last(self) -> ControllerState:
+        """What the last `update` did (built on first access: most samples nobody asks)."""
+        lists = self._last_lists
+        if lists is not None:
+            q_filtered, q_hat, e, output, v_hat, z, s = lists
+            if s is None:
+                reference, error, integrator = np.array((q_filtered, e, z), float)
+                s = _ZEROS
+            else:
+                reference, error, integrator, s = np.array((q_filtered, e, z, s), float)
+            self._last = ControllerState(reference, q_hat, error, output, v_hat,
+                                         self.saturated, integrator, s)
+            self._last_lists = None
+        return self._last
 
     def update(self, q_meas, q_ref, v_ref=None, f_ref=None, reference_limit_q=None) -> np.ndarray:
         """One sample: generalised force command F_q (5,) from the measured q (5,) and the
@@ -219,23 +245,33 @@ class Controller:
             out.append(o)
             z_next.append(zj + t_s * ej * (1.0 if h * ej <= 0.0 else 0.0))
             saturated.append(f != o)
+        self.saturated = np.array(saturated) if True in saturated else np.zeros(N_DOF, bool)
         self._z = z_next
         self._q_filtered = q_filtered
         output = np.array(out, float)
         estimator.commit(output)
-        a = self._average_alpha
-        self._means = [m + a * (x - m) for m, x in zip(
-            self._means, e + q_h + v_h + v_ref + f_ref + out + d_hat)]
-        # the state's arrays: one conversion, rows of it (the record of this sample only)
-        if self._sliding:
-            reference, error, integrator, s = np.array(
-                (q_filtered, e, z, law.last_switch), float)
-        else:
-            reference, error, integrator = np.array((q_filtered, e, z), float)
-            s = _ZEROS
-        self.last = ControllerState(reference, q_hat, error, output, v_hat, np.array(saturated),
-                                    integrator, s)
+        rows = self._mean_rows            # folded into the running means per block
+        rows.append(e + q_h + v_h + v_ref + f_ref + out + d_hat)
+        if len(rows) >= _MEAN_BLOCK:
+            self._fold_means()
+        # the state (`last`) is built from these only when asked for
+        self._last_lists = (q_filtered, q_hat, e, output, v_hat, z,
+                            law.last_switch if self._sliding else None)
         return output
+
+    def _fold_means(self) -> None:
+        """The running means (time constant HANDOVER_AVERAGE_S) over the rows kept since the
+        last fold: m_n = (1 - a)^n m_0 + sum_k a (1 - a)^(n-1-k) x_k, one product per block
+        instead of 35 float updates per sample (the same means, rounding aside)."""
+        rows = self._mean_rows
+        n = len(rows)
+        if n == 0:
+            return
+        if n != len(self._mean_weights):
+            self._mean_weights = _mean_weights(self._average_alpha, n)
+        keep = (1.0 - self._average_alpha) ** n
+        self._means = keep * self._means + self._mean_weights.dot(np.array(rows, float))
+        rows.clear()
 
     # -- switching ------------------------------------------------------------------------------
     def apply(self, settings: ControllerSettings) -> None:
@@ -256,7 +292,8 @@ class Controller:
 
     def _switch(self, model, settings) -> None:
         old = self.settings
-        means = np.array(self._means).reshape(7, N_DOF)
+        self._fold_means()
+        means = self._means.reshape(7, N_DOF).copy()
         if settings.estimator != old.estimator:
             estimator = self._make_estimator(model, settings)
             estimator.reset(means[1], means[5])
