@@ -1,0 +1,345 @@
+"""An emulated I/O board for the example UDP transport: the plant model behind the frames of
+:mod:`amb_hardware.frames`, in its own process, on its own clock (no rclpy).
+
+``python -m amb_hardware.emulator --config rtp1 [--port P] [--step] [--landed] [--seed N]``
+binds 127.0.0.1:P (0: a free port), prints ``amb board emulator: listening on 127.0.0.1:PORT``,
+and serves until SIGINT / SIGTERM, then prints one JSON line of timing figures.
+
+- Free-running (default): every T_S of wall time the board takes sample k (the plant's sensor
+  signals, in board units by the config's calibration) and sends it to the host that spoke
+  last, then integrates one period with the newest references received (the transport's and the
+  host's latency is the computation delay; the model adds none).  A period that starts more than
+  T_S / 2 late is flagged (``STATUS_OVERRUN``); whole periods missed are integrated without being
+  sent (the host sees lost samples), as the board's clock does not wait.
+- ``--step`` (test mode): no clock; the board integrates one period when the command answering
+  its newest sample arrives (the model holds the one sample of computation delay, as the
+  simulator does in lockstep), or on a tick frame (a period without a new reference), and then
+  sends the next sample.  A repeated command makes it send its newest sample again.
+- Its own watchdog, as real amplifiers have: no new reference for ``hardware.watchdog_s`` of
+  board periods and it drives the landing currents, ``hardware.landing_s`` later it disables the
+  amplifiers, latched until the host's enable bit rises again.  References beyond a current
+  limit are clamped (``STATUS_CLAMPED``).  A table started levitating is held as it is (its state
+  frozen, like a rotor held before the amplifiers come on) until they are first enabled.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import select
+import signal
+import socket
+import subprocess
+import sys
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+import numpy as np
+
+from amb_actuators.landing import landing_currents
+from amb_model import TableModel, load_table
+from amb_model.config import load_parameters
+from amb_model.configs import DEFAULT_CONFIG, config_path
+from amb_plant_sim.plant import Plant, PlantOptions
+
+from . import frames
+from .interface import HardwareConfig
+from .sim import holding_currents
+from .udp import LOOPBACK
+
+READY_PREFIX = "amb board emulator: listening on "
+#: free-running: wake this much before a period and spin the rest (select overshoots)
+SPIN_LEAD_S = 100e-6
+_RING = 4096
+
+
+class BoardEmulator:
+    """The board (module docstring); ``poll`` handles what arrived, ``period`` is one T_S.
+
+    Parameters
+    ----------
+    model : TableModel
+    config : HardwareConfig
+        The board's own calibration (what its channels read in board units) and watchdog.
+    step_mode : bool
+    landed : bool
+    seed : int
+    port : int
+        0: any free port (see :attr:`port`).
+    """
+
+    def __init__(self, model: TableModel, config: HardwareConfig, *, step_mode: bool = False,
+                 landed: bool = False, seed: int = 0, port: int = 0) -> None:
+        self.model = model
+        self.calibration = config.calibration
+        self.step_mode = bool(step_mode)
+        self.t_s = model.sample_time_s
+        self.plant = Plant(model, PlantOptions(
+            seed=seed, command_delay_samples=None if step_mode else 0))
+        self.plant.reset(landed=landed)
+        self.watchdog_samples = config.samples(config.watchdog_s, self.t_s)
+        self.landing_samples = config.samples(config.landing_s, self.t_s) if config.landing_s \
+            else 0
+        self.landing_a = landing_currents(model)
+        self.limit_a = np.asarray(model.current_limit_a, dtype=float)
+        self.current_a = np.zeros(10) if landed else holding_currents(model)
+        self.frozen = not landed
+        self.enabled = False
+        self.host_enable = False
+        self.watchdog = "ok"
+        self.since_command = 0
+        self.landing_periods = 0
+        self.seq = 0
+        self.command_seq = -1
+        self.peer = None
+        self.pending_status = 0
+        self.counts = {"periods": 0, "overruns": 0, "missed_periods": 0, "command_missing": 0,
+                       "late_commands": 0, "corrupted_commands": 0, "stale_commands": 0,
+                       "clamped": 0, "watchdog_trips": 0, "samples_sent": 0}
+        self.sent_at = np.full(_RING, np.nan)
+        self.round_trip_s: list[float] = []
+        self.lateness_s: list[float] = []
+        sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        sock.bind((LOOPBACK, port))
+        sock.setblocking(False)
+        self.sock = sock
+        self.port = sock.getsockname()[1]
+
+    # -- frames ---------------------------------------------------------------------------------
+    def send_sample(self) -> None:
+        if self.peer is None:
+            return
+        plant, cal = self.plant, self.calibration
+        status = self.pending_status
+        status |= frames.STATUS_ENABLED if self.enabled else 0
+        status |= {"landing": frames.STATUS_WATCHDOG_LANDING,
+                   "off": frames.STATUS_WATCHDOG_OFF}.get(self.watchdog, 0)
+        status |= frames.STATUS_STEP_MODE if self.step_mode else 0
+        data = frames.encode(frames.KIND_SAMPLE, self.seq, self.seq * self.t_s,
+                             cal.gaps_raw(plant.sample()), cal.currents_raw(plant.coil_current),
+                             status)
+        self.pending_status = 0
+        self.sent_at[self.seq % _RING] = time.monotonic()
+        try:
+            self.sock.sendto(data, self.peer)
+            self.counts["samples_sent"] += 1
+        except (BlockingIOError, ConnectionRefusedError):
+            pass
+
+    def poll(self) -> None:
+        """Handle every frame that has arrived (non-blocking)."""
+        while True:
+            try:
+                data, sender = self.sock.recvfrom(2 * frames.FRAME_SIZE)
+            except (BlockingIOError, ConnectionRefusedError):
+                return
+            self.handle(data, sender)
+
+    def handle(self, data: bytes, sender) -> None:
+        try:
+            frame = frames.decode(data)
+        except frames.FrameError:
+            self.counts["corrupted_commands"] += 1
+            self.pending_status |= frames.STATUS_COMMAND_CORRUPTED
+            return
+        if frame.kind == frames.KIND_SAMPLE:
+            self.counts["corrupted_commands"] += 1
+            return
+        self.peer = sender
+        if frame.kind in (frames.KIND_HELLO, frames.KIND_COMMAND, frames.KIND_ENABLE):
+            self._enable_bit(bool(frame.status & frames.COMMAND_ENABLE))
+        if frame.kind == frames.KIND_HELLO:
+            if self.step_mode:
+                self.send_sample()
+        elif frame.kind == frames.KIND_TICK:
+            if self.step_mode:
+                self.period()
+                self.send_sample()
+        elif frame.kind == frames.KIND_COMMAND:
+            self._command(frame)
+
+    def _enable_bit(self, enable: bool) -> None:
+        rising = enable and not self.host_enable
+        self.host_enable = enable
+        if rising:
+            self.watchdog, self.since_command, self.frozen = "ok", 0, False
+            self.enabled = True
+        elif not enable:
+            self.enabled = False
+
+    def _command(self, frame: frames.Frame) -> None:
+        if frame.seq <= self.command_seq:
+            self.counts["stale_commands"] += 1
+            if self.step_mode and frame.seq == self.seq - 1:
+                self.send_sample()      # a repeated command: the answer was lost
+            return
+        if self.step_mode and frame.seq != self.seq:
+            self.counts["stale_commands"] += 1
+            return
+        sent = self.sent_at[frame.seq % _RING]
+        now = time.monotonic()
+        if np.isfinite(sent):
+            self.round_trip_s.append(now - sent)
+            if not self.step_mode and frame.seq < self.seq:
+                self.counts["late_commands"] += 1   # after the next period began
+        self.command_seq = frame.seq
+        current = self.calibration.currents_a(frame.currents)
+        if np.any(np.abs(current) > self.limit_a):
+            current = np.clip(current, -self.limit_a, self.limit_a)
+            self.counts["clamped"] += 1
+            self.pending_status |= frames.STATUS_CLAMPED
+        self.current_a = current
+        self.since_command = 0
+        if self.step_mode:
+            self.period()
+            self.send_sample()
+
+    # -- the board's clock ----------------------------------------------------------------------
+    def period(self) -> None:
+        """One period T_S: the watchdog, then the plant integrates with what drives the coils."""
+        self.counts["periods"] += 1
+        if not self.step_mode and self.command_seq < self.seq:
+            self.counts["command_missing"] += 1
+        if self.enabled:   # periods since the newest reference arrived, this one excluded
+            if self.watchdog == "ok" and self.since_command > self.watchdog_samples:
+                self.watchdog, self.landing_periods = "landing", 0
+                self.counts["watchdog_trips"] += 1
+            elif self.watchdog == "landing":
+                self.landing_periods += 1
+                if self.landing_periods >= self.landing_samples:
+                    self.watchdog, self.enabled = "off", False
+            self.since_command += 1
+        if self.watchdog == "landing" and self.enabled:
+            current = self.landing_a
+        else:
+            current = self.current_a if self.enabled else np.zeros(10)
+        if not self.frozen:
+            self.plant.step(current)
+        self.seq += 1
+
+    def run(self, stop: Callable[[], bool]) -> None:
+        """Serve until ``stop()``: free-running on the wall clock, or stepping on request."""
+        if self.step_mode:
+            while not stop():
+                select.select([self.sock], [], [], 0.05)
+                self.poll()
+            return
+        next_tick = time.monotonic() + self.t_s
+        while not stop():
+            now = time.monotonic()
+            wait = next_tick - now - SPIN_LEAD_S
+            if wait > 0:
+                if select.select([self.sock], [], [], wait)[0]:
+                    self.poll()
+                continue
+            self.poll()
+            while time.monotonic() < next_tick:   # bounded: at most SPIN_LEAD_S
+                pass
+            now = time.monotonic()
+            late = now - next_tick
+            self.lateness_s.append(late)
+            missed = int(late / self.t_s)
+            if late > 0.5 * self.t_s:
+                self.counts["overruns"] += 1
+                self.pending_status |= frames.STATUS_OVERRUN
+            for _ in range(missed):           # the board's clock does not wait
+                self.period()
+            self.counts["missed_periods"] += missed
+            next_tick += (missed + 1) * self.t_s
+            self.period()
+            self.send_sample()
+
+    def summary(self) -> dict:
+        """Timing figures: period lateness and command round trip (p50 / p99, us), counters."""
+        def percentiles(values):
+            if not values:
+                return None
+            p50, p99, top = np.percentile(np.array(values) * 1e6, [50, 99, 100])
+            return {"p50_us": round(float(p50), 1), "p99_us": round(float(p99), 1),
+                    "max_us": round(float(top), 1)}
+        periods = max(self.counts["periods"], 1)
+        return {"step_mode": self.step_mode, **self.counts,
+                "command_missing_share": self.counts["command_missing"] / periods,
+                "late_command_share": self.counts["late_commands"] / periods,
+                "period_lateness": percentiles(self.lateness_s),
+                "round_trip": percentiles(self.round_trip_s), "watchdog": self.watchdog}
+
+    def close(self) -> None:
+        self.sock.close()
+
+
+def board_from_config(config: str | Path, **options) -> BoardEmulator:
+    """A board for a shipped config name (``rtp1``) or a config file."""
+    path = config_path(config)
+    return BoardEmulator(load_table(path), HardwareConfig.from_parameters(load_parameters(path)),
+                         **options)
+
+
+def spawn(config: str | Path = DEFAULT_CONFIG, *, step_mode: bool = False, landed: bool = False,
+          seed: int = 0, timeout_s: float = 30.0) -> tuple[subprocess.Popen, int]:
+    """Start the emulator process; returns it and its port once it listens (stop it with
+    :func:`stop`)."""
+    cmd = [sys.executable, "-m", "amb_hardware.emulator", "--config", str(config), "--port", "0",
+           "--seed", str(seed)] + (["--step"] if step_mode else []) + (
+               ["--landed"] if landed else [])
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, text=True)
+    try:
+        ready, _, _ = select.select([proc.stdout], [], [], timeout_s)
+        line = proc.stdout.readline() if ready else ""
+        if not line.startswith(READY_PREFIX):
+            raise RuntimeError(f"board emulator did not start: {line!r}")
+        return proc, int(line.rsplit(":", 1)[1])
+    except BaseException:
+        stop(proc)
+        raise
+
+
+def stop(proc: subprocess.Popen, grace_s: float = 5.0) -> dict | None:
+    """SIGINT, then SIGKILL; always reaped.  Returns the emulator's summary, if it gave one."""
+    if proc.poll() is None:
+        proc.send_signal(signal.SIGINT)
+    try:
+        out, _ = proc.communicate(timeout=grace_s)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        out, _ = proc.communicate()
+    for line in reversed((out or "").splitlines()):
+        if line.startswith("{"):
+            return json.loads(line)
+    return None
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m amb_hardware.emulator",
+                                     description="Emulated I/O board of the UDP transport")
+    parser.add_argument("--config", default=str(DEFAULT_CONFIG),
+                        help="table config: a shipped name (rtp1, rtp2) or a file")
+    parser.add_argument("--port", type=int, default=0, help="UDP port on 127.0.0.1 (0: free)")
+    parser.add_argument("--step", action="store_true", help="test mode: step on request")
+    parser.add_argument("--landed", action="store_true", help="start on the safety bearings")
+    parser.add_argument("--seed", type=int, default=0, help="seed of the sensor noise")
+    parser.add_argument("--duration", type=float, default=None, metavar="S",
+                        help="stop after S seconds of wall time")
+    args = parser.parse_args(argv)
+    stopping = []
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda signum, frame: stopping.append(signum))
+    try:
+        board = board_from_config(args.config, step_mode=args.step, landed=args.landed,
+                                  seed=args.seed, port=args.port)
+    except (OSError, ValueError) as err:
+        print(f"amb board emulator: {err}", file=sys.stderr)
+        return 2
+    print(f"{READY_PREFIX}{LOOPBACK}:{board.port}", flush=True)
+    end = None if args.duration is None else time.monotonic() + args.duration
+    try:
+        board.run(lambda: bool(stopping) or (end is not None and time.monotonic() > end))
+    finally:
+        board.close()
+        print(json.dumps(board.summary()), flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

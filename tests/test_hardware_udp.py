@@ -1,0 +1,267 @@
+"""The example UDP transport: frame codec (closed form), fault detection on injected frames, the
+board emulator stepping on request (in this process and as its own process), its watchdog and
+current clamp.  No test depends on wall-clock timing: waits are bounded, arrival times injected."""
+
+import socket
+import struct
+import zlib
+from pathlib import Path
+
+import numpy as np
+import pytest
+from numpy.testing import assert_allclose, assert_array_equal
+
+from amb_actuators.landing import landing_currents
+from amb_hardware import emulator, frames
+from amb_hardware.emulator import BoardEmulator
+from amb_hardware.interface import Hardware, HardwareConfig
+from amb_hardware.sim import holding_currents
+from amb_hardware.udp import LOOPBACK, UdpBoard
+from amb_model import load_table
+from amb_plant_sim import Plant, PlantOptions
+
+ROOT = Path(__file__).resolve().parents[1]
+RTP1 = load_table(ROOT / "config" / "rtp1.yaml")
+LANDING = landing_currents(RTP1)
+T_S = RTP1.sample_time_s
+GAPS = np.array([1e-6, -2e-6, 3e-6, -4e-6, 5e-6, -6e-6])
+CURRENTS = np.linspace(-7.5, 7.5, 10)
+
+
+def _frame(seq, kind=frames.KIND_SAMPLE, status=0):
+    return frames.encode(kind, seq, seq * T_S, GAPS, CURRENTS, status)
+
+
+# -- codec --------------------------------------------------------------------------------------
+def test_frame_layout_is_fixed_and_little_endian():
+    data = frames.encode(frames.KIND_SAMPLE, 2**40 + 7, 123.25, GAPS, CURRENTS, 0b101)
+    assert len(data) == frames.FRAME_SIZE == 160
+    assert data[:4] == b"AMBF"
+    assert struct.unpack_from("<HHQd", data, 4) == (1, 1, 2**40 + 7, 123.25)
+    assert_array_equal(struct.unpack_from("<6d", data, 24), GAPS)
+    assert_array_equal(struct.unpack_from("<10d", data, 72), CURRENTS)
+    assert struct.unpack_from("<II", data, 152) == (0b101, zlib.crc32(data[:156]))
+    frame = frames.decode(data)
+    assert (frame.kind, frame.seq, frame.t_sample_s, frame.status) == (1, 2**40 + 7, 123.25, 5)
+    assert_array_equal(frame.gaps, GAPS)
+    assert_array_equal(frame.currents, CURRENTS)
+
+
+def test_every_single_byte_corruption_is_refused():
+    data = bytearray(_frame(3))
+    for k in range(len(data)):
+        bad = bytearray(data)
+        bad[k] ^= 0x40
+        with pytest.raises(frames.FrameError):
+            frames.decode(bytes(bad))
+
+
+def _resealed(body: bytes) -> bytes:
+    return body[:156] + struct.pack("<I", zlib.crc32(body[:156]))
+
+
+@pytest.mark.parametrize("edit, reason", [
+    (lambda d: d[:-1], "size"),
+    (lambda d: d + b"\0", "size"),
+    (lambda d: _resealed(b"XMBF" + d[4:]), "magic"),
+    (lambda d: _resealed(d[:4] + struct.pack("<H", 2) + d[6:]), "version"),
+    (lambda d: _resealed(d[:6] + struct.pack("<H", 9) + d[8:]), "kind"),
+    (lambda d: _resealed(d[:24] + struct.pack("<d", float("nan")) + d[32:]), "nonfinite"),
+    (lambda d: d[:156] + struct.pack("<I", zlib.crc32(d[:156]) ^ 1), "checksum"),
+])
+def test_refusals_name_their_reason(edit, reason):
+    with pytest.raises(frames.FrameError) as err:
+        frames.decode(edit(_frame(1)))
+    assert err.value.reason == reason
+
+
+# -- fault detection ----------------------------------------------------------------------------
+@pytest.fixture
+def board_link():
+    """A UdpBoard opened towards a port nobody serves; datagrams are fed to it directly."""
+    udp = UdpBoard(board_port=9)     # discard port: the hello goes nowhere
+    udp.open(RTP1, HardwareConfig())
+    try:
+        yield udp
+    finally:
+        udp.close()
+
+
+def test_lost_duplicated_out_of_order_and_corrupted_frames_are_counted(board_link):
+    udp = board_link
+    arrivals = [(0, 0), (1, 1), (2, 2), (2, 2), (1, 3), (5, 5), (6, 6)]  # (seq, period arrived)
+    delivered = []
+    for seq, period in arrivals:
+        sample = udp.accept(_frame(seq), 10.0 + period * T_S)
+        delivered.append(None if sample is None else sample.seq)
+    corrupt = bytearray(_frame(7))
+    corrupt[30] ^= 1
+    assert udp.accept(bytes(corrupt), 10.0 + 7 * T_S) is None
+    assert udp.accept(_frame(8, kind=frames.KIND_COMMAND), 10.0 + 8 * T_S) is None
+    assert delivered == [0, 1, 2, None, None, 5, 6]
+    assert udp.transport_faults() == {"lost": 2, "late": 0, "duplicated": 1, "out_of_order": 1,
+                                      "corrupted": 2}
+    assert udp.corrupted_reasons == {"checksum": 1, "kind": 1}
+
+
+def test_late_frames_are_delivered_and_counted_against_the_board_clock(board_link):
+    udp = board_link
+    # on time with a constant transport delay of 0.1 ms, then one frame 0.3 ms late (> T_S / 2
+    # = 0.25 ms), then on time again, and one 0.2 ms late (within the budget)
+    extra = {5: 3e-4, 8: 2e-4}
+    for seq in range(12):
+        sample = udp.accept(_frame(seq), 10.0 + seq * T_S + 1e-4 + extra.get(seq, 0.0))
+        assert sample is not None and sample.seq == seq
+    assert udp.transport_faults()["late"] == 1
+    assert udp.transport_faults()["lost"] == 0
+
+
+def test_a_read_that_times_out_is_late(board_link):
+    assert board_link.read_raw(timeout_s=0.0) is None
+    assert board_link.transport_faults()["late"] == 0, "a poll that finds nothing is not late"
+    assert board_link.read_raw(timeout_s=0.001) is None
+    assert board_link.transport_faults()["late"] == 1
+
+
+def test_injected_datagrams_over_the_socket(board_link):
+    """The same faults through the real socket: a sender replays, reorders and corrupts."""
+    udp = board_link
+    sender = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    try:
+        corrupt = bytearray(_frame(4))
+        corrupt[100] ^= 0xFF
+        for data in (_frame(0), _frame(1), _frame(1), _frame(0), bytes(corrupt), _frame(6),
+                     b"hello"):
+            sender.sendto(data, (LOOPBACK, udp.host_port))
+        got = []
+        while (sample := udp.read_raw(timeout_s=2.0)) is not None:
+            got.append(sample.seq)
+    finally:
+        sender.close()
+    assert got == [0, 1, 6]
+    faults = udp.transport_faults()
+    assert (faults["duplicated"], faults["out_of_order"], faults["corrupted"], faults["lost"]) \
+        == (1, 1, 2, 4)
+
+
+# -- the board emulator -------------------------------------------------------------------------
+@pytest.fixture
+def stepped():
+    """A board emulator in test mode in this process, and the host's Hardware over UDP."""
+    board = BoardEmulator(RTP1, HardwareConfig(), step_mode=True, seed=5)
+    hw = Hardware(UdpBoard(board.port))
+    try:
+        hw.configure(RTP1, HardwareConfig(watchdog_s=0.002, landing_s=0.005), LANDING)
+        yield board, hw
+    finally:
+        hw.close()
+        board.close()
+
+
+def _exchange(board, hw, timeout_s=5.0):
+    board.poll()
+    reading = None
+    for _ in range(100):    # bounded: a datagram on loopback is there after one wait
+        reading = hw.read(timeout_s)
+        if reading is not None:
+            return reading
+        board.poll()
+    raise AssertionError("no sample from the board")
+
+
+def test_stepped_board_is_the_plant_sample_for_sample(stepped):
+    board, hw = stepped
+    first = _exchange(board, hw)              # the hello: sample 0
+    assert first.seq == 0 and first.status & frames.STATUS_STEP_MODE
+    hw.enable()
+    board.poll()
+    reference = Plant(RTP1, PlantOptions(seed=5))
+    rng = np.random.default_rng(2)
+    reading = first
+    for k in range(100):
+        assert_array_equal(reading.gaps_m, reference.sample())
+        i_ref = holding_currents(RTP1) + rng.normal(0.0, 0.5, 10)
+        hw.write(i_ref, k)
+        reference.step(i_ref)
+        reading = _exchange(board, hw)
+        assert reading.seq == k + 1
+        assert reading.status & frames.STATUS_ENABLED
+    assert_array_equal(board.plant.x, reference.x)
+    assert_array_equal(reading.currents_a, reference.coil_current)
+    assert hw.fault_report().sensor_faults == 0
+
+
+def test_board_watchdog_lands_then_disables_and_an_enable_edge_rearms(stepped):
+    board, hw = stepped
+    udp = hw.driver
+    _exchange(board, hw)
+    hw.enable()
+    board.poll()
+    hw.write(holding_currents(RTP1), 0)
+    reading = _exchange(board, hw)
+    statuses = []
+    for _ in range(board.watchdog_samples + board.landing_samples + 1):
+        udp.request_tick()                    # a board period without a new reference
+        board.poll()
+        raw = udp.read_raw(timeout_s=5.0)
+        statuses.append(raw.status)
+    landing = [bool(s & frames.STATUS_WATCHDOG_LANDING) for s in statuses]
+    assert landing.index(True) == board.watchdog_samples
+    assert statuses[-1] & frames.STATUS_WATCHDOG_OFF and not statuses[-1] & frames.STATUS_ENABLED
+    assert board.counts["watchdog_trips"] == 1
+    assert_allclose(board.plant.i_applied, LANDING)   # one sample of delay in test mode
+    udp.request_tick()
+    board.poll()
+    udp.read_raw(timeout_s=5.0)
+    assert_allclose(board.plant.i_applied, 0.0)
+    # a new reference with the host's enable bit still set: no edge, the board stays off
+    udp.write_raw(reading.seq + 100, holding_currents(RTP1))
+    board.poll()
+    assert board.watchdog == "off" and not board.enabled
+    udp.set_enabled(False)
+    udp.set_enabled(True)
+    board.poll()
+    assert board.watchdog == "ok" and board.enabled
+
+
+def test_board_clamps_references_beyond_the_current_limit(stepped):
+    board, hw = stepped
+    udp = hw.driver
+    _exchange(board, hw)
+    hw.enable()
+    board.poll()
+    udp.write_raw(0, 3.0 * RTP1.current_limit_a)   # past the host's clamp, straight to the board
+    board.poll()
+    reading = udp.read_raw(timeout_s=5.0)
+    assert reading.status & frames.STATUS_CLAMPED
+    assert_allclose(board.current_a, RTP1.current_limit_a)
+
+
+def test_board_emulator_process_steps_on_request_and_reports():
+    proc, port = emulator.spawn("rtp1", step_mode=True, seed=1)
+    try:
+        hw = Hardware(UdpBoard(port))
+        hw.configure(RTP1, HardwareConfig(), LANDING)
+        try:
+            reading = None
+            for _ in range(20):          # bounded: the hello may precede the board's socket
+                reading = hw.read(timeout_s=0.5)
+                if reading is not None:
+                    break
+                hw.driver.hello()
+            assert reading is not None and reading.seq == 0
+            hw.enable()
+            for k in range(200):
+                hw.write(holding_currents(RTP1), k)
+                reading = hw.read(timeout_s=5.0)
+                assert reading is not None and reading.seq == k + 1
+            # open loop the rotor does not stay (the magnets' negative stiffness); the coils
+            # carry what was written
+            assert_allclose(reading.currents_a, holding_currents(RTP1), rtol=1e-6, atol=1e-9)
+        finally:
+            hw.close()
+    finally:
+        summary = emulator.stop(proc)
+    assert proc.returncode == 0
+    assert summary["periods"] == 200 and summary["step_mode"]
+    assert summary["corrupted_commands"] == 0
