@@ -43,27 +43,14 @@ import timeit
 
 import numpy as np
 
-from amb_actuators.composition import ActuatorSide
-from amb_controller.composition import ControllerSide
-from amb_controller.parameters import MODES, ControllerSettings
+from amb_bringup.bench import control_path_emulation
+from amb_controller.parameters import MODES
 from amb_loop.closed_loop import ClosedLoop
 from amb_model import load_table
 from amb_model.configs import config_path
 from amb_msgs_py import COMMAND, CURRENT_REF, GAPS, POSITION
-from amb_plant_sim.plant import Plant
-from amb_sensors.core import SensorTransform
 
 _ns = time.perf_counter_ns
-
-
-def _timed(fn, sink: list):
-    """fn, recording the ns of every call in sink."""
-    def wrapper(*args, **kwargs):
-        t0 = _ns()
-        out = fn(*args, **kwargs)
-        sink.append(_ns() - t0)
-        return out
-    return wrapper
 
 
 def _stats(ns) -> dict:
@@ -76,78 +63,11 @@ def _stats(ns) -> dict:
 
 
 def graph_emulation(model, mode: str, samples: int) -> dict:
-    """Per-stage times (module docstring) of `samples` samples in `mode`."""
-    settings = ControllerSettings(mode=mode)
-    plant = Plant(model)
-    plant.reset()
-    sensors = SensorTransform(model)
-    side = ControllerSide(model, settings, initial_state="levitating", reference_shaping=True)
-    act = ActuatorSide(model)
+    """Per-stage times (module docstring) of `samples` samples in `mode`: the emulation
+    `amb bench` runs (`amb_bringup.bench.control_path_emulation`), with the cores timed."""
     inner = {name: [] for name in ("Controller.update", "Supervisor.update",
                                    "VibrationMonitor.push", "ActuatorAllocator.currents")}
-    side.controller.update = _timed(side.controller.update, inner["Controller.update"])
-    side.supervisor.update = _timed(side.supervisor.update, inner["Supervisor.update"])
-    side.vibration.push = _timed(side.vibration.push, inner["VibrationMonitor.push"])
-    act.allocator.currents = _timed(act.allocator.currents, inner["ActuatorAllocator.currents"])
-    names = ("plant_sample", "sensors", "SensorTransform.update", "controller",
-             "ControllerSide.step", "actuators", "Plant.step", "control_path")
-    t = {name: np.zeros(samples, dtype=np.int64) for name in names}
-    f_dist = np.zeros(5)
-    t_s = model.sample_time_s
-    last_seq = None
-    position_payload = np.zeros(POSITION.size)
-    command_payload = np.zeros(COMMAND.size)
-    for k in range(samples):
-        if k == samples // 4:
-            side.set_target([0.0, 0.0, 20e-6, 0.0, 0.0])
-        if k == samples // 2:
-            f_dist = np.array([0.0, 0.0, 1000.0, 0.0, 0.0])
-        # plant_sim: publish sample k
-        t0 = _ns()
-        raw_gaps = GAPS.serialize(plant.sample(), plant.k, plant.k * t_s, time.time())
-        t1 = _ns()
-        # sensors node callback
-        g = GAPS.unpack_serialized(raw_gaps)
-        since = 1 if last_seq is None else g.seq - last_seq
-        last_seq = g.seq
-        t2 = _ns()
-        q, dq = sensors.update(g.values, samples_since_last=since)
-        t3 = _ns()
-        position_payload[:5] = q                     # as the sensors node: one buffer
-        position_payload[5:] = dq
-        raw_pos = POSITION.serialize(position_payload, g.seq, g.t_sample, g.t_origin_wall)
-        t4 = _ns()
-        # controller node callback
-        p = POSITION.unpack_serialized(raw_pos)
-        t5 = _ns()
-        result = side.step(p.seq, p.values[:5], p.values[5:])
-        t6 = _ns()
-        command_payload[:5] = result.command         # as the controller node: one buffer
-        command_payload[5] = 1.0 if result.landing_currents else 0.0
-        raw_cmd = COMMAND.serialize(command_payload, p.seq, p.t_sample, p.t_origin_wall)
-        t7 = _ns()
-        # actuators node callbacks: the position sample, then the command
-        pa = POSITION.unpack_serialized(raw_pos)
-        currents, _ = act.on_position(pa.seq, pa.values[:5])
-        c = COMMAND.unpack_serialized(raw_cmd)
-        values = c.values
-        currents, _ = act.on_command(c.seq, values[:5], values[5] != 0.0)
-        raw_cur = CURRENT_REF.serialize(currents, c.seq, c.t_sample, c.t_origin_wall)
-        t8 = _ns()
-        # plant_sim: the current reference of sample k, one step
-        cur = CURRENT_REF.unpack_serialized(raw_cur)
-        plant.step(cur.values, f_dist)
-        t9 = _ns()
-        t["plant_sample"][k] = t1 - t0
-        t["sensors"][k] = t4 - t1
-        t["SensorTransform.update"][k] = t3 - t2
-        t["controller"][k] = t7 - t4
-        t["ControllerSide.step"][k] = t6 - t5
-        t["actuators"][k] = t8 - t7
-        t["Plant.step"][k] = t9 - t8
-        t["control_path"][k] = t8 - t1
-    if side.state.value not in ("levitating", "ready"):
-        raise RuntimeError(f"{mode}: the emulated graph ended in {side.state.value}")
+    t = control_path_emulation(model, mode, samples, inner=inner)
     out = {name: _stats(v) for name, v in t.items()}
     out.update({name: _stats(v) for name, v in inner.items()})
     return out

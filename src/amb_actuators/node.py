@@ -67,6 +67,11 @@ class ActuatorsNode(params.RefusalsLogged, Node):
                                       self._on_stream_lost)
 
     @property
+    def statistics(self) -> LoopStatistics:
+        """Rate, compute time and the counters /diagnostics reports."""
+        return self._stats
+
+    @property
     def landing(self) -> bool:
         """True while the node drives the landing currents."""
         return self._side.landing_active

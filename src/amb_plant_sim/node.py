@@ -47,6 +47,7 @@ from amb_ros.executor import FastPathGroup
 
 TIMING_MODES = ("lockstep", "realtime")
 _SUBSCRIBER_CHECK = 200  # samples between checks whether plant_sim/truth has subscribers
+_LATENESS_KEPT = 100_000  # realtime sample instants kept for the lateness percentiles (50 s)
 NODE_PARAMETERS = (
     ParamSpec("timing_mode", "string", "", "lockstep: integrate one sample per received command, "
               "publish /clock; realtime: paced by the wall clock at T_S", default="lockstep",
@@ -104,6 +105,9 @@ class PlantSimNode(params.RefusalsLogged, Node):
         self._last_progress = time.monotonic()
         self._truth_wanted = True
         self.resends = 0  # lockstep: samples published again for want of an answer
+        # realtime: how late each sample instant came after its deadline (s), the last ones
+        self._lateness = np.zeros(_LATENESS_KEPT)
+        self._ticks = 0
         #: (k, kind, value) of every input taken, with the sample whose step it acts on first
         self.input_log: list[tuple[int, str, object]] = []
 
@@ -207,11 +211,28 @@ class PlantSimNode(params.RefusalsLogged, Node):
                                    "clock starts")
             self._publish_sample()
             return
-        if time.monotonic() - deadline > 0.5 * self.sample_time_s:
+        late = time.monotonic() - deadline
+        self._lateness[self._ticks % _LATENESS_KEPT] = late
+        self._ticks += 1
+        if late > 0.5 * self.sample_time_s:
             self._stats.count("late_samples")
         if self._command_seq < self._plant.k - 1:
             self._stats.count("command_missing")
         self._advance(self._current_ref)
+
+    def reset_lateness(self) -> None:
+        """Forget the sample instants so far (a benchmark's warm-up)."""
+        self._ticks = 0
+
+    def lateness_us(self) -> dict:
+        """Realtime: how late the sample instants came after their deadlines (us; p50, p99,
+        max over the last ticks; periods the pacing skipped are not in it)."""
+        n = min(self._ticks, _LATENESS_KEPT)
+        if n == 0:
+            return {"p50": float("nan"), "p99": float("nan"), "max": float("nan"), "n": 0}
+        window = self._lateness[:n] * 1e6
+        p50, p99 = np.percentile(window, [50, 99])
+        return {"p50": float(p50), "p99": float(p99), "max": float(window.max()), "n": n}
 
     # -- common ---------------------------------------------------------------------------------
     def _advance(self, current_ref: np.ndarray) -> None:
@@ -234,7 +255,7 @@ class PlantSimNode(params.RefusalsLogged, Node):
         if self._clock_pub is not None and k % self._clock_every == 0:
             msg = ClockMsg()
             msg.clock.sec = int(t)
-            msg.clock.nanosec = int(round((t - int(t)) * 1e9))
+            msg.clock.nanosec = round((t - int(t)) * 1e9)
             self._clock_pub.publish(msg)
 
     def _on_disturbance(self, msg: bytes) -> None:

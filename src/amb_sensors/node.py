@@ -41,6 +41,11 @@ class SensorsNode(params.RefusalsLogged, Node):
                                  callback_group=FastPathGroup() if fast_path else None, raw=True)
         self._diagnostics = Diagnostics(self, self._stats)
 
+    @property
+    def statistics(self) -> LoopStatistics:
+        """Rate, compute time and the counters /diagnostics reports."""
+        return self._stats
+
     def _on_gaps(self, msg: bytes) -> None:
         try:
             sample = GAPS.unpack_serialized(msg)
