@@ -62,7 +62,7 @@ def _hardware(params=None, driver=None):
 def test_config_defaults_are_identity_and_shipped_configs_load():
     config = HardwareConfig.from_parameters(load_parameters(ROOT / "config" / "rtp1.yaml"))
     assert config.calibration.identity
-    assert config.samples(config.watchdog_s, RTP1.sample_time_s) == 40
+    assert config.samples(config.watchdog_s, RTP1.sample_time_s) == 100
     assert not HardwareConfig.from_parameters(CALIBRATED).calibration.identity
 
 

@@ -62,7 +62,8 @@ HARDWARE_PARAMETERS = (
               source="commissioning: amplifiers enabled at zero reference"),
     ParamSpec("hardware.watchdog_s", "double", "s",
               "no write for this long (counted in board samples): landing currents, then "
-              "disable", default=0.02, min=0.0005, max=1.0),
+              "disable; longer than the nodes' own silence watchdogs (30 ms), so theirs act "
+              "first and this one is the last line", default=0.05, min=0.0005, max=1.0),
     ParamSpec("hardware.landing_s", "double", "s",
               "how long the watchdog's landing currents are held before the amplifiers are "
               "disabled (counted in board samples)", default=0.5, min=0.0, max=60.0),
@@ -157,7 +158,7 @@ class HardwareConfig:
     """
 
     calibration: Calibration = field(default_factory=Calibration)
-    watchdog_s: float = 0.02
+    watchdog_s: float = 0.05
     landing_s: float = 0.5
 
     @classmethod
@@ -381,6 +382,24 @@ class Hardware:
             report.watchdog = "off"
             self.driver.set_enabled(False)
             self._enabled = report.enabled = False
+
+    def land(self) -> None:
+        """Drive the landing currents now; ``hardware.landing_s`` of samples later the
+        amplifiers are disabled (what the hardware node's deactivate does).  Writes are ignored
+        from now on, as after a watchdog trip, until ``enable``."""
+        if not self._enabled or self._report.watchdog != "ok":
+            return
+        seq = self.last.seq if self.last is not None else 0
+        self._report.watchdog = "landing"
+        self._landing_since = seq
+        self.driver.write_raw(seq, self.calibration.currents_raw(self._landing))
+
+    def hold(self, seq: int) -> None:
+        """While landing: send the landing currents again as the answer to sample ``seq`` (a
+        board whose clock steps on each answer, the simulator in lockstep, needs one per
+        sample)."""
+        if self._report.watchdog == "landing" and self._enabled:
+            self.driver.write_raw(seq, self.calibration.currents_raw(self._landing))
 
     def write(self, i_ref: np.ndarray, seq: int | None = None) -> np.ndarray | None:
         """Send current references M1..M10 (A) answering sample ``seq`` (default: the newest

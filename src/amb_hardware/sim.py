@@ -91,6 +91,11 @@ class SimulatedBoard(Driver):
     def set_enabled(self, enabled: bool) -> None:
         self._enabled = bool(enabled)
 
+    @property
+    def enabled(self) -> bool:
+        """Amplifiers enabled (disabled: the next periods drive no current)."""
+        return self._enabled
+
     def tick(self) -> bool:
         if self.clock != "host":
             return False

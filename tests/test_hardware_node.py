@@ -1,0 +1,186 @@
+"""The hardware node (rclpy lifecycle) with the unchanged sensors, controller and actuators nodes,
+real rclpy nodes in one process: the simulator behind the contract is the plant simulator node
+sample for sample; lifecycle transitions through the standard ~/change_state service; the graph
+levitates the board emulator (its own process, stepping on request) across UDP."""
+
+import os
+import tempfile
+from pathlib import Path
+
+import numpy as np
+import pytest
+import rclpy
+from graph_harness import Graph, Recording
+from lifecycle_msgs.msg import Transition
+from lifecycle_msgs.srv import ChangeState, GetState
+from rclpy.parameter import Parameter
+from std_msgs.msg import Float64MultiArray
+
+from amb_actuators.landing import landing_currents
+from amb_actuators.node import ActuatorsNode
+from amb_bringup.run import RunOptions, node_overrides
+from amb_controller.node import ControllerNode
+from amb_hardware.node import HardwareNode
+from amb_msgs_py import GAPS, MACHINE_STATE, MACHINE_STATES, STATE, TRUTH
+from amb_ros.common import CONTROL_QOS, LATCHED_QOS
+from amb_ros.executor import ControlLoop, FastPathGroup
+from amb_sensors.node import SensorsNode
+
+_FB = slice(STATE.index("fb_dx"), STATE.index("fb_dx") + 5)
+
+
+class HardwareGraph(Graph):
+    """The test graph of graph_harness with the hardware node in place of plant_sim."""
+
+    def __init__(self, config: Path, hardware: str = "sim", autostart: bool = True,
+                 initial_state: str = "levitating"):
+        self.namespace = f"amb_hw{os.getpid()}_{id(self) % 10000}"
+        self.context = rclpy.Context()
+        rclpy.init(context=self.context, domain_id=int(os.environ["ROS_DOMAIN_ID"]),
+                   args=["--ros-args", "--params-file", str(config)])
+        self.nodes = []
+        try:
+            self._build(config, hardware, autostart, initial_state)
+        except BaseException:
+            self.close()
+            raise
+
+    def _build(self, config, hardware, autostart, initial_state):
+        self.record_dir = Path(tempfile.mkdtemp(prefix="amb_records_"))
+        options = RunOptions(config=config, namespace=self.namespace,
+                             initial_state=initial_state, record_dir=self.record_dir)
+
+        def overrides(name, extra=None):
+            values = {**node_overrides(name, options), **(extra or {})}
+            return [Parameter(k, value=v) for k, v in values.items()]
+
+        self.plant_node = HardwareNode(
+            context=self.context, namespace=self.namespace,
+            parameter_overrides=overrides("plant_sim", {"hardware": hardware,
+                                                        "autostart": autostart}))
+        self.nodes.append(self.plant_node)
+        for name, cls in (("sensors", SensorsNode), ("controller", ControllerNode),
+                          ("actuators", ActuatorsNode)):
+            self.nodes.append(cls(context=self.context, namespace=self.namespace,
+                                  parameter_overrides=overrides(name)))
+        _, self.sensors, self.controller, self.actuators = self.nodes
+        self.probe = rclpy.create_node("probe", namespace=self.namespace, context=self.context)
+        self.truth, self.state, self.gaps = Recording(), Recording(), Recording()
+        self.machine_state = None
+        group = FastPathGroup()
+        for topic, layout, rec in (("plant_sim/truth", TRUTH, self.truth),
+                                   ("controller/state", STATE, self.state),
+                                   ("plant_sim/gaps", GAPS, self.gaps)):
+            self.probe.create_subscription(
+                Float64MultiArray, topic, lambda m, rec=rec, layout=layout:
+                self._record(rec, layout, m), CONTROL_QOS, callback_group=group, raw=True)
+        self.probe.create_subscription(Float64MultiArray, "controller/machine_state",
+                                       self._on_machine_state, LATCHED_QOS)
+        hw = f"/{self.namespace}/hardware"
+        self.change_state = self.probe.create_client(ChangeState, f"{hw}/change_state")
+        self.get_state = self.probe.create_client(GetState, f"{hw}/get_state")
+        self.loop = ControlLoop(self.nodes + [self.probe], self.context)
+
+    def _on_machine_state(self, msg):
+        self.machine_state = MACHINE_STATES[int(MACHINE_STATE.unpack(msg).values[0])]
+
+    @property
+    def k(self) -> int:
+        hardware = self.plant_node.hardware
+        return -1 if hardware is None or hardware.last is None else hardware.last.seq
+
+    def transition(self, transition_id: int) -> bool:
+        request = ChangeState.Request(transition=Transition(id=transition_id))
+        return self.call(self.change_state, request).success
+
+    def lifecycle_state(self) -> str:
+        return self.call(self.get_state, GetState.Request()).current_state.label
+
+    def close(self) -> None:
+        loop = getattr(self, "loop", None)
+        if loop is not None:
+            loop.destroy()
+        for node in self.nodes + ([self.probe] if hasattr(self, "probe") else []):
+            node.destroy_node()
+        rclpy.shutdown(context=self.context)
+
+
+def _run(graph, samples):
+    graph.run_samples(400)
+    start = graph.k
+    graph.run_samples(samples)
+    return start
+
+
+def test_sim_hardware_node_is_the_plant_sim_node_sample_for_sample(rtp1_config):
+    """Lockstep: the same sensors, controller and actuators nodes, the same numbers."""
+    results = {}
+    for name, make in (("plant_sim", lambda: Graph(rtp1_config)),
+                       ("hardware", lambda: HardwareGraph(rtp1_config))):
+        graph = make()
+        try:
+            graph.run_samples(1000)
+            seq = np.array(graph.truth.seq)
+            results[name] = (seq, graph.truth.array())
+        finally:
+            graph.close()
+    (seq_a, truth_a), (seq_b, truth_b) = results["plant_sim"], results["hardware"]
+    n = min(len(seq_a), len(seq_b))
+    assert n > 900
+    np.testing.assert_array_equal(seq_a[:n], seq_b[:n])
+    np.testing.assert_array_equal(truth_a[:n], truth_b[:n])
+    assert np.abs(truth_b[-200:, :3]).max() < 5e-6, "levitating at the operating point"
+
+
+def test_lifecycle_configure_activate_deactivate_cleanup(rtp1_config):
+    graph = HardwareGraph(rtp1_config, autostart=False)
+    try:
+        node = graph.plant_node
+        assert graph.lifecycle_state() == "unconfigured" and node.hardware is None
+        assert graph.transition(Transition.TRANSITION_CONFIGURE)
+        assert graph.lifecycle_state() == "inactive"
+        assert node.hardware is not None and not node.hardware.enabled   # I/O open, disabled
+        for _ in range(50):
+            graph.loop.spin(until=lambda: True)
+        assert graph.gaps.seq == [], "nothing published while inactive"
+        assert graph.transition(Transition.TRANSITION_ACTIVATE)
+        assert node.hardware.enabled
+        graph.run_samples(1500)
+        truth = graph.truth.array()
+        assert np.abs(truth[-500:, :3]).max() < 5e-6, "levitates once active"
+        assert graph.transition(Transition.TRANSITION_DEACTIVATE)
+        report = node.hardware.fault_report()
+        assert (report.watchdog, report.enabled, report.watchdog_trips) == ("off", False, 0)
+        plant = node.plant
+        np.testing.assert_allclose(plant.i_applied, landing_currents(node.model))
+        assert not node.simulated.enabled, "amplifiers disabled after the landing currents"
+        landed_z = node.model.landed_q_m[2]
+        assert plant.q[2] == pytest.approx(landed_z, abs=10e-6), "on the lower bearings"
+        published = len(graph.gaps.seq)
+        for _ in range(50):
+            graph.loop.spin(until=lambda: True)
+        assert len(graph.gaps.seq) == published, "nothing published after deactivate"
+        assert graph.transition(Transition.TRANSITION_CLEANUP)
+        assert graph.lifecycle_state() == "unconfigured" and node.hardware is None
+    finally:
+        graph.close()
+
+
+def test_graph_levitates_the_board_emulator_over_udp_in_lockstep(rtp1_config):
+    graph = HardwareGraph(rtp1_config, hardware="udp")
+    try:
+        node = graph.plant_node
+        assert node.plant is None, "no ground truth across the transport"
+        graph.run_samples(2000, timeout_s=120.0)
+        fb = graph.state.array()[-100:, _FB]     # the last 0.5 s (state every 10 samples)
+        assert np.sqrt(np.mean(fb[:, :3] ** 2)) < 3e-6, "the estimate stays at the target"
+        assert np.abs(fb).max() < 20e-6, "far from the 100 um clearance"
+        assert graph.machine_state == "ready"
+        report = node.hardware.fault_report()
+        assert (report.lost, report.out_of_order, report.corrupted) == (0, 0, 0)
+        # a resend (start-up: sample 0 before the other nodes listened) asks the board for its
+        # newest sample again: the host sees it twice and drops the second
+        assert report.duplicated <= node.resends + 1 and report.watchdog == "ok"
+        assert np.all(np.diff(graph.gaps.seq) == 1)
+    finally:
+        graph.close()
