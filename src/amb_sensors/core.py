@@ -49,8 +49,8 @@ class SensorTransform:
                          if self.velocity_filter_s > 0.0 else 0.0)
 
     def reset(self) -> None:
-        self._q_prev = None
-        self._dq = np.zeros(5)
+        self._q_prev = None        # the last pose and rate, as lists of 5 floats
+        self._dq = [0.0] * 5
 
     def update(self, x_s, samples_since_last: int = 1):
         """Pose and rate from one sample.
@@ -77,27 +77,27 @@ class SensorTransform:
             raise SensorDataError(f"SensorTransform.update: expected 6 finite sensor signals "
                                   f"(m), got {x_s!r}")
         q = self._j_sb.dot(x)                                        # (2)
-        if self._q_prev is None:
-            self._dq = np.zeros(5)
+        q_now = q.tolist()
+        q_prev = self._q_prev
+        if q_prev is None:
+            self._q_prev, self._dq = q_now, [0.0] * 5
+            return q, np.zeros(5)
+        if samples_since_last == 1 and type(samples_since_last) is int:
+            dt, alpha = self._ts, self._alpha_1
+        elif isinstance(samples_since_last, (int, np.integer)) and samples_since_last > 0:
+            dt = samples_since_last * self._ts
+            alpha = (math.exp(-dt / self.velocity_filter_s) if self.velocity_filter_s > 0.0
+                     else 0.0)
         else:
-            if samples_since_last == 1 and type(samples_since_last) is int:
-                dt, alpha = self._ts, self._alpha_1
-            elif isinstance(samples_since_last, (int, np.integer)) and samples_since_last > 0:
-                dt = samples_since_last * self._ts
-                alpha = (math.exp(-dt / self.velocity_filter_s) if self.velocity_filter_s > 0.0
-                         else 0.0)
-            else:
-                raise SensorDataError("SensorTransform.update: samples_since_last must be an "
-                                      f"int > 0, got {samples_since_last!r}")
-            raw = q - self._q_prev
-            raw /= dt
-            if self.velocity_filter_s > 0.0:
-                # dq_k = alpha dq_(k-1) + (1 - alpha) (q_k - q_(k-1)) / dt, in place
-                raw *= 1.0 - alpha
-                dq = self._dq
-                dq *= alpha
-                dq += raw
-            else:
-                self._dq = raw
-        self._q_prev = q
-        return q.copy(), self._dq.copy()
+            raise SensorDataError("SensorTransform.update: samples_since_last must be an "
+                                  f"int > 0, got {samples_since_last!r}")
+        self._q_prev = q_now
+        # on the 5 floats (numpy's call overhead dominates 5-vectors)
+        if self.velocity_filter_s > 0.0:
+            # dq_k = alpha dq_(k-1) + (1 - alpha) (q_k - q_(k-1)) / dt
+            gain = 1.0 - alpha
+            self._dq = [d * alpha + ((now - prev) / dt) * gain
+                        for d, now, prev in zip(self._dq, q_now, q_prev)]
+        else:
+            self._dq = [(now - prev) / dt for now, prev in zip(q_now, q_prev)]
+        return q, np.array(self._dq)
