@@ -68,6 +68,9 @@ class RunOptions:
     record_dir: Path = Path("amb_records")  # the controller's pre-fault buffers and event log
     # ControlLoop backend of every process (auto, fast, public); None: $AMB_EXECUTOR, else auto
     executor: str | None = None
+    # None: the plant simulator node; "sim" / "udp": the hardware node (amb_hardware.node) with
+    # the simulator or the example UDP board emulator behind the hardware contract
+    hardware: str | None = None
 
 
 def node_overrides(name: str, options: RunOptions) -> dict[str, object]:
@@ -75,6 +78,8 @@ def node_overrides(name: str, options: RunOptions) -> dict[str, object]:
     overrides: dict[str, object] = {"use_sim_time": options.timing == "lockstep"}
     if name == "plant_sim":
         overrides = {"timing_mode": options.timing}
+        if options.hardware is not None:
+            overrides["hardware"] = options.hardware
     if name in ("plant_sim", "controller"):
         overrides["initial_state"] = options.initial_state
     if name == "controller":
@@ -185,7 +190,10 @@ def _pdeathsig() -> None:  # runs in the child between fork and exec
 
 
 def child_command(name: str, options: RunOptions) -> list[str]:
-    cmd = [sys.executable, "-m", NODE_MODULES[name], "--ros-args",
+    module = NODE_MODULES[name]
+    if name == "plant_sim" and options.hardware is not None:
+        module = "amb_hardware.node"
+    cmd = [sys.executable, "-m", module, "--ros-args",
            "-r", f"__ns:=/{options.namespace}", "--params-file", str(options.config)]
     for key, value in node_overrides(name, options).items():
         text = str(value).lower() if isinstance(value, bool) else str(value)
@@ -225,6 +233,9 @@ def make_nodes(options: RunOptions, context, fast_path: bool = True) -> list[Nod
 
     classes = {"plant_sim": PlantSimNode, "sensors": SensorsNode, "controller": ControllerNode,
                "actuators": ActuatorsNode}
+    if options.hardware is not None:
+        from amb_hardware.node import HardwareNode
+        classes["plant_sim"] = HardwareNode
     nodes = []
     for name, cls in classes.items():
         overrides = [Parameter(k, value=v) for k, v in node_overrides(name, options).items()]
@@ -401,8 +412,12 @@ def add_run_parser(subparsers) -> None:
                         "private rclpy API checked for this rclpy version), public (public rclpy "
                         "API only, a fraction of the rate), auto (fast if available, else public "
                         f"with a warning); default: ${BACKEND_ENV}, else auto")
+    p.add_argument("--hardware", choices=("sim", "udp"), default=None,
+                   help="run the hardware node (lifecycle) instead of the plant simulator node: "
+                        "sim (the simulator behind the hardware contract) or udp (the example "
+                        "UDP board emulator, started by the node)")
     p.set_defaults(func=lambda a: run(RunOptions(
         config=a.config, namespace=a.namespace, timing=a.timing, composed=a.composed,
         duration_s=a.duration, status=not a.no_status,
         initial_state="landed" if a.landed else "levitating", record=a.record,
-        record_dir=a.record_dir, executor=a.executor)))
+        record_dir=a.record_dir, executor=a.executor, hardware=a.hardware)))
