@@ -311,6 +311,7 @@ def run(options: RunOptions, extra_nodes=None, until=None) -> int:
     context = rclpy.get_default_context()
     nodes: list[Node] = []
     loop = None
+    recorder = None
     # Until the loop runs, a signal interrupts start-up; then it stops the loop between samples.
     previous = {sig: signal.signal(sig, _raise_stop) for sig in (signal.SIGINT, signal.SIGTERM)}
     try:
@@ -327,8 +328,9 @@ def run(options: RunOptions, extra_nodes=None, until=None) -> int:
         if options.record is not None:
             from amb_analysis.recording import Recorder
             # In the fast path: a plain group would drop most of a 2 kHz graph's messages.
-            nodes.append(Recorder(options.record, namespace=options.namespace, context=context,
-                                  fast_path=True))
+            recorder = Recorder(options.record, namespace=options.namespace, context=context,
+                                fast_path=True)
+            nodes.append(recorder)
         loop = ControlLoop(nodes, context, backend=options.executor)
         if options.composed:
             plant = nodes[0]
@@ -379,6 +381,10 @@ def run(options: RunOptions, extra_nodes=None, until=None) -> int:
         stop_children(children)
         if loop is not None:
             loop.destroy()
+        if recorder is not None:  # what the nodes published until they stopped, then the summary
+            recorder.drain()
+            recorder.close()
+            print(recorder.status_line(), file=sys.stderr, flush=True)
         for node in nodes:
             node.destroy_node()
         rclpy.try_shutdown()
