@@ -62,6 +62,7 @@ from amb_ros.common import (
     Diagnostics,
     LoopStatistics,
     StreamWatch,
+    flush_subnormals,
     run_node,
 )
 from amb_ros.executor import FastPathGroup
@@ -280,6 +281,7 @@ class ControllerNode(params.RefusalsLogged, Node):
         settings = self._side.settings
         values = np.concatenate((last.reference, last.feedback, last.error, last.output,
                                  [float(MODES.index(settings.mode))], settings.t_sigma))
+        flush_subnormals(values)  # a decayed reference reads 0, not 1e-322
         self._state_pub.publish(STATE.serialize(values, sample.seq, sample.t_sample,
                                                 sample.t_origin_wall))
 

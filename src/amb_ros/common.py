@@ -32,6 +32,19 @@ LATCHED_QOS = QoSProfile(depth=1, history=HistoryPolicy.KEEP_LAST,
                          durability=DurabilityPolicy.TRANSIENT_LOCAL)
 DEFAULT_NAMESPACE = "amb"
 STEADY = Clock(clock_type=ClockType.STEADY_TIME)
+_SMALLEST_NORMAL = float(np.finfo(np.float64).tiny)  # 2.2e-308
+
+
+def flush_subnormals(values: np.ndarray) -> np.ndarray:
+    """``values`` with every subnormal element (0 < |x| < 2.2e-308) set to 0, in place.
+
+    A value that decays towards zero by a constant factor per sample (a filter's state, a
+    shaped reference) ends as a subnormal where rounding holds it: 0.975 x rounds back to x
+    below 20 ulp, so 1.0e-322 stays for ever.  Published, it reads as -1.0e-322 where 0 is
+    meant; every element that small means zero.
+    """
+    values[np.abs(values) < _SMALLEST_NORMAL] = 0.0
+    return values
 
 
 class LoopStatistics:
