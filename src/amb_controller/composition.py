@@ -7,7 +7,7 @@ loop (`amb_loop`) runs per sample, so the two cannot drift apart. Per sample k (
     arrival = sequence check of k        (repeated: answer again; out of order or too many
                                           missed: the sensors are not trusted -> fault)
     take the inputs accepted since k-1   (settings, workpiece model)
-    out = supervisor.update(q, dq, saturated[k-1], cnc_target)
+    out = supervisor.update(q, dq, saturated[k-1], cnc_target if new)
     F   = out.force_scale * controller.update(q, q_ref, v_ref, f_ref)   (if enabled)
     vibration.push(q)
 
@@ -122,6 +122,7 @@ class ControllerSide:
         self.max_missed_samples = int(max_missed_samples)
         self.sequence = SequenceMonitor()
         self.cnc_target = np.zeros(5)
+        self._target_fresh = True   # the supervisor has not seen cnc_target yet
         self.q_ref = np.zeros(5)  # the reference the controller got in the last sample
         self.trusted = True
         # the last INPUT_LOG_LENGTH inputs (bounded: a CNC may stream targets for hours)
@@ -179,6 +180,7 @@ class ControllerSide:
                                 f"[{_fmt(hi)}] (m, rad): [{_fmt(target)}]")
         if not np.array_equal(target, self.cnc_target):
             self.cnc_target = target
+            self._target_fresh = True
             self._log("target", target.copy())
 
     def apply(self, settings: ControllerSettings) -> None:
@@ -257,7 +259,12 @@ class ControllerSide:
         self._take_pending()
         sup = self.supervisor
         before = sup.state
-        out = sup.update(q, dq, self._saturated, self.cnc_target)
+        # the target only when it is new: the supervisor keeps the last one it judged (an
+        # unchanged target would only be compared again, every sample)
+        target = None
+        if self._target_fresh:
+            target, self._target_fresh = self.cnc_target, False
+        out = sup.update(q, dq, self._saturated, target)
         if out.controller_reset is not None:
             f_hold, q0 = out.controller_reset
             self.controller.reset(f_hold_q=f_hold, q=q0)
