@@ -5,6 +5,7 @@ levitates the board emulator (its own process, stepping on request) across UDP."
 
 import os
 import tempfile
+import time
 from pathlib import Path
 
 import numpy as np
@@ -184,3 +185,51 @@ def test_graph_levitates_the_board_emulator_over_udp_in_lockstep(rtp1_config):
         assert np.all(np.diff(graph.gaps.seq) == 1)
     finally:
         graph.close()
+
+
+def test_realtime_node_ticks_the_simulator_and_its_watchdog_lands_a_silent_graph(rtp1_config):
+    """Realtime with the simulator: each tick of the host's clock is one period and one
+    published sample; with nobody answering, the hardware layer's watchdog (below ROS, counted
+    in samples) drives the landing currents, then disables the amplifiers.  The test calls the
+    ticks itself: no wall-clock pacing."""
+    context = rclpy.Context()
+    rclpy.init(context=context, domain_id=int(os.environ["ROS_DOMAIN_ID"]),
+               args=["--ros-args", "--params-file", str(rtp1_config)])
+    namespace = f"amb_hwrt{os.getpid()}"
+    node = HardwareNode(context=context, namespace=namespace, parameter_overrides=[
+        Parameter("timing_mode", value="realtime"), Parameter("autostart", value=False),
+        Parameter("hardware.watchdog_s", value=0.005), Parameter("hardware.landing_s", value=0.01)])
+    probe = rclpy.create_node("probe", namespace=namespace, context=context)
+    gaps = Recording()
+    probe.create_subscription(Float64MultiArray, "plant_sim/gaps",
+                              lambda m: gaps.seq.append(GAPS.unpack(m).seq), CONTROL_QOS)
+    loop = ControlLoop([node, probe], context)
+    try:
+        node.trigger_configure()
+        node.trigger_activate()
+        hardware = node.hardware
+        assert (hardware.watchdog_samples, hardware.landing_samples) == (10, 20)
+        topic = f"/{namespace}/plant_sim/gaps"
+        for _ in range(2000):   # bounded: until discovery has matched the two
+            if probe.count_publishers(topic) and node.count_subscribers(topic):
+                break
+            loop.spin(until=lambda: True)
+            time.sleep(0.005)
+        states = []
+        for k in range(1, 41):
+            node.tick(time.monotonic())
+            states.append(hardware.watchdog)
+            for _ in range(2000):   # bounded: until the sample has been delivered
+                if gaps.seq and gaps.seq[-1] == k:
+                    break
+                loop.spin(until=lambda: True)
+        assert states.index("landing") == hardware.watchdog_samples
+        assert states[-1] == "off" and not node.simulated.enabled
+        assert node.plant.k == 40, "one period per tick"
+        assert gaps.seq == list(range(1, 41))
+        assert node.hardware.fault_report().watchdog_trips == 1
+    finally:
+        loop.destroy()
+        node.destroy_node()
+        probe.destroy_node()
+        rclpy.shutdown(context=context)

@@ -25,7 +25,10 @@ and serves until SIGINT / SIGTERM, then prints one JSON line of timing figures.
 from __future__ import annotations
 
 import argparse
+import contextlib
+import ctypes
 import json
+import os
 import select
 import signal
 import socket
@@ -277,13 +280,16 @@ def board_from_config(config: str | Path, **options) -> BoardEmulator:
 
 
 def spawn(config: str | Path = DEFAULT_CONFIG, *, step_mode: bool = False, landed: bool = False,
-          seed: int = 0, timeout_s: float = 30.0) -> tuple[subprocess.Popen, int]:
+          seed: int = 0, fifo_priority: int = 0,
+          timeout_s: float = 30.0) -> tuple[subprocess.Popen, int]:
     """Start the emulator process; returns it and its port once it listens (stop it with
     :func:`stop`)."""
     cmd = [sys.executable, "-m", "amb_hardware.emulator", "--config", str(config), "--port", "0",
-           "--seed", str(seed)] + (["--step"] if step_mode else []) + (
-               ["--landed"] if landed else [])
-    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, text=True)
+           "--seed", str(seed), "--fifo-priority", str(fifo_priority)] + (
+               ["--step"] if step_mode else []) + (["--landed"] if landed else [])
+    # preexec_fn only calls prctl: nothing that a thread of the parent could hold a lock of
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, text=True,
+                            preexec_fn=_stop_with_parent)  # noqa: PLW1509
     try:
         ready, _, _ = select.select([proc.stdout], [], [], timeout_s)
         line = proc.stdout.readline() if ready else ""
@@ -293,6 +299,11 @@ def spawn(config: str | Path = DEFAULT_CONFIG, *, step_mode: bool = False, lande
     except BaseException:
         stop(proc)
         raise
+
+
+def _stop_with_parent() -> None:  # in the child between fork and exec (Linux; else nothing)
+    with contextlib.suppress(Exception):
+        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
 
 
 def stop(proc: subprocess.Popen, grace_s: float = 5.0) -> dict | None:
@@ -321,7 +332,17 @@ def main(argv=None) -> int:
     parser.add_argument("--seed", type=int, default=0, help="seed of the sensor noise")
     parser.add_argument("--duration", type=float, default=None, metavar="S",
                         help="stop after S seconds of wall time")
+    parser.add_argument("--fifo-priority", type=int, default=0, metavar="P",
+                        help="run under SCHED_FIFO at priority P (1-99; needs the right to), as "
+                             "a board's clock does not wait for the host's load; 0: normal")
     args = parser.parse_args(argv)
+    if args.fifo_priority:
+        try:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(args.fifo_priority))
+        except (OSError, ValueError) as err:
+            print(f"amb board emulator: SCHED_FIFO {args.fifo_priority} refused: {err}",
+                  file=sys.stderr)
+            return 2
     stopping = []
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda signum, frame: stopping.append(signum))

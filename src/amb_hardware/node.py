@@ -27,8 +27,9 @@ Timing: ``lockstep`` publishes sample k and writes the references answering it w
 the simulator then integrates one period at once, a board in its test mode when its command
 frame arrives (the node waits up to ``udp.read_timeout_s`` for the next sample).  ``realtime``:
 the board's clock owns the time; every T_S of the host's clock the node takes every sample that
-arrived (the simulator is ticked first: its clock is the host's) and writes each reference the
-moment it arrives.
+arrived and publishes the newest (an older one is of no use by then: counted as skipped, a gap
+to the nodes above; the simulator is ticked first, its clock is the host's), and writes each
+reference the moment it arrives.
 """
 
 from __future__ import annotations
@@ -91,6 +92,9 @@ NODE_PARAMETERS = (
               max=100.0),
     ParamSpec("udp.board_port", "integer", "", "UDP port of the board on 127.0.0.1; 0: start "
               "the board emulator (in its test mode in lockstep)", default=0, min=0, max=65535),
+    ParamSpec("udp.emulator_fifo_priority", "integer", "", "the started emulator runs under "
+              "SCHED_FIFO at this priority (a board's clock does not wait for the host's load); "
+              "0: normal scheduling", default=0, min=0, max=99),
     ParamSpec("udp.read_timeout_s", "double", "s", "lockstep over UDP: longest wait for the "
               "board's next sample after a write", default=0.05, min=0.0, max=5.0),
     ParamSpec("udp.connect_timeout_s", "double", "s", "configure: longest wait for the board's "
@@ -220,7 +224,8 @@ class HardwareNode(params.RefusalsLogged, LifecycleNode):
                 self._emulator_config = self._config_file()
                 self._emulator, port = emulator.spawn(
                     self._emulator_config, step_mode=self.lockstep, landed=landed,
-                    seed=int(self._values["seed"]))
+                    seed=int(self._values["seed"]),
+                    fifo_priority=int(self._values["udp.emulator_fifo_priority"]))
             driver = UdpBoard(port)
         hardware = Hardware(driver)
         hardware.configure(self._model, self._hardware_config, landing_currents(self._model))
@@ -391,16 +396,18 @@ class HardwareNode(params.RefusalsLogged, LifecycleNode):
             self._stats.count("late_samples")
         t0 = time.perf_counter()
         hardware.tick()
-        published = 0
+        newest = None
         while (reading := hardware.read(0.0)) is not None:
-            if self._command_seq >= 0 and self._command_seq < reading.seq - 1:
-                self._stats.count("command_missing")
-            self._publish(reading)
-            published += 1
-        if published:
-            self._stats.record_compute(time.perf_counter() - t0)
-        else:
+            if newest is not None:    # behind the board: an older sample is of no use now
+                self._stats.count("samples_skipped")
+            newest = reading
+        if newest is None:
             self._stats.count("no_sample")
+            return
+        if self._command_seq >= 0 and self._command_seq < newest.seq - 1:
+            self._stats.count("command_missing")
+        self._publish(newest)
+        self._stats.record_compute(time.perf_counter() - t0)
 
     # -- simulator inputs -----------------------------------------------------------------------
     def _on_disturbance(self, msg: bytes) -> None:
