@@ -55,7 +55,9 @@ def test_spread_is_min_median_max_of_the_runs():
 
 def test_targets_judge_ratios_in_the_right_direction():
     report = {"control_path_compute": {"control_path_us_p99": {"median": 200.0},
-                                       "controller_us_p99": {"median": 25.0}},
+                                       "control_path_us_p50": {"median": 150.0},
+                                       "controller_us_p99": {"median": 25.0},
+                                       "controller_us_p50": {"median": 20.0}},
               "sim_s_per_wall_s": {"median": 40.0}}
     by_name = {t["target"]: t for t in bench.targets(report)}
     assert by_name["control path compute p99 (no DDS)"]["ratio"] == pytest.approx(0.5)

@@ -485,9 +485,9 @@ def targets(report: dict) -> list[dict]:
     emu = report.get("control_path_compute")
     if emu:
         add("control path compute p99 (no DDS)", emu["control_path_us_p99"]["median"], 100.0,
-            "us", True)
+            "us", True, f"p50 {emu['control_path_us_p50']['median']:.0f} us")
         add("controller node's share p99 (no DDS)", emu["controller_us_p99"]["median"], 50.0,
-            "us", True)
+            "us", True, f"p50 {emu['controller_us_p50']['median']:.0f} us")
     lock = report.get("lockstep_composed")
     ring = report.get("ring_static_wait_set")
     if lock and ring:
