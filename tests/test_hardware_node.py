@@ -174,14 +174,15 @@ def test_graph_levitates_the_board_emulator_over_udp_in_lockstep(rtp1_config):
         assert node.plant is None, "no ground truth across the transport"
         graph.run_samples(2000, timeout_s=120.0)
         fb = graph.state.array()[-100:, _FB]     # the last 0.5 s (state every 10 samples)
-        assert np.sqrt(np.mean(fb[:, :3] ** 2)) < 3e-6, "the estimate stays at the target"
-        assert np.abs(fb).max() < 20e-6, "far from the 100 um clearance"
-        assert graph.machine_state == "ready"
         report = node.hardware.fault_report()
-        assert (report.lost, report.out_of_order, report.corrupted) == (0, 0, 0)
+        why = f"{report}, resends {node.resends}, node counters {node.statistics.counters}"
+        assert np.sqrt(np.mean(fb[:, :3] ** 2)) < 3e-6, f"the estimate stays at the target: {why}"
+        assert np.abs(fb).max() < 20e-6, f"far from the 100 um clearance: {why}"
+        assert graph.machine_state == "ready", why
+        assert (report.lost, report.out_of_order, report.corrupted) == (0, 0, 0), why
         # a resend (start-up: sample 0 before the other nodes listened) asks the board for its
         # newest sample again: the host sees it twice and drops the second
-        assert report.duplicated <= node.resends + 1 and report.watchdog == "ok"
+        assert report.duplicated <= node.resends + 1 and report.watchdog == "ok", why
         assert np.all(np.diff(graph.gaps.seq) == 1)
     finally:
         graph.close()
@@ -233,3 +234,25 @@ def test_realtime_node_ticks_the_simulator_and_its_watchdog_lands_a_silent_graph
         node.destroy_node()
         probe.destroy_node()
         rclpy.shutdown(context=context)
+
+
+@pytest.mark.parametrize("hardware", ["sim", "udp"])
+def test_lift_off_ready_and_landing_through_the_hardware_node(rtp1_config, hardware):
+    """From the bearings to ready and back, the CNC's services, lockstep (udp: the emulator
+    process in its test mode)."""
+    graph = HardwareGraph(rtp1_config, hardware=hardware, initial_state="landed")
+    try:
+        graph.run_until(lambda: graph.machine_state == "landed", 60.0)
+        response = graph.trigger("levitate")
+        assert response.success, response.message
+        graph.run_until(lambda: graph.machine_state == "ready", 120.0)
+        response = graph.trigger("land")
+        assert response.success, response.message
+        graph.run_until(lambda: graph.machine_state == "landed", 120.0)
+        report = graph.plant_node.hardware.fault_report()
+        assert (report.lost, report.corrupted, report.watchdog_trips) == (0, 0, 0), report
+        if hardware == "sim":
+            plant = graph.plant_node.plant
+            assert plant.q[2] == pytest.approx(graph.plant_node.model.landed_q_m[2], abs=5e-6)
+    finally:
+        graph.close()
