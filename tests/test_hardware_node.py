@@ -22,6 +22,7 @@ from amb_actuators.node import ActuatorsNode
 from amb_bringup.run import RunOptions, node_overrides
 from amb_controller.node import ControllerNode
 from amb_hardware.node import HardwareNode
+from amb_hardware.sim import SimulatedBoard
 from amb_msgs_py import GAPS, MACHINE_STATE, MACHINE_STATES, STATE, TRUTH
 from amb_ros.common import CONTROL_QOS, LATCHED_QOS
 from amb_ros.executor import ControlLoop, FastPathGroup
@@ -30,23 +31,38 @@ from amb_sensors.node import SensorsNode
 _FB = slice(STATE.index("fb_dx"), STATE.index("fb_dx") + 5)
 
 
+class LosingBoard(SimulatedBoard):
+    """The simulator as a board whose sample frames after ``lose_after`` are lost ``count``
+    times in a row: the periods pass, the host never sees those samples."""
+
+    def __init__(self, lose_after: int, count: int, **options):
+        super().__init__(**options)
+        self.lose_after, self.count = lose_after, count
+
+    def write_raw(self, seq, currents):
+        super().write_raw(seq, currents)
+        if seq == self.lose_after:
+            for _ in range(self.count):
+                self.plant.step(np.asarray(currents, dtype=float))
+
+
 class HardwareGraph(Graph):
     """The test graph of graph_harness with the hardware node in place of plant_sim."""
 
     def __init__(self, config: Path, hardware: str = "sim", autostart: bool = True,
-                 initial_state: str = "levitating"):
+                 initial_state: str = "levitating", driver_factory=None):
         self.namespace = f"amb_hw{os.getpid()}_{id(self) % 10000}"
         self.context = rclpy.Context()
         rclpy.init(context=self.context, domain_id=int(os.environ["ROS_DOMAIN_ID"]),
                    args=["--ros-args", "--params-file", str(config)])
         self.nodes = []
         try:
-            self._build(config, hardware, autostart, initial_state)
+            self._build(config, hardware, autostart, initial_state, driver_factory)
         except BaseException:
             self.close()
             raise
 
-    def _build(self, config, hardware, autostart, initial_state):
+    def _build(self, config, hardware, autostart, initial_state, driver_factory):
         self.record_dir = Path(tempfile.mkdtemp(prefix="amb_records_"))
         options = RunOptions(config=config, namespace=self.namespace,
                              initial_state=initial_state, record_dir=self.record_dir)
@@ -56,7 +72,7 @@ class HardwareGraph(Graph):
             return [Parameter(k, value=v) for k, v in values.items()]
 
         self.plant_node = HardwareNode(
-            context=self.context, namespace=self.namespace,
+            context=self.context, namespace=self.namespace, driver_factory=driver_factory,
             parameter_overrides=overrides("plant_sim", {"hardware": hardware,
                                                         "autostart": autostart}))
         self.nodes.append(self.plant_node)
@@ -254,5 +270,27 @@ def test_lift_off_ready_and_landing_through_the_hardware_node(rtp1_config, hardw
         if hardware == "sim":
             plant = graph.plant_node.plant
             assert plant.q[2] == pytest.approx(graph.plant_node.model.landed_q_m[2], abs=5e-6)
+    finally:
+        graph.close()
+
+
+def test_lost_sample_frames_are_a_sensor_fault_with_the_documented_landing(rtp1_config):
+    """Five sample frames in a row lost between board and host: the controller's
+    max_missed_samples (4) fault, the actuators' landing currents; the hardware layer's own
+    watchdog stays quiet (the actuators keep writing)."""
+    lose_after = 1200
+    graph = HardwareGraph(rtp1_config, driver_factory=lambda node: LosingBoard(
+        lose_after, 5, clock="lockstep", seed=0))
+    try:
+        graph.run_until(lambda: graph.machine_state == "ready", 60.0)
+        graph.run_until(lambda: graph.k > lose_after + 400, 60.0)
+        assert graph.machine_state == "fault"
+        seq = np.array(graph.gaps.seq)
+        assert lose_after + 1 not in seq and lose_after + 6 in seq, "the lost ones never came"
+        assert graph.controller.statistics.counters.get("sensor_watchdog", 0) == 1
+        report = graph.plant_node.hardware.fault_report()
+        assert report.watchdog == "ok" and report.ignored_writes == 0
+        np.testing.assert_allclose(graph.plant_node.plant.i_applied,
+                                   landing_currents(graph.plant_node.model), rtol=1e-9)
     finally:
         graph.close()

@@ -4,7 +4,7 @@
     2 numerical cores      amb_plant_sim, amb_sensors, amb_actuators, amb_controller (not node.py),
                            amb_hardware (the driver contract, calibration, safety, UDP transport)
     3 the pure closed loop amb_loop        |  ROS glue  amb_ros     (neither imports the other)
-                           amb_hardware.sim, amb_hardware.emulator: the plant behind the contract
+                           amb_hardware.sim, .emulator, .probe: the plant behind the contract
     4 node adapters        amb_<package>/node.py
     5 analysis             amb_analysis
     6 bringup and CLI      amb_bringup
@@ -25,8 +25,8 @@ SRC = ROOT / "src"
 ROS = {"rclpy", "std_msgs", "std_srvs", "rcl_interfaces", "diagnostic_msgs", "rosgraph_msgs",
        "builtin_interfaces", "lifecycle_msgs", "sensor_msgs", "geometry_msgs", "action_msgs"}
 CORES = {"amb_plant_sim", "amb_sensors", "amb_actuators", "amb_controller", "amb_hardware"}
-#: amb_hardware's implementations over the plant: pure, above the cores they compose
-HARDWARE_ON_PLANT = {"amb_hardware.sim", "amb_hardware.emulator"}
+#: amb_hardware modules over the plant and other cores: pure, above the cores they compose
+HARDWARE_ON_PLANT = {"amb_hardware.sim", "amb_hardware.emulator", "amb_hardware.probe"}
 LAYER = {"amb_msgs_py": 1, "amb_model": 1, "amb_loop": 3, "amb_ros": 3, "amb_analysis": 5,
          "amb_bringup": 6}
 

@@ -103,9 +103,19 @@ NODE_PARAMETERS = (
 
 
 class HardwareNode(params.RefusalsLogged, LifecycleNode):
-    """The table's I/O as a lifecycle node (module docstring)."""
+    """The table's I/O as a lifecycle node (module docstring).
 
-    def __init__(self, fast_path: bool = True, **kwargs):
+    Parameters
+    ----------
+    fast_path : bool
+        Control-path subscriptions in a `FastPathGroup` (the `ControlLoop`'s wait set).
+    driver_factory : callable, optional
+        ``driver_factory(node) -> Driver``, called at configure: another board's driver (the
+        ``hardware`` parameter then only says whether it is the simulator, ``sim``, with its
+        truth and inputs); default: from the ``hardware`` parameter.
+    """
+
+    def __init__(self, fast_path: bool = True, driver_factory=None, **kwargs):
         kwargs.setdefault("namespace", DEFAULT_NAMESPACE)
         super().__init__("hardware", **kwargs)
         self._model = params.declare_table(self)
@@ -128,6 +138,7 @@ class HardwareNode(params.RefusalsLogged, LifecycleNode):
         self._resend_timeout = float(values["resend_timeout_s"])
         self._max_disturbance = values["max_disturbance_fraction"] * self._model.force_limit_q
         self._stats = LoopStatistics()
+        self._driver_factory = driver_factory
         self.hardware: Hardware | None = None
         self._emulator = None
         self._active = False
@@ -215,7 +226,9 @@ class HardwareNode(params.RefusalsLogged, LifecycleNode):
 
     def _open(self) -> Hardware:
         landed = self._values["initial_state"] == "landed"
-        if self.kind == "sim":
+        if self._driver_factory is not None:
+            driver = self._driver_factory(self)
+        elif self.kind == "sim":
             driver = SimulatedBoard("lockstep" if self.lockstep else "host", landed=landed,
                                     seed=int(self._values["seed"]))
         else:
@@ -227,10 +240,13 @@ class HardwareNode(params.RefusalsLogged, LifecycleNode):
                     seed=int(self._values["seed"]),
                     fifo_priority=int(self._values["udp.emulator_fifo_priority"]))
             driver = UdpBoard(port)
+        # lockstep: the simulator answers a write at once, a board over a transport in a while
+        self._read_timeout = (0.0 if isinstance(driver, SimulatedBoard)
+                              else float(self._values["udp.read_timeout_s"]))
         hardware = Hardware(driver)
         hardware.configure(self._model, self._hardware_config, landing_currents(self._model))
         deadline = time.monotonic() + self._values["udp.connect_timeout_s"]
-        while hardware.read(timeout_s=0.1 if self.kind == "udp" else 0.0) is None:
+        while hardware.read(timeout_s=0.0 if isinstance(driver, SimulatedBoard) else 0.1) is None:
             if time.monotonic() > deadline:
                 raise RuntimeError("no sample from the board within udp.connect_timeout_s")
             if isinstance(driver, UdpBoard):
@@ -265,7 +281,7 @@ class HardwareNode(params.RefusalsLogged, LifecycleNode):
                 if not hardware.enabled:
                     break
                 hardware.hold(hardware.last.seq)
-                hardware.read(self._values["udp.read_timeout_s"] if self.kind == "udp" else 0.0)
+                hardware.read(self._read_timeout)
             hardware.disable()
         self.get_logger().info("deactivated: landing currents, then amplifiers disabled")
         return super().on_deactivate(state)
@@ -333,8 +349,7 @@ class HardwareNode(params.RefusalsLogged, LifecycleNode):
                 return
             t0 = time.perf_counter()
             hardware.write(sample.values, sample.seq)
-            timeout = self._values["udp.read_timeout_s"] if self.kind == "udp" else 0.0
-            reading = hardware.read(timeout)
+            reading = hardware.read(self._read_timeout)
             self._stats.record_compute(time.perf_counter() - t0)
             if reading is None:
                 self._stats.count("sample_missing")
@@ -351,7 +366,7 @@ class HardwareNode(params.RefusalsLogged, LifecycleNode):
             return
         self._stats.count("resent")
         self.resends += 1
-        if self.kind == "udp":      # the board's answer may be what was lost: ask again
+        if isinstance(self.hardware.driver, UdpBoard):   # the answer may be what was lost
             reading = self.hardware.read(0.0)
             if reading is not None:
                 self._publish(reading)
