@@ -110,9 +110,10 @@ class HardwareNode(params.RefusalsLogged, LifecycleNode):
     fast_path : bool
         Control-path subscriptions in a `FastPathGroup` (the `ControlLoop`'s wait set).
     driver_factory : callable, optional
-        ``driver_factory(node) -> Driver``, called at configure: another board's driver (the
-        ``hardware`` parameter then only says whether it is the simulator, ``sim``, with its
-        truth and inputs); default: from the ``hardware`` parameter.
+        ``driver_factory(node) -> Driver``, called at configure: another board's driver
+        (ground truth is published if it is a `SimulatedBoard`; the ``hardware`` parameter
+        then only decides whether the simulator's inputs, ``plant_sim/disturbance`` and
+        ``plant_sim/workpiece``, are subscribed); default: from the ``hardware`` parameter.
     """
 
     def __init__(self, fast_path: bool = True, driver_factory=None, **kwargs):
