@@ -130,11 +130,11 @@ def test_injected_datagrams_over_the_socket(board_link):
     try:
         corrupt = bytearray(_frame(4))
         corrupt[100] ^= 0xFF
-        for data in (_frame(0), _frame(1), _frame(1), _frame(0), bytes(corrupt), _frame(6),
-                     b"hello"):
+        for data in (_frame(0), _frame(1), _frame(1), _frame(0), bytes(corrupt), b"hello",
+                     _frame(6)):
             sender.sendto(data, (LOOPBACK, udp.host_port))
         got = []
-        while (sample := udp.read_raw(timeout_s=2.0)) is not None:
+        while (not got or got[-1] != 6) and (sample := udp.read_raw(timeout_s=5.0)) is not None:
             got.append(sample.seq)
     finally:
         sender.close()
