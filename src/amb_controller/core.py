@@ -41,7 +41,8 @@ def _floats(values) -> list:
 
 #: Time constant (s) of the running means the bumpless handover matches on.
 HANDOVER_AVERAGE_S = 20e-3
-_MEAN_BLOCK = 256   # samples of law inputs kept before they are folded into the running means
+_MEAN_BLOCK = 32  # samples of law inputs kept before they are folded into the running means (a
+#                   block costs about 30 us: short enough not to make a realtime sample late)
 
 
 def _mean_weights(alpha: float, n: int) -> np.ndarray:
