@@ -22,9 +22,9 @@ from pathlib import Path
 
 import numpy as np
 
-from amb_loop.sim import simulate
 from amb_controller.core import Controller
 from amb_controller.parameters import MODES, ControllerSettings
+from amb_loop.sim import simulate
 from amb_model import load_table
 
 ROOT = Path(__file__).resolve().parents[1]
