@@ -65,3 +65,9 @@ def test_targets_judge_ratios_in_the_right_direction():
     assert by_name["controller node's share p99 (no DDS)"]["met"]
     assert by_name["amb sim, one scenario, full plant"]["ratio"] == pytest.approx(2.0)
     assert not by_name["many scenarios together"]["met"]
+
+
+def test_every_target_is_listed_also_when_its_measurement_is_missing():
+    listed = bench.targets({})
+    assert {t["target"] for t in listed} == TARGETS
+    assert not any(t["met"] for t in listed)

@@ -488,6 +488,9 @@ def targets(report: dict) -> list[dict]:
             "us", True, f"p50 {emu['control_path_us_p50']['median']:.0f} us")
         add("controller node's share p99 (no DDS)", emu["controller_us_p99"]["median"], 50.0,
             "us", True, f"p50 {emu['controller_us_p50']['median']:.0f} us")
+    else:
+        add("control path compute p99 (no DDS)", None, 100.0, "us", True)
+        add("controller node's share p99 (no DDS)", None, 50.0, "us", True)
     lock = report.get("lockstep_composed")
     ring = report.get("ring_static_wait_set")
     if lock and ring:
@@ -496,6 +499,8 @@ def targets(report: dict) -> list[dict]:
             lock["cycles_per_s"]["median"] / ring["median"], 0.5, "", False,
             f"{lock['cycles_per_s']['median']:.0f} / {ring['median']:.0f} cycles/s"
             + (f"; the ControlLoop's own ring (raw bytes): {own['median']:.0f}" if own else ""))
+    else:
+        add("composed lockstep / in-process static wait-set ring", None, 0.5, "", False)
     rt = report.get("realtime_composed")
     if rt:
         worst_late = max(r["late_share"] for r in rt["runs"])
@@ -510,18 +515,24 @@ def targets(report: dict) -> list[dict]:
         out[-1]["ratio"] = None
         add("realtime samples per second, worst run", min(r["rate_hz"] for r in rt["runs"]),
             2000.0, "1/s", False, "missed periods are skipped")
+    else:
+        add("realtime late samples, worst run", None, 1.0, "%", True)
+        add("realtime samples without a fresh command, worst run", None, 0.0, "%", True)
+        add("realtime samples per second, worst run", None, 2000.0, "1/s", False)
     proc = report.get("lockstep_processes")
     pring = report.get("ring_processes")
-    if proc:
-        add("processes lockstep", proc["cycles_per_s"]["median"], 1500.0, "cycles/s", False)
-        if pring:
-            add("processes lockstep / process ring floor",
-                proc["cycles_per_s"]["median"] / pring["median"], 0.7, "", False,
-                f"{proc['cycles_per_s']['median']:.0f} / {pring['median']:.0f} cycles/s; "
-                "either this or 1500 cycles/s")
+    add("processes lockstep", proc["cycles_per_s"]["median"] if proc else None, 1500.0,
+        "cycles/s", False)
+    if proc and pring:
+        add("processes lockstep / process ring floor",
+            proc["cycles_per_s"]["median"] / pring["median"], 0.7, "", False,
+            f"{proc['cycles_per_s']['median']:.0f} / {pring['median']:.0f} cycles/s; "
+            "either this or 1500 cycles/s")
+    else:
+        add("processes lockstep / process ring floor", None, 0.7, "", False)
     sim = report.get("sim_s_per_wall_s")
-    if sim:
-        add("amb sim, one scenario, full plant", sim["median"], 20.0, "x real time", False)
+    add("amb sim, one scenario, full plant", sim["median"] if sim else None, 20.0,
+        "x real time", False)
     add("many scenarios together", None, 200.0, "sim s / wall s", False,
         "no vectorised multi-scenario run in amb bench")
     return out
@@ -568,8 +579,16 @@ def main(config: Path, seconds: float = 5.0, realtime_seconds: float = 10.0,
     # during the run spreads over all of them instead of falling on one
     rounds: dict[str, list] = {}
 
+    failures: dict[str, list[str]] = {}
+
     def measure(name, fn):
-        rounds.setdefault(name, []).append(fn())
+        # a run that fails (a process that does not come up, a lost ring) is reported, and
+        # the other measurements go on
+        try:
+            rounds.setdefault(name, []).append(fn())
+        except Exception as err:  # noqa: BLE001 - any failure of one run
+            failures.setdefault(name, []).append(f"{type(err).__name__}: {err}")
+            print(f"amb bench: {name} failed: {err}", file=sys.stderr)
 
     for _ in range(repeats):
         for kind in RING_KINDS:
@@ -589,18 +608,21 @@ def main(config: Path, seconds: float = 5.0, realtime_seconds: float = 10.0,
         measure("sim_s_per_wall_s", lambda: sim_rate(model, sim_seconds))
     for name in (*(f"ring_{kind}" for kind in RING_KINDS), "ring_processes",
                  "sim_s_per_wall_s"):
-        if name in rounds:
+        if rounds.get(name):
             report[name] = spread(rounds[name])
     for name in ("lockstep_composed", "lockstep_composed_default_executor",
                  "lockstep_composed_public_backend", "lockstep_processes",
                  "control_path_compute"):
-        if name in rounds:
+        if rounds.get(name):
             report[name] = _merge(rounds[name])
-    report["realtime_composed"] = dict(_merge(rounds["realtime_composed"]),
-                                       run_s=realtime_seconds)
-    report["speedup_vs_default_executor"] = (
-        report["lockstep_composed"]["cycles_per_s"]["median"]
-        / report["lockstep_composed_default_executor"]["cycles_per_s"]["median"])
+    if rounds.get("realtime_composed"):
+        report["realtime_composed"] = dict(_merge(rounds["realtime_composed"]),
+                                           run_s=realtime_seconds)
+    if "lockstep_composed" in report and "lockstep_composed_default_executor" in report:
+        report["speedup_vs_default_executor"] = (
+            report["lockstep_composed"]["cycles_per_s"]["median"]
+            / report["lockstep_composed_default_executor"]["cycles_per_s"]["median"])
+    report["failures"] = failures
     report["targets"] = targets(report)
     print(json.dumps(report, indent=2, default=lambda x: float(np.asarray(x))))
     print(_format_targets(report), file=sys.stderr)
