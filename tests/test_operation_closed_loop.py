@@ -3,8 +3,9 @@ loops, sensor filter, sampling, delay, noise, safety-bearing contacts) with the 
 
 Touchdown speeds are the contact-normal speeds at first touch of every new bearing contact
 (bounces included), measured by `TouchdownMeter`. Bounds (docs/operation.md): controlled
-landing < 2 mm/s (the sensor noise's velocity jitter is the floor; 0.1-0.25 mm/s without
-noise), landing currents < 40 mm/s (open loop, about sqrt(k_s/m) times the clearance)."""
+landing < 2 mm/s for every sensor-noise seed (`amb_loop.montecarlo`; the noise's velocity
+jitter of the pairs is the floor), landing currents < 40 mm/s (open loop, about sqrt(k_s/m)
+times the clearance)."""
 
 from pathlib import Path
 
@@ -12,12 +13,17 @@ import numpy as np
 import pytest
 
 from amb_actuators.landing import LandingCurrents
-from amb_loop.operation import Payload, run_demo, run_fault, run_lift_and_land
 from amb_controller.supervisor import MachineState
+from amb_loop.montecarlo import (
+    CONTROLLED_TOUCHDOWN_BOUND_M_S as CONTROLLED_TOUCHDOWN_M_S,
+)
+from amb_loop.montecarlo import landing_cases, landing_monte_carlo
+from amb_loop.operation import Payload, run_demo, run_fault
 from amb_model import load_table
 
-CONTROLLED_TOUCHDOWN_M_S = 2e-3
 LANDING_CURRENTS_TOUCHDOWN_M_S = 40e-3
+#: Sensor-noise seeds of every controlled landing case (docs/operation.md has 40 seeds).
+SEEDS = range(6)
 
 CONFIGS = {name: Path(__file__).resolve().parents[1] / "config" / f"{name}.yaml"
            for name in ("rtp1", "rtp2")}
@@ -33,62 +39,47 @@ def heaviest(model, share=1.0):
     return Payload(mass, (0.0, 0.0, 0.15), (60.0 * share, 60.0 * share, 0.0))
 
 
-def check_lift_and_land(result, model):
-    s = result.summary
-    assert s["final_state"] == "landed"
-    assert s["upper_bearing_touches"] == 0
-    # lift-off: no overshoot towards the upper bearings worth the name (clearance 100 um)
-    overshoot = np.array(s["lift_overshoot_q"])
-    assert np.all(overshoot[:3] < 0.05 * model.clearance_q_m[:3])
-    assert np.all(overshoot[3:] < 0.05 * model.clearance_q_m[3:])
-    assert s["ready_at_s"] is not None
-    assert 0.0 < s["touchdown_speed_m_s"] < CONTROLLED_TOUCHDOWN_M_S
-    # resting on the lower bearings with the coils off
-    assert result.q[-1, 2] == pytest.approx(model.landed_q_m[2], abs=0.5e-6)
-    assert np.all(result.i_ref[-1] == 0.0)
+@pytest.fixture(scope="module")
+def landings():
+    """Every controlled landing of both tables (payload errors and fault landings) for every
+    noise seed of SEEDS: `amb landings --seeds 6`."""
+    return landing_monte_carlo(("rtp1", "rtp2"), SEEDS, jobs=2)
+
+
+@pytest.mark.parametrize("label", [c.label for c in landing_cases()])
+def test_every_controlled_landing_is_soft_for_every_noise_seed(landings, tables, label):
+    """Lift-off with the heaviest workpiece and landing while the controller, supervisor and
+    allocator assume 0.85, 1 or 1.18 times its mass, and the controlled landings after a
+    displacement and a saturation trip: for every seed, below the bound, resting on the lower
+    bearings with the coils off, never on an upper bearing."""
+    case = next(c for c in landings["cases"] if c["case"] == label)
+    print(label, "touchdown mm/s", case["touchdown_mm_s"], "per seed", case["speeds_mm_s"])
+    assert case["n"] == len(SEEDS)
+    assert [r.get("error") for r in case["runs"]] == [None] * len(SEEDS)
+    assert case["not_landed"] == [] and case["over_bound"] == []
+    assert 0.0 < case["touchdown_mm_s"]["min"] <= case["touchdown_mm_s"]["max"] < (
+        CONTROLLED_TOUCHDOWN_M_S * 1e3)
+    model = tables[label.split()[0]]
+    for run in case["runs"]:
+        if run["lift_overshoot_q"] is not None:      # lift-off: no overshoot worth the name
+            assert run["ready"]
+            overshoot = np.array(run["lift_overshoot_q"])
+            assert np.all(overshoot < 0.05 * model.clearance_q_m)
+        else:
+            assert any(("displacement dz" if "displacement" in label else
+                        "force saturated in dz") in f for f in run["faults"])
 
 
 @pytest.mark.parametrize("name", ["rtp1", "rtp2"])
-def test_lift_off_and_landing_with_the_heaviest_payload(tables, name):
+def test_a_silent_sensor_stream_ends_on_the_landing_currents(tables, name):
     model = tables[name]
-    result = run_lift_and_land(model, heaviest(model))
-    check_lift_and_land(result, model)
-
-
-@pytest.mark.parametrize("name, real, known", [
-    ("rtp1", 1.0, 0.85),
-    pytest.param("rtp2", 0.85, 1.0, marks=pytest.mark.xfail(
-        reason="known defect (issue 10, part 1): at noise seed 0 this landing touches at "
-               "3.16 mm/s against the 2 mm/s bound; seeds 0-11 gave 1.05-3.16 mm/s. The "
-               "landing is not yet soft by construction", strict=False)),
-])
-def test_lift_off_and_landing_with_a_wrong_workpiece_mass(tables, name, real, known):
-    """The controller, supervisor and allocator assume a workpiece 15 % lighter (RTP1) or
-    18 % heavier (RTP2) than the one on the table."""
-    model = tables[name]
-    result = run_lift_and_land(model, heaviest(model, real), known_payload=heaviest(model, known))
-    check_lift_and_land(result, model)
-
-
-@pytest.mark.parametrize("name, kind, reason", [
-    ("rtp1", "displacement", "displacement dz"),
-    ("rtp2", "displacement", "displacement dz"),
-    ("rtp1", "saturation", "force saturated in dz"),
-    ("rtp2", "saturation", "force saturated in dz"),
-    ("rtp1", "sensor_silence", "sensor watchdog"),
-])
-def test_each_fault_ends_landed_with_a_bounded_touchdown(tables, name, kind, reason):
-    model = tables[name]
-    result = run_fault(kind, model)
+    result = run_fault("sensor_silence", model)
     s = result.summary
     assert s["final_state"] == "fault"
-    assert any(reason in f for f in s["faults"])
+    assert any("sensor watchdog" in f for f in s["faults"])
     assert any("fault landing done" in e for _, e in result.events)
-    assert s["upper_bearing_touches"] == 0
-    bound = (LANDING_CURRENTS_TOUCHDOWN_M_S if kind == "sensor_silence"
-             else CONTROLLED_TOUCHDOWN_M_S)
-    assert s["landing_currents"] == (kind == "sensor_silence")
-    assert 0.0 < s["touchdown_speed_m_s"] < bound
+    assert s["upper_bearing_touches"] == 0 and s["landing_currents"]
+    assert 0.0 < s["touchdown_speed_m_s"] < LANDING_CURRENTS_TOUCHDOWN_M_S
     assert result.q[-1, 2] == pytest.approx(model.landed_q_m[2], abs=0.5e-6)
 
 

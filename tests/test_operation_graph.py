@@ -12,17 +12,19 @@ import pytest
 from graph_harness import Graph
 from std_msgs.msg import Float64MultiArray
 
+from amb_loop.montecarlo import (
+    CONTROLLED_TOUCHDOWN_BOUND_M_S as CONTROLLED_TOUCHDOWN_M_S,
+)
 from amb_msgs_py import MACHINE_STATE, MACHINE_STATES, POSITION, WORKPIECE
 from amb_ros.common import CONTROL_QOS, LATCHED_QOS
 from amb_ros.executor import ControlLoop
 
-# Contact-normal speed of any pair at its first touch: controlled landings ramp the gaps down
-# (docs/operation.md: about 1 mm/s); the actuators' open-loop landing currents let the rotor fall
-# the 0.1 mm clearance against the magnets' pull (about 25 mm/s by energy). In the graph the
-# sample at which a service call or a workpiece message lands varies with wall timing, and with
-# it the noise the landing meets: 15 runs of the heaviest-workpiece landing gave 0.57-2.04 mm/s
-# (the offline tests, with fixed timing, keep < 2 mm/s).
-CONTROLLED_TOUCHDOWN_M_S = 3e-3
+# Contact-normal speed of any pair at its first touch: a controlled landing stays below the
+# bound of amb_loop.montecarlo for every sensor-noise seed offline (tests/
+# test_operation_closed_loop.py, docs/operation.md); the graph runs the same compositions, only
+# the sample at which a request arrives (and so the noise the landing meets) varies with wall
+# timing. The actuators' open-loop landing currents let the rotor fall the 0.1 mm clearance
+# against the magnets' pull (about 25 mm/s by energy).
 LANDING_CURRENTS_TOUCHDOWN_M_S = 40e-3
 
 
@@ -262,7 +264,7 @@ def test_a_lost_position_stream_takes_the_table_out_of_ready(levitating):
 def test_cnc_demo_runs_end_to_end(tmp_path):
     out = subprocess.run([sys.executable, "-m", "amb_bringup.cli", "cnc-demo", "--namespace",
                           f"amb_demo_{os.getpid()}"], capture_output=True, text=True,
-                         timeout=240, cwd=tmp_path)
+                         timeout=240, cwd=tmp_path, check=False)
     assert out.returncode == 0, out.stdout + out.stderr
     for expected in ("workpiece loaded: 900 kg", "ready: machining starts",
                      "set t_sigma = 0.008: ok", "mode cascade -> decoupled", "machining done",

@@ -8,14 +8,13 @@ import numpy as np
 import pytest
 from numpy.testing import assert_allclose
 
-from amb_model import holding_force_q
 from amb_controller.supervisor import (
     MachineState,
     Supervisor,
     SupervisorSettings,
     SupervisorSettingsError,
 )
-from amb_model import load_table
+from amb_model import holding_force_q, load_table
 
 CONFIGS = {name: Path(__file__).resolve().parents[1] / "config" / f"{name}.yaml"
            for name in ("rtp1", "rtp2")}
@@ -107,8 +106,9 @@ def test_lift_off_starts_in_equilibrium_and_runs_through_to_ready(model):
     assert any("levitating -> ready" in e for e in events)
 
 
-def test_landing_runs_onto_and_beyond_the_bearings_then_releases(model):
+def test_landing_approaches_the_bearings_slowing_down_and_releases_on_contact(model):
     sup = Supervisor(model)
+    settings = sup.settings
     _, q = to_ready(sup, model)
     ok, _ = sup.request("land")
     assert ok and sup.state is MachineState.LANDING
@@ -116,17 +116,49 @@ def test_landing_runs_onto_and_beyond_the_bearings_then_releases(model):
     outs, q = follow(sup, q, 6000, until=lambda o: o.state is MachineState.LANDED)
     assert outs[-1].state is MachineState.LANDED and not outs[-1].controller_enabled
     landing = [o for o in outs if o.controller_enabled]
-    end = sup.landing_end_q_m
+    rest, end = sup.rest_q_m, sup.landing_end_q_m
     assert np.all(np.abs(end[:3]) > model.clearance_q_m[:3])          # beyond the bearings
-    assert_allclose(landing[-1].q_ref, end, atol=1e-15)
+    # the reference never passes the end of the approach, and is beyond the bearings at the end
+    a = np.asarray(model.A_actuators)
+    to_end = np.array([a @ (o.q_ref - end) for o in landing])
+    assert np.all(to_end >= -1e-15)
+    assert np.all(a @ (landing[-1].q_ref - rest) <= 0.0)
+    # feedback share: 1 at the start, down to landing_feedback_fraction, then the release fade
     scales = [o.force_scale for o in landing]
-    assert scales[0] == 1.0 and 0.0 < scales[-1] < 0.1                 # the release fade
-    assert np.all(np.diff(scales) <= 1e-12)
-    # onto the bearings at the touchdown speed: the last gap rates before the end
-    above = np.array([model.A_actuators @ (o.q_ref - sup.rest_q_m) for o in landing])
-    near = np.array([model.A_actuators @ o.v_ref for o in landing])[above.max(axis=1) < 5e-6]
+    g = settings.landing_feedback_fraction
+    assert scales[0] == pytest.approx(1.0, abs=1e-3)
+    assert min(scales[:len(scales) // 2]) == pytest.approx(g)
+    assert scales[-1] == 0.0 and np.all(np.diff(scales) <= 1e-12)
+    # the static force the share does not carry is fed forward outside the controller:
+    # g F_ctrl + (1 - g) f_hold(q_hat); the pre-steering is M a_ref alone
+    k = len(landing) // 2                     # follow() feeds the previous q_ref as q_hat
+    o, q_hat = landing[k], landing[k - 1].q_ref
+    assert_allclose(o.f_ref, model.mass_matrix @ o.a_ref)
+    assert_allclose(o.f_feedforward, (1.0 - o.force_scale) * holding_force_q(model, q_hat),
+                    rtol=1e-12)
+    # release: the feedback fades over release_feedback_s, the holding force over release_s
+    start = next(i for i, o in enumerate(outs) if any("releasing" in e for e in o.events))
+    release = outs[start + 1:len(landing)]
+    n_fb = round(settings.release_feedback_s / model.sample_time_s)
+    n_ff = round(settings.release_s / model.sample_time_s)
+    assert len(release) == n_ff - 1
+    assert release[n_fb - 2].force_scale > 0.0 and release[n_fb].force_scale == 0.0
+    last = release[-1]
+    assert_allclose(last.f_feedforward, holding_force_q(model, landing[-2].q_ref) / n_ff,
+                    rtol=1e-9)
+    assert outs[len(landing)].f_feedforward is None and not outs[-1].controller_enabled
+    # near the bearings at most the touchdown speed, and onto them at overtravel / tau
+    above = np.array([a @ (o.q_ref - rest) for o in landing])
+    rates = np.array([a @ o.v_ref for o in landing])
+    near = rates[above.max(axis=1) < 5e-6]
     assert near.shape[0] > 20
-    assert np.max(np.abs(near)) <= SupervisorSettings().touchdown_gap_velocity_m_s * (1 + 1e-9)
+    assert np.max(np.abs(near)) <= settings.touchdown_gap_velocity_m_s * (1 + 1e-9)
+    crossing = int(np.argmax(above.min(axis=1) <= 0.0))
+    overtravel_gap = np.max(np.abs(a @ (end - rest)))
+    assert crossing > 0
+    step = settings.touchdown_gap_velocity_m_s * model.sample_time_s      # one sample's travel
+    assert np.max(np.abs(rates[crossing])) <= (
+        (overtravel_gap + step) / settings.touchdown_time_constant_s)
 
 
 def test_cnc_target_out_of_range_is_refused_and_the_previous_kept(model):

@@ -94,3 +94,27 @@ def test_ideal_plant_is_the_papers_16_like_the_linear_one(t_sigma):
 def test_amb_sim_tells_the_three_outcomes_apart(args, outcome, status, capsys):
     assert cli.main(["sim", *args]) == status
     assert json.loads(capsys.readouterr().out)["outcome"] == outcome
+
+
+def test_amb_landings_prints_the_touchdown_distribution_per_case(capsys):
+    status = cli.main(["landings", "--seeds", "2", "--config", "rtp1", "--payload-errors", "1",
+                       "--faults", "", "--jobs", "1", "--per-seed"])
+    out = json.loads(capsys.readouterr().out)
+    assert status == 0 and out["all_below_bound"] and out["all_landed"]
+    assert out["bound_mm_s"] == pytest.approx(2.0) and out["seeds"] == 2
+    (case,) = out["cases"]
+    assert case["case"] == "rtp1 known 1.00" and case["n"] == 2 and "runs" not in case
+    stats = case["touchdown_mm_s"]
+    assert 0.0 < stats["min"] <= stats["median"] <= stats["p95"] <= stats["max"] < 2.0
+    assert len(case["speeds_mm_s"]) == 2 and max(case["speeds_mm_s"]) == stats["max"]
+
+
+@pytest.mark.parametrize("args, reason", [
+    (["--seeds", "0"], "--seeds"),
+    (["--faults", "tool_crash"], "the fault landings are"),
+    (["--payload-errors", "heavy"], "--payload-errors: expected numbers"),
+    (["--payload-errors", "0,1"], "positive ratios"),
+])
+def test_amb_landings_refuses_bad_arguments_with_the_reason(args, reason, capsys):
+    assert cli.main(["landings", *args]) == 2
+    assert reason in capsys.readouterr().err

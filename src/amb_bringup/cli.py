@@ -95,8 +95,23 @@ def _run_sim(args) -> int:
     return EXIT_CODES[summary["outcome"]]
 
 
+def add_landings_parser(subparsers) -> None:
+    from amb_loop.montecarlo import add_landings_arguments, run_landings
+
+    p = subparsers.add_parser(
+        "landings", help="Monte-Carlo of the controlled landings over noise seeds (JSON)",
+        description="Every table x payload error (known / real workpiece mass) lift-off and "
+                    "landing, and the controlled fault landings, for N sensor-noise seeds on the "
+                    "full plant (amb_loop.montecarlo). Prints per case the touchdown speed's "
+                    "max, p95, median (mm/s) over the seeds.",
+        epilog="exit status: 0 every seed below the bound and landed, 1 otherwise, 2 invalid "
+               "arguments")
+    add_landings_arguments(p)
+    p.set_defaults(func=run_landings)
+
+
 SUBCOMMANDS = (add_sim_parser, add_run_parser, add_bench_parser, add_tool_parsers,
-               add_analysis_parsers, add_cnc_demo_parser)
+               add_analysis_parsers, add_cnc_demo_parser, add_landings_parser)
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -9,6 +9,7 @@ loop (`amb_loop`) runs per sample, so the two cannot drift apart. Per sample k (
     take the inputs accepted since k-1   (settings, workpiece model)
     out = supervisor.update(q, dq, saturated[k-1], cnc_target if new)
     F   = out.force_scale * controller.update(q, q_ref, v_ref, f_ref)   (if enabled)
+          + out.f_feedforward                                           (while landing)
     vibration.push(q)
 
 Inputs that arrive between samples (operator requests, CNC targets, parameter changes) take
@@ -278,6 +279,8 @@ class ControllerSide:
             scale = out.force_scale
             if scale != 1.0:  # (x 1.0 is exact: the usual case skips the product)
                 command = scale * command
+            if out.f_feedforward is not None:  # landing: the static force outside the controller
+                command = command + out.f_feedforward
             saturated = self.controller.saturated
             coil = self._coil_saturated(command, q)
             self._saturated = saturated if coil is None else saturated | coil

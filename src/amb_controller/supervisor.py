@@ -25,15 +25,49 @@ the reference follows straight segments (z and tilts, then the centering DOF) fr
 pose to the operating point q = 0 with trapezoidal speed profiles whose fastest pair gap moves
 at most `lift_gap_velocity_m_s`.
 
-Landing: the same kind of path from the present reference down to `touchdown_clearance_fraction`
-of the clearance above the bearings at `landing_gap_velocity_m_s`, then onto them and
-`landing_overtravel_fraction` beyond at `touchdown_gap_velocity_m_s`, so every pair touches while
-the reference still moves slowly. Once the estimate puts every pair on its bearing (within
-`touch_tolerance_fraction`, for `touch_confirm_s`), or `touch_timeout_s` after the path, the
-controller's force fades out over `release_s` and the controller is switched off. With
-`radial_landing` the centering DOF land on their -x / -y safety bearings as well: at zero current
-the radial magnets are unstable too, so a rotor left radially centred would drift into a radial
-bearing at about sqrt(k_s/m) times the clearance. docs/operation.md has the measured speeds.
+Landing (docs/operation.md, "Landing"): the touchdown speed is made small by construction, not by
+tuning one noise realisation:
+
+1. Feedback share. From the start of the landing the controller's output is scaled by
+   g = `landing_feedback_fraction` (raised-cosine ramp 1 -> g over `landing_feedback_ramp_s`),
+   while the static force it would lose is fed forward outside the controller
+   (`SupervisorOutput.f_feedforward`, added after the scale): g F_ctrl + (1 - g) f_hold(q_hat),
+   f_hold the coils' holding force (8) of the supervisor's model at the estimated pose. Weight,
+   cog moment and the magnets' pull, including their negative stiffness (the gradient of
+   f_hold), stay compensated; only the feedback acting on the sensor noise and on the contact
+   impulses is weaker, and with it the energy the loop feeds into contact bounces (12 seeds of
+   the fault landings, with the hold of step 3: largest touchdown 1.4 mm/s at g = 0.8 against
+   2.1 mm/s at g = 1; without the hold, g = 0.7 gave 3.3 mm/s after a displacement trip, the
+   swing of step 3 being less damped).
+2. Descent: straight path from the present reference to `touchdown_clearance_fraction` of the
+   clearance above the bearings at `landing_gap_velocity_m_s` (`fault_gap_velocity_m_s` after
+   a fault), standing still there ...
+3. ... until the estimate has settled there: every pair within `approach_settle_fraction` of
+   the clearance for `approach_settle_s` (at the latest `approach_settle_timeout_s`). A rotor
+   still swinging (after a displacement trip: a lightly damped swing of tens of um under the
+   force that caused it) would otherwise meet the bearings at the swing's speed.
+4. Final approach (`_Approach`): towards `landing_overtravel_fraction` beyond the bearings with
+   the fastest pair gap closing at v = min(`touchdown_gap_velocity_m_s`, D / tau), D its
+   remaining distance to the end, tau = `touchdown_time_constant_s`: the reference slows
+   exponentially and crosses the bearings at overtravel / tau (1 um / 20 ms = 0.05 mm/s),
+   whatever the start, and never pushes further than the overtravel (a bounded integrator
+   push on a rotor already down).
+5. Release, only once contact is confirmed: the pairs' mean estimated distance to their
+   bearings within `touch_tolerance_fraction` of the clearance and every pair within
+   `seat_tolerance_fraction` (no pair hovers higher than that when the force goes), for
+   `touch_confirm_s`; at the latest `touch_timeout_s` after the reference reached the
+   bearings. Then the feedback fades to zero over `release_feedback_s` and the holding force
+   over the longer `release_s`: s_fb F_ctrl + (s_ff - s_fb) f_hold(q_hat). The loop, which
+   fed contact bounces into a rattle while pressing on the bearings, is gone within a few
+   milliseconds, and the rotor, held weightless by f_hold (which also cancels the magnets'
+   negative stiffness), settles under a weight that grows linearly from zero: a pair still
+   hovering h up lands at v = g t^2 / (2 release_s) with h = g t^3 / (6 release_s), 0.7 mm/s
+   from 1 um and 1.1 mm/s from 2 um at 0.15 s. Then the controller is off.
+
+With `radial_landing` the centering DOF land on their -x / -y safety bearings as well: at zero
+current the radial magnets are unstable too, so a rotor left radially centred would drift into a
+radial bearing at about sqrt(k_s/m) times the clearance. The measured distribution over noise
+seeds is in docs/operation.md (`amb landings`).
 
 Faults detected here: |q_j| beyond `trip_clearance_fraction` of the clearance C_j (levitating,
 ready), any DOF's force saturated for longer than `saturation_time_s` (up/down counter;
@@ -101,13 +135,21 @@ _RANGES = {
     "landing_gap_acceleration_m_s2": (0.0, 10.0, True, False, "m/s^2"),
     "fault_gap_velocity_m_s": (0.0, 0.01, True, False, "m/s"),
     "fault_gap_acceleration_m_s2": (0.0, 10.0, True, False, "m/s^2"),
+    "landing_feedback_fraction": (0.7, 1.0, False, False, "share of the controller's feedback"),
+    "landing_feedback_ramp_s": (0.0, 1.0, False, False, "s"),
     "touchdown_gap_velocity_m_s": (0.0, 0.01, True, False, "m/s"),
+    "touchdown_time_constant_s": (0.0, 1.0, True, False, "s"),
     "touchdown_clearance_fraction": (0.0, 1.0, False, True, "share of the clearance"),
+    "approach_settle_fraction": (0.0, 0.5, True, False, "share of the clearance"),
+    "approach_settle_s": (0.0, 1.0, False, False, "s"),
+    "approach_settle_timeout_s": (0.0, 5.0, True, False, "s"),
     "landing_overtravel_fraction": (0.0, 0.5, False, False, "share of the clearance"),
     "touch_tolerance_fraction": (0.0, 0.5, True, False, "share of the clearance"),
+    "seat_tolerance_fraction": (0.0, 0.5, True, False, "share of the clearance"),
     "touch_confirm_s": (0.0, 1.0, False, False, "s"),
     "touch_timeout_s": (0.0, 5.0, False, False, "s"),
     "release_s": (0.0, 5.0, False, False, "s"),
+    "release_feedback_s": (0.0, 5.0, False, False, "s"),
     "lift_timeout_s": (0.0, 60.0, True, False, "s"),
     "landing_currents_s": (0.0, 60.0, True, False, "s"),
 }
@@ -145,22 +187,50 @@ class SupervisorSettings:
         bearings.
     fault_gap_velocity_m_s, fault_gap_acceleration_m_s2 : float
         The same for a landing after a fault or an emergency landing.
+    landing_feedback_fraction : float, [0.7, 1]
+        Share g of the controller's output while landing, the static holding force (8) of the
+        model at the estimated pose fed forward in full (module docstring, step 1): the
+        feedback on noise and contact impulses is weaker by g. Below 0.7 the loop (with the
+        magnets compensated) loses too much margin, and with the heaviest payload the
+        controller's output would have to exceed its force limit to carry f_hold / g.
+    landing_feedback_ramp_s : float, [0, 1] s
+        Raised-cosine ramp of the share from 1 to `landing_feedback_fraction` at the start of
+        every controlled landing (during the descent, far from the bearings).
     touchdown_gap_velocity_m_s : float, (0, 0.01] m/s
-        The last part of every landing path, onto the bearings and beyond.
+        Largest gap speed of the final approach (from `touchdown_clearance_fraction` above the
+        bearings on) ...
+    touchdown_time_constant_s : float, (0, 1] s
+        ... which is at most the remaining distance to its end over this time constant: the
+        reference slows exponentially and crosses the bearings at
+        `landing_overtravel_fraction` x clearance / this.
     touchdown_clearance_fraction : float, [0, 1)
-        Where that last part starts: this share of the clearance above the bearings.
+        Where the final approach starts: this share of the clearance above the bearings.
+    approach_settle_fraction : float, (0, 0.5]
+        The final approach starts once every pair's estimated gap is within this share of the
+        smallest translational clearance of the approach's start ...
+    approach_settle_s : float, [0, 1] s
+        ... for this long ...
+    approach_settle_timeout_s : float, (0, 5] s
+        ... or at the latest this long after the descent has ended (an event says so).
     landing_overtravel_fraction : float, [0, 0.5]
-        The landing path ends this share of the clearance beyond the landed pose, so that the
-        reference still moves when the rotor touches.
+        The final approach tends to this share of the clearance beyond the landed pose: the
+        reference reaches the bearings in finite time, at a small speed, and pushes a rotor
+        that is already down by at most this much.
     touch_tolerance_fraction : float, (0, 0.5]
-        A pair counts as on its bearing when its estimated distance to it is within this share
-        of the smallest translational clearance ...
+        Contact: a pair's estimated distance to its bearing within this share of the smallest
+        translational clearance ...
+    seat_tolerance_fraction : float, (0, 0.5]
+        ... while every pair is within this share (none hovers higher) ...
     touch_confirm_s : float, [0, 1] s
-        ... for this long, for every pair: then the release starts.
+        ... for this long: then the release starts.
     touch_timeout_s : float, [0, 5] s
-        The release starts at the latest this long after the landing path has ended.
+        The release starts at the latest this long after the reference has reached the
+        bearings.
     release_s : float, [0, 5] s
-        Fade of the controller's force to zero once on the bearings.
+        Once contact is confirmed, the static holding force fed forward fades linearly to zero
+        over this time ...
+    release_feedback_s : float, [0, release_s] s
+        ... and the controller's (scaled) feedback over this shorter one.
     lift_timeout_s : float, (0, 60] s
         Lift-off (path and settling at the operating gap) must be complete within this time.
     landing_currents_s : float, (0, 60] s
@@ -186,13 +256,21 @@ class SupervisorSettings:
     landing_gap_acceleration_m_s2: float = 0.05
     fault_gap_velocity_m_s: float = 1e-3
     fault_gap_acceleration_m_s2: float = 0.1
+    landing_feedback_fraction: float = 0.8
+    landing_feedback_ramp_s: float = 0.08
     touchdown_gap_velocity_m_s: float = 0.15e-3
+    touchdown_time_constant_s: float = 0.02
     touchdown_clearance_fraction: float = 0.1
-    landing_overtravel_fraction: float = 0.04
-    touch_tolerance_fraction: float = 0.02
+    approach_settle_fraction: float = 0.03
+    approach_settle_s: float = 0.02
+    approach_settle_timeout_s: float = 0.5
+    landing_overtravel_fraction: float = 0.01
+    touch_tolerance_fraction: float = 0.01
+    seat_tolerance_fraction: float = 0.03
     touch_confirm_s: float = 0.005
-    touch_timeout_s: float = 0.0
-    release_s: float = 0.05
+    touch_timeout_s: float = 0.05
+    release_s: float = 0.15
+    release_feedback_s: float = 0.02
     lift_timeout_s: float = 3.0
     landing_currents_s: float = 0.5
     radial_landing: bool = True
@@ -228,6 +306,16 @@ class SupervisorSettings:
                 f"[ready_tolerance_fraction, trip_clearance_fraction) = "
                 f"[{self.ready_tolerance_fraction:g}, {self.trip_clearance_fraction:g})")
 
+        if self.release_feedback_s > self.release_s:
+            raise SupervisorSettingsError(
+                f"release_feedback_s = {self.release_feedback_s:g} s must not exceed release_s "
+                f"= {self.release_s:g} s")
+
+        if self.seat_tolerance_fraction < self.touch_tolerance_fraction:
+            raise SupervisorSettingsError(
+                f"seat_tolerance_fraction = {self.seat_tolerance_fraction:g} must not be below "
+                f"touch_tolerance_fraction = {self.touch_tolerance_fraction:g}")
+
     def replace(self, **changes) -> SupervisorSettings:
         """A copy with some fields changed (validated)."""
         return replace(self, **changes)
@@ -239,7 +327,8 @@ class SupervisorOutput(NamedTuple):
     state : MachineState
     ready : bool (machining allowed)
     controller_enabled : bool (False: no levitation force from the controller)
-    force_scale : float in [0, 1], multiplies the controller's output (1 except while releasing)
+    force_scale : float in [0, 1], multiplies the controller's output (1 except while landing:
+        `landing_feedback_fraction`, then the release fade)
     use_landing_currents : bool (the actuators drive `LandingCurrents`; the controller is off)
     controller_reset : None or (f_hold_q (5,), q (5,)): call ``Controller.reset(f_hold_q=..., q=...)``
         before this sample's update (lift-off start)
@@ -248,6 +337,9 @@ class SupervisorOutput(NamedTuple):
     reference_limit_q : None or (5,): limit of |q_ref| the controller should apply this sample
         instead of its own (the lift-off and landing paths run to the safety bearings)
     events : tuple of str (state changes, faults with reason, refused CNC targets)
+    f_feedforward : None or (5,) (N, N m): added to the command after `force_scale`, outside the
+        controller and its force limit: while landing the share of the static holding force
+        (8) at the estimated pose that the scaled feedback does not carry
     """
 
     state: MachineState
@@ -262,6 +354,7 @@ class SupervisorOutput(NamedTuple):
     f_ref: np.ndarray
     reference_limit_q: np.ndarray | None
     events: tuple
+    f_feedforward: np.ndarray | None = None
 
 
 class _Path:
@@ -308,6 +401,48 @@ class _Path:
         return self._s.at_target and self._index + 1 == len(self._segments)
 
 
+class _Approach:
+    """The final approach of a landing: the straight line q(s) = start + s (end - start) from
+    `start` (standing still there) towards `end`, with the fastest pair's gap distance to the
+    end D = (1 - s) L (L = max_j |A_j (end - start)|, m) closed at the gap speed
+
+        v_(k+1) = clip(min(v_max, D_k / tau), v_k - a_max T, v_k + a_max T),
+        s_(k+1) = s_k + T v_(k+1) / L,
+
+    i.e. at most `v_max` far from the end and a first-order approach (D_(k+1) = (1 - T/tau) D_k,
+    time constant tau) near it. The speed goes to zero with the distance, so the reference
+    crosses a bearing that lies `d` before the end at v = d / tau whatever the start and the
+    rate limits (as long as a_max tau >= v_max, so that the braking follows D / tau); the end
+    itself is only approached, the path does not stop on its own. `step` returns
+    (q_ref, v_ref, a_ref) (5,) as `_Path.step`."""
+
+    def __init__(self, model, start, end, v_max: float, tau: float, a_max: float):
+        self.start = np.array(start, dtype=float)
+        self._delta = np.array(end, dtype=float) - self.start
+        a_act = np.asarray(model.A_actuators, dtype=float)
+        self._length = max(float(np.max(np.abs(a_act @ self._delta))), 1e-12)   # m of gap
+        self._unit = self._delta / self._length                                # q per m of gap
+        self._t_s = float(model.sample_time_s)
+        self._v_max, self._tau, self._a_max = float(v_max), max(float(tau), self._t_s), float(
+            a_max)
+        self._s = 0.0                   # share of the way done
+        self._v = 0.0                   # gap speed (m/s)
+
+    def step(self):
+        t_s = self._t_s
+        target = min(self._v_max, self.gap_to_end() / self._tau)
+        dv = self._a_max * t_s
+        v = min(max(target, self._v - dv), self._v + dv)
+        a = (v - self._v) / t_s
+        self._v = v
+        self._s = min(self._s + t_s * v / self._length, 1.0)
+        return self.start + self._s * self._delta, v * self._unit, a * self._unit
+
+    def gap_to_end(self) -> float:
+        """Remaining gap distance (m) of the fastest pair to the end."""
+        return (1.0 - self._s) * self._length
+
+
 class Supervisor:
     """The operating state machine (module docstring).
 
@@ -330,6 +465,11 @@ class Supervisor:
         self._events: list[str] = []
         self._pending: str | None = None
         self._path: _Path | None = None
+        self._approach: _Approach | None = None
+        self._landing_limit = None
+        self._feedback = 1.0
+        self._touch_s = 0.0
+        self._hold_s = 0.0
         self._phase = ""
         self._phase_time = 0.0
         self._settled_s = 0.0
@@ -365,8 +505,13 @@ class Supervisor:
         self.rest_q_m = rest
         self.landing_end_q_m = (1.0 + s.landing_overtravel_fraction) * rest
         self._a_act = np.array(model.A_actuators, dtype=float)
-        # per pair: the estimate counts as touching within this distance of the bearing
+        # the fastest pair's gap distance from the landed pose to the end of the approach (m)
+        self._overtravel_gap = float(np.max(np.abs(self._a_act @ (self.landing_end_q_m - rest))))
+        # per pair: the estimate counts as touching within this distance of the bearing, and
+        # the release waits until no pair is further than the seat tolerance
         self._touch_tolerance = s.touch_tolerance_fraction * float(np.min(c[:3]))
+        self._seat_tolerance = s.seat_tolerance_fraction * float(np.min(c[:3]))
+        self._settle_tolerance = s.approach_settle_fraction * float(np.min(c[:3]))
         self._trip_limit = s.trip_clearance_fraction * c
         self._ready_tolerance = s.ready_tolerance_fraction * c
         self._ready_drop = s.ready_drop_fraction * c
@@ -490,6 +635,7 @@ class Supervisor:
         limit = None
         v_ref = np.zeros(N_DOF)
         a_ref = np.zeros(N_DOF)
+        f_ff = None
         q_ref = self._q_ref
 
         if self.trips and state in (MachineState.LIFTING, MachineState.LEVITATING,
@@ -532,7 +678,7 @@ class Supervisor:
         elif state is MachineState.LANDING or (state is MachineState.FAULT
                                                  and self._estimate_valid):
             out = self._landing_step(q_hat, t_s)
-            q_ref, v_ref, a_ref, enabled, scale, limit = out
+            q_ref, v_ref, a_ref, f_ff, enabled, scale, limit = out
         else:                                    # fault, estimate not trusted
             enabled, scale, landing_currents = False, 0.0, True
             q_ref = q_hat.copy()
@@ -549,54 +695,103 @@ class Supervisor:
         state = self._state
         return SupervisorOutput(state, state is MachineState.READY, enabled, float(scale),
                                 landing_currents, reset, self._q_ref.copy(), np.array(v_ref),
-                                np.array(a_ref), f_ref, limit, events)
+                                np.array(a_ref), f_ref, limit, events, f_ff)
 
     # -- pieces ------------------------------------------------------------------------------------
     def _landing_step(self, q_hat, t_s):
+        """One sample of a controlled landing (requested, or after a fault with a trusted
+        estimate): (q_ref, v_ref, a_ref, f_add, controller_enabled, force_scale,
+        reference_limit_q). Phases descent -> hold -> approach -> release -> off (module
+        docstring)."""
         s = self.settings
+        zeros = np.zeros(N_DOF)
         if self._pending == "land" or self._path is None:
             fault = self._state is MachineState.FAULT
             velocity = s.fault_gap_velocity_m_s if fault else s.landing_gap_velocity_m_s
             accel = s.fault_gap_acceleration_m_s2 if fault else s.landing_gap_acceleration_m_s2
-            # down to `touchdown_clearance_fraction` above the bearings, then slowly onto them
-            # and `landing_overtravel_fraction` beyond
+            # descent to `touchdown_clearance_fraction` above the bearings (standing still
+            # there), then the final approach towards `landing_overtravel_fraction` beyond them
             near = (1.0 - s.touchdown_clearance_fraction) * self.rest_q_m
-            self._path = _Path(self.model, [self._q_ref, near, self.landing_end_q_m],
-                               [velocity, s.touchdown_gap_velocity_m_s], accel)
+            self._path = _Path(self.model, [self._q_ref, near], velocity, accel)
+            self._approach = _Approach(self.model, near, self.landing_end_q_m,
+                                       s.touchdown_gap_velocity_m_s,
+                                       s.touchdown_time_constant_s, accel)
+            self._landing_limit = np.maximum(
+                self._path.limit, np.abs(self.landing_end_q_m) + 0.05 * self.clearance_q_m)
             self._pending = None
-            self._phase = "path"
-            self._phase_time = 0.0
-            self._touch_s = 0.0
-        limit = self._path.limit
-        if self._phase == "path":
+            self._phase = "descent"
+            self._phase_time = 0.0        # in the approach: time since the reference reached
+            self._touch_s = 0.0           # the bearings; in the release: time since its start
+            self._landing_s = 0.0
+        limit = self._landing_limit
+        if self._phase == "off":
+            return q_hat.copy(), zeros, zeros.copy(), None, False, 0.0, None
+        # feedback share g (raised-cosine ramp 1 -> g), the static force it no longer carries
+        # fed forward outside the controller: g F_ctrl + (1 - g) f_hold(q_hat)
+        self._landing_s += t_s
+        ramp = (1.0 if s.landing_feedback_ramp_s <= 0.0 else
+                min(self._landing_s / s.landing_feedback_ramp_s, 1.0))
+        g = 1.0 - (1.0 - s.landing_feedback_fraction) * (0.5 - 0.5 * math.cos(math.pi * ramp))
+        f_hold = holding_force_q(self.model, q_hat) if g < 1.0 or self._phase == "release" \
+            else None
+        f_add = None if f_hold is None else (1.0 - g) * f_hold
+        if self._phase == "descent":
             q_ref, v_ref, a_ref = self._path.step()
-            # release once every pair is on its bearing (estimate within the touch tolerance,
-            # confirmed over touch_confirm_s), or touch_timeout_s after the path has ended
-            distance = self._a_act @ (q_hat - self.rest_q_m)
-            touching = bool(np.all(distance <= self._touch_tolerance))
-            self._touch_s = self._touch_s + t_s if touching else 0.0
             if self._path.done:
+                self._phase, self._phase_time, self._hold_s = "hold", 0.0, 0.0
+            return q_ref, v_ref, a_ref, f_add, True, g, limit
+        if self._phase == "hold":
+            # the final approach starts only once the estimate has settled at its start: every
+            # pair within approach_settle_fraction of the clearance of the reference for
+            # approach_settle_s (a rotor still swinging after a fault or a descent would meet
+            # the bearings at the swing's speed, not at the approach's)
+            start = self._approach.start
+            error = np.max(np.abs(self._a_act @ (q_hat - start)))
+            self._hold_s = self._hold_s + t_s if error <= self._settle_tolerance else 0.0
+            self._phase_time += t_s
+            settled = self._hold_s >= s.approach_settle_s - 1e-12
+            if settled or self._phase_time >= s.approach_settle_timeout_s:
+                if not settled:
+                    self._events.append(
+                        f"final approach without settling ({error * 1e6:.1f} um from its start "
+                        f"after {s.approach_settle_timeout_s:g} s)")
+                self._phase, self._phase_time = "approach", 0.0
+            return start.copy(), zeros, zeros.copy(), f_add, True, g, limit
+        q_ref, v_ref, a_ref = self._approach.step()
+        if self._phase == "approach":
+            # contact confirmed: some pair within the touch tolerance of its bearing and none
+            # further than the seat tolerance, for touch_confirm_s; at the latest touch_timeout_s
+            # after the reference has reached the bearings
+            distance = self._a_act @ (q_hat - self.rest_q_m)
+            touching = bool(np.mean(distance) <= self._touch_tolerance
+                            and np.max(distance) <= self._seat_tolerance)
+            self._touch_s = self._touch_s + t_s if touching else 0.0
+            if self._approach.gap_to_end() <= self._overtravel_gap * (1.0 + 1e-9):
                 self._phase_time += t_s
-            if self._touch_s >= s.touch_confirm_s or (
-                    self._path.done and self._phase_time >= s.touch_timeout_s):
-                why = ("estimate on the bearings" if self._touch_s >= s.touch_confirm_s else
-                       "end of the landing path")
+            confirmed = touching and self._touch_s >= s.touch_confirm_s - 1e-12
+            if confirmed or self._phase_time > s.touch_timeout_s:
+                why = ("contact confirmed" if confirmed else
+                       f"{s.touch_timeout_s:g} s after the reference reached the bearings")
                 self._phase, self._phase_time = "release", 0.0
                 self._events.append(f"touchdown ({why}); releasing")
-            return q_ref, v_ref, a_ref, True, 1.0, limit
-        if self._phase == "release":
-            self._phase_time += t_s
-            share = 1.0 - self._phase_time / s.release_s if s.release_s > 0 else 0.0
-            if share > 0.0:
-                q_ref, v_ref, a_ref = self._path.step()
-                return q_ref, v_ref, a_ref, True, share, limit
-            self._phase = "off"
-            if self._state is MachineState.FAULT:
-                self._fault_landed = True
-                self._events.append("fault landing done")
-            else:
-                self._change(MachineState.LANDED, "released on the safety bearings")
-        return q_hat.copy(), np.zeros(N_DOF), np.zeros(N_DOF), False, 0.0, None
+            return q_ref, v_ref, a_ref, f_add, True, g, limit
+        # release: the feedback fades to zero over release_feedback_s, the static holding force
+        # over release_s: s_fb F_ctrl + (s_ff - s_fb) f_hold(q_hat), so that the rotor, held
+        # weightless and no longer kicked by the loop, settles under a slowly growing weight
+        self._phase_time += t_s
+        t = self._phase_time
+        s_ff = 1.0 - t / s.release_s if s.release_s > 0 else 0.0
+        if s_ff > 0.0:
+            s_fb = g * max(0.0, 1.0 - t / s.release_feedback_s) if s.release_feedback_s > 0 \
+                else 0.0
+            return q_ref, v_ref, a_ref, (s_ff - s_fb) * f_hold, True, s_fb, limit
+        self._phase = "off"
+        if self._state is MachineState.FAULT:
+            self._fault_landed = True
+            self._events.append("fault landing done")
+        else:
+            self._change(MachineState.LANDED, "released on the safety bearings")
+        return q_hat.copy(), zeros, zeros.copy(), None, False, 0.0, None
 
     def _take_cnc_target(self, target) -> None:
         arr = np.asarray(target, dtype=float).reshape(-1) if np.ndim(target) else None
@@ -679,7 +874,7 @@ class Supervisor:
         self._estimate_valid = estimate_valid or landed
         self._pending = None if landed else "land"
         self._path = None
-        self._phase = "path"
+        self._phase = "descent"
         self._phase_time = 0.0
         if not landed and not estimate_valid:
             self._events.append("estimate not trusted: landing currents")
