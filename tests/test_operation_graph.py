@@ -15,7 +15,7 @@ from std_msgs.msg import Float64MultiArray
 from amb_loop.montecarlo import (
     CONTROLLED_TOUCHDOWN_BOUND_M_S as CONTROLLED_TOUCHDOWN_M_S,
 )
-from amb_msgs_py import MACHINE_STATE, MACHINE_STATES, POSITION, WORKPIECE
+from amb_msgs_py import COMMAND, MACHINE_STATE, MACHINE_STATES, POSITION, WORKPIECE
 from amb_ros.common import CONTROL_QOS, LATCHED_QOS
 from amb_ros.executor import ControlLoop
 
@@ -37,8 +37,6 @@ class Operated(Graph):
                                        self._on_machine, LATCHED_QOS, raw=True)
         self.workpiece_pubs = [self.probe.create_publisher(Float64MultiArray, t, LATCHED_QOS)
                                for t in ("plant_sim/workpiece", "controller/workpiece")]
-        self.position_pub = self.probe.create_publisher(Float64MultiArray, "sensors/position",
-                                                        CONTROL_QOS)
         self.loop = ControlLoop(self.nodes + [self.probe], self.context)
 
     def _on_machine(self, msg):
@@ -132,6 +130,33 @@ def test_lift_off_ready_and_landing_with_the_heaviest_workpiece(landed):
     assert "state: landing -> landed" in " ".join(_events(g))
 
 
+def test_only_the_graphs_own_publishers_drive_the_table(levitating):
+    """A second participant on the control path (here the probe: a stale sample on
+    sensors/position, a command asking for the landing currents on controller/command) is
+    refused and counted by the pin on the publisher each subscription followed first: no
+    fault, no landing currents, the table stays ready."""
+    g = levitating
+    position = g.probe.create_publisher(Float64MultiArray, "sensors/position", CONTROL_QOS)
+    command = g.probe.create_publisher(Float64MultiArray, "controller/command", CONTROL_QOS)
+    g.run_until(lambda: position.get_subscription_count() >= 2
+                and command.get_subscription_count() >= 1, 30)
+    flag = np.zeros(COMMAND.size)
+    flag[COMMAND.index("landing_currents")] = 1.0
+    t_s = g.plant_node.model.sample_time_s
+    for _ in range(10):
+        position.publish(POSITION.pack(np.zeros(POSITION.size), 3, 3 * t_s, 0.0))
+        command.publish(COMMAND.pack(flag, g.k, g.k * t_s, 0.0))
+        g.run_samples(20)
+    g.run_samples(200)
+    controller = g.controller.statistics.counters
+    actuators = g.actuators.statistics.counters
+    assert controller.get("position_foreign", 0) == 10, controller
+    assert actuators.get("position_foreign", 0) == 10, actuators
+    assert actuators.get("command_foreign", 0) == 10, actuators
+    assert "landing_currents" not in actuators and "position_out_of_order" not in controller
+    assert g.machine_state == "ready" and g.machine[-1][1]
+
+
 def test_requests_in_the_wrong_state_are_refused_with_a_reason(landed):
     g = landed
     for service, why in (("land", "already landed"), ("reset_fault", "no fault")):
@@ -167,8 +192,10 @@ def test_displacement_trip_lands_and_records(levitating):
 def test_untrusted_samples_hand_the_landing_to_the_actuators(levitating, offset):
     g = levitating
     start = g.k
-    # +50: from the future, 49 samples seem missed; -50: older than what was already used
-    g.position_pub.publish(POSITION.serialize(np.zeros(10), g.k + offset, 0.0, 0.0))
+    # +50: from the future, 49 samples seem missed; -50: older than what was already used.
+    # Sent on the sensors node's own writer: another publisher's samples are refused
+    # (test_only_the_graphs_own_publishers_drive_the_table)
+    g.sensors._pub.publish(POSITION.serialize(np.zeros(10), g.k + offset, 0.0, 0.0))
     g.wait_state("fault")
     g.run_until(lambda: g.actuators.landing, 30)
     g.run_samples(1500)
@@ -255,7 +282,6 @@ def test_a_lost_position_stream_takes_the_table_out_of_ready(levitating):
     g = levitating
     _without(g, g.sensors)
     g.sensors.destroy_node()
-    g.probe.destroy_publisher(g.position_pub)  # the test's own publisher on the topic
     g.nodes = [n for n in g.nodes if n is not g.sensors]
     g.run_until(lambda: g.machine_state == "fault", 30)
     assert any("position stream lost" in r for r in g.controller.side.supervisor.fault_reasons)

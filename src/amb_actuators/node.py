@@ -26,6 +26,7 @@ from amb_ros.common import (
     LATCHED_QOS,
     Diagnostics,
     LoopStatistics,
+    PublisherPin,
     StreamWatch,
     run_node,
 )
@@ -59,6 +60,10 @@ class ActuatorsNode(params.RefusalsLogged, Node):
                                  CONTROL_QOS, callback_group=group, raw=True)
         self.create_subscription(Float64MultiArray, "controller/workpiece", self._on_workpiece,
                                  LATCHED_QOS, raw=True)
+        self._position_pin = PublisherPin(self, "sensors/position", self._stats,
+                                          "position_foreign")
+        self._command_pin = PublisherPin(self, "controller/command", self._stats,
+                                         "command_foreign")
         self._diagnostics = Diagnostics(self, self._stats)
         # realtime: the position samples' silence on the wall clock (the coils must not hold
         # the last current while nobody measures); both timings: their process gone
@@ -90,7 +95,9 @@ class ActuatorsNode(params.RefusalsLogged, Node):
                 self._stats.count(name, n - self._counted.get(name, 0))
                 self._counted[name] = n
 
-    def _on_position(self, msg: bytes) -> None:
+    def _on_position(self, msg: bytes, info: dict) -> None:
+        if self._position_pin.refused(info):
+            return
         try:
             sample = POSITION.unpack_serialized(msg)
         except LayoutError as err:
@@ -120,7 +127,9 @@ class ActuatorsNode(params.RefusalsLogged, Node):
                                 + ("" if self._positions.realtime else
                                    " (lockstep: simulated time has stopped with it)"))
 
-    def _on_command(self, msg: bytes) -> None:
+    def _on_command(self, msg: bytes, info: dict) -> None:
+        if self._command_pin.refused(info):
+            return
         try:
             sample = COMMAND.unpack_serialized(msg)
         except LayoutError as err:

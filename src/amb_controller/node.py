@@ -61,6 +61,7 @@ from amb_ros.common import (
     MONITOR_QOS,
     Diagnostics,
     LoopStatistics,
+    PublisherPin,
     StreamWatch,
     flush_subnormals,
     run_node,
@@ -161,6 +162,8 @@ class ControllerNode(params.RefusalsLogged, Node):
         for command in _COMMANDS:
             self.create_service(Trigger, f"~/{command}",
                                 lambda req, resp, c=command: self._command_service(c, resp))
+        self._position_pin = PublisherPin(self, "sensors/position", self._stats,
+                                          "position_foreign")
         self._diagnostics = Diagnostics(self, self._stats, self._diagnostic_status)
         # realtime: the sensors' silence on the wall clock; both timings: their process gone
         silence = values["position_silence_s"]
@@ -191,7 +194,9 @@ class ControllerNode(params.RefusalsLogged, Node):
         return self._side
 
     # -- control path ---------------------------------------------------------------------------
-    def _on_position(self, msg: bytes) -> None:
+    def _on_position(self, msg: bytes, info: dict) -> None:
+        if self._position_pin.refused(info):
+            return
         try:
             sample = POSITION.unpack_serialized(msg)
         except LayoutError as err:

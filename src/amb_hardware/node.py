@@ -57,6 +57,7 @@ from amb_ros.common import (
     STEADY,
     Diagnostics,
     LoopStatistics,
+    PublisherPin,
     run_node,
 )
 from amb_ros.executor import FastPathGroup
@@ -169,6 +170,10 @@ class HardwareNode(params.RefusalsLogged, LifecycleNode):
             self.create_subscription(Float64MultiArray, "controller/machine_state",
                                      self._on_machine_state, LATCHED_QOS, raw=True)
         self.add_post_set_parameters_callback(self._accept_parameters)
+        self._current_ref_pin = PublisherPin(self, "actuators/current_ref", self._stats,
+                                             "current_ref_foreign")
+        self._machine_state_pin = PublisherPin(self, "controller/machine_state", self._stats,
+                                               "machine_state_foreign")
         self._diagnostics = Diagnostics(self, self._stats, status=self._status)
         if values["autostart"]:
             self.trigger_configure()
@@ -334,7 +339,9 @@ class HardwareNode(params.RefusalsLogged, LifecycleNode):
             msg.clock.nanosec = round((t - int(t)) * 1e9)
             self._clock_pub.publish(msg)
 
-    def _on_current_ref(self, msg: bytes) -> None:
+    def _on_current_ref(self, msg: bytes, info: dict) -> None:
+        if self._current_ref_pin.refused(info):
+            return
         try:
             sample = CURRENT_REF.unpack_serialized(msg)
         except LayoutError as err:
@@ -375,7 +382,9 @@ class HardwareNode(params.RefusalsLogged, LifecycleNode):
             self.hardware.driver.hello()
         self._publish(self.hardware.last)
 
-    def _on_machine_state(self, msg: bytes) -> None:
+    def _on_machine_state(self, msg: bytes, info: dict) -> None:
+        if self._machine_state_pin.refused(info):
+            return
         self._controller_seen = True
 
     def _control_path_matched(self) -> bool:

@@ -115,9 +115,12 @@ def run_case(case: LandingCase, seed: int,
         r = run_fault(case.fault, model, supervisor_settings=supervisor_settings,
                       plant_options=options)
         start = r.marks["inject_at_s"]
-        landed = r.summary["final_state"] == "fault" and any(
-            "fault landing done" in e for _, e in r.events) and (
-            r.summary["landing_currents"] == (case.fault in LANDING_CURRENTS_FAULTS))
+        if case.fault == "controller_silence":   # the supervisor went silent with it
+            landed = r.summary["landing_currents"]
+        else:
+            landed = r.summary["final_state"] == "fault" and any(
+                "fault landing done" in e for _, e in r.events) and (
+                r.summary["landing_currents"] == (case.fault in LANDING_CURRENTS_FAULTS))
         done = [t for t, e in r.events if "fault landing done" in e]
         end = done[0] if done else None
         # the fault landing starts at the trip

@@ -41,6 +41,7 @@ from amb_ros.common import (
     STEADY,
     Diagnostics,
     LoopStatistics,
+    PublisherPin,
     run_node,
 )
 from amb_ros.executor import FastPathGroup
@@ -127,6 +128,10 @@ class PlantSimNode(params.RefusalsLogged, Node):
         self.add_post_set_parameters_callback(self._accept_parameters)
         if lockstep:
             self.create_timer(self._resend_timeout, self._resend_if_stalled, clock=STEADY)
+        self._current_ref_pin = PublisherPin(self, "actuators/current_ref", self._stats,
+                                             "current_ref_foreign")
+        self._machine_state_pin = PublisherPin(self, "controller/machine_state", self._stats,
+                                               "machine_state_foreign")
         self._diagnostics = Diagnostics(self, self._stats)
         if lockstep:
             self._publish_sample()
@@ -155,7 +160,9 @@ class PlantSimNode(params.RefusalsLogged, Node):
         return self._timing == "lockstep"
 
     # -- lockstep -------------------------------------------------------------------------------
-    def _on_current_ref(self, msg: bytes) -> None:
+    def _on_current_ref(self, msg: bytes, info: dict) -> None:
+        if self._current_ref_pin.refused(info):
+            return
         try:
             sample = CURRENT_REF.unpack_serialized(msg)
         except LayoutError as err:
@@ -185,7 +192,9 @@ class PlantSimNode(params.RefusalsLogged, Node):
         """Lockstep, or realtime after the start-up handshake."""
         return self._running
 
-    def _on_machine_state(self, msg: bytes) -> None:
+    def _on_machine_state(self, msg: bytes, info: dict) -> None:
+        if self._machine_state_pin.refused(info):
+            return
         self._controller_seen = True
 
     def _control_path_matched(self) -> bool:

@@ -1,4 +1,5 @@
-"""What the four node adapters share: QoS, diagnostics, loop statistics, entry-point main."""
+"""What the four node adapters share: QoS, diagnostics, loop statistics, publisher pinning,
+entry-point main."""
 
 from __future__ import annotations
 
@@ -111,6 +112,59 @@ class Diagnostics:
         msg = DiagnosticArray(status=[status])
         msg.header.stamp = self._node.get_clock().now().to_msg()
         self._pub.publish(msg)
+
+
+class PublisherPin:
+    """Only the publisher a subscription first heard drives it (these wheels have no DDS
+    security, so any participant may publish on any topic).
+
+    rclpy's message info carries no publisher GID, but it carries the writer's
+    ``publication_sequence_number``, which counts every message of one DDS writer from 1. The
+    pin follows the writer of the first message: a message is accepted if its number is above
+    the last accepted one by at most `window` (a keep-last queue may drop some in between);
+    another writer's numbers are its own count and are refused, with the reason. If a message
+    is refused while the topic has one publisher only, the followed writer has gone and a new
+    one took its place (a restarted node): the pin moves to it. An rmw without writer numbers
+    (None) pins nothing.
+
+    An equivalent of pinning to the matched publisher's GID for accidental publishers (a
+    ``ros2 topic pub``, a stray test node, a second graph in the same domain); a participant
+    that copies the writer's count is stopped only by DDS security (README).
+    """
+
+    def __init__(self, node: Node, topic: str, stats: LoopStatistics, counter: str,
+                 window: int = 64):
+        self._node = node
+        self.topic = node.resolve_topic_name(topic)
+        self._stats = stats
+        self._counter = counter
+        self._window = int(window)
+        self._last: int | None = None
+
+    def refused(self, info) -> bool:
+        """True (counted in `counter`, logged) if the message must be dropped (`refusal`)."""
+        why = self.refusal(info)
+        if why is None:
+            return False
+        self._stats.count(self._counter)
+        self._node.get_logger().warning(f"message dropped: {why}", throttle_duration_sec=1.0)
+        return True
+
+    def refusal(self, info) -> str | None:
+        """None if the message with this message info may drive the node, else the reason."""
+        n = info["publication_sequence_number"]
+        last = self._last
+        if n is None or last is None or last < n <= last + self._window:
+            self._last = n
+            return None
+        publishers = self._node.get_publishers_info_by_topic(self.topic)
+        if len(publishers) <= 1:          # the followed writer was replaced
+            self._last = n
+            return None
+        names = ", ".join(sorted(f"{p.node_namespace.rstrip('/')}/{p.node_name}"
+                                 for p in publishers))
+        return (f"from a publisher other than the one {self.topic} follows (its message {n}, "
+                f"the followed writer's last {last}; publishers: {names})")
 
 
 class StreamWatch:

@@ -226,12 +226,15 @@ class ControlLoop:
             # in a couple of passes without waiting again.
             for _ in range(self.max_passes):
                 took = False
-                for take, msg_type, raw, callback, sub in self._fast:
+                for take, msg_type, raw, callback, sub, with_info in self._fast:
                     info = take(msg_type, raw)
                     while info is not None:
                         took = True
                         try:
-                            callback(info[0])
+                            if with_info:
+                                callback(info[0], info[1])
+                            else:
+                                callback(info[0])
                         except Exception:  # noqa: BLE001 - last resort, the loop must go on
                             self._callback_failed(sub.topic_name, traceback.format_exc())
                         info = take(msg_type, raw)

@@ -13,7 +13,8 @@ What is private here (none of it is in rclpy's documented API):
   its ``WaitSet`` (built once, reused for every wait, instead of the executor's rebuild per spin);
 - the ``.handle`` of contexts, subscriptions, guard conditions, timers, clients and services, and
   ``.pointer`` of handles (to tell which entity a wait found ready);
-- ``Subscription.handle.take_message`` (take a message without an executor);
+- ``Subscription.handle.take_message`` (take a message without an executor) and
+  ``Subscription._callback_type`` (whether the callback takes the message info too);
 - ``rclpy.signals.SignalHandlerGuardCondition`` (undocumented; wakes the wait on rclpy's SIGINT).
 
 The API the control loop uses: :func:`available`, :func:`check_version`, :func:`rclpy_version`
@@ -128,6 +129,8 @@ def _missing_attributes() -> list[str]:
     for cls in (Context, GuardCondition, Subscription):
         if not hasattr(cls, "handle"):
             missing.append(f"{cls.__module__}.{cls.__name__}.handle")
+    if not hasattr(getattr(Subscription, "CallbackType", None), "WithMessageInfo"):
+        missing.append("rclpy.subscription.Subscription.CallbackType.WithMessageInfo")
     return missing
 
 
@@ -174,8 +177,9 @@ class FastWaitSets:
     def build(self, control: Sequence, slow_subs: Sequence, guards: Sequence,
               timers: Sequence, clients: Sequence, services: Sequence
               ) -> list[tuple[Callable, type, bool, Callable, object]]:
-        """(Re)build both sets; returns one ``(take, msg_type, raw, callback, subscription)`` per
-        control subscription, where ``take(msg_type, raw)`` returns ``(msg, info)`` or None."""
+        """(Re)build both sets; returns one ``(take, msg_type, raw, callback, subscription,
+        with_info)`` per control subscription, where ``take(msg_type, raw)`` returns ``(msg,
+        info)`` or None and `with_info` says that the callback takes ``(msg, info)``."""
         with self._context.handle:
             self._control_ws = _rclpy.WaitSet(len(control), len(self._guard_handles), 0, 0, 0, 0,
                                               self._context.handle)
@@ -185,7 +189,11 @@ class FastWaitSets:
         self._others = (tuple(s.handle for s in slow_subs), tuple(guards),
                         tuple(t.handle for t in timers), tuple(c.handle for c in clients),
                         tuple(s.handle for s in services))
-        return [(s.handle.take_message, s.msg_type, s.raw, s.callback, s) for s in control]
+        from rclpy.subscription import Subscription
+
+        with_info = Subscription.CallbackType.WithMessageInfo
+        return [(s.handle.take_message, s.msg_type, s.raw, s.callback, s,
+                 s._callback_type is with_info) for s in control]
 
     def wait_control(self, timeout_ns: int) -> None:
         """Wait until a control subscription has a message, stop/SIGINT, or the timeout."""

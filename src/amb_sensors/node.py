@@ -20,6 +20,7 @@ from amb_ros.common import (
     DEFAULT_NAMESPACE,
     Diagnostics,
     LoopStatistics,
+    PublisherPin,
     run_node,
 )
 from amb_ros.executor import FastPathGroup
@@ -39,6 +40,7 @@ class SensorsNode(params.RefusalsLogged, Node):
         self._pub = self.create_publisher(Float64MultiArray, "sensors/position", CONTROL_QOS)
         self.create_subscription(Float64MultiArray, "plant_sim/gaps", self._on_gaps, CONTROL_QOS,
                                  callback_group=FastPathGroup() if fast_path else None, raw=True)
+        self._gaps_pin = PublisherPin(self, "plant_sim/gaps", self._stats, "gaps_foreign")
         self._diagnostics = Diagnostics(self, self._stats)
 
     @property
@@ -46,7 +48,9 @@ class SensorsNode(params.RefusalsLogged, Node):
         """Rate, compute time and the counters /diagnostics reports."""
         return self._stats
 
-    def _on_gaps(self, msg: bytes) -> None:
+    def _on_gaps(self, msg: bytes, info: dict) -> None:
+        if self._gaps_pin.refused(info):
+            return
         try:
             sample = GAPS.unpack_serialized(msg)
         except LayoutError as err:
