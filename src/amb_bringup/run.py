@@ -369,6 +369,9 @@ def run(options: RunOptions, extra_nodes=None, until=None) -> int:
         if aftermath:
             print(aftermath[0].final_line(), file=sys.stderr, flush=True)
             return NODE_DIED
+        sim = f", t = {monitor.state.t_sample:.3f} s simulated" if monitor.state else ""
+        print(f"amb run: stopped after {time.monotonic() - start:.1f} s of wall time{sim}; "
+              f"machine state {monitor.machine_state}", file=sys.stderr, flush=True)
         return 0
     except (KeyboardInterrupt, _Stop, ExternalShutdownException):
         return 0
