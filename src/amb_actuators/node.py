@@ -21,6 +21,7 @@ from amb_model.schema import ParamSpec
 from amb_msgs_py import COMMAND, CURRENT_REF, POSITION, WORKPIECE, LayoutError
 from amb_ros import params
 from amb_ros.common import (
+    CONTROL_PUBLISHER_QOS,
     CONTROL_QOS,
     DEFAULT_NAMESPACE,
     LATCHED_QOS,
@@ -53,7 +54,8 @@ class ActuatorsNode(params.RefusalsLogged, Node):
         self._stats = LoopStatistics()
         self._counted: dict[str, int] = {}
         group = FastPathGroup() if fast_path else None
-        self._pub = self.create_publisher(Float64MultiArray, "actuators/current_ref", CONTROL_QOS)
+        self._pub = self.create_publisher(Float64MultiArray, "actuators/current_ref",
+                                          CONTROL_PUBLISHER_QOS)
         self.create_subscription(Float64MultiArray, "sensors/position", self._on_position,
                                  CONTROL_QOS, callback_group=group, raw=True)
         self.create_subscription(Float64MultiArray, "controller/command", self._on_command,

@@ -159,7 +159,7 @@ class _StaticWaitSetSpinner:
         wait, takes = self._waits.wait_control, self._takes
         while not until():
             wait(10_000_000)
-            for take, msg_type, raw, callback, _ in takes:
+            for take, msg_type, raw, callback, _, _ in takes:
                 info = take(msg_type, raw)
                 if info is not None:
                     callback(info[0])

@@ -80,6 +80,8 @@ def node_overrides(name: str, options: RunOptions) -> dict[str, object]:
         overrides = {"timing_mode": options.timing}
         if options.hardware is not None:
             overrides["hardware"] = options.hardware
+        elif options.record is not None and options.timing == "lockstep":
+            overrides["wait_for_recorder"] = True   # the recording starts at sample 0
     if name in ("plant_sim", "controller"):
         overrides["initial_state"] = options.initial_state
     if name == "controller":

@@ -55,6 +55,7 @@ from amb_msgs_py import (
 )
 from amb_ros import params
 from amb_ros.common import (
+    CONTROL_PUBLISHER_QOS,
     CONTROL_QOS,
     DEFAULT_NAMESPACE,
     LATCHED_QOS,
@@ -142,7 +143,7 @@ class ControllerNode(params.RefusalsLogged, Node):
 
         group = FastPathGroup() if fast_path else None
         self._command_pub = self.create_publisher(Float64MultiArray, "controller/command",
-                                                  CONTROL_QOS)
+                                                  CONTROL_PUBLISHER_QOS)
         self._state_pub = self.create_publisher(Float64MultiArray, "~/state", MONITOR_QOS)
         self._machine_pub = self.create_publisher(Float64MultiArray, "controller/machine_state",
                                                   LATCHED_QOS)

@@ -50,6 +50,7 @@ from amb_model.schema import TABLE_PARAMETERS, ParamSpec
 from amb_msgs_py import CURRENT_REF, DISTURBANCE, GAPS, TRUTH, WORKPIECE, LayoutError
 from amb_ros import params
 from amb_ros.common import (
+    CONTROL_PUBLISHER_QOS,
     CONTROL_QOS,
     DEFAULT_NAMESPACE,
     LATCHED_QOS,
@@ -217,7 +218,7 @@ class HardwareNode(params.RefusalsLogged, LifecycleNode):
             self._close()
             return TransitionCallbackReturn.FAILURE
         self._gaps_pub = self.create_lifecycle_publisher(Float64MultiArray, "plant_sim/gaps",
-                                                         CONTROL_QOS)
+                                                         CONTROL_PUBLISHER_QOS)
         self._publishers = [self._gaps_pub]
         self._truth_pub = self._clock_pub = None
         if self.simulated is not None:

@@ -34,6 +34,7 @@ from amb_msgs_py import CURRENT_REF, DISTURBANCE, GAPS, TRUTH, WORKPIECE, Layout
 from amb_plant_sim.plant import Plant, PlantOptions
 from amb_ros import params
 from amb_ros.common import (
+    CONTROL_PUBLISHER_QOS,
     CONTROL_QOS,
     DEFAULT_NAMESPACE,
     LATCHED_QOS,
@@ -63,6 +64,10 @@ NODE_PARAMETERS = (
               "resting on the safety bearings", default="levitating",
               choices=("levitating", "landed")),
     ParamSpec("seed", "integer", "", "seed of the sensor noise", default=0, min=0),
+    ParamSpec("wait_for_recorder", "bool", "", "lockstep: hold the first sample until one more "
+              "subscriber than the graph's own (a recorder) is matched on every control-path "
+              "topic, so that the recording starts at sample 0 (amb run --record sets it)",
+              default=False),
     ParamSpec("max_disturbance_fraction", "double", "1", "plant_sim/disturbance is refused (the "
               "previous force stays) where a component exceeds this multiple of the table's "
               "force limit in that DOF: a force the bearings cannot counter is not machining",
@@ -113,7 +118,8 @@ class PlantSimNode(params.RefusalsLogged, Node):
         self.input_log: list[tuple[int, str, object]] = []
 
         group = FastPathGroup() if fast_path else None
-        self._gaps_pub = self.create_publisher(Float64MultiArray, "plant_sim/gaps", CONTROL_QOS)
+        self._gaps_pub = self.create_publisher(Float64MultiArray, "plant_sim/gaps",
+                                               CONTROL_PUBLISHER_QOS)
         self._truth_pub = self.create_publisher(Float64MultiArray, "plant_sim/truth", MONITOR_QOS)
         self._clock_pub = self.create_publisher(ClockMsg, "/clock", 10) if lockstep else None
         self.create_subscription(Float64MultiArray, "actuators/current_ref", self._on_current_ref,
@@ -133,8 +139,20 @@ class PlantSimNode(params.RefusalsLogged, Node):
         self._machine_state_pin = PublisherPin(self, "controller/machine_state", self._stats,
                                                "machine_state_foreign")
         self._diagnostics = Diagnostics(self, self._stats)
-        if lockstep:
+        self._wait_for_recorder = bool(values["wait_for_recorder"]) and lockstep
+        if self._wait_for_recorder:
+            self._start_timer = self.create_timer(0.01, self._start_when_recorded, clock=STEADY)
+        elif lockstep:
             self._publish_sample()
+
+    def _start_when_recorded(self) -> None:
+        if not self._control_path_matched(extra=1, need_controller=False):
+            return
+        self._start_timer.cancel()
+        self._wait_for_recorder = False
+        self.get_logger().info("recorder matched on the control path: the first sample")
+        self._last_progress = time.monotonic()
+        self._publish_sample()
 
     @property
     def statistics(self) -> LoopStatistics:
@@ -181,6 +199,8 @@ class PlantSimNode(params.RefusalsLogged, Node):
             self._stats.count("current_ref_stale")
 
     def _resend_if_stalled(self) -> None:
+        if self._wait_for_recorder:      # nothing sent yet
+            return
         if time.monotonic() - self._last_progress >= self._resend_timeout:
             self._stats.count("resent")
             self.resends += 1
@@ -197,13 +217,15 @@ class PlantSimNode(params.RefusalsLogged, Node):
             return
         self._controller_seen = True
 
-    def _control_path_matched(self) -> bool:
-        needs = ((self.count_subscribers, "plant_sim/gaps", 1),
-                 (self.count_subscribers, "sensors/position", 2),
-                 (self.count_subscribers, "controller/command", 1),
+    def _control_path_matched(self, extra: int = 0, need_controller: bool = True) -> bool:
+        """Every node of the control path matched (`extra` more subscribers on each topic)."""
+        needs = ((self.count_subscribers, "plant_sim/gaps", 1 + extra),
+                 (self.count_subscribers, "sensors/position", 2 + extra),
+                 (self.count_subscribers, "controller/command", 1 + extra),
+                 (self.count_subscribers, "actuators/current_ref", 1 + extra),
                  (self.count_publishers, "controller/command", 1),
                  (self.count_publishers, "actuators/current_ref", 1))
-        return self._controller_seen and all(
+        return (self._controller_seen or not need_controller) and all(
             count(self.resolve_topic_name(topic)) >= n for count, topic, n in needs)
 
     def tick(self, deadline: float) -> None:

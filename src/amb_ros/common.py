@@ -23,9 +23,16 @@ from amb_ros.executor import ControlLoop
 # Control path: reliable (lockstep must lose nothing) and shallow (a late sample is useless).
 CONTROL_QOS = QoSProfile(depth=5, history=HistoryPolicy.KEEP_LAST,
                          reliability=ReliabilityPolicy.RELIABLE)
+# ... and its publishers keep a deeper history (0.5 s at 2 kHz): a reliable reader that falls a
+# few ms behind (`ros2 topic echo`, a recorder on a busy machine) gets every sample repeated
+# instead of a "message lost"; keep-last never holds the writer back, and the control
+# subscriptions still queue only the last 5.
+CONTROL_PUBLISHER_QOS = QoSProfile(depth=1000, history=HistoryPolicy.KEEP_LAST,
+                                   reliability=ReliabilityPolicy.RELIABLE)
 # Monitoring topics (state, truth): reliable, so recorders and best-effort tools both match;
-# keep-last, so a slow subscriber never holds the publisher back.
-MONITOR_QOS = QoSProfile(depth=20, history=HistoryPolicy.KEEP_LAST,
+# keep-last, so a slow subscriber never holds the publisher back; deep (0.5 s of truth at
+# 2 kHz), so that a recorder a few ms behind still gets every sample repeated.
+MONITOR_QOS = QoSProfile(depth=1000, history=HistoryPolicy.KEEP_LAST,
                          reliability=ReliabilityPolicy.RELIABLE)
 # State a late joiner must see at once (machine state, workpiece): the last message is kept.
 LATCHED_QOS = QoSProfile(depth=1, history=HistoryPolicy.KEEP_LAST,

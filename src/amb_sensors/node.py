@@ -16,6 +16,7 @@ from std_msgs.msg import Float64MultiArray
 from amb_msgs_py import GAPS, POSITION, Arrival, LayoutError, SequenceMonitor
 from amb_ros import params
 from amb_ros.common import (
+    CONTROL_PUBLISHER_QOS,
     CONTROL_QOS,
     DEFAULT_NAMESPACE,
     Diagnostics,
@@ -37,7 +38,8 @@ class SensorsNode(params.RefusalsLogged, Node):
         self._monitor = SequenceMonitor()
         self._last = None
         self._payload = np.zeros(POSITION.size)
-        self._pub = self.create_publisher(Float64MultiArray, "sensors/position", CONTROL_QOS)
+        self._pub = self.create_publisher(Float64MultiArray, "sensors/position",
+                                          CONTROL_PUBLISHER_QOS)
         self.create_subscription(Float64MultiArray, "plant_sim/gaps", self._on_gaps, CONTROL_QOS,
                                  callback_group=FastPathGroup() if fast_path else None, raw=True)
         self._gaps_pin = PublisherPin(self, "plant_sim/gaps", self._stats, "gaps_foreign")
