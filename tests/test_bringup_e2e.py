@@ -138,8 +138,9 @@ def test_sigterm_also_stops_everything(rtp1_config, tmp_path):
         proc.send_signal(signal.SIGTERM)
         out, _ = proc.communicate(timeout=60)
         assert proc.returncode == 0, out
-        final = out.strip().splitlines()[-1]     # the final line: wall time, machine state
-        assert final.startswith("amb run: stopped after") and "machine state" in final, out
+        # the final line of amb run (wall time, machine state); the children may print after it
+        final = [line for line in out.splitlines() if line.startswith("amb run: stopped after")]
+        assert len(final) == 1 and "machine state" in final[0], out
         assert _wait_for(lambda: _processes_with(namespace) == [], 30)
     finally:
         _reap(proc, namespace)
