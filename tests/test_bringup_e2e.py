@@ -211,8 +211,12 @@ def test_a_stopped_node_in_lockstep_faults_nothing(rtp1_config, tmp_path):
         assert len(controller) == 1
         os.kill(controller[0], signal.SIGSTOP)
         try:
-            spin_until(lambda: False, timeout_s=0.5)     # what was in flight arrives
-            stopped_at = truth[-1].seq
+            # what was in flight arrives (on a busy machine the probe may be far behind): until
+            # no new sample for 0.5 s of wall time
+            stopped_at = None
+            while stopped_at != truth[-1].seq:
+                stopped_at = truth[-1].seq
+                spin_until(lambda: False, timeout_s=0.5)
             spin_until(lambda: False, timeout_s=2.5)     # wall time passes, nothing to wait for
             assert truth[-1].seq == stopped_at           # simulated time waited
         finally:
