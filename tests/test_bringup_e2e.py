@@ -214,7 +214,9 @@ def test_a_stopped_node_in_lockstep_faults_nothing(rtp1_config, tmp_path):
             # what was in flight arrives (on a busy machine the probe may be far behind): until
             # no new sample for 0.5 s of wall time
             stopped_at = None
-            while stopped_at != truth[-1].seq:
+            for _ in range(40):                          # at most 20 s
+                if stopped_at == truth[-1].seq:
+                    break
                 stopped_at = truth[-1].seq
                 spin_until(lambda: False, timeout_s=0.5)
             spin_until(lambda: False, timeout_s=2.5)     # wall time passes, nothing to wait for
