@@ -97,6 +97,8 @@ __all__ = ["COMMANDS", "MachineState", "Supervisor", "SupervisorOutput", "Superv
 N_DOF = 5
 _DOF_NAMES = ("dx", "dy", "dz", "phi_x", "phi_y")
 COMMANDS = ("levitate", "land", "emergency_land", "reset_fault")
+_NO_SATURATION = bytes(N_DOF)        # the bytes of 5 False
+_ZERO_BYTES = bytes(8 * N_DOF)       # the bytes of 5 x 0.0
 
 
 class MachineState(str, Enum):
@@ -474,6 +476,7 @@ class Supervisor:
         self._phase_time = 0.0
         self._settled_s = 0.0
         self._saturated_s = np.zeros(N_DOF)
+        self._saturation_counting = False   # some counter of _saturated_s above zero
         self._fault_reasons: list[str] = []
         self._estimate_valid = True
         self._fault_rate = False
@@ -512,9 +515,11 @@ class Supervisor:
         self._touch_tolerance = s.touch_tolerance_fraction * float(np.min(c[:3]))
         self._seat_tolerance = s.seat_tolerance_fraction * float(np.min(c[:3]))
         self._settle_tolerance = s.approach_settle_fraction * float(np.min(c[:3]))
-        self._trip_limit = s.trip_clearance_fraction * c
-        self._ready_tolerance = s.ready_tolerance_fraction * c
-        self._ready_drop = s.ready_drop_fraction * c
+        # the per-sample checks' limits as floats (lists of the 5 DOF)
+        self._trip_limit_list = (s.trip_clearance_fraction * c).tolist()
+        self._ready_tolerance_list = (s.ready_tolerance_fraction * c).tolist()
+        self._ready_drop_list = (s.ready_drop_fraction * c).tolist()
+        self._zero_f_ref = self.mass_matrix @ np.zeros(N_DOF)      # M a_ref at a_ref = 0
 
     @property
     def state(self) -> MachineState:
@@ -618,12 +623,23 @@ class Supervisor:
             (out of range, not finite) leaves the previous one and is reported in the events.
         """
         t_s = self.sample_time_s
-        q_hat = np.asarray(q_hat, dtype=float).reshape(-1)
-        if q_hat.shape != (N_DOF,) or not np.all(np.isfinite(q_hat)):
-            self._fault(f"position estimate not {N_DOF} finite values", estimate_valid=False)
-            q_hat = self._q_ref.copy()
-        sat = (np.zeros(N_DOF, bool) if saturated is None
-               else np.asarray(saturated, dtype=bool).reshape(N_DOF))
+        # q_hat: 5 finite floats (the usual case decided on one float sum, no numpy reduction)
+        q_list = (q_hat.tolist() if type(q_hat) is np.ndarray and q_hat.shape == (N_DOF,)
+                  and q_hat.dtype == np.float64 else None)
+        if q_list is None or not (math.isfinite(sum(q_list))
+                                  or all(math.isfinite(v) for v in q_list)):
+            q_hat = np.asarray(q_hat, dtype=float).reshape(-1)
+            if q_hat.shape != (N_DOF,) or not np.all(np.isfinite(q_hat)):
+                self._fault(f"position estimate not {N_DOF} finite values", estimate_valid=False)
+                q_hat = self._q_ref.copy()
+            q_list = q_hat.tolist()
+        if saturated is None:
+            sat = None
+        elif type(saturated) is np.ndarray and saturated.dtype == np.bool_ \
+                and saturated.shape == (N_DOF,):
+            sat = saturated if saturated.tobytes() != _NO_SATURATION else None
+        else:
+            sat = np.asarray(saturated, dtype=bool).reshape(N_DOF)
         if cnc_target is not None:
             self._take_cnc_target(cnc_target)
 
@@ -633,19 +649,22 @@ class Supervisor:
         scale = 1.0
         landing_currents = False
         limit = None
-        v_ref = np.zeros(N_DOF)
-        a_ref = np.zeros(N_DOF)
         f_ff = None
-        q_ref = self._q_ref
 
         if self.trips and state in (MachineState.LIFTING, MachineState.LEVITATING,
-                                    MachineState.READY):
-            self._check_saturation(sat, t_s)
+                                    MachineState.READY) and (sat is not None
+                                                             or self._saturation_counting):
+            self._check_saturation(np.zeros(N_DOF, bool) if sat is None else sat, t_s)
             state = self._state
 
-        if state is MachineState.LANDED:
+        if state is MachineState.LEVITATING or state is MachineState.READY:
+            q_ref, v_ref, a_ref = self._cnc.step()           # fresh arrays
+            self._check_ready(q_hat, q_list, q_ref, t_s)
+            if self.trips:
+                self._check_trip(q_hat, q_list)
+        elif state is MachineState.LANDED:
             enabled, scale = False, 0.0
-            q_ref = q_hat.copy()
+            q_ref, v_ref, a_ref = q_hat.copy(), np.zeros(N_DOF), np.zeros(N_DOF)
         elif state is MachineState.LIFTING:
             if self._pending == "lift":
                 self._pending = None
@@ -657,7 +676,6 @@ class Supervisor:
                                    self.settings.lift_gap_velocity_m_s,
                                    self.settings.lift_gap_acceleration_m_s2)
                 self._phase_time = 0.0
-                q_ref = q_hat.copy()
             q_ref, v_ref, a_ref = self._path.step()
             limit = self._path.limit
             self._phase_time += t_s
@@ -670,32 +688,34 @@ class Supervisor:
             elif self._phase_time > self.settings.lift_timeout_s:
                 self._fault(f"lift-off not complete after {self.settings.lift_timeout_s:g} s "
                             f"(q = {_format_q(q_hat)})", estimate_valid=True)
-        elif state in (MachineState.LEVITATING, MachineState.READY):
-            q_ref, v_ref, a_ref = self._cnc.step()
-            self._check_ready(q_hat, q_ref, t_s)
-            if self.trips:
-                self._check_trip(q_hat)
         elif state is MachineState.LANDING or (state is MachineState.FAULT
                                                  and self._estimate_valid):
             out = self._landing_step(q_hat, t_s)
             q_ref, v_ref, a_ref, f_ff, enabled, scale, limit = out
         else:                                    # fault, estimate not trusted
             enabled, scale, landing_currents = False, 0.0, True
-            q_ref = q_hat.copy()
+            q_ref, v_ref, a_ref = q_hat.copy(), np.zeros(N_DOF), np.zeros(N_DOF)
             self._phase_time += t_s
             if not self._fault_landed and self._phase_time >= self.settings.landing_currents_s:
                 self._fault_landed = True
                 self._events.append("fault landing done (landing currents)")
 
-        # a fault raised during this sample takes over from the next sample on
-        self._q_ref = np.array(q_ref, dtype=float)
-        f_ref = self.mass_matrix @ a_ref
-        events = tuple(self._events)
-        self._events.clear()
+        # a fault raised during this sample takes over from the next sample on; every branch
+        # above made q_ref, v_ref, a_ref as fresh float arrays (5,), handed out as they are
+        # (q_ref kept, a copy handed out)
+        self._q_ref = q_ref
+        # f_ref = M a_ref: standing on the target a_ref is zero and so is M a_ref
+        f_ref = (self._zero_f_ref.copy() if a_ref.tobytes() == _ZERO_BYTES
+                 else self.mass_matrix @ a_ref)
+        if self._events:
+            events = tuple(self._events)
+            self._events.clear()
+        else:
+            events = ()
         state = self._state
         return SupervisorOutput(state, state is MachineState.READY, enabled, float(scale),
-                                landing_currents, reset, self._q_ref.copy(), np.array(v_ref),
-                                np.array(a_ref), f_ref, limit, events, f_ff)
+                                landing_currents, reset, q_ref.copy(), v_ref, a_ref, f_ref,
+                                limit, events, f_ff)
 
     # -- pieces ------------------------------------------------------------------------------------
     def _landing_step(self, q_hat, t_s):
@@ -810,49 +830,46 @@ class Supervisor:
     def _apply_cnc_target(self) -> None:
         self._cnc.set_target(self._cnc_target)
 
-    def _check_ready(self, q_hat, q_ref, t_s) -> None:
+    def _check_ready(self, q_hat, q_list, q_ref, t_s) -> None:
+        # on floats (q_list = q_hat as floats): a few comparisons in the usual case
         s = self.settings
         if self._state is MachineState.LEVITATING:
-            on_target = self._cnc.at_target and bool(
-                (np.abs(q_hat - self._cnc.target) <= self._ready_tolerance).all())
+            on_target = self._cnc.at_target and all(
+                abs(q - r) <= tol for q, r, tol in zip(q_list, self._cnc.target.tolist(),
+                                                       self._ready_tolerance_list))
             self._settled_s = self._settled_s + t_s if on_target else 0.0
             if on_target and self._settled_s >= s.ready_hold_s:
                 self._change(MachineState.READY, f"settled on target for {s.ready_hold_s:g} s")
-        else:
-            error = np.abs(q_hat - q_ref)
-            if not (error > self._ready_drop).any():
-                return
-            bad = np.flatnonzero(error > self._ready_drop)
-            if bad.size:
-                j = int(bad[0])
+            return
+        for j, (q, r, drop) in enumerate(zip(q_list, q_ref.tolist(), self._ready_drop_list)):
+            error = abs(q - r)
+            if error > drop:
                 self._settled_s = 0.0
                 self._change(MachineState.LEVITATING,
-                             f"ready lost: {_DOF_NAMES[j]} error {_format_value(error[j], j)} above "
+                             f"ready lost: {_DOF_NAMES[j]} error {_format_value(error, j)} above "
                              f"{s.ready_drop_fraction:g} of the clearance")
+                return
 
-    def _check_trip(self, q_hat) -> None:
-        s = self.settings
-        limit = self._trip_limit
-        if not (np.abs(q_hat) > limit).any():
-            return
-        bad = np.flatnonzero(np.abs(q_hat) > limit)
-        if bad.size:
-            j = int(bad[0])
-            self._fault(f"displacement {_DOF_NAMES[j]} = {_format_value(q_hat[j], j)} beyond "
-                        f"{s.trip_clearance_fraction:.3g} of the clearance "
-                        f"({_format_value(limit[j], j)})", estimate_valid=True)
+    def _check_trip(self, q_hat, q_list) -> None:
+        for j, (q, limit) in enumerate(zip(q_list, self._trip_limit_list)):
+            if abs(q) > limit:
+                self._fault(f"displacement {_DOF_NAMES[j]} = {_format_value(q, j)} beyond "
+                            f"{self.settings.trip_clearance_fraction:.3g} of the clearance "
+                            f"({_format_value(limit, j)})", estimate_valid=True)
+                return
 
     def _check_saturation(self, sat, t_s) -> None:
         # up/down counter per DOF: noise makes an output at its limit flicker below it, so
-        # "sustained" means saturated for saturation_time_s more than not
-        if not sat.any() and not self._saturated_s.any():
-            return
+        # "sustained" means saturated for saturation_time_s more than not (called only while
+        # a DOF saturates or a counter is above zero)
         self._saturated_s = np.where(sat, self._saturated_s + t_s,
                                      np.maximum(self._saturated_s - t_s, 0.0))
+        self._saturation_counting = bool(self._saturated_s.any())
         over = np.flatnonzero(self._saturated_s > self.settings.saturation_time_s)
         if over.size:
             j = int(over[0])
             self._saturated_s[:] = 0.0
+            self._saturation_counting = False
             self._fault(f"force saturated in {_DOF_NAMES[j]} for more than "
                         f"{self.settings.saturation_time_s:g} s", estimate_valid=True)
 
