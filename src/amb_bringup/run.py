@@ -45,6 +45,8 @@ from amb_msgs_py import (
 from amb_ros.common import LATCHED_QOS, MONITOR_QOS, STEADY, stop_on_signals
 from amb_ros.executor import BACKEND_ENV, BACKENDS, ControlLoop
 
+#: the clock owner's diagnostics counters the status line reads (realtime: all but the first)
+_PLANT_COUNTS = ("samples", "late_samples", "command_missing", "overruns")
 _ERR = slice(STATE.index("err_dx"), STATE.index("err_dx") + 5)
 NODE_MODULES = {  # node name -> module with main()
     "plant_sim": "amb_plant_sim.node",
@@ -102,7 +104,8 @@ class Monitor(Node):
                                  MONITOR_QOS)
         self.create_subscription(Float64MultiArray, "controller/machine_state",
                                  self._on_machine_state, LATCHED_QOS)
-        self._plant_name = f"/{namespace}/plant_sim"
+        # the node that owns the table's clock: the plant simulator or the hardware node
+        self._plant_names = (f"/{namespace}/plant_sim", f"/{namespace}/hardware")
         self.create_subscription(DiagnosticArray, "/diagnostics", self._on_diagnostics, 10)
         self._plant_counts: dict[str, int] = {}
         self._plant_counts_before: dict[str, int] = {}
@@ -144,23 +147,28 @@ class Monitor(Node):
 
     def _on_diagnostics(self, msg) -> None:
         for status in msg.status:
-            if status.name == self._plant_name:
+            if status.name in self._plant_names:
                 with contextlib.suppress(ValueError):
                     self._plant_counts = {kv.key: int(kv.value) for kv in status.values
-                                          if kv.key in ("samples", "late_samples",
-                                                        "command_missing")}
+                                          if kv.key in _PLANT_COUNTS}
 
     def _plant_shares(self) -> str:
-        """Realtime: the share of late samples and of samples without a fresh command since the
-        last status line (from the plant's diagnostics, once a second)."""
+        """Realtime: over the periods since the last status line (the plant's diagnostics, once
+        a second), the share that came late (a sample more than T_S / 2 after its instant, or a
+        period the pacing skipped: an overrun), the share of samples without a fresh command, and
+        the overruns."""
         now, before = self._plant_counts, self._plant_counts_before
-        samples = now.get("samples", 0) - before.get("samples", 0)
         self._plant_counts_before = dict(now)
-        if samples <= 0 or "late_samples" not in now and "command_missing" not in now:
+        if not any(key in now for key in _PLANT_COUNTS[1:]):
+            return ""                     # lockstep: nothing is late there
+        delta = {key: now.get(key, 0) - before.get(key, 0) for key in _PLANT_COUNTS}
+        periods = delta["samples"] + delta["overruns"]
+        if periods <= 0:
             return ""
-        late = now.get("late_samples", 0) - before.get("late_samples", 0)
-        missing = now.get("command_missing", 0) - before.get("command_missing", 0)
-        return f"  late={100.0 * late / samples:4.1f} %  no fresh command={100.0 * missing / samples:4.1f} %"
+        late = 100.0 * (delta["late_samples"] + delta["overruns"]) / periods
+        missing = 100.0 * delta["command_missing"] / max(delta["samples"], 1)
+        return (f"  late={late:4.1f} %  no fresh command={missing:4.1f} %  "
+                f"overruns={delta['overruns']}")
 
     def status_line(self) -> str:
         now = time.monotonic()

@@ -20,8 +20,13 @@ Lifecycle, as a machine builder expects it:
 - cleanup / shutdown: the I/O is closed (a started emulator is stopped).
 
 With ``autostart`` (default) the node configures itself at start and activates in lockstep at
-once, in realtime once the control path is matched and the controller runs (the handshake of
-``plant_sim``); without it, ``ros2 lifecycle set`` (the ``~/change_state`` service) drives it.
+once, in realtime once its start gate opens (:class:`amb_ros.common.StartGate`, the one of
+``plant_sim``: the control path matched and the controller's ``machine_state`` heard); without
+it, ``ros2 lifecycle set`` (the ``~/change_state`` service) drives it.  Realtime, once active:
+until the first answer comes back, a simulator's clock is not ticked (the rotor stays as it
+lies) and the newest sample is sent again every ``start_resend_s`` instead of every period, so
+the first samples of the 2 kHz stream do not fall out of the queue of a node that does not
+spin yet (a board on its own clock runs on meanwhile, held by its own watchdog).
 
 Timing: ``lockstep`` publishes sample k and writes the references answering it when they come;
 the simulator then integrates one period at once, a board in its test mode when its command
@@ -59,6 +64,7 @@ from amb_ros.common import (
     Diagnostics,
     LoopStatistics,
     PublisherPin,
+    StartGate,
     run_node,
 )
 from amb_ros.executor import FastPathGroup
@@ -87,6 +93,9 @@ NODE_PARAMETERS = (
               default=0.05, min=0.0005, max=1.0),
     ParamSpec("resend_timeout_s", "double", "s", "lockstep: publish the newest sample again "
               "when no answer came for this long (wall clock)", default=0.2, min=0.01, max=10.0),
+    ParamSpec("start_resend_s", "double", "s", "realtime, active until the first answer: the "
+              "newest sample is sent again after this long without an answer (below the "
+              "controller's position_silence_s)", default=0.01, min=0.001, max=1.0),
     ParamSpec("truth_decimation", "integer", "samples", "simulator: publish plant_sim/truth "
               "every N samples", default=1, min=1, max=10000, read_only=False),
     ParamSpec("max_disturbance_fraction", "double", "1", "simulator: plant_sim/disturbance is "
@@ -141,13 +150,19 @@ class HardwareNode(params.RefusalsLogged, LifecycleNode):
         self._resend_timeout = float(values["resend_timeout_s"])
         self._max_disturbance = values["max_disturbance_fraction"] * self._model.force_limit_q
         self._stats = LoopStatistics()
+        self._last_deadline = None        # realtime: the previous tick's deadline (overruns)
+        if not self.lockstep:             # reported from the start, zero or not
+            for name in ("late_samples", "command_missing", "overruns"):
+                self._stats.count(name, 0)
         self._driver_factory = driver_factory
         self.hardware: Hardware | None = None
         self._emulator = None
         self._active = False
         self._controller_seen = False
-        self._next_handshake_check = 0.0
         self._command_seq = -1
+        self._start_resend_s = float(values["start_resend_s"])
+        self._answered = False            # realtime: the first answer since activation came
+        self._held_since = 0.0
         self._last_progress = time.monotonic()
         self._truth_wanted = True
         self._publishers: list = []
@@ -176,6 +191,8 @@ class HardwareNode(params.RefusalsLogged, LifecycleNode):
         self._machine_state_pin = PublisherPin(self, "controller/machine_state", self._stats,
                                                "machine_state_foreign")
         self._diagnostics = Diagnostics(self, self._stats, status=self._status)
+        self.start_gate = StartGate(self, condition=lambda: self._controller_seen,
+                                    condition_text="the controller's machine_state")
         if values["autostart"]:
             self.trigger_configure()
             if self.lockstep and self.hardware is not None:
@@ -274,6 +291,8 @@ class HardwareNode(params.RefusalsLogged, LifecycleNode):
         result = super().on_activate(state)
         self._active = True
         self._command_seq = -1
+        self._answered = self.lockstep
+        self._held_since = 0.0
         self.get_logger().info("active: amplifiers enabled")
         if self.lockstep:
             self._publish(self.hardware.last)
@@ -388,15 +407,6 @@ class HardwareNode(params.RefusalsLogged, LifecycleNode):
             return
         self._controller_seen = True
 
-    def _control_path_matched(self) -> bool:
-        needs = ((self.count_subscribers, "plant_sim/gaps", 1),
-                 (self.count_subscribers, "sensors/position", 2),
-                 (self.count_subscribers, "controller/command", 1),
-                 (self.count_publishers, "controller/command", 1),
-                 (self.count_publishers, "actuators/current_ref", 1))
-        return self._controller_seen and all(
-            count(self.resolve_topic_name(topic)) >= n for count, topic, n in needs)
-
     def tick(self, deadline: float) -> None:
         """One period of the host's clock (realtime; called by the ControlLoop's pacing)."""
         hardware = self.hardware
@@ -410,14 +420,20 @@ class HardwareNode(params.RefusalsLogged, LifecycleNode):
                 return
             while hardware.read(0.0) is not None:   # keep the socket drained
                 pass
-            now = time.monotonic()
-            if self._values["autostart"] and now >= self._next_handshake_check:
-                self._next_handshake_check = now + 0.05
-                if self._control_path_matched():
-                    self.get_logger().info("control path matched and the controller runs: "
-                                           "activating")
-                    self.trigger_activate()
+            if self._values["autostart"] and self.start_gate.poll():
+                self.get_logger().info("control path matched and the controller runs: "
+                                       "activating")
+                self.trigger_activate()
             return
+        if not self._answered:
+            self._hold_until_answered()
+            self._last_deadline = None
+            return
+        previous, self._last_deadline = self._last_deadline, deadline
+        if previous is not None:          # the pacing skips whole missed periods: overruns
+            skipped = round((deadline - previous) / self.sample_time_s) - 1
+            if skipped > 0:
+                self._stats.count("overruns", skipped)
         if time.monotonic() - deadline > 0.5 * self.sample_time_s:
             self._stats.count("late_samples")
         t0 = time.perf_counter()
@@ -434,6 +450,25 @@ class HardwareNode(params.RefusalsLogged, LifecycleNode):
             self._stats.count("command_missing")
         self._publish(newest)
         self._stats.record_compute(time.perf_counter() - t0)
+
+    def _hold_until_answered(self) -> None:
+        """Realtime, active, before the first answer: no tick of a host-clocked simulator; the
+        newest sample again every `start_resend_s`."""
+        hardware = self.hardware
+        newest = hardware.last
+        while (reading := hardware.read(0.0)) is not None:   # a board's own clock runs on
+            newest = reading
+        if self._command_seq >= 0:
+            self._answered = True
+            self._stats.count("started")
+            self.get_logger().info(f"sample {self._command_seq} answered: the clock runs")
+            return
+        now = time.monotonic()
+        if now - self._held_since >= self._start_resend_s:
+            if self._held_since:
+                self._stats.count("start_resent")
+            self._held_since = now
+            self._publish(newest)
 
     # -- simulator inputs -----------------------------------------------------------------------
     def _on_disturbance(self, msg: bytes) -> None:

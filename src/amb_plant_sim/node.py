@@ -9,13 +9,24 @@ A thin adapter over :class:`amb_plant_sim.plant.Plant`, in one of two timing mod
   the nodes answer a repeated sample with their cached output, so nothing is integrated twice.
 - ``realtime``: paced by the wall clock at T_S; each period the plant integrates with the newest
   current references that arrived (the graph's own latency is the computation delay).  Start-up
-  handshake: the table stays as it lies (its state frozen, like a rotor resting or held before
-  the amplifiers are enabled) until every node of the control path is matched (sensors on
-  ``plant_sim/gaps``, controller and actuators on ``sensors/position``, actuators on
-  ``controller/command``, a publisher on ``actuators/current_ref``) and the controller has said
-  that it runs (its latched ``controller/machine_state``); only then does the clock start.  A
-  table that starts levitating starts with the coil currents that hold it at the operating
-  point, so the first periods before the first answer do not let it fall.
+  handshake, in two steps:
+
+  1. the start gate (:class:`amb_ros.common.StartGate`, the same one that holds lockstep's
+     sample 0 for a recorder): the table stays as it lies (its state frozen, like a rotor
+     resting or held before the amplifiers are enabled) and nothing is published until every
+     node of the control path is matched (sensors on ``plant_sim/gaps``, controller and
+     actuators on ``sensors/position``, actuators on ``controller/command``, a publisher on each)
+     and the controller has said that it runs (its latched ``controller/machine_state``);
+  2. the first answers: the first ``start_answers`` samples are each published only once the
+     previous one was answered (at most one per period; the held sample is sent again every
+     ``start_resend_s`` until it is), so every node of the path has been seen to take and
+     answer samples (a node whose subscription is matched but whose loop does not spin yet
+     would lose the first samples of a 2 kHz stream from its queue of 5, and the controller
+     would fault on the gap); only then does the wall clock pace the samples.
+
+  A table that starts levitating starts with the coil currents that hold it at the operating
+  point.  Periods the pacing had to skip (the loop overran by more than a period) are counted
+  as ``overruns``; they and the late samples are in ``/diagnostics`` and the status line.
 """
 
 from __future__ import annotations
@@ -43,6 +54,7 @@ from amb_ros.common import (
     Diagnostics,
     LoopStatistics,
     PublisherPin,
+    StartGate,
     run_node,
 )
 from amb_ros.executor import FastPathGroup
@@ -68,6 +80,13 @@ NODE_PARAMETERS = (
               "subscriber than the graph's own (a recorder) is matched on every control-path "
               "topic, so that the recording starts at sample 0 (amb run --record sets it)",
               default=False),
+    ParamSpec("start_answers", "integer", "samples", "realtime: samples published one by one, "
+              "each once the previous was answered, before the wall clock paces them (the "
+              "second step of the start-up handshake)", default=20, min=1, max=100000),
+    ParamSpec("start_resend_s", "double", "s", "realtime start-up: the held sample is sent "
+              "again after this long without its answer (keep it below the controller's "
+              "position_silence_s, whose watchdog a repeated sample feeds)", default=0.01,
+              min=0.001, max=1.0),
     ParamSpec("max_disturbance_fraction", "double", "1", "plant_sim/disturbance is refused (the "
               "previous force stays) where a component exceeds this multiple of the table's "
               "force limit in that DOF: a force the bearings cannot counter is not machining",
@@ -104,10 +123,17 @@ class PlantSimNode(params.RefusalsLogged, Node):
         self._command_seq = -1
         self._running = lockstep          # realtime: after the start-up handshake
         self._controller_seen = False
-        self._next_handshake_check = 0.0
+        self._start_answers = int(values["start_answers"])
+        self._start_resend_s = float(values["start_resend_s"])
+        self._answered = 0                # realtime start-up: samples answered one by one
+        self._held_since = None           # ... when the held sample was last sent
+        self._last_deadline = None        # realtime: the previous tick's deadline (overruns)
         self._f_dist = np.zeros(5)
         self._max_disturbance = values["max_disturbance_fraction"] * self._model.force_limit_q
         self._stats = LoopStatistics()
+        if not lockstep:                  # reported from the start, zero or not
+            for name in ("late_samples", "command_missing", "overruns"):
+                self._stats.count(name, 0)
         self._last_progress = time.monotonic()
         self._truth_wanted = True
         self.resends = 0  # lockstep: samples published again for want of an answer
@@ -140,13 +166,21 @@ class PlantSimNode(params.RefusalsLogged, Node):
                                                "machine_state_foreign")
         self._diagnostics = Diagnostics(self, self._stats)
         self._wait_for_recorder = bool(values["wait_for_recorder"]) and lockstep
+        # One start gate for both timings: lockstep waits for a recorder (one more subscriber on
+        # every control-path topic) if asked to; realtime for the control path and the
+        # controller's word that it runs.
         if self._wait_for_recorder:
+            self.start_gate = StartGate(self, extra_subscribers=1, period_s=0.01)
             self._start_timer = self.create_timer(0.01, self._start_when_recorded, clock=STEADY)
         elif lockstep:
+            self.start_gate = None
             self._publish_sample()
+        else:
+            self.start_gate = StartGate(self, condition=lambda: self._controller_seen,
+                                        condition_text="the controller's machine_state")
 
     def _start_when_recorded(self) -> None:
-        if not self._control_path_matched(extra=1, need_controller=False):
+        if not self.start_gate.poll():
             return
         self._start_timer.cancel()
         self._wait_for_recorder = False
@@ -217,31 +251,44 @@ class PlantSimNode(params.RefusalsLogged, Node):
             return
         self._controller_seen = True
 
-    def _control_path_matched(self, extra: int = 0, need_controller: bool = True) -> bool:
-        """Every node of the control path matched (`extra` more subscribers on each topic)."""
-        needs = ((self.count_subscribers, "plant_sim/gaps", 1 + extra),
-                 (self.count_subscribers, "sensors/position", 2 + extra),
-                 (self.count_subscribers, "controller/command", 1 + extra),
-                 (self.count_subscribers, "actuators/current_ref", 1 + extra),
-                 (self.count_publishers, "controller/command", 1),
-                 (self.count_publishers, "actuators/current_ref", 1))
-        return (self._controller_seen or not need_controller) and all(
-            count(self.resolve_topic_name(topic)) >= n for count, topic, n in needs)
+    def _start_up(self) -> None:
+        """Realtime before the clock runs: the start gate, then the first answers one by one."""
+        if not self.start_gate.poll():
+            return
+        now = time.monotonic()
+        if self._held_since is None:      # the gate has just opened: the first sample
+            self.get_logger().info("control path matched and the controller runs: sample 0 "
+                                   f"is held until answered ({self._start_answers} samples "
+                                   "one by one, then the wall clock)")
+            self._held_since = now
+            self._publish_sample()
+            return
+        if self._command_seq < self._plant.k:   # the held sample is not answered yet
+            if now - self._held_since >= self._start_resend_s:
+                self._stats.count("start_resent")
+                self._held_since = now
+                self._publish_sample()
+            return
+        self._answered += 1
+        if self._answered >= self._start_answers:
+            self._running = True
+            self._stats.count("started")
+            self.get_logger().info(f"{self._answered} samples answered one by one: the table's "
+                                   "clock starts")
+        self._held_since = now
+        self._advance(self._current_ref)  # integrates with the answer, sends the next sample
 
     def tick(self, deadline: float) -> None:
         """One realtime period (called by the ControlLoop's pacing)."""
         if not self._running:
-            now = time.monotonic()
-            if now < self._next_handshake_check:
-                return
-            self._next_handshake_check = now + 0.05  # graph queries cost: 20 a second
-            if not self._control_path_matched():
-                return
-            self._running = True
-            self.get_logger().info("control path matched and the controller runs: the table's "
-                                   "clock starts")
-            self._publish_sample()
+            self._start_up()
+            self._last_deadline = None
             return
+        previous, self._last_deadline = self._last_deadline, deadline
+        if previous is not None:          # the pacing skips whole missed periods: overruns
+            skipped = round((deadline - previous) / self.sample_time_s) - 1
+            if skipped > 0:
+                self._stats.count("overruns", skipped)
         late = time.monotonic() - deadline
         self._lateness[self._ticks % _LATENESS_KEPT] = late
         self._ticks += 1

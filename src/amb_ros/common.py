@@ -174,6 +174,78 @@ class PublisherPin:
                 f"the followed writer's last {last}; publishers: {names})")
 
 
+#: What the graph's own nodes match on the control path: (topic, subscribers, publishers) seen
+#: from the node that owns the table's clock (plant_sim or the hardware node): the sensors on
+#: the gaps; the controller and the actuators on the position; the actuators on the command;
+#: the clock's owner itself on the current references.
+CONTROL_PATH = (("plant_sim/gaps", 1, 1), ("sensors/position", 2, 1),
+                ("controller/command", 1, 1), ("actuators/current_ref", 1, 1))
+
+
+class StartGate:
+    """The one start gate of the node that owns the table's clock (plant_sim, hardware).
+
+    It opens once every topic of `topics` has at least its number of subscribers (plus
+    `extra_subscribers`: a recorder that must see sample 0) and of publishers matched, and
+    `condition()` holds (for example "the controller said it runs"; `condition_text` names it in
+    what is still missing). The graph queries cost, so :meth:`poll` asks them at most every
+    `period_s` of wall time; while the gate is shut it logs what it still waits for every
+    `log_every_s`. It stays open once it has opened (until :meth:`shut`).
+    """
+
+    def __init__(self, node: Node, topics=CONTROL_PATH, extra_subscribers: int = 0,
+                 condition: Callable[[], bool] | None = None, condition_text: str = "",
+                 period_s: float = 0.05, log_every_s: float = 5.0):
+        self._node = node
+        self._needs = tuple((node.resolve_topic_name(topic), int(subs) + int(extra_subscribers),
+                             int(pubs)) for topic, subs, pubs in topics)
+        self._condition = condition
+        self._condition_text = condition_text
+        self._period_s = float(period_s)
+        self._log_every_s = float(log_every_s)
+        self._next_poll = 0.0
+        self._next_log = time.monotonic() + self._log_every_s
+        self.is_open = False
+        self.polls = 0
+
+    def missing(self) -> list[str]:
+        """What the gate still waits for (empty: it may open)."""
+        node = self._node
+        out = []
+        for topic, subs, pubs in self._needs:
+            have_subs, have_pubs = node.count_subscribers(topic), node.count_publishers(topic)
+            if have_subs < subs:
+                out.append(f"{topic}: {have_subs} of {subs} subscribers")
+            if have_pubs < pubs:
+                out.append(f"{topic}: {have_pubs} of {pubs} publishers")
+        if self._condition is not None and not self._condition():
+            out.append(self._condition_text or "the start condition")
+        return out
+
+    def poll(self) -> bool:
+        """True once the gate is open; asks the graph at most every `period_s`."""
+        if self.is_open:
+            return True
+        now = time.monotonic()
+        if now < self._next_poll:
+            return False
+        self._next_poll = now + self._period_s
+        self.polls += 1
+        missing = self.missing()
+        if not missing:
+            self.is_open = True
+            return True
+        if now >= self._next_log:
+            self._next_log = now + self._log_every_s
+            self._node.get_logger().info("start gate: waiting for " + "; ".join(missing))
+        return False
+
+    def shut(self) -> None:
+        """Close the gate again (it reopens on the next poll that finds everything matched)."""
+        self.is_open = False
+        self._next_poll = 0.0
+
+
 class StreamWatch:
     """Watches one control-path input stream of a node for silence and for loss.
 
