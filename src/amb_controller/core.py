@@ -252,8 +252,14 @@ class Controller:
         output = np.array(out, float)
         estimator.commit(output)
         rows = self._mean_rows            # folded into the running means per block
-        rows.append(e + q_h + v_h + v_ref + f_ref + out + d_hat)
-        if len(rows) >= _MEAN_BLOCK:
+        rows += e                         # one flat list of 7 x 5 floats per sample (one
+        rows += q_h                       # list to convert per block: cheaper than rows of
+        rows += v_h                       # rows, and extending costs less than concatenating)
+        rows += v_ref
+        rows += f_ref
+        rows += out
+        rows += d_hat
+        if len(rows) >= _MEAN_BLOCK * 7 * N_DOF:
             self._fold_means()
         # the state (`last`) is built from these only when asked for
         self._last_lists = (q_filtered, q_hat, e, output, v_hat, z,
@@ -265,13 +271,14 @@ class Controller:
         last fold: m_n = (1 - a)^n m_0 + sum_k a (1 - a)^(n-1-k) x_k, one product per block
         instead of 35 float updates per sample (the same means, rounding aside)."""
         rows = self._mean_rows
-        n = len(rows)
+        n = len(rows) // (7 * N_DOF)
         if n == 0:
             return
         if n != len(self._mean_weights):
             self._mean_weights = _mean_weights(self._average_alpha, n)
         keep = (1.0 - self._average_alpha) ** n
-        self._means = keep * self._means + self._mean_weights.dot(np.array(rows, float))
+        self._means = keep * self._means + self._mean_weights.dot(
+            np.array(rows, float).reshape(n, 7 * N_DOF))
         rows.clear()
 
     # -- switching ------------------------------------------------------------------------------
