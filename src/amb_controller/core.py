@@ -39,15 +39,9 @@ def _floats(values) -> list:
         return values.tolist()
     return np.broadcast_to(np.asarray(values, dtype=float), (N_DOF,)).tolist()
 
+
 #: Time constant (s) of the running means the bumpless handover matches on.
 HANDOVER_AVERAGE_S = 20e-3
-_MEAN_BLOCK = 32  # samples of law inputs kept before they are folded into the running means (a
-#                   block costs about 30 us: short enough not to make a realtime sample late)
-
-
-def _mean_weights(alpha: float, n: int) -> np.ndarray:
-    """Weights a (1 - a)^(n-1-k), k = 0 .. n-1, of n samples in an exponential running mean."""
-    return alpha * (1.0 - alpha) ** np.arange(n - 1, -1, -1, dtype=float)
 
 
 class ControllerState(NamedTuple):
@@ -142,8 +136,9 @@ class Controller:
         self._prefilter_alpha = (1.0 - np.exp(-self.sample_time_s / (4.0 * t))
                                  if settings.reference_prefilter else np.ones(N_DOF))
         self._sliding = isinstance(self._law, SlidingModeLaw)
+        # running means m_k = (1 - a) m_(k-1) + a x_k of the handover (HANDOVER_AVERAGE_S)
         self._average_alpha = float(1.0 - np.exp(-self.sample_time_s / HANDOVER_AVERAGE_S))
-        self._mean_weights = _mean_weights(self._average_alpha, _MEAN_BLOCK)
+        self._average_keep = 1.0 - self._average_alpha
         # per-sample constants as floats (lists of the 5 DOF): `update` does its 5-vector
         # arithmetic on floats, where numpy's call overhead would dominate
         self._alpha_list = np.broadcast_to(self._prefilter_alpha, (N_DOF,)).tolist()
@@ -172,8 +167,7 @@ class Controller:
         self._z = z.tolist()
         # running means of (e, q_hat, v_hat, v_ref, f_ref, output, d_hat) for the handover,
         # one flat list of 7 x 5 floats
-        self._means = np.concatenate([zeros, q0, zeros, zeros, zeros, f_hold, d_hold])
-        self._mean_rows = []
+        self._means = np.concatenate([zeros, q0, zeros, zeros, zeros, f_hold, d_hold]).tolist()
         self._last = ControllerState(q0, q0, zeros, f_hold, zeros, np.zeros(N_DOF, bool),
                                      z.copy(), zeros)
         self._last_lists = None
@@ -251,35 +245,15 @@ class Controller:
         self._q_filtered = q_filtered
         output = np.array(out, float)
         estimator.commit(output)
-        rows = self._mean_rows            # folded into the running means per block
-        rows += e                         # one flat list of 7 x 5 floats per sample (one
-        rows += q_h                       # list to convert per block: cheaper than rows of
-        rows += v_h                       # rows, and extending costs less than concatenating)
-        rows += v_ref
-        rows += f_ref
-        rows += out
-        rows += d_hat
-        if len(rows) >= _MEAN_BLOCK * 7 * N_DOF:
-            self._fold_means()
+        # the handover's running means, per sample on the 35 floats (no block to fold: a fold
+        # of 32 samples' inputs cost 40-65 us every 32nd sample, which set the p99)
+        keep, alpha = self._average_keep, self._average_alpha
+        self._means = [keep * m + alpha * x for m, x in zip(
+            self._means, e + q_h + v_h + v_ref + f_ref + out + d_hat)]
         # the state (`last`) is built from these only when asked for
         self._last_lists = (q_filtered, q_hat, e, output, v_hat, z,
                             law.last_switch if self._sliding else None)
         return output
-
-    def _fold_means(self) -> None:
-        """The running means (time constant HANDOVER_AVERAGE_S) over the rows kept since the
-        last fold: m_n = (1 - a)^n m_0 + sum_k a (1 - a)^(n-1-k) x_k, one product per block
-        instead of 35 float updates per sample (the same means, rounding aside)."""
-        rows = self._mean_rows
-        n = len(rows) // (7 * N_DOF)
-        if n == 0:
-            return
-        if n != len(self._mean_weights):
-            self._mean_weights = _mean_weights(self._average_alpha, n)
-        keep = (1.0 - self._average_alpha) ** n
-        self._means = keep * self._means + self._mean_weights.dot(
-            np.array(rows, float).reshape(n, 7 * N_DOF))
-        rows.clear()
 
     # -- switching ------------------------------------------------------------------------------
     def apply(self, settings: ControllerSettings) -> None:
@@ -300,8 +274,7 @@ class Controller:
 
     def _switch(self, model, settings) -> None:
         old = self.settings
-        self._fold_means()
-        means = self._means.reshape(7, N_DOF).copy()
+        means = np.array(self._means, float).reshape(7, N_DOF)
         if settings.estimator != old.estimator:
             estimator = self._make_estimator(model, settings)
             estimator.reset(means[1], means[5])
