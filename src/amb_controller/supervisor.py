@@ -657,11 +657,23 @@ class Supervisor:
             self._check_saturation(np.zeros(N_DOF, bool) if sat is None else sat, t_s)
             state = self._state
 
-        if state is MachineState.LEVITATING or state is MachineState.READY:
+        if state is MachineState.READY:
             q_ref, v_ref, a_ref = self._cnc.step()           # fresh arrays
-            self._check_ready(q_hat, q_list, q_ref, t_s)
+            # ready with nothing to do (the usual case): per DOF the ready-drop and the trip
+            # comparisons on floats, and the checks themselves only when one of them fires
+            trip = self.trips
+            for q, r, drop, lim in zip(q_list, q_ref.tolist(), self._ready_drop_list,
+                                       self._trip_limit_list):
+                if abs(q - r) > drop or (trip and abs(q) > lim):
+                    self._check_ready(q_list, q_ref, t_s)
+                    if trip:
+                        self._check_trip(q_list)
+                    break
+        elif state is MachineState.LEVITATING:
+            q_ref, v_ref, a_ref = self._cnc.step()
+            self._check_ready(q_list, q_ref, t_s)
             if self.trips:
-                self._check_trip(q_hat, q_list)
+                self._check_trip(q_list)
         elif state is MachineState.LANDED:
             enabled, scale = False, 0.0
             q_ref, v_ref, a_ref = q_hat.copy(), np.zeros(N_DOF), np.zeros(N_DOF)
@@ -830,7 +842,7 @@ class Supervisor:
     def _apply_cnc_target(self) -> None:
         self._cnc.set_target(self._cnc_target)
 
-    def _check_ready(self, q_hat, q_list, q_ref, t_s) -> None:
+    def _check_ready(self, q_list, q_ref, t_s) -> None:
         # on floats (q_list = q_hat as floats): a few comparisons in the usual case
         s = self.settings
         if self._state is MachineState.LEVITATING:
@@ -850,7 +862,7 @@ class Supervisor:
                              f"{s.ready_drop_fraction:g} of the clearance")
                 return
 
-    def _check_trip(self, q_hat, q_list) -> None:
+    def _check_trip(self, q_list) -> None:
         for j, (q, limit) in enumerate(zip(q_list, self._trip_limit_list)):
             if abs(q) > limit:
                 self._fault(f"displacement {_DOF_NAMES[j]} = {_format_value(q, j)} beyond "
