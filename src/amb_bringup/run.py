@@ -73,6 +73,9 @@ class RunOptions:
     # None: the plant simulator node; "sim" / "udp": the hardware node (amb_hardware.node) with
     # the simulator or the example UDP board emulator behind the hardware contract
     hardware: str | None = None
+    # realtime: SCHED_FIFO priority (1-99) of the node processes (--composed: of this one); 0:
+    # normal scheduling. A 2 kHz loop on a busy 2-core machine loses samples to other work.
+    fifo_priority: int = 0
 
 
 def node_overrides(name: str, options: RunOptions) -> dict[str, object]:
@@ -197,6 +200,31 @@ def _pdeathsig() -> None:  # runs in the child between fork and exec
     with contextlib.suppress(Exception):
         ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
     os.setsid()
+
+
+def child_setup(fifo_priority: int):
+    """What runs in each child between fork and exec: the parent-death signal, its own session
+    and, if asked, SCHED_FIFO at `fifo_priority` (checked by `fifo_allowed` beforehand)."""
+    def setup() -> None:
+        _pdeathsig()
+        if fifo_priority:
+            with contextlib.suppress(OSError):
+                os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(fifo_priority))
+    return setup
+
+
+def fifo_allowed(priority: int) -> str | None:
+    """None if this process may run under SCHED_FIFO at `priority` (tried and undone), else
+    why not."""
+    if not 1 <= priority <= 99:
+        return f"priority {priority} is not in 1-99"
+    before = os.sched_getscheduler(0), os.sched_getparam(0)
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+    except (OSError, AttributeError) as err:
+        return str(err)
+    os.sched_setscheduler(0, before[0], before[1])
+    return None
 
 
 def child_command(name: str, options: RunOptions) -> list[str]:
@@ -324,13 +352,23 @@ def run(options: RunOptions, extra_nodes=None, until=None) -> int:
     recorder = None
     # Until the loop runs, a signal interrupts start-up; then it stops the loop between samples.
     previous = {sig: signal.signal(sig, _raise_stop) for sig in (signal.SIGINT, signal.SIGTERM)}
+    fifo = options.fifo_priority if options.timing == "realtime" else 0
+    if fifo:
+        why = fifo_allowed(fifo)
+        if why is not None:
+            print(f"amb run: SCHED_FIFO {fifo} refused ({why}): normal scheduling",
+                  file=sys.stderr, flush=True)
+            fifo = 0
     try:
         if options.composed:
+            if fifo:
+                os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(fifo))
             nodes = make_nodes(options, context)
         else:
             for name in NODE_MODULES:
                 children.append(subprocess.Popen(child_command(name, options),
-                                                 preexec_fn=_pdeathsig, env=child_env(options)))
+                                                 preexec_fn=child_setup(fifo),  # noqa: PLW1509
+                                                 env=child_env(options)))
         monitor = Monitor(options.namespace, context=context)
         nodes.append(monitor)
         if extra_nodes is not None:
@@ -435,8 +473,13 @@ def add_run_parser(subparsers) -> None:
                    help="run the hardware node (lifecycle) instead of the plant simulator node: "
                         "sim (the simulator behind the hardware contract) or udp (the example "
                         "UDP board emulator, started by the node)")
+    p.add_argument("--fifo-priority", type=int, default=0, metavar="P",
+                   help="realtime: run the node processes (with --composed: this one) under "
+                        "SCHED_FIFO at priority P (1-99; needs root or CAP_SYS_NICE, else a "
+                        "warning and normal scheduling); 0 (default): normal scheduling")
     p.set_defaults(func=lambda a: run(RunOptions(
         config=a.config, namespace=a.namespace, timing=a.timing, composed=a.composed,
         duration_s=a.duration, status=not a.no_status,
         initial_state="landed" if a.landed else "levitating", record=a.record,
-        record_dir=a.record_dir, executor=a.executor, hardware=a.hardware)))
+        record_dir=a.record_dir, executor=a.executor, hardware=a.hardware,
+        fifo_priority=a.fifo_priority)))

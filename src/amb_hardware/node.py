@@ -22,8 +22,8 @@ Lifecycle, as a machine builder expects it:
 With ``autostart`` (default) the node configures itself at start and activates in lockstep at
 once, in realtime once its start gate opens (:class:`amb_ros.common.StartGate`, the one of
 ``plant_sim``: the control path matched and the controller's ``machine_state`` heard); without
-it, ``ros2 lifecycle set`` (the ``~/change_state`` service) drives it.  Realtime, once active:
-until the first answer comes back, a simulator's clock is not ticked (the rotor stays as it
+it, ``ros2 lifecycle set`` (the ``~/change_state`` service) drives it.  Realtime, once
+activated by autostart: until the first answer comes back, a simulator's clock is not ticked (the rotor stays as it
 lies) and the newest sample is sent again every ``start_resend_s`` instead of every period, so
 the first samples of the 2 kHz stream do not fall out of the queue of a node that does not
 spin yet (a board on its own clock runs on meanwhile, held by its own watchdog).
@@ -291,7 +291,8 @@ class HardwareNode(params.RefusalsLogged, LifecycleNode):
         result = super().on_activate(state)
         self._active = True
         self._command_seq = -1
-        self._answered = self.lockstep
+        # the first answer is awaited by autostart's handshake; an operator's activation is theirs
+        self._answered = self.lockstep or not self._values["autostart"]
         self._held_since = 0.0
         self.get_logger().info("active: amplifiers enabled")
         if self.lockstep:

@@ -214,9 +214,17 @@ class ControlLoop:
         next_check = now + rebuild_check_period_s
         next_tick = now + (self._periodic[0] if self._periodic else 0.0)
         while not self._stopping and self._context.ok():
-            timeout = next_slow - time.monotonic()
+            now = time.monotonic()
+            timeout = next_slow - now
             if self._periodic:  # wake a little early: waits overshoot by about 100 us
-                timeout = min(timeout, next_tick - PACING_LEAD_S - time.monotonic())
+                to_tick = next_tick - PACING_LEAD_S - now
+                if timeout <= 0 and not (self._idle(now, next_tick)
+                                         or -timeout >= self.max_slow_wait_s):
+                    # the other entities are due but wait for idle time after the next tick
+                    # (or their forced turn): sleep until the tick, do not spin on them
+                    timeout = to_tick
+                else:
+                    timeout = min(timeout, to_tick)
             wait(max(0, int(timeout * 1e9)))
             self.iterations += 1
             if not self._context.ok():
@@ -245,8 +253,7 @@ class ControlLoop:
             # and the next period (a parameter answer waits, a sample does not).
             # ... but never less than once per `max_slow_wait_s`: an overrunning loop still
             # answers parameters, services and the status (the forced turns are counted).
-            idle = not ticked and (not self._periodic
-                                   or next_tick - now > 0.4 * self._periodic[0])
+            idle = not ticked and self._idle(now, next_tick)
             forced = now - next_slow >= self.max_slow_wait_s
             if now >= next_slow and (idle or forced):
                 self.slow_forced += forced and not idle
@@ -262,6 +269,10 @@ class ControlLoop:
                 return
         if not self._context.ok() and not self._stopping:
             raise ExternalShutdownException()
+
+    def _idle(self, now: float, next_tick: float) -> bool:
+        """Enough of the period is left before the next tick for the other entities."""
+        return not self._periodic or next_tick - now > 0.4 * self._periodic[0]
 
     def _pace(self, next_tick: float) -> tuple[float, float, bool]:
         """Realtime pacing after a wait: spin the last few tens of us to the deadline, call the

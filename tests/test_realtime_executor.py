@@ -1,0 +1,88 @@
+"""Issue 16, part 2: a paced ControlLoop whose control work overruns its period still answers
+parameter and service requests and serves its timers within bounded time. Real rclpy nodes on the
+fast backend.
+
+No speed is asserted. The bounds are behaviour: a parameter answered within 1 s (the issue's
+"within one second"; the loop forces a turn of the other entities every ``max_slow_wait_s``,
+50 ms) and a 10 Hz timer served at least 5 times a second.
+"""
+
+import os
+import time
+
+import pytest
+import rclpy
+from rcl_interfaces.srv import SetParameters
+from rclpy.parameter import Parameter
+
+from amb_ros import rclpy_private
+from amb_ros.common import STEADY
+from amb_ros.executor import ControlLoop
+
+PERIOD_S = 0.0005
+
+pytestmark = pytest.mark.skipif(not rclpy_private.available()[0],
+                                reason="the fast backend is not available for this rclpy")
+
+
+def _busy(seconds: float) -> None:
+    end = time.perf_counter() + seconds
+    while time.perf_counter() < end:
+        pass
+
+
+@pytest.fixture
+def context():
+    ctx = rclpy.Context()
+    rclpy.init(context=ctx, domain_id=int(os.environ["ROS_DOMAIN_ID"]))
+    yield ctx
+    rclpy.shutdown(context=ctx)
+
+
+def _nodes(context):
+    namespace = f"amb_rtexec_{os.getpid()}"
+    server = rclpy.create_node("server", namespace=namespace, context=context)
+    server.declare_parameter("gain", 1.0)
+    client_node = rclpy.create_node("client", namespace=namespace, context=context)
+    client = client_node.create_client(SetParameters, f"/{namespace}/server/set_parameters")
+    return server, client_node, client
+
+
+def test_an_overrunning_loop_still_answers_parameters_and_serves_timers(context):
+    server, client_node, client = _nodes(context)
+    fired = []
+    server.create_timer(0.1, lambda: fired.append(time.monotonic()), clock=STEADY)
+    loop = ControlLoop([server, client_node], context, backend="fast")
+    ticks = []
+
+    def overrun(deadline):      # each period's work takes 1.5 periods: the loop never idles
+        ticks.append(deadline)
+        _busy(1.5 * PERIOD_S)
+
+    try:
+        deadline = time.monotonic() + 30.0
+        loop.spin(until=lambda: client.service_is_ready() or time.monotonic() > deadline)
+        assert client.service_is_ready(), "no parameter service within 30 s (discovery)"
+        loop.set_periodic(PERIOD_S, overrun)
+        t0 = time.monotonic()
+        loop.spin(until=lambda: time.monotonic() > t0 + 1.0)   # overrunning for 1 s first
+        request = SetParameters.Request(
+            parameters=[Parameter("gain", value=2.0).to_parameter_msg()])
+        sent = time.monotonic()
+        future = client.call_async(request)
+        loop.spin(until=lambda: future.done() or time.monotonic() > sent + 10.0)
+        answered = time.monotonic() - sent
+        t1 = time.monotonic()
+        loop.spin(until=lambda: time.monotonic() > t1 + 2.0)
+        assert future.done() and future.result().results[0].successful
+        assert answered <= 1.0, f"parameter answered after {answered:.3f} s"
+        assert server.get_parameter("gain").value == 2.0
+        timer_rate = sum(1 for t in fired if t > t1) / 2.0
+        assert timer_rate >= 5.0, f"10 Hz timer served {timer_rate:.1f} times a second"
+        assert loop.slow_forced > 0, "the other entities never had a forced turn"
+        assert ticks, "the periodic callback never ran"
+    finally:
+        loop.destroy()
+        server.destroy_node()
+        client_node.destroy_node()
+
