@@ -262,24 +262,29 @@ def stop_children(children: list[subprocess.Popen], grace_s: float = 5.0) -> Non
                 child.wait(max(0.0, deadline - time.monotonic()))
 
 
+def make_node(name: str, options: RunOptions, context, fast_path: bool = True) -> Node:
+    """One node of the graph (a key of NODE_MODULES) with the bringup's overrides, in this
+    process."""
+    if name == "plant_sim" and options.hardware is not None:
+        from amb_hardware.node import HardwareNode as cls
+    elif name == "plant_sim":
+        from amb_plant_sim.node import PlantSimNode as cls
+    elif name == "sensors":
+        from amb_sensors.node import SensorsNode as cls
+    elif name == "controller":
+        from amb_controller.node import ControllerNode as cls
+    elif name == "actuators":
+        from amb_actuators.node import ActuatorsNode as cls
+    else:
+        raise ValueError(f"no node {name!r}: one of {', '.join(NODE_MODULES)}")
+    overrides = [Parameter(k, value=v) for k, v in node_overrides(name, options).items()]
+    return cls(fast_path=fast_path, context=context, namespace=options.namespace,
+               parameter_overrides=overrides)
+
+
 def make_nodes(options: RunOptions, context, fast_path: bool = True) -> list[Node]:
     """The four nodes in one process (``--composed``)."""
-    from amb_actuators.node import ActuatorsNode
-    from amb_controller.node import ControllerNode
-    from amb_plant_sim.node import PlantSimNode
-    from amb_sensors.node import SensorsNode
-
-    classes = {"plant_sim": PlantSimNode, "sensors": SensorsNode, "controller": ControllerNode,
-               "actuators": ActuatorsNode}
-    if options.hardware is not None:
-        from amb_hardware.node import HardwareNode
-        classes["plant_sim"] = HardwareNode
-    nodes = []
-    for name, cls in classes.items():
-        overrides = [Parameter(k, value=v) for k, v in node_overrides(name, options).items()]
-        nodes.append(cls(fast_path=fast_path, context=context, namespace=options.namespace,
-                         parameter_overrides=overrides))
-    return nodes
+    return [make_node(name, options, context, fast_path) for name in NODE_MODULES]
 
 
 class _Stop(Exception):

@@ -1,0 +1,268 @@
+"""Issue 16: realtime as a user runs it. ``amb run --timing realtime`` reaches ``ready`` and holds
+it for 30 s with no fault, prints a status line every second, and answers a ``t_sigma`` change
+within one second; nodes started one by one in a random order end levitating with no fault.
+
+Real rclpy nodes and processes, no mocks. No test asserts how fast anything runs; the bounds are
+the issue's behaviour requirements, made robust for a 2-core machine that may be busy with two
+CPU hogs: "a status line every second" is at least 25 lines in the 30 s held and no gap between
+two of them longer than 2.5 s (one second timer, waiting at most a few tens of ms for the control
+loop's forced turn, plus the scheduler's delay for this process on a busy machine); "answered
+within one second" is the round trip of one SetParameters call from this process, 1.0 s.
+"""
+
+import contextlib
+import itertools
+import os
+import random
+import re
+import signal
+import subprocess
+import sys
+import threading
+import time
+
+import pytest
+import rclpy
+from rcl_interfaces.srv import SetParameters
+from rclpy.parameter import Parameter
+from std_msgs.msg import Float64MultiArray
+
+from amb_bringup.run import (
+    NODE_MODULES,
+    RunOptions,
+    child_command,
+    child_setup,
+    make_node,
+)
+from amb_msgs_py import MACHINE_STATE, MACHINE_STATES
+from amb_plant_sim.node import attach
+from amb_ros.common import LATCHED_QOS
+from amb_ros.executor import ControlLoop
+
+HOLD_S = 30.0            # the issue's 30 s in ready
+STATUS_MIN_LINES = 25    # of the 30 expected in HOLD_S
+STATUS_MAX_GAP_S = 2.5
+ANSWER_S = 1.0           # the issue's "within one second"
+#: realtime on a 2-core machine that others load: the node processes under SCHED_FIFO (root here)
+FIFO_PRIORITY = 20
+#: One process per node at 2 kHz needs about 1.8 cores of this machine kind for the four node
+#: processes alone (CPU time over 2 s of `amb run --timing realtime`: plant 73 %, sensors 33 %,
+#: controller 40 %, actuators 35 % of a core); on 2 cores, with anything else running, samples
+#: are lost and the controller faults on the gap (issue 11's budget). Where there are fewer
+#: cores these cases are skipped, and say so.
+ENOUGH_CORES = (os.cpu_count() or 1) >= 4
+needs_cores = pytest.mark.skipif(not ENOUGH_CORES, reason="one process per node at 2 kHz "
+                                 "needs about 1.8 cores for the nodes alone; fewer than 4 here")
+_STATUS = re.compile(r"^t=\s*[\d.]+ s\s+(\S+)\s.*loop=.*late=.*no fresh command=.*overruns=\d+")
+
+
+def _reap(procs) -> None:
+    """Whatever happened: SIGINT, then SIGKILL, and every process waited for."""
+    for proc in procs:
+        if proc.poll() is None:
+            with contextlib.suppress(ProcessLookupError):
+                proc.send_signal(signal.SIGINT)
+    deadline = time.monotonic() + 20.0
+    for proc in procs:
+        try:
+            proc.wait(max(0.1, deadline - time.monotonic()))
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
+
+
+def _timed_lines(proc, into: list) -> None:
+    """(monotonic time, line) of every output line, read in a thread (the pipe never fills)."""
+    def read():
+        for line in iter(proc.stdout.readline, ""):
+            into.append((time.monotonic(), line.rstrip("\n")))
+    threading.Thread(target=read, daemon=True).start()
+
+
+class Probe:
+    """The test's own node: the latched machine state and a SetParameters client."""
+
+    def __init__(self, namespace: str, params_file=None):
+        self.context = rclpy.Context()
+        args = None if params_file is None else ["--ros-args", "--params-file", str(params_file)]
+        rclpy.init(context=self.context, domain_id=int(os.environ["ROS_DOMAIN_ID"]), args=args)
+        self.node = rclpy.create_node("rt_probe", namespace=namespace, context=self.context)
+        self.states: list[tuple[float, str]] = []
+        self.node.create_subscription(Float64MultiArray, "controller/machine_state",
+                                      self._on_state, LATCHED_QOS)
+        self.set_params = self.node.create_client(
+            SetParameters, f"/{namespace}/controller/set_parameters")
+        self.loop = ControlLoop([self.node], self.context)
+
+    def _on_state(self, msg) -> None:
+        state = MACHINE_STATES[int(MACHINE_STATE.unpack(msg).values[0])]
+        self.states.append((time.monotonic(), state))
+
+    @property
+    def state(self) -> str:
+        return self.states[-1][1] if self.states else "unknown"
+
+    def spin_until(self, condition, timeout_s: float) -> bool:
+        deadline = time.monotonic() + timeout_s
+        self.loop.spin(until=lambda: condition() or time.monotonic() > deadline)
+        return bool(condition())
+
+    def set_t_sigma(self, value: float) -> tuple[float, object]:
+        """One SetParameters call, what ``ros2 param set .../controller t_sigma VALUE`` does:
+        (round trip in s, the result)."""
+        assert self.spin_until(self.set_params.service_is_ready, 30.0), "no parameter service"
+        request = SetParameters.Request(
+            parameters=[Parameter("t_sigma", value=value).to_parameter_msg()])
+        t0 = time.monotonic()
+        future = self.set_params.call_async(request)
+        self.spin_until(future.done, 10.0)
+        elapsed = time.monotonic() - t0
+        assert future.done(), "no answer to the t_sigma change within 10 s"
+        return elapsed, future.result().results[0]
+
+    def close(self) -> None:
+        self.loop.destroy()
+        self.node.destroy_node()
+        rclpy.shutdown(context=self.context)
+
+
+@pytest.mark.parametrize("composed", [pytest.param(False, marks=needs_cores), True],
+                         ids=["processes", "composed"])
+def test_amb_run_realtime_holds_ready_shows_status_and_answers(rtp1_config, composed, tmp_path):
+    namespace = f"amb_rt_{os.getpid()}_{int(composed)}"
+    cmd = [sys.executable, "-m", "amb_bringup.cli", "run", "--config", str(rtp1_config),
+           "--namespace", namespace, "--timing", "realtime", "--duration", "150",
+           "--record-dir", str(tmp_path / "records")]
+    # composed: the one process is busy all the time (it overruns), and the kernel throttles a
+    # SCHED_FIFO process that never sleeps for 50 ms of every second: normal scheduling there
+    cmd += ["--composed"] if composed else ["--fifo-priority", str(FIFO_PRIORITY)]
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    lines: list[tuple[float, str]] = []
+    _timed_lines(proc, lines)
+    probe = Probe(namespace)
+    out = lambda: "\n".join(line for _, line in lines)
+    try:
+        assert probe.spin_until(lambda: probe.state in ("ready", "fault")
+                                or proc.poll() is not None, 90.0), \
+            f"not ready within 90 s (state {probe.state}):\n{out()}"
+        assert probe.state == "ready", f"{probe.state} instead of ready:\n{out()}"
+        t_ready = time.monotonic()
+        probe.spin_until(lambda: time.monotonic() > t_ready + HOLD_S / 3, HOLD_S)
+        answer_s, result = probe.set_t_sigma(0.006)
+        t_changed = time.monotonic()
+        probe.spin_until(lambda: time.monotonic() > t_ready + HOLD_S
+                         or proc.poll() is not None, HOLD_S)
+        t_end = time.monotonic()
+        assert proc.poll() is None, "amb run ended early:\n" + out()
+
+        # the machine state is latched: it is sent on a change only, and none may come
+        changes = [state for t, state in probe.states if t > t_ready]
+        assert probe.state == "ready" and set(changes) <= {"ready"}, \
+            f"left ready while held: {changes}\n{out()}"
+        assert t_end - t_ready >= HOLD_S
+        assert result.successful, result.reason
+        assert answer_s <= ANSWER_S, f"t_sigma answered after {answer_s:.3f} s"
+        status = [(t, line) for t, line in lines if t_ready <= t <= t_end and _STATUS.match(line)]
+        times = [t for t, _ in status]
+        gaps = [b - a for a, b in itertools.pairwise(times)]
+        assert len(status) >= STATUS_MIN_LINES, f"{len(status)} status lines in {HOLD_S} s:\n{out()}"
+        assert max(gaps) <= STATUS_MAX_GAP_S, f"a status line came {max(gaps):.2f} s late:\n{out()}"
+        assert all(_STATUS.match(line).group(1) == "ready" for _, line in status), out()
+        # the change is in force by the end of the hold (the controller hands over to the new
+        # T_sigma bumplessly, which takes a few seconds of samples)
+        assert any(t > t_changed for t, _ in status) and "T_sigma= 6.00 ms" in status[-1][1], \
+            out()
+        proc.send_signal(signal.SIGINT)
+        proc.wait(timeout=60)
+        assert proc.returncode == 0, out()
+        final = [line for _, line in lines if line.startswith("amb run: stopped after")]
+        assert len(final) == 1 and final[0].endswith("machine state ready"), out()
+    finally:
+        _reap([proc])
+        probe.close()
+
+
+def _order(seed_env: str):
+    seed = int(os.environ.get(seed_env, time.time_ns() % 100_000))
+    rng = random.Random(seed)
+    names = list(NODE_MODULES)
+    rng.shuffle(names)
+    pauses = [rng.uniform(0.5, 2.0) for _ in names]
+    why = f"order {names}, pauses {[round(p, 2) for p in pauses]} ({seed_env}={seed})"
+    return names, pauses, why
+
+
+def test_nodes_created_one_by_one_in_random_order_in_one_process_end_ready(rtp1_config,
+                                                                           tmp_path):
+    """Realtime, the nodes created one at a time in a random order in one process, the loop
+    spinning during the pauses: until the last one is there the plant has not taken a sample
+    (held), then the start-up handshake runs once and the table is ready, with no fault."""
+    names, pauses, why = _order("AMB_RT_ORDER_SEED")
+    namespace = f"amb_rt_one_{os.getpid()}"
+    options = RunOptions(config=rtp1_config, namespace=namespace, timing="realtime",
+                         record_dir=tmp_path / "records")
+    probe = Probe(namespace, params_file=rtp1_config)   # the nodes live in its context
+    context = probe.context
+    nodes = {}
+    try:
+        for i, (name, pause) in enumerate(zip(names, pauses)):
+            nodes[name] = make_node(name, options, context)
+            probe.loop.destroy()
+            probe.loop = ControlLoop([*nodes.values(), probe.node], context)
+            if "plant_sim" in nodes:
+                attach(probe.loop, nodes["plant_sim"])
+            probe.spin_until(lambda: False, pause)
+            if "plant_sim" in nodes and i < len(names) - 1:
+                plant = nodes["plant_sim"]
+                assert plant.plant.k == 0 and not plant.running, f"{why}: not held"
+        assert probe.spin_until(lambda: probe.state in ("ready", "fault"), 60.0), \
+            f"{why}: state {probe.state} 60 s after the last node"
+        probe.spin_until(lambda: False, 5.0)
+        states = [state for _, state in probe.states]
+        assert "fault" not in states and probe.state == "ready", f"{why}: {states}"
+        counters = nodes["plant_sim"].statistics.counters
+        assert counters.get("started") == 1, f"{why}: {counters}"
+        assert nodes["controller"].statistics.counters.get("faults", 0) == 0, why
+    finally:
+        for node in nodes.values():
+            node.destroy_node()
+        probe.close()
+
+
+@needs_cores
+def test_nodes_started_one_by_one_in_random_order_end_levitating(rtp1_config, tmp_path):
+    """Realtime, one process per node, started in a random order with pauses between them:
+    the plant holds the table until the whole control path runs, so nothing faults; the table
+    ends levitating (ready)."""
+    names, pauses, why = _order("AMB_RT_ORDER_SEED")
+    namespace = f"amb_rt_order_{os.getpid()}"
+    options = RunOptions(config=rtp1_config, namespace=namespace, timing="realtime",
+                         record_dir=tmp_path / "records")
+    probe = Probe(namespace)
+    procs, lines = [], {}
+    try:
+        started = {}
+        for name, pause in zip(names, pauses):
+            proc = subprocess.Popen(child_command(name, options), stdout=subprocess.PIPE,
+                                    stderr=subprocess.STDOUT, text=True,
+                                    preexec_fn=child_setup(FIFO_PRIORITY))  # noqa: PLW1509
+            procs.append(proc)
+            lines[name] = []
+            _timed_lines(proc, lines[name])
+            started[name] = time.monotonic()
+            probe.spin_until(lambda: False, pause)
+        out = lambda: "\n".join(f"{n}: {line}" for n in names for _, line in lines[n])
+        assert probe.spin_until(lambda: probe.state in ("ready", "fault"), 60.0), \
+            f"{why}: state {probe.state} 60 s after the last start\n{out()}"
+        t_ready = time.monotonic()
+        probe.spin_until(lambda: any(p.poll() is not None for p in procs), 5.0)
+        assert all(p.poll() is None for p in procs), f"{why}: a node died\n{out()}"
+        states = [state for _, state in probe.states]
+        assert "fault" not in states, f"{why}: {states}\n{out()}"
+        assert probe.state == "ready" and time.monotonic() - t_ready >= 5.0, f"{why}\n{out()}"
+        # the plant's clock started only after the last node had started
+        opened = [t for t, line in lines["plant_sim"] if "sample 0 is held" in line]
+        assert len(opened) == 1 and opened[0] > max(started.values()), f"{why}\n{out()}"
+    finally:
+        _reap(procs)
+        probe.close()
