@@ -43,8 +43,10 @@ HOLD_S = 30.0            # the issue's 30 s in ready
 STATUS_MIN_LINES = 25    # of the 30 expected in HOLD_S
 STATUS_MAX_GAP_S = 2.5
 ANSWER_S = 1.0           # the "within one second"
-#: realtime on a 2-core machine that others load: the node processes under SCHED_FIFO (root here)
-FIFO_PRIORITY = 20
+#: realtime on a 2-core machine that others load: the graph's processes at niceness -20 (as
+#: `amb run --nice -20`; root here). Without it, two CPU hogs stalled the composed process for
+#: 36-46 ms, which the controller's 30 ms silence watchdog took for silent sensors (a fault).
+NICE = -20
 #: One process per node at 2 kHz needs about 1.8 cores of this machine kind for the four node
 #: processes alone (CPU time over 2 s of `amb run --timing realtime`: plant 73 %, sensors 33 %,
 #: controller 40 %, actuators 35 % of a core); on 2 cores, with anything else running, samples
@@ -133,9 +135,7 @@ def test_amb_run_realtime_holds_ready_shows_status_and_answers(rtp1_config, comp
     cmd = [sys.executable, "-m", "amb_bringup.cli", "run", "--config", str(rtp1_config),
            "--namespace", namespace, "--timing", "realtime", "--duration", "150",
            "--record-dir", str(tmp_path / "records")]
-    # composed: the one process is busy all the time (it overruns), and the kernel throttles a
-    # SCHED_FIFO process that never sleeps for 50 ms of every second: normal scheduling there
-    cmd += ["--composed"] if composed else ["--fifo-priority", str(FIFO_PRIORITY)]
+    cmd += ["--nice", str(NICE)] + (["--composed"] if composed else [])
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     lines: list[tuple[float, str]] = []
     _timed_lines(proc, lines)
@@ -204,6 +204,9 @@ def test_nodes_created_one_by_one_in_random_order_in_one_process_end_ready(rtp1_
     probe = Probe(namespace, params_file=rtp1_config)   # the nodes live in its context
     context = probe.context
     nodes = {}
+    niceness = os.getpriority(os.PRIO_PROCESS, 0)
+    with contextlib.suppress(OSError):      # as `amb run --nice -20` does for its nodes
+        os.setpriority(os.PRIO_PROCESS, 0, NICE)
     try:
         for i, (name, pause) in enumerate(zip(names, pauses)):
             nodes[name] = make_node(name, options, context)
@@ -224,6 +227,8 @@ def test_nodes_created_one_by_one_in_random_order_in_one_process_end_ready(rtp1_
         assert counters.get("started") == 1, f"{why}: {counters}"
         assert nodes["controller"].statistics.counters.get("faults", 0) == 0, why
     finally:
+        with contextlib.suppress(OSError):
+            os.setpriority(os.PRIO_PROCESS, 0, niceness)
         for node in nodes.values():
             node.destroy_node()
         probe.close()
@@ -245,7 +250,7 @@ def test_nodes_started_one_by_one_in_random_order_end_levitating(rtp1_config, tm
         for name, pause in zip(names, pauses):
             proc = subprocess.Popen(child_command(name, options), stdout=subprocess.PIPE,
                                     stderr=subprocess.STDOUT, text=True,
-                                    preexec_fn=child_setup(FIFO_PRIORITY))  # noqa: PLW1509
+                                    preexec_fn=child_setup(nice=NICE))  # noqa: PLW1509
             procs.append(proc)
             lines[name] = []
             _timed_lines(proc, lines[name])

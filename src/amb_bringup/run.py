@@ -76,6 +76,9 @@ class RunOptions:
     # realtime: SCHED_FIFO priority (1-99) of the node processes (--composed: of this one); 0:
     # normal scheduling. A 2 kHz loop on a busy 2-core machine loses samples to other work.
     fifo_priority: int = 0
+    # realtime: niceness (-20..19) of the node processes (--composed: of this one); None: as
+    # inherited. -20 lets the loop preempt ordinary work without SCHED_FIFO's throttling.
+    nice: int | None = None
 
 
 def node_overrides(name: str, options: RunOptions) -> dict[str, object]:
@@ -202,15 +205,33 @@ def _pdeathsig() -> None:  # runs in the child between fork and exec
     os.setsid()
 
 
-def child_setup(fifo_priority: int):
+def child_setup(fifo_priority: int = 0, nice: int | None = None):
     """What runs in each child between fork and exec: the parent-death signal, its own session
-    and, if asked, SCHED_FIFO at `fifo_priority` (checked by `fifo_allowed` beforehand)."""
+    and, if asked, SCHED_FIFO at `fifo_priority` and niceness `nice` (both checked by
+    `fifo_allowed` / `nice_allowed` beforehand)."""
     def setup() -> None:
         _pdeathsig()
+        if nice is not None:
+            with contextlib.suppress(OSError):
+                os.setpriority(os.PRIO_PROCESS, 0, nice)
         if fifo_priority:
             with contextlib.suppress(OSError):
                 os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(fifo_priority))
     return setup
+
+
+def nice_allowed(nice: int) -> str | None:
+    """None if this process may take niceness `nice` (tried and undone), else why not."""
+    if not -20 <= nice <= 19:
+        return f"niceness {nice} is not in -20..19"
+    before = os.getpriority(os.PRIO_PROCESS, 0)
+    try:
+        os.setpriority(os.PRIO_PROCESS, 0, nice)
+    except OSError as err:
+        return str(err)
+    with contextlib.suppress(OSError):  # back up again (a raise may need the same right)
+        os.setpriority(os.PRIO_PROCESS, 0, before)
+    return None
 
 
 def fifo_allowed(priority: int) -> str | None:
@@ -364,16 +385,25 @@ def run(options: RunOptions, extra_nodes=None, until=None) -> int:
             print(f"amb run: SCHED_FIFO {fifo} refused ({why}): normal scheduling",
                   file=sys.stderr, flush=True)
             fifo = 0
+    nice = options.nice if options.timing == "realtime" else None
+    if nice is not None:
+        why = nice_allowed(nice)
+        if why is not None:
+            print(f"amb run: niceness {nice} refused ({why}): left as it is",
+                  file=sys.stderr, flush=True)
+            nice = None
     try:
         if options.composed:
+            if nice is not None:
+                os.setpriority(os.PRIO_PROCESS, 0, nice)
             if fifo:
                 os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(fifo))
             nodes = make_nodes(options, context)
         else:
             for name in NODE_MODULES:
-                children.append(subprocess.Popen(child_command(name, options),
-                                                 preexec_fn=child_setup(fifo),  # noqa: PLW1509
-                                                 env=child_env(options)))
+                children.append(subprocess.Popen(
+                    child_command(name, options), preexec_fn=child_setup(fifo, nice),  # noqa: PLW1509
+                    env=child_env(options)))
         monitor = Monitor(options.namespace, context=context)
         nodes.append(monitor)
         if extra_nodes is not None:
@@ -482,9 +512,14 @@ def add_run_parser(subparsers) -> None:
                    help="realtime: run the node processes (with --composed: this one) under "
                         "SCHED_FIFO at priority P (1-99; needs root or CAP_SYS_NICE, else a "
                         "warning and normal scheduling); 0 (default): normal scheduling")
+    p.add_argument("--nice", type=int, default=None, metavar="N",
+                   help="realtime: run the node processes (with --composed: this one) at "
+                        "niceness N (-20..19; below 0 needs root or CAP_SYS_NICE, else a warning "
+                        "and no change); -20 keeps a busy machine's other work from stalling the "
+                        "loop; default: unchanged")
     p.set_defaults(func=lambda a: run(RunOptions(
         config=a.config, namespace=a.namespace, timing=a.timing, composed=a.composed,
         duration_s=a.duration, status=not a.no_status,
         initial_state="landed" if a.landed else "levitating", record=a.record,
         record_dir=a.record_dir, executor=a.executor, hardware=a.hardware,
-        fifo_priority=a.fifo_priority)))
+        fifo_priority=a.fifo_priority, nice=a.nice)))
