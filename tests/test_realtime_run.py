@@ -35,7 +35,6 @@ from amb_bringup.run import (
     make_node,
 )
 from amb_msgs_py import MACHINE_STATE, MACHINE_STATES
-from amb_plant_sim.node import attach
 from amb_ros.common import LATCHED_QOS
 from amb_ros.executor import ControlLoop
 
@@ -192,15 +191,17 @@ def _order(seed_env: str):
     return names, pauses, why
 
 
+@pytest.mark.parametrize("hardware", [None, "sim"], ids=["plant_sim", "hardware_node"])
 def test_nodes_created_one_by_one_in_random_order_in_one_process_end_ready(rtp1_config,
-                                                                           tmp_path):
+                                                                           tmp_path, hardware):
     """Realtime, the nodes created one at a time in a random order in one process, the loop
-    spinning during the pauses: until the last one is there the plant has not taken a sample
-    (held), then the start-up handshake runs once and the table is ready, with no fault."""
+    spinning during the pauses: until the last one is there the plant (or the hardware node's
+    simulator) has not taken a sample (held), then the start-up handshake runs once and the
+    table is ready, with no fault."""
     names, pauses, why = _order("AMB_RT_ORDER_SEED")
-    namespace = f"amb_rt_one_{os.getpid()}"
+    namespace = f"amb_rt_one_{os.getpid()}_{hardware}"
     options = RunOptions(config=rtp1_config, namespace=namespace, timing="realtime",
-                         record_dir=tmp_path / "records")
+                         record_dir=tmp_path / "records", hardware=hardware)
     probe = Probe(namespace, params_file=rtp1_config)   # the nodes live in its context
     context = probe.context
     nodes = {}
@@ -212,12 +213,14 @@ def test_nodes_created_one_by_one_in_random_order_in_one_process_end_ready(rtp1_
             nodes[name] = make_node(name, options, context)
             probe.loop.destroy()
             probe.loop = ControlLoop([*nodes.values(), probe.node], context)
-            if "plant_sim" in nodes:
-                attach(probe.loop, nodes["plant_sim"])
+            if "plant_sim" in nodes:      # its pacing (a realtime table's clock)
+                probe.loop.set_periodic(nodes["plant_sim"].sample_time_s,
+                                        nodes["plant_sim"].tick)
             probe.spin_until(lambda: False, pause)
             if "plant_sim" in nodes and i < len(names) - 1:
-                plant = nodes["plant_sim"]
-                assert plant.plant.k == 0 and not plant.running, f"{why}: not held"
+                table = nodes["plant_sim"]
+                running = table.active if hardware else table.running
+                assert table.plant.k == 0 and not running, f"{why}: not held"
         assert probe.spin_until(lambda: probe.state in ("ready", "fault"), 60.0), \
             f"{why}: state {probe.state} 60 s after the last node"
         probe.spin_until(lambda: False, 5.0)
