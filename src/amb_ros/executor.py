@@ -125,6 +125,11 @@ class ControlLoop:
         timeout when nothing else bounds it).
     backend : ``"auto"``, ``"fast"`` or ``"public"`` (module docstring); None reads
         ``AMB_EXECUTOR``.  The one in use is :attr:`backend`, and why :attr:`backend_reason`.
+
+    With pacing (:meth:`set_periodic`, fast backend) the other entities run in the idle time
+    before the next period, but never wait longer than :attr:`max_slow_wait_s` (50 ms) once due:
+    a loop that overruns every period still answers parameters and services and serves its
+    timers, with a forced turn between two periods (counted in :attr:`slow_forced`).
     """
 
     def __init__(self, nodes: list[Node], context: Context, slow_period_s: float = 0.01,
