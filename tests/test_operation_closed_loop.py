@@ -4,8 +4,9 @@ loops, sensor filter, sampling, delay, noise, safety-bearing contacts) with the 
 Touchdown speeds are the contact-normal speeds at first touch of every new bearing contact
 (bounces included), measured by `TouchdownMeter`. Bounds (docs/operation.md): controlled
 landing < 2 mm/s for every sensor-noise seed (`amb_loop.montecarlo`; the noise's velocity
-jitter of the pairs is the floor), landing currents < 40 mm/s (open loop, about sqrt(k_s/m)
-times the clearance)."""
+jitter of the pairs is the floor); the open-loop landing currents below
+`LandingCurrents.touchdown_bound_m_s` (the fall's energy, about sqrt(k_s/m) times the clearance,
+in the point of the rotor that moves fastest: about 52 mm/s) for every seed as well."""
 
 from pathlib import Path
 
@@ -17,13 +18,18 @@ from amb_controller.supervisor import MachineState
 from amb_loop.montecarlo import (
     CONTROLLED_TOUCHDOWN_BOUND_M_S as CONTROLLED_TOUCHDOWN_M_S,
 )
-from amb_loop.montecarlo import landing_cases, landing_monte_carlo
+from amb_loop.montecarlo import (
+    DEFAULT_FAULTS,
+    LANDING_CURRENTS_FAULTS,
+    landing_cases,
+    landing_monte_carlo,
+)
 from amb_loop.operation import Payload, run_demo, run_fault
 from amb_model import load_table
 
-LANDING_CURRENTS_TOUCHDOWN_M_S = 40e-3
-#: Sensor-noise seeds of every controlled landing case (docs/operation.md has 40 seeds).
+#: Sensor-noise seeds of every landing case (docs/operation.md has 40 seeds).
 SEEDS = range(6)
+FAULTS = DEFAULT_FAULTS + LANDING_CURRENTS_FAULTS
 
 CONFIGS = {name: Path(__file__).resolve().parents[1] / "config" / f"{name}.yaml"
            for name in ("rtp1", "rtp2")}
@@ -41,16 +47,18 @@ def heaviest(model, share=1.0):
 
 @pytest.fixture(scope="module")
 def landings():
-    """Every controlled landing of both tables (payload errors and fault landings) for every
-    noise seed of SEEDS: `amb landings --seeds 6`."""
-    return landing_monte_carlo(("rtp1", "rtp2"), SEEDS, jobs=2)
+    """Every landing of both tables (payload errors, fault landings, landing currents) for
+    every noise seed of SEEDS: `amb landings --seeds 6 --faults displacement,saturation,
+    sensor_silence,controller_silence`."""
+    return landing_monte_carlo(("rtp1", "rtp2"), SEEDS, faults=FAULTS, jobs=2)
 
 
-@pytest.mark.parametrize("label", [c.label for c in landing_cases()])
-def test_every_controlled_landing_is_soft_for_every_noise_seed(landings, tables, label):
+@pytest.mark.parametrize("label", [c.label for c in landing_cases(faults=FAULTS)])
+def test_every_landing_is_soft_for_every_noise_seed(landings, tables, label):
     """Lift-off with the heaviest workpiece and landing while the controller, supervisor and
-    allocator assume 0.85, 1 or 1.18 times its mass, and the controlled landings after a
-    displacement and a saturation trip: for every seed, below the bound, resting on the lower
+    allocator assume 0.85, 1 or 1.18 times its mass; the controlled landings after a
+    displacement and a saturation trip; the landing currents after the sensors or the
+    controller fell silent: for every seed, below the case's bound, resting on the lower
     bearings with the coils off, never on an upper bearing."""
     case = next(c for c in landings["cases"] if c["case"] == label)
     print(label, "touchdown mm/s", case["touchdown_mm_s"], "per seed", case["speeds_mm_s"])
@@ -58,29 +66,23 @@ def test_every_controlled_landing_is_soft_for_every_noise_seed(landings, tables,
     assert [r.get("error") for r in case["runs"]] == [None] * len(SEEDS)
     assert case["not_landed"] == [] and case["over_bound"] == []
     assert 0.0 < case["touchdown_mm_s"]["min"] <= case["touchdown_mm_s"]["max"] < (
-        CONTROLLED_TOUCHDOWN_M_S * 1e3)
-    model = tables[label.split()[0]]
+        case["bound_mm_s"])
+    table, kind = label.split()[0], label.split()[-1]
+    model = tables[table]
+    if kind in LANDING_CURRENTS_FAULTS:
+        bound = LandingCurrents(Payload().on(model))
+        assert case["bound_mm_s"] == pytest.approx(bound.touchdown_bound_m_s() * 1e3)
+    else:
+        assert case["bound_mm_s"] == CONTROLLED_TOUCHDOWN_M_S * 1e3
+    reason = {"displacement": "displacement dz", "saturation": "force saturated in dz",
+              "sensor_silence": "sensor watchdog"}
     for run in case["runs"]:
         if run["lift_overshoot_q"] is not None:      # lift-off: no overshoot worth the name
             assert run["ready"]
             overshoot = np.array(run["lift_overshoot_q"])
             assert np.all(overshoot < 0.05 * model.clearance_q_m)
-        else:
-            assert any(("displacement dz" if "displacement" in label else
-                        "force saturated in dz") in f for f in run["faults"])
-
-
-@pytest.mark.parametrize("name", ["rtp1", "rtp2"])
-def test_a_silent_sensor_stream_ends_on_the_landing_currents(tables, name):
-    model = tables[name]
-    result = run_fault("sensor_silence", model)
-    s = result.summary
-    assert s["final_state"] == "fault"
-    assert any("sensor watchdog" in f for f in s["faults"])
-    assert any("fault landing done" in e for _, e in result.events)
-    assert s["upper_bearing_touches"] == 0 and s["landing_currents"]
-    assert 0.0 < s["touchdown_speed_m_s"] < LANDING_CURRENTS_TOUCHDOWN_M_S
-    assert result.q[-1, 2] == pytest.approx(model.landed_q_m[2], abs=0.5e-6)
+        elif kind in reason:
+            assert any(reason[kind] in f for f in run["faults"])
 
 
 @pytest.mark.parametrize("name", ["rtp1", "rtp2"])
@@ -93,10 +95,11 @@ def test_landing_currents_from_levitation_with_a_silent_controller(tables, name)
     inject = result.marks["inject_at_s"]
     touches = [t for t in result.touches if t.t_s > inject]
     assert touches and all(t.side == "lower" for t in touches)
-    assert s["touchdown_speed_m_s"] < LANDING_CURRENTS_TOUCHDOWN_M_S
-    # the energy estimate is the right order (tilting adds a part)
-    estimate = LandingCurrents(payload.on(model)).touchdown_velocity_bound_m_s()
-    assert 0.5 * estimate < s["touchdown_speed_m_s"] < 1.6 * estimate
+    # the fall's energy sets the order; the far side of a rotor tipping about its first
+    # contact can be faster, up to the bound
+    landing = LandingCurrents(payload.on(model))
+    assert 0.5 * landing.fall_speed_m_s() < s["touchdown_speed_m_s"] < (
+        landing.touchdown_bound_m_s())
     # down and staying there with the currents ramped to zero
     assert result.q[-1, 2] == pytest.approx(model.landed_q_m[2], abs=0.5e-6)
     assert np.all(result.i_ref[-1] == 0.0)

@@ -24,8 +24,11 @@ from amb_ros.executor import ControlLoop
 # test_operation_closed_loop.py, docs/operation.md); the graph runs the same compositions, only
 # the sample at which a request arrives (and so the noise the landing meets) varies with wall
 # timing. The actuators' open-loop landing currents let the rotor fall the 0.1 mm clearance
-# against the magnets' pull (about 25 mm/s by energy).
-LANDING_CURRENTS_TOUCHDOWN_M_S = 40e-3
+# against the magnets' pull (about 25 mm/s by energy), below `touchdown_bound_m_s` anywhere.
+
+
+def landing_currents_bound(g):
+    return g.actuators.landing_currents.touchdown_bound_m_s()
 
 
 class Operated(Graph):
@@ -202,7 +205,7 @@ def test_untrusted_samples_hand_the_landing_to_the_actuators(levitating, offset)
     # Open loop the rotor may come to rest on the lower bearings or wedged between lower and
     # upper ones (tilted), as a dropped rotor does; either way on its bearings, not slammed.
     assert g.at_rest_on_bearings()
-    assert np.nanmax(g.touchdown_speeds(start)) < LANDING_CURRENTS_TOUCHDOWN_M_S
+    assert np.nanmax(g.touchdown_speeds(start)) < landing_currents_bound(g)
 
 
 def _without(g, node):
@@ -251,7 +254,7 @@ def test_silent_controller_in_realtime_actuators_land_on_their_own(rtp1_config, 
         g.run_until(lambda: g.actuators.landing, 30)
         g.run_samples(1500)
         assert g.at_rest_on_bearings()
-        assert np.nanmax(g.touchdown_speeds(start)) < LANDING_CURRENTS_TOUCHDOWN_M_S
+        assert np.nanmax(g.touchdown_speeds(start)) < landing_currents_bound(g)
     finally:
         g.close()
 
@@ -270,7 +273,7 @@ def test_silent_sensors_in_realtime_fault_and_land(rtp1_config, tmp_path):
         assert any("no position sample" in r for r in g.controller.side.supervisor.fault_reasons)
         g.run_samples(1500)
         assert g.at_rest_on_bearings()
-        assert np.nanmax(g.touchdown_speeds(start)) < LANDING_CURRENTS_TOUCHDOWN_M_S
+        assert np.nanmax(g.touchdown_speeds(start)) < landing_currents_bound(g)
     finally:
         g.close()
 

@@ -18,6 +18,10 @@ the samples stop while a node stalls, so a stall is not a fault there. A command
 While they run, every position sample is answered with them (whatever the controller does with
 the sample) and commands that still ask for them get no answer of their own; a command without
 the flag hands the coils back to the controller.
+
+Hand-over: the landing currents start from the force that held the rotor, the mean command of the
+last `HOLD_BLOCK_SAMPLES` samples the rotor levitated within `HOLD_BAND` of the z clearance of
+q = 0 (`hold_force_q`; the model's holding force until there is one).
 """
 
 from __future__ import annotations
@@ -36,6 +40,11 @@ __all__ = ["BACK", "ActuatorSide"]
 BACK = "commands are back: following the controller again"
 
 _POSES_KEPT = 8  # position samples kept by seq for the allocation of their command
+#: Commands averaged into the holding force the landing currents start from (32 ms at 2 kHz:
+#: many periods of the loop's noise, short against a workpiece change).
+HOLD_BLOCK_SAMPLES = 64
+#: |z| within this share of the z clearance counts as levitating at q = 0 for that mean.
+HOLD_BAND = 0.1
 
 
 class ActuatorSide:
@@ -68,6 +77,11 @@ class ActuatorSide:
         self._q = np.zeros(5)
         self._position_seq = -1
         self._command_seq = -1
+        self._hold_z_m = HOLD_BAND * float(model.clearance_q_m[2])
+        self._hold_sum = np.zeros(5)
+        self._hold_n = 0
+        self.hold_force_q: np.ndarray | None = None   # mean command levitating near q = 0
+        self._last_f_q = np.zeros(5)                    # the newest command applied
 
     @property
     def landing_active(self) -> bool:
@@ -76,10 +90,24 @@ class ActuatorSide:
     def set_model(self, model: TableModel) -> None:
         """The workpiece changed: allocation and landing currents for the new weight."""
         self.allocator.set_model(model)
-        landing = self.landing
-        self.landing = LandingCurrents(model, down_force_fraction=landing.down_force_fraction,
-                                       radial_force_fraction=landing.radial_force_fraction,
-                                       fall_s=landing.fall_s, release_s=landing.release_s)
+        self.landing = self.landing.replaced(model)
+        self._hold_z_m = HOLD_BAND * float(model.clearance_q_m[2])
+        self._hold_sum[:] = 0.0
+        self._hold_n = 0
+        self.hold_force_q = None   # the mean was of the old weight
+
+    def _mean_hold(self, f_q, q) -> None:
+        """Adds command f_q at pose q to the holding-force mean (contiguous blocks near q = 0)."""
+        if -self._hold_z_m < q[2] < self._hold_z_m:
+            self._hold_sum += f_q
+            self._hold_n += 1
+            if self._hold_n == HOLD_BLOCK_SAMPLES:
+                self.hold_force_q = self._hold_sum / HOLD_BLOCK_SAMPLES
+                self._hold_sum[:] = 0.0
+                self._hold_n = 0
+        elif self._hold_n:
+            self._hold_sum[:] = 0.0
+            self._hold_n = 0
 
     def _count(self, name: str) -> None:
         self.counts[name] = self.counts.get(name, 0) + 1
@@ -90,6 +118,13 @@ class ActuatorSide:
         return self.last_currents
 
     def _start_landing(self, seq: int, why: str, asked: bool) -> str:
+        if self.hold_force_q is not None:
+            # a silent controller's last command was held for the samples after it: the
+            # landing starts with the pulse that takes its push back out of the rotor
+            held = 0 if asked else max(seq - self._command_seq - 1, 0)
+            self.landing = self.landing.replaced(
+                hold_force_q=self.hold_force_q, kick_q=self._last_f_q - self.hold_force_q,
+                kick_s=held * self.landing.model.sample_time_s)
         self.landing_since = seq
         self.asked = asked
         self._count("landing_currents")
@@ -157,6 +192,8 @@ class ActuatorSide:
             self._count("pose_not_matched")
             q = self._q
         currents, self.saturated = self.allocator.currents(f_q, q)
+        self._mean_hold(f_q, q)
+        self._last_f_q[:] = f_q
         # any coil saturated: the bytes of the bool array against all-false (a numpy
         # reduction costs twenty times as much)
         if self.saturated.tobytes() != self._none_saturated:

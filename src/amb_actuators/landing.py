@@ -8,11 +8,18 @@ bound the energy of the fall. `LandingCurrents` drives, from the moment it start
 that make at the operating point q = 0 (the levitating pose, where a silent controller leaves the
 rotor) the coil force
 
-    F_land = F_hold(0) - beta m g e_z - gamma m g (e_x + e_y)
+    F_land = F_hold(0) + M a_land,   a_land = -g (gamma, gamma, beta, 0, 0)
 
-with F_hold(0) the coil force that balances gravity against the permanent magnets at q = 0
-(`holding_force_q`), i.e. a net force of beta m g down (and gamma m g towards the -x / -y radial
-safety bearings), no net moment. The rotor falls onto the lower safety bearings; the work done
+with F_hold(0) the coil force that balances gravity against the permanent magnets at q = 0 and
+M the mass matrix (workpiece included): a pure translation of the rotor, beta g down and gamma g
+towards the -x / -y radial safety bearings, with no angular acceleration. (A bias force of
+beta m g e_z alone would tip the rotor wherever the workpiece's centre of gravity is off the
+axis or above B: M couples translation and tilt.) F_hold(0) is, when the actuators have seen the rotor levitate, the mean of the
+controller's commands near q = 0 (`hold_force_q`: it carries what the model misses, a workpiece
+mass or centre of gravity other than announced, the sensors' offsets), else the model's
+`holding_force_q`. The hand-over matters: the rotor's tilts are as unstable as its z, and a
+moment left over at q = 0 tips it onto an upper safety bearing on one side, where the magnets
+hold it until the currents fade and it then drops the whole clearance and more. The rotor falls onto the lower safety bearings; the work done
 on the way is the bias beta m g h plus the magnets' k_s h^2 / 2 over the clearance h, so it
 touches with about
 
@@ -47,13 +54,22 @@ class LandingCurrents:
     model : TableModel
         With the payload the table carries (`TableModel.with_payload`).
     down_force_fraction : float
-        beta: net downward force at q = 0 as a fraction of the weight m g, in (0, 1].
+        beta: downward acceleration at q = 0 as a fraction of g, in (0, 1].
     radial_force_fraction : float
-        gamma: net force towards the -x and -y radial safety bearings, fraction of m g, [0, 1].
+        gamma: acceleration towards the -x and -y radial safety bearings, fraction of g, [0, 1].
     fall_s : float
         Time the landing currents are held (s), > 0.
     release_s : float
         Ramp from the landing currents to zero afterwards (s), >= 0.
+    hold_force_q : array (5,), optional
+        F_hold(0) (N, N m) as measured (the mean command while levitating near q = 0); default
+        the model's `holding_force_q`.
+    kick_q : array (5,), optional
+        Force (N, N m) that the coils held beyond F_hold(0) for `kick_s` before the landing
+        started (a silent controller's last command, held until the watchdog fired).
+    kick_s : float
+        How long it was held (s), >= 0. The landing starts with a pulse as long that takes the
+        kick back out of the unstable modes (`counter_currents_a` for `counter_s`).
 
     Attributes
     ----------
@@ -65,7 +81,8 @@ class LandingCurrents:
 
     def __init__(self, model: TableModel, down_force_fraction: float = 0.1,
                  radial_force_fraction: float = 0.02, fall_s: float = 0.3,
-                 release_s: float = 0.2) -> None:
+                 release_s: float = 0.2, hold_force_q=None, kick_q=None,
+                 kick_s: float = 0.0) -> None:
         checks = (("down_force_fraction", down_force_fraction, 0.0, 1.0, True),
                   ("radial_force_fraction", radial_force_fraction, 0.0, 1.0, False),
                   ("fall_s", fall_s, 0.0, 60.0, True), ("release_s", release_s, 0.0, 60.0, False))
@@ -79,19 +96,61 @@ class LandingCurrents:
         self.radial_force_fraction = float(radial_force_fraction)
         self.fall_s = float(fall_s)
         self.release_s = float(release_s)
-        weight = model.mass_kg * model.gravity_m_s2
-        bias = np.zeros(5)
-        bias[2] = -self.down_force_fraction * weight
-        bias[:2] = -self.radial_force_fraction * weight
-        self.force_q = holding_force_q(model) + bias
-        current, _ = fl.current_for_force_increment(model.J_BAF @ self.force_q, model.d_op_m,
-                                                    model.a, model.h0, model.k1, model.k2)
-        limit = np.asarray(model.current_limit_a, dtype=float)
-        self.currents_a = np.clip(current, -limit, limit)
-        self.currents_a.flags.writeable = False
+        a_land = np.zeros(5)   # a_land = -g (gamma, gamma, beta, 0, 0)
+        a_land[:2] = -self.radial_force_fraction * model.gravity_m_s2
+        a_land[2] = -self.down_force_fraction * model.gravity_m_s2
+        bias = np.asarray(model.mass_matrix, dtype=float) @ a_land
+        hold = holding_force_q(model) if hold_force_q is None else np.asarray(hold_force_q, float)
+        if hold.shape != (5,) or not np.all(np.isfinite(hold)):
+            raise ValueError(f"LandingCurrents.hold_force_q: expected 5 finite values (N, N m), "
+                             f"got {hold_force_q!r}")
+        self.force_q = hold + bias
+        self.currents_a = self._currents(self.force_q)
+        self.counter_s, self.counter_currents_a = 0.0, self.currents_a
+        counter = None if kick_q is None or kick_s <= 0.0 else self._counter_force_q(
+            kick_q, float(kick_s))
+        if counter is not None:
+            self.counter_s = float(kick_s)
+            self.counter_currents_a = self._currents(self.force_q + counter)
+
+    def _currents(self, force_q) -> np.ndarray:
+        m = self.model
+        current, _ = fl.current_for_force_increment(m.J_BAF @ force_q, m.d_op_m, m.a, m.h0,
+                                                    m.k1, m.k2)
+        limit = np.asarray(m.current_limit_a, dtype=float)
+        current = np.clip(current, -limit, limit)
+        current.flags.writeable = False
+        return current
+
+    def _counter_force_q(self, kick_q, t1: float) -> np.ndarray | None:
+        """The force -M e^(P t1) M^-1 kick_q that, held for t1 after a kick held for t1, leaves
+        nothing in the unstable modes of M q'' = K_s q + F (P = (M^-1 K_s)^(1/2)): there
+        u = q + P^-1 q' obeys u' = P u + P^-1 M^-1 F, the kick leaves u1 = P^-2 (e^(P t1) - I)
+        M^-1 kick_q and the pulse takes it out exactly. None if t1 > 1/p_max (e^(p t1) > e):
+        the rotor has moved on its own by then beyond the linear prediction (a wall-clock
+        watchdog's 30 ms in realtime)."""
+        m = self.model
+        lam, vec = np.linalg.eig(np.linalg.solve(m.mass_matrix, m.stiffness_q))
+        lam, vec = lam.real, vec.real
+        if t1 * math.sqrt(max(float(lam.max()), 0.0)) > 1.0:
+            return None
+        # stable modes (lam <= 0): the pulse just takes the momentum back
+        growth = np.exp(np.sqrt(np.clip(lam, 0.0, None)) * t1)
+        expm = vec @ np.diag(growth) @ np.linalg.inv(vec)
+        return -m.mass_matrix @ expm @ np.linalg.solve(m.mass_matrix, np.asarray(kick_q, float))
+
+    def replaced(self, model: TableModel | None = None, hold_force_q=None, kick_q=None,
+                 kick_s: float = 0.0) -> LandingCurrents:
+        """The same landing for another `model` (workpiece), a measured `hold_force_q`, a held
+        `kick_q` (see the class)."""
+        return LandingCurrents(self.model if model is None else model, self.down_force_fraction,
+                               self.radial_force_fraction, self.fall_s, self.release_s,
+                               hold_force_q, kick_q, kick_s)
 
     def current_ref(self, elapsed_s: float) -> np.ndarray:
         """Current references (10,) (A) at ``elapsed_s`` after the landing started."""
+        if elapsed_s < self.counter_s - 0.5 * self.model.sample_time_s:
+            return self.counter_currents_a.copy()
         if elapsed_s <= self.fall_s:
             return self.currents_a.copy()
         if self.release_s <= 0.0:
@@ -104,11 +163,11 @@ class LandingCurrents:
         """Time after which the currents are zero (s)."""
         return self.fall_s + self.release_s
 
-    def touchdown_velocity_bound_m_s(self) -> float:
+    def fall_speed_m_s(self) -> float:
         """Speed at which the rotor reaches the lower bearings falling from rest at q = 0 along
-        the straight line to the landed pose under the landing currents (energy, (8)); a pure
-        z-translation, so the tilts' own instability and the current loop's lag are left out
-        (they add a little, see docs/operation.md)."""
+        the straight line to the landed pose under the landing currents: sqrt(2 W / m) with W
+        the work of coils, magnets (8) and gravity on the way; a pure z-translation (no tilt,
+        no current-loop lag)."""
         m = self.model
         target = np.asarray(m.landed_q_m, dtype=float)
         law = (m.a, m.h0, m.k1, m.k2)
@@ -121,6 +180,18 @@ class LandingCurrents:
         work, _ = quad(power, 0.0, 1.0)
         kinetic_mass = float(target @ m.mass_matrix @ target) / float(target[2] ** 2)
         return math.sqrt(max(2.0 * work, 0.0) / kinetic_mass)
+
+    def touchdown_bound_m_s(self) -> float:
+        """Bound of the contact speed anywhere on the rotor: the fall's energy W all in the one
+        point that moves fastest for a given kinetic energy. With a_j the row of A of pair j,
+        the speed of its gap is a_j q', and (q' M q') / 2 = W allows at most
+        sqrt(2 W a_j M^-1 a_j^T): the fall speed times sqrt(m max_j a_j M^-1 a_j^T) (about 2
+        here, what a rotor tipping about a first contact adds at the far side). Assumes the
+        hand-over's push is taken back out (`kick_q`)."""
+        m = self.model
+        a = np.asarray(m.A_actuators, dtype=float)
+        reach = np.einsum("ij,ij->i", a, np.linalg.solve(m.mass_matrix, a.T).T)
+        return self.fall_speed_m_s() * math.sqrt(m.mass_kg * float(reach.max()))
 
 
 def landing_currents(model: TableModel, **options) -> np.ndarray:

@@ -17,6 +17,7 @@ from rclpy.node import Node
 from std_msgs.msg import Float64MultiArray
 
 from amb_actuators.composition import BACK, ActuatorSide
+from amb_actuators.landing import LandingCurrents
 from amb_model.schema import ParamSpec
 from amb_msgs_py import COMMAND, CURRENT_REF, POSITION, WORKPIECE, LayoutError
 from amb_ros import params
@@ -82,6 +83,11 @@ class ActuatorsNode(params.RefusalsLogged, Node):
     def landing(self) -> bool:
         """True while the node drives the landing currents."""
         return self._side.landing_active
+
+    @property
+    def landing_currents(self) -> LandingCurrents:
+        """The landing currents the node drives (or would drive now)."""
+        return self._side.landing
 
     def _drop(self, topic: str, err: Exception) -> None:
         self._stats.count(f"{topic}_rejected")

@@ -18,7 +18,8 @@ Cases, per table:
   displacement trip or a force-saturation trip (`run_fault`, 900 kg workpiece), which land at
   `fault_gap_velocity_m_s` on the same final approach;
 - on request ``fault sensor_silence``, ``fault controller_silence``: the actuators' open-loop
-  landing currents (bound `LANDING_CURRENTS_TOUCHDOWN_BOUND_M_S`).
+  landing currents, bound `landing_currents_bound_m_s` (the energy of the fall in the point of
+  the rotor that moves fastest, `LandingCurrents.touchdown_bound_m_s`, about 52 mm/s).
 
 `landing_monte_carlo` returns, per case, the seeds' touchdown speeds and their max / p95 /
 median (mm/s), the seeds above the bound and the runs that did not end landed; runs go to
@@ -41,8 +42,8 @@ from amb_model.configs import config_path
 from amb_plant_sim.plant import PlantOptions
 
 __all__ = ["CONTROLLED_TOUCHDOWN_BOUND_M_S", "DEFAULT_FAULTS", "DEFAULT_PAYLOAD_ERRORS",
-           "LANDING_CURRENTS_FAULTS", "LANDING_CURRENTS_TOUCHDOWN_BOUND_M_S",
-           "LandingCase", "landing_cases", "landing_monte_carlo", "run_case"]
+           "LANDING_CURRENTS_FAULTS", "LandingCase", "landing_cases",
+           "landing_currents_bound_m_s", "landing_monte_carlo", "run_case"]
 
 #: Bound of a controlled landing's touchdown speed (m/s), asserted for every seed.
 CONTROLLED_TOUCHDOWN_BOUND_M_S = 2e-3
@@ -50,10 +51,9 @@ CONTROLLED_TOUCHDOWN_BOUND_M_S = 2e-3
 DEFAULT_PAYLOAD_ERRORS = (0.85, 1.0, 1.18)
 #: Fault landings (`run_fault` kinds) that end in a controlled landing.
 DEFAULT_FAULTS = ("displacement", "saturation")
-#: Faults that end on the actuators' open-loop landing currents, and their bound (m/s): the
-#: rotor falls the clearance against the magnets' pull (docs/operation.md).
+#: Faults that end on the actuators' open-loop landing currents: the rotor falls the clearance
+#: against the magnets' pull (docs/operation.md).
 LANDING_CURRENTS_FAULTS = ("sensor_silence", "controller_silence")
-LANDING_CURRENTS_TOUCHDOWN_BOUND_M_S = 40e-3
 
 
 @dataclass(frozen=True)
@@ -96,6 +96,17 @@ def _payload(model, share: float):
 
     return Payload(share * model.max_payload_kg, (0.0, 0.0, 0.15), (60.0 * share, 60.0 * share,
                                                                    0.0))
+
+
+def landing_currents_bound_m_s(config) -> float:
+    """Touchdown bound (m/s) of the landing currents on table `config` with the workpiece
+    `run_fault` carries (`LandingCurrents.touchdown_bound_m_s`)."""
+    from amb_actuators.landing import LandingCurrents
+
+    from .operation import Payload
+    from .sim import load_model
+
+    return LandingCurrents(Payload().on(load_model(config_path(config)))).touchdown_bound_m_s()
 
 
 def run_case(case: LandingCase, seed: int,
@@ -192,7 +203,7 @@ def landing_monte_carlo(configs=("rtp1", "rtp2"), seeds=range(8),
     supervisor_settings : SupervisorSettings, optional
     bound_m_s : float
         Touchdown bound (m/s) every seed of a controlled landing must stay below (the
-        landing-currents faults: `LANDING_CURRENTS_TOUCHDOWN_BOUND_M_S`).
+        landing-currents faults: `landing_currents_bound_m_s`).
 
     Returns
     -------
@@ -219,8 +230,8 @@ def landing_monte_carlo(configs=("rtp1", "rtp2"), seeds=range(8),
         rows = [r for r in runs if r["case"] == case.label]
         speeds = [r["touchdown_m_s"] for r in rows]
         worst = max(rows, key=lambda r: r["touchdown_m_s"])
-        bound = (LANDING_CURRENTS_TOUCHDOWN_BOUND_M_S if case.fault in LANDING_CURRENTS_FAULTS
-                 else bound_m_s)
+        bound = (landing_currents_bound_m_s(case.config)
+                 if case.fault in LANDING_CURRENTS_FAULTS else bound_m_s)
         out.append({
             "case": case.label, "n": len(rows), "bound_mm_s": round(bound * 1e3, 6),
             "touchdown_mm_s": _stats_mm_s(speeds),
@@ -265,7 +276,8 @@ def add_landings_arguments(parser) -> None:
     parser.add_argument("--faults", default=",".join(DEFAULT_FAULTS), metavar="LIST",
                         help="fault landings (run_fault kinds), comma separated "
                              "(displacement,saturation; also sensor_silence, "
-                             "controller_silence: landing currents, bound 40 mm/s); empty: none")
+                             "controller_silence: landing currents, bound about 52 mm/s, "
+                             "see docs/operation.md); empty: none")
     parser.add_argument("--jobs", type=int, default=2, metavar="N",
                         help="worker processes (2)")
     parser.add_argument("--bound-mm-s", type=float, default=CONTROLLED_TOUCHDOWN_BOUND_M_S * 1e3,

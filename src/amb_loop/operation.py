@@ -18,7 +18,6 @@ and lands a payload.
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass, field, fields
 
 import numpy as np
@@ -342,8 +341,9 @@ def measure(seeds=(0, 1, 2, 3, 4), configs=("rtp1", "rtp2")) -> list[dict]:
                    "touchdown_all_mm_s": round(r.summary["touchdown_speed_m_s"] * 1e3, 3),
                    "touchdown_first_mm_s": round(_first_touch_per_pair(r, inject) * 1e3, 3)}
             if r.summary["landing_currents"]:
-                row["energy_estimate_mm_s"] = round(LandingCurrents(
-                    payload.on(model)).touchdown_velocity_bound_m_s() * 1e3, 2)
+                landing = LandingCurrents(payload.on(model))
+                row["fall_speed_mm_s"] = round(landing.fall_speed_m_s() * 1e3, 2)
+                row["bound_mm_s"] = round(landing.touchdown_bound_m_s() * 1e3, 2)
             rows.append(row)
     return rows
 
