@@ -115,6 +115,7 @@ class Monitor(Node):
         self.create_subscription(DiagnosticArray, "/diagnostics", self._on_diagnostics, 10)
         self._plant_counts: dict[str, int] = {}
         self._plant_counts_before: dict[str, int] = {}
+        self._shares = ""                 # the last shares shown (realtime)
         self._rate = (time.monotonic(), None)
         self.loop_rate_hz = 0.0
         self._err_sq = np.zeros(5)
@@ -164,17 +165,21 @@ class Monitor(Node):
         period the pacing skipped: an overrun), the share of samples without a fresh command, and
         the overruns."""
         now, before = self._plant_counts, self._plant_counts_before
-        self._plant_counts_before = dict(now)
         if not any(key in now for key in _PLANT_COUNTS[1:]):
             return ""                     # lockstep: nothing is late there
+        if now == before:                 # no new diagnostics since the last line (the two
+            return self._shares           # once-a-second timers drift): the last figures
+        self._plant_counts_before = dict(now)
         delta = {key: now.get(key, 0) - before.get(key, 0) for key in _PLANT_COUNTS}
         periods = delta["samples"] + delta["overruns"]
         if periods <= 0:
+            self._shares = ""
             return ""
         late = 100.0 * (delta["late_samples"] + delta["overruns"]) / periods
         missing = 100.0 * delta["command_missing"] / max(delta["samples"], 1)
-        return (f"  late={late:4.1f} %  no fresh command={missing:4.1f} %  "
-                f"overruns={delta['overruns']}")
+        self._shares = (f"  late={late:4.1f} %  no fresh command={missing:4.1f} %  "
+                        f"overruns={delta['overruns']}")
+        return self._shares
 
     def status_line(self) -> str:
         now = time.monotonic()
