@@ -23,6 +23,7 @@ import time
 
 import pytest
 import rclpy
+from graph_harness import Graph
 from rcl_interfaces.srv import SetParameters
 from rclpy.parameter import Parameter
 from std_msgs.msg import Float64MultiArray
@@ -274,3 +275,30 @@ def test_nodes_started_one_by_one_in_random_order_end_levitating(rtp1_config, tm
     finally:
         _reap(procs)
         probe.close()
+
+
+def test_periods_the_pacing_skips_are_counted_as_overruns(rtp1_config, tmp_path):
+    """The realtime plant counts every period between two of its ticks that it did not get
+    (the loop overran) as an overrun, and a tick more than T_S / 2 after its deadline as late:
+    the figures behind the status line's `late=` and `overruns=`."""
+    g = Graph(rtp1_config, timing="realtime", record_dir=tmp_path)
+    try:
+        plant = g.plant_node
+        g.loop.set_periodic(plant.sample_time_s, plant.tick)
+        g.run_until(lambda: plant.running, 60.0)
+        g.loop.set_periodic(3600.0, lambda deadline: None)  # the test ticks from here on
+        g.run_until(lambda: True)
+        counters = plant.statistics.counters
+        before = dict(counters)
+        t_s = plant.sample_time_s
+        now = time.monotonic()
+        plant.tick(now)                       # on time
+        plant.tick(now + t_s)                 # the next period, on time
+        plant.tick(now + 5 * t_s)             # three periods skipped
+        assert counters["overruns"] - before["overruns"] == 3
+        k, late = plant.plant.k, counters["late_samples"]
+        plant.tick(time.monotonic() - 2 * t_s)    # a deadline 1 ms ago: late
+        assert counters["late_samples"] - late == 1
+        assert plant.plant.k == k + 1
+    finally:
+        g.close()
