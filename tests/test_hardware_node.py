@@ -290,7 +290,8 @@ def test_lost_sample_frames_are_a_sensor_fault_with_the_documented_landing(rtp1_
         assert graph.controller.statistics.counters.get("sensor_watchdog", 0) == 1
         report = graph.plant_node.hardware.fault_report()
         assert report.watchdog == "ok" and report.ignored_writes == 0
+        # the actuators' landing currents (from the holding force they measured) reach the coils
         np.testing.assert_allclose(graph.plant_node.plant.i_applied,
-                                   landing_currents(graph.plant_node.model), rtol=1e-9)
+                                   graph.actuators.landing_currents.currents_a, rtol=1e-9)
     finally:
         graph.close()
