@@ -14,7 +14,8 @@ reference acts from t_k+1 on (the plant holds the one sample of computation dela
 messages of seq k carry the same instant. Per sample::
 
     x_s = plant.sample()                              (+ sensor fault hook)
-    q, dq = sensors.update(x_s)
+    q, dq = sensors.update(x_s)                       (a faulty sensor found and left out;
+                                                       pose unobservable: controller distrusts)
     actuators.on_position(k, q)                       (controller watchdog)
     out = controller_side.step(k, q + q_inject, dq)
     i_ref = actuators.on_command(k, out.command + f_inject, out.landing_currents)
@@ -26,7 +27,7 @@ the first message of each sample).
 Hooks: a disturbance force per step; q_inject / f_inject at the controller's input and output
 (the loop broken for sensitivity measurements); fault injection (`sensor_silent`,
 `controller_silent`, `stale_sample`, `sensor_fault(k, x_s) -> x_s`, `coil_fault(k, i_ref) ->
-i_ref`); inputs of the controller side scheduled at a sample (`schedule`, e.g. a graph's
+i_ref`; the plant's own sensor faults are `PlantOptions.sensor_faults`); inputs of the controller side scheduled at a sample (`schedule`, e.g. a graph's
 `input_log` replayed).
 """
 
@@ -240,6 +241,8 @@ class ClosedLoop:
         self._q_meas = np.full(5, np.nan)
         self._sensor_k: int | None = None
         self._rows: list[tuple] = []
+        # the sensors' fault detection (`SensorTransform.health`), None for the linear plant
+        self._sensor_health = getattr(self.sensors, "health", None)
 
     # -- inputs ------------------------------------------------------------------------------------
     @property
@@ -304,6 +307,8 @@ class ClosedLoop:
             self._sensor_k = k
             q, dq = self.sensors.update(x_s, samples_since_last=since)
             self._q_meas = q
+            if self._sensor_health is not None:
+                self._check_sensor_health()
             self._take(*self.actuators.on_position(k, q))
             if not self.controller_silent:
                 seq = k - 2 if self.stale_sample else k
@@ -330,6 +335,17 @@ class ClosedLoop:
                     name = self.model.actuator_names[touch.pair]
                     text = f"touch {name} {touch.side} at {touch.speed_m_s * 1e3:.3f} mm/s"
                     self.events.append((touch.t_s, text))
+
+    def _check_sensor_health(self) -> None:
+        """A sensor excluded: an event; the pose unobservable: the controller side no longer
+        trusts its samples (fault, the actuators' landing currents), as the node graph does."""
+        health = self.sensors.health
+        if health is self._sensor_health:
+            return
+        self._sensor_health = health
+        self._note(f"sensors: {health.reason}")
+        if not health.observable:
+            self.side.distrust(f"sensors: {health.reason}")
 
     def _take(self, currents, note) -> None:
         if currents is not None and not self._answered:  # the first answer to a sample acts

@@ -7,7 +7,8 @@ Continuous model (``Plant.derivative``), per sample period T_S:
 - pair forces ``F_A = F_hyb(i, d_op + A q)`` (8) (or their linearisation (13)-(14));
 - coil currents by the current loop (9) (``second_order``), (10) (``first_order``) or ``ideal``;
 - sensor signals ``x_s = C q`` through the first-order filter T_F, then offset, noise and
-  quantisation at the sample instants;
+  quantisation at the sample instants, then any injected sensor faults (`SensorFault`: stuck,
+  drift, noise burst, dropout; none by default, and then the signals are bit-identical);
 - safety bearings: one stiff, damped, one-sided contact per pair and side.
 
 Integrator (``Plant.step``): the linear part (rigid body with the magnet stiffness linearised at
@@ -64,6 +65,81 @@ _HERMITE_RATE_GRID = np.vstack([np.hstack(_HERMITE_RATE), [0.0, 0.0, 0.0, 1.0]])
 
 
 @dataclass(frozen=True)
+class SensorFault:
+    """A fault of one gap sensor, injected where the plant produces the signals (`Plant.sample`).
+
+    Attributes
+    ----------
+    sensor : int
+        0..5 for S1..S6.
+    kind : {"stuck", "drift", "burst", "dropout"}
+        "stuck": the signal holds its value of the first faulty sample; "drift": ``magnitude``
+        (m/s) times the time since ``start_s`` is added; "burst": white noise of standard
+        deviation ``magnitude`` (m) is added (its own generator, seeded by ``seed``, so the
+        healthy sensors' noise is unchanged); "dropout": the signal reads ``magnitude`` (m), the
+        rail an unpowered or disconnected sensor's output maps to.
+    start_s : float
+        First faulty sample instant (s, >= 0).
+    duration_s : float
+        How long the fault lasts (s, > 0; inf: for good).
+    magnitude : float
+        See ``kind`` (default: 0 for "stuck", which has none).
+    seed : int
+        Seed of the burst's noise.
+    """
+
+    sensor: int
+    kind: str
+    start_s: float
+    duration_s: float = math.inf
+    magnitude: float = 0.0
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        if self.kind not in SENSOR_FAULT_KINDS:
+            raise ValueError(f"SensorFault.kind: expected one of {SENSOR_FAULT_KINDS}, "
+                             f"got {self.kind!r}")
+        if not (isinstance(self.sensor, int) and 0 <= self.sensor < 6):
+            raise ValueError(f"SensorFault.sensor: expected 0..5 (S1..S6), got {self.sensor!r}")
+        if not (math.isfinite(self.start_s) and self.start_s >= 0.0):
+            raise ValueError(f"SensorFault.start_s: expected a finite time >= 0 s, "
+                             f"got {self.start_s!r}")
+        if not self.duration_s > 0.0:
+            raise ValueError(f"SensorFault.duration_s: expected > 0 s, got {self.duration_s!r}")
+        if not math.isfinite(self.magnitude) or (self.kind == "burst" and self.magnitude < 0):
+            raise ValueError(f"SensorFault.magnitude: expected a finite value (>= 0 for a "
+                             f"burst), got {self.magnitude!r}")
+
+
+SENSOR_FAULT_KINDS = ("stuck", "drift", "burst", "dropout")
+
+
+class _SensorFaultState:
+    """One `SensorFault` while it runs: applies it to a sample (held value, burst generator)."""
+
+    def __init__(self, fault: SensorFault) -> None:
+        self.fault = fault
+        self._held: float | None = None
+        self._rng = np.random.default_rng(fault.seed)
+
+    def apply(self, t: float, xs: np.ndarray) -> None:
+        f = self.fault
+        if t < f.start_s - 1e-12 or t >= f.start_s + f.duration_s - 1e-12:
+            return
+        i = f.sensor
+        if f.kind == "stuck":
+            if self._held is None:
+                self._held = float(xs[i])
+            xs[i] = self._held
+        elif f.kind == "drift":
+            xs[i] += f.magnitude * (t - f.start_s)
+        elif f.kind == "burst":
+            xs[i] += f.magnitude * self._rng.standard_normal()
+        else:
+            xs[i] = f.magnitude
+
+
+@dataclass(frozen=True)
 class PlantOptions:
     """Model options of :class:`Plant`.
 
@@ -84,6 +160,8 @@ class PlantOptions:
         None: the model's.
     seed : int
         Seed of the sensor noise; ``reset`` restarts the same sequence.
+    sensor_faults : tuple of SensorFault
+        Sensor faults injected after noise and quantisation (none by default).
     """
 
     current_loop: str = "second_order"
@@ -94,6 +172,7 @@ class PlantOptions:
     quantisation_m: float | None = None
     sensor_offset_m: Sequence[float] | None = None
     seed: int = 0
+    sensor_faults: tuple[SensorFault, ...] = ()
 
     def __post_init__(self) -> None:
         if self.current_loop not in CURRENT_LOOPS:
@@ -116,6 +195,9 @@ class PlantOptions:
             if offset.shape != (6,) or not np.all(np.isfinite(offset)):
                 raise ValueError("PlantOptions.sensor_offset_m: expected None or 6 finite "
                                  f"values (m), got {self.sensor_offset_m!r}")
+        if not all(isinstance(f, SensorFault) for f in self.sensor_faults):
+            raise ValueError("PlantOptions.sensor_faults: expected a tuple of SensorFault, "
+                             f"got {self.sensor_faults!r}")
 
 
 class StateLayout(NamedTuple):
@@ -442,6 +524,7 @@ class Plant:
         self._rng = np.random.default_rng(self.options.seed)
         self._noise_block_index = -1
         self._sample_k = -1
+        self._sensor_faults = [_SensorFaultState(f) for f in self.options.sensor_faults]
 
     @property
     def t(self) -> float:
@@ -509,6 +592,10 @@ class Plant:
             xs /= self._quant
             np.rint(xs, out=xs)                   # what np.round does for 0 decimals
             xs *= self._quant
+        if self._sensor_faults:
+            t = self.k * self._h
+            for fault in self._sensor_faults:
+                fault.apply(t, xs)
         self._sample = xs
         self._sample_k = self.k
         return xs.copy()

@@ -1,5 +1,6 @@
 """Sensor core: rotor pose from the six sensor signals, q = J_SB x_s (2), and its rate by a
-filtered backward difference.  No rclpy."""
+filtered backward difference; a faulty sensor is found and left out (`amb_sensors.fault`).
+No rclpy."""
 
 from __future__ import annotations
 
@@ -8,6 +9,8 @@ import math
 import numpy as np
 
 from amb_model import TableModel
+
+from .fault import HEALTHY, SensorFaultDetector, SensorFaultSettings, SensorHealth
 
 
 class SensorDataError(ValueError):
@@ -26,23 +29,52 @@ class SensorTransform:
         exactly for a held input: ``dq_k = alpha dq_(k-1) + (1 - alpha) (q_k - q_(k-1)) / dt``,
         ``alpha = exp(-dt / T_v)``; 0 gives the plain backward difference.  Default: the model's
         ``velocity_filter_s``.
+    fault_detection : SensorFaultSettings, True or False
+        Find a faulty sensor and go on with the others' J_SB (`amb_sensors.fault`); True: the
+        default settings (the default), False: off (q = J_SB x_s with all six, always).
 
     Notes
     -----
-    The first sample after construction or ``reset`` gives dq = 0.
+    The first sample after construction or ``reset`` gives dq = 0.  `health` says which sensors
+    are left out; once a sensor is excluded, q comes from the others (2) until `reset_faults`.
     """
 
-    def __init__(self, model: TableModel, velocity_filter_s: float | None = None) -> None:
+    def __init__(self, model: TableModel, velocity_filter_s: float | None = None,
+                 fault_detection: SensorFaultSettings | bool = True) -> None:
         tv = model.velocity_filter_s if velocity_filter_s is None else float(velocity_filter_s)
         if not (math.isfinite(tv) and tv >= 0.0):
             raise ValueError(f"SensorTransform: velocity_filter_s must be >= 0 s, got {tv!r}")
         self.velocity_filter_s = tv
+        if fault_detection is True:
+            fault_detection = SensorFaultSettings()
+        self._detector = (SensorFaultDetector(
+            model.C_sensors, model.clearance_q_m, model.sensor_noise_std_m,
+            model.sensor_quantisation_m, model.sample_time_s, fault_detection)
+            if fault_detection else None)
         self.set_model(model)
         self.reset()
 
+    @property
+    def health(self) -> SensorHealth:
+        """Which sensors are excluded, whether the pose is observable (`SensorHealth`)."""
+        return HEALTHY if self._detector is None else self._detector.health
+
+    @property
+    def detector(self) -> SensorFaultDetector | None:
+        return self._detector
+
+    def reset_faults(self) -> None:
+        """All six sensors in use again (after a repair)."""
+        if self._detector is not None:
+            self._detector.reset()
+        self._j_sb = self._j_sb_all
+
     def set_model(self, model: TableModel) -> None:
-        """Take J_SB and T_S from another model (the filter state is kept)."""
-        self._j_sb = np.array(model.J_SB)
+        """Take J_SB and T_S from another model (the filter state and the excluded sensors are
+        kept)."""
+        self._j_sb_all = np.array(model.J_SB)
+        self._j_sb = (self._j_sb_all if self._detector is None or not self._detector.health.excluded
+                      else self._detector.j_sb)
         self._ts = model.sample_time_s
         # the filter factor of one sample spacing, the usual case (computed once)
         self._alpha_1 = (math.exp(-self._ts / self.velocity_filter_s)
@@ -76,6 +108,8 @@ class SensorTransform:
         if x.shape != (6,) or not (math.isfinite(sum(x.tolist())) or np.isfinite(x).all()):
             raise SensorDataError(f"SensorTransform.update: expected 6 finite sensor signals "
                                   f"(m), got {x_s!r}")
+        if self._detector is not None and self._detector.check(x):
+            self._j_sb = self._detector.j_sb      # (2) on the healthy rows
         q = self._j_sb.dot(x)                                        # (2)
         q_now = q.tolist()
         q_prev = self._q_prev
