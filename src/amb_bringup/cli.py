@@ -19,7 +19,15 @@ import sys
 
 from amb_analysis.cli import add_parsers as add_analysis_parsers
 from amb_controller.parameters import ESTIMATORS, MODES, SLIDING_LAWS, STIFFNESS_COMPENSATIONS
-from amb_loop.sim import AXES, DEFAULT_CONFIG, EXIT_CODES, PLANTS, Scenario, run_scenario
+from amb_loop.sim import (
+    AXES,
+    DEFAULT_CONFIG,
+    EXIT_CODES,
+    PLANTS,
+    Scenario,
+    parse_sensor_fault,
+    run_scenario,
+)
 
 from .bench import add_bench_parser
 from .cnc_demo import add_cnc_demo_parser
@@ -72,6 +80,12 @@ def add_sim_parser(subparsers) -> None:
     p.add_argument("--switch-at", type=float, default=None, metavar="S")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--no-noise", action="store_true", help="full plant without sensor noise and quantisation")
+    p.add_argument("--sensor-fault", action="append", default=[],
+                   metavar="KIND:SENSOR:AT[:MAGNITUDE[:DURATION]]",
+                   help="a plant-side gap-sensor fault (repeatable): stuck, drift (MAGNITUDE "
+                        "m/s), burst (noise, m), dropout (reads MAGNITUDE m), e.g. "
+                        "dropout:S2:0.1:-5e-4; the summary adds the detection delay and the "
+                        "excursion against the same run without the fault")
     p.add_argument("--csv", default=None, metavar="FILE", help="write the time series")
     p.set_defaults(func=_run_sim)
 
@@ -88,7 +102,8 @@ def _run_sim(args) -> int:
         reference_prefilter=not args.no_prefilter, sliding_law=args.sliding_law,
         switch_mode=args.switch_mode, switch_at_s=switch_at, t_sigma_change=args.t_sigma_change,
         seed=args.seed, noise=not args.no_noise, sliding_u_max_fraction=args.sliding_u_max,
-        stiffness_compensation=args.stiffness_compensation)
+        stiffness_compensation=args.stiffness_compensation,
+        sensor_faults=tuple(parse_sensor_fault(f) for f in args.sensor_fault))
     summary = run_scenario(scenario, csv_path=args.csv)
     json.dump(summary, sys.stdout, indent=2)
     sys.stdout.write("\n")

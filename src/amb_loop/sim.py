@@ -32,12 +32,12 @@ import numpy as np
 from amb_controller.parameters import ControllerSettings
 from amb_model import holding_force_q, load_table
 from amb_model.configs import DEFAULT_CONFIG, config_path
-from amb_plant_sim.plant import PlantOptions
+from amb_plant_sim.plant import SENSOR_FAULT_KINDS, PlantOptions, SensorFault
 
 from .closed_loop import PLANTS, ClosedLoop, LoopRecord
 
 __all__ = ["AXES", "DEFAULT_CONFIG", "EXIT_CODES", "OUTCOMES", "PLANTS", "Scenario", "SimResult",
-           "is_stable", "load_model", "run_scenario", "run_signals", "signal_array", "simulate",
+           "is_stable", "load_model", "parse_sensor_fault", "run_scenario", "run_signals", "signal_array", "simulate",
            "stable_t_sigma_range", "step_metrics", "summarise"]
 
 AXES = ("dx", "dy", "dz", "phi_x", "phi_y")
@@ -84,6 +84,8 @@ class Scenario:
     noise: bool = True  # False: no sensor noise and no quantisation
     reference_signal: np.ndarray | None = None  # (n, 5) added to q_ref per measured sample
     disturbance_signal: np.ndarray | None = None  # (n, 5) added to the disturbance force
+    # sensor faults of the plant (`SensorFault`), start_s counted from t = 0 of the measured part
+    sensor_faults: tuple = ()
 
     def controller_settings(self) -> ControllerSettings:
         if self.settings is not None:
@@ -168,12 +170,15 @@ def signal_array(values, n: int, name: str):
 def run_signals(model, *, n_samples: int, settings: ControllerSettings, plant: str = "full",
                 plant_model=None, seed: int = 0, noise: bool = True, settle_s: float = 0.1,
                 sample_time_s: float | None = None, q_ref=None, f_dist=None, q_inject=None,
-                f_inject=None, switch: tuple[int, ControllerSettings] | None = None
+                f_inject=None, switch: tuple[int, ControllerSettings] | None = None,
+                sensor_faults: tuple = (), events: list | None = None
                 ) -> tuple[LoopRecord, float]:
     """Settle `settle_s` levitating at the operating point, then run `n_samples` samples with
     per-sample signals (arrays (n, 5) or None): the reference q_ref (m, rad, as given), the
     disturbance f_dist (N, N m), q_inject / f_inject added at the controller's input / output;
-    `switch` = (sample, settings) changes the controller settings in the measured part.
+    `switch` = (sample, settings) changes the controller settings in the measured part;
+    `sensor_faults` (`SensorFault`, start_s from the measured part's t = 0) are the plant's;
+    the loop's events (t in the measured part's time) are appended to `events` if given.
 
     `model` is what the controller and the actuators assume, `plant_model` what the plant
     carries (default: the same). Returns the record of the measured part (k from 0) and its
@@ -184,12 +189,16 @@ def run_signals(model, *, n_samples: int, settings: ControllerSettings, plant: s
                 ("f_inject", f_inject))}
     plant_model = plant_model or model
     options = None
+    t_settle = round(settle_s / (sample_time_s or model.sample_time_s)) * model.sample_time_s
+    faults = tuple(dataclasses.replace(f, start_s=f.start_s + t_settle) for f in sensor_faults)
+    if faults and plant == "linear":
+        raise ValueError("sensor_faults: the linear plant has no sensors (use full or ideal)")
     if plant == "full":
-        options = PlantOptions(seed=seed)
+        options = PlantOptions(seed=seed, sensor_faults=faults)
         if not noise:
             options = dataclasses.replace(options, noise_std_m=0.0, quantisation_m=0.0)
     elif plant == "ideal":
-        options = PlantOptions(seed=seed)
+        options = PlantOptions(seed=seed, sensor_faults=faults)
     loop = ClosedLoop(model, plant=plant, plant_model=plant_model, plant_options=options,
                       controller_settings=settings, initial_state="levitating",
                       reference_shaping=False, trips=False,
@@ -210,6 +219,9 @@ def run_signals(model, *, n_samples: int, settings: ControllerSettings, plant: s
                   q_inject=None if q_inject is None else q_inject[k],
                   f_inject=None if f_inject is None else f_inject[k])
     wall = time.perf_counter() - t0
+    if events is not None:
+        t_0 = k0 * loop.sample_time_s
+        events.extend((t - t_0, text) for t, text in loop.events if t >= t_0)
     record = loop.record().since(k0)
     record.k = record.k - k0
     record.t = record.t - k0 * loop.sample_time_s
@@ -261,11 +273,13 @@ def simulate(scenario: Scenario | None = None, *, model=None, **options) -> SimR
         q_ref = q_ref + ref_signal
     if dist_signal is not None:
         f_dist = f_dist + dist_signal
+    events: list = []
     record, wall = run_signals(
         model, n_samples=n, settings=settings, plant=scenario.plant, plant_model=plant_model,
         seed=scenario.seed, noise=scenario.noise, settle_s=settle_s,
         sample_time_s=scenario.sample_time_s, q_ref=q_ref, f_dist=f_dist,
-        switch=(k_switch, switched) if switched is not None else None)
+        switch=(k_switch, switched) if switched is not None else None,
+        sensor_faults=tuple(scenario.sensor_faults), events=events)
     result = SimResult(scenario, record.t, q=record.q, q_meas=record.q_meas, q_ref=record.q_ref,
                        f_q=record.f_q, f_dist=record.f_dist, i_ref=record.i_ref,
                        coil_current=record.coil_current, saturated=record.saturated,
@@ -273,6 +287,14 @@ def simulate(scenario: Scenario | None = None, *, model=None, **options) -> SimR
                        clearance_q_m=np.asarray(model.clearance_q_m, dtype=float), wall_s=wall)
     result.summary = summarise(result, k_ref=k_ref, k_force=k_force, k_switch=k_switch,
                                simulated_s=(n + round(settle_s / t_s)) * t_s)
+    if scenario.sensor_faults:
+        first = min(f.start_s for f in scenario.sensor_faults)
+        found = [(t, text[len("sensors: "):]) for t, text in events
+                 if text.startswith("sensors: ")]
+        result.summary["sensor_faults"] = [dataclasses.asdict(f) for f in scenario.sensor_faults]
+        result.summary["sensor_events"] = [{"t_s": t, "health": text} for t, text in found]
+        result.summary["detection_delay_s"] = (found[0][0] - first) if found else None
+        result.summary["final_state"] = record.states_named()[-1] if n else None
     if result.summary["outcome"] == "contact":
         # pushed onto a bearing by the inputs, or diverging on its own? The same loop without
         # any input tells: if it is not stable either, the loop is unstable.
@@ -282,6 +304,23 @@ def simulate(scenario: Scenario | None = None, *, model=None, **options) -> SimR
         if not excited or simulate(quiet, model=model).summary["outcome"] != "stable":
             result.summary["outcome"] = "unstable"
     return result
+
+
+def parse_sensor_fault(text: str) -> SensorFault:
+    """``KIND:SENSOR:AT[:MAGNITUDE[:DURATION]]`` -> `SensorFault`, e.g. ``stuck:S1:0.1``,
+    ``dropout:S2:0.1:-5e-4`` (reads -0.5 mm), ``burst:S3:0.1:5e-6`` (5 um noise),
+    ``drift:S4:0.1:1e-3`` (1 mm/s); AT and DURATION in s from the measured part's t = 0."""
+    parts = text.split(":")
+    if not 3 <= len(parts) <= 5 or parts[0] not in SENSOR_FAULT_KINDS:
+        raise ValueError(f"sensor fault: expected KIND:SENSOR:AT[:MAGNITUDE[:DURATION]] with "
+                         f"KIND one of {', '.join(SENSOR_FAULT_KINDS)}, got {text!r}")
+    name = parts[1].upper()
+    if name not in tuple(f"S{k}" for k in range(1, 7)):
+        raise ValueError(f"sensor fault: expected a sensor S1..S6, got {parts[1]!r}")
+    values = [float(v) for v in parts[2:]]
+    return SensorFault(sensor=int(name[1:]) - 1, kind=parts[0], start_s=values[0],
+                       magnitude=values[1] if len(values) > 1 else 0.0,
+                       duration_s=values[2] if len(values) > 2 else math.inf)
 
 
 # -- metrics --------------------------------------------------------------------------------------
@@ -391,6 +430,9 @@ def run_scenario(scenario: Scenario | None = None, *, model=None, csv_path=None,
                  **options) -> dict:
     """Run a scenario and return its summary; with a switch, also the worst switch excursion.
 
+    With sensor faults, `sensor_fault_excursion` is the largest translation difference (m;
+    `sensor_fault_excursion_q` per DOF) between the run and the same run without the faults.
+
     The excursion is the largest |q| difference (any DOF, m or rad; `switch_excursion_q` per
     DOF) between the run and the same run (same seed, same noise) without the switch. It
     includes the new settings' different answer to the same sensor noise; for comparison,
@@ -413,6 +455,13 @@ def run_scenario(scenario: Scenario | None = None, *, model=None, csv_path=None,
         floor = np.max(np.abs(other.q[after] - reference.q[after]), axis=0)
         summary["switch_noise_floor_q"] = floor.tolist()
         summary["wall_s"] += reference.wall_s + other.wall_s
+    if scenario.sensor_faults:
+        # the excursion the faults cause: the same run (same seed, same noise) without them
+        reference = simulate(scenario, model=model, sensor_faults=())
+        diff = np.max(np.abs(result.q - reference.q), axis=0)
+        summary["sensor_fault_excursion"] = float(np.max(diff[:3]))
+        summary["sensor_fault_excursion_q"] = diff.tolist()
+        summary["wall_s"] += reference.wall_s
     if csv_path is not None:
         result.to_csv(csv_path)
         summary["csv"] = str(csv_path)
