@@ -1,6 +1,9 @@
 """``sensors`` node: raw gap signals S1..S6 in, q = J_SB x_s (2) and its velocity out.
 
-A thin adapter over :class:`amb_sensors.core.SensorTransform`.  The velocity is a backward
+A thin adapter over :class:`amb_sensors.core.SensorTransform`, which also finds a faulty
+sensor and leaves it out (`amb_sensors.fault`): ``/diagnostics`` of this node says WARN
+``degraded: ...`` with the excluded sensors and the reason, ERROR when the pose is no longer
+observable, and the parity residual (um).  The velocity is a backward
 difference for monitoring and third-party controllers; the project's controller estimates its own
 velocity with an observer that knows the command (see the README).
 """
@@ -10,6 +13,7 @@ from __future__ import annotations
 import time
 
 import numpy as np
+from diagnostic_msgs.msg import DiagnosticStatus, KeyValue
 from rclpy.node import Node
 from std_msgs.msg import Float64MultiArray
 
@@ -26,6 +30,7 @@ from amb_ros.common import (
 )
 from amb_ros.executor import FastPathGroup
 from amb_sensors.core import SensorTransform
+from amb_sensors.fault import SENSOR_NAMES
 
 
 class SensorsNode(params.RefusalsLogged, Node):
@@ -43,7 +48,8 @@ class SensorsNode(params.RefusalsLogged, Node):
         self.create_subscription(Float64MultiArray, "plant_sim/gaps", self._on_gaps, CONTROL_QOS,
                                  callback_group=FastPathGroup() if fast_path else None, raw=True)
         self._gaps_pin = PublisherPin(self, "plant_sim/gaps", self._stats, "gaps_foreign")
-        self._diagnostics = Diagnostics(self, self._stats)
+        self._health = self._core.health
+        self._diagnostics = Diagnostics(self, self._stats, self._diagnostic_status)
 
     @property
     def statistics(self) -> LoopStatistics:
@@ -73,6 +79,8 @@ class SensorsNode(params.RefusalsLogged, Node):
             self._stats.count("gaps_missed", since - 1)
         t0 = time.perf_counter()
         q, dq = self._core.update(sample.values, samples_since_last=since)
+        if self._core.health is not self._health:
+            self._health_changed(sample.seq)
         payload = self._payload          # serialize copies it: one buffer serves every sample
         payload[:5] = q
         payload[5:] = dq
@@ -80,6 +88,34 @@ class SensorsNode(params.RefusalsLogged, Node):
                                         sample.t_origin_wall)
         self._pub.publish(self._last)
         self._stats.record_compute(time.perf_counter() - t0)
+
+
+    @property
+    def health(self):
+        """The sensors' `SensorHealth` (excluded sensors, observable, reason)."""
+        return self._core.health
+
+    def _health_changed(self, seq: int) -> None:
+        health = self._health = self._core.health
+        self._stats.count("sensor_health_changes")
+        log = self.get_logger().error if not health.observable else self.get_logger().warning
+        log(f"seq {seq}: {health.reason}")
+
+    def _diagnostic_status(self):
+        health = self._core.health
+        detector = self._core.detector
+        extra = [KeyValue(key="sensors_excluded",
+                          value=" ".join(SENSOR_NAMES[i] for i in health.excluded)),
+                 KeyValue(key="degraded", value=str(health.degraded).lower()),
+                 KeyValue(key="pose_observable", value=str(health.observable).lower())]
+        if detector is not None:
+            extra.append(KeyValue(key="parity_residual_um",
+                                  value=f"{detector.residual_m * 1e6:.3f}"))
+        if not health.observable:
+            return DiagnosticStatus.ERROR, f"pose unobservable: {health.reason}", extra
+        if health.degraded:
+            return DiagnosticStatus.WARN, f"degraded: {health.reason}", extra
+        return DiagnosticStatus.OK, "running", extra
 
 
 def main(args=None) -> int:
