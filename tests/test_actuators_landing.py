@@ -1,7 +1,6 @@
 """Landing currents (`amb_actuators.landing`) and the actuators' hand-over to them
 (`ActuatorSide`): closed-form checks of the bias, the counter-pulse and the holding-force mean."""
 
-import math
 from pathlib import Path
 
 import numpy as np

@@ -2,35 +2,42 @@
 position estimate cannot be trusted (no rclpy).
 
 Open loop there is no stable way down: the permanent magnets' negative stiffness (k_s ~ 110e6 N/m
-on RTP1's z axis, (14)) makes every constant-current equilibrium unstable, whatever the current
-(k_s of (8) is positive for every i). What open-loop currents can do is choose the direction and
-bound the energy of the fall. `LandingCurrents` drives, from the moment it starts, the currents
-that make at the operating point q = 0 (the levitating pose, where a silent controller leaves the
-rotor) the coil force
+on RTP1's z axis, (14)) makes every constant-current equilibrium unstable, in z and in the tilts
+alike (k_s of (8) is positive for every i). What open-loop currents can do is choose the
+direction of the fall and bound its energy. `LandingCurrents` drives the currents that make at
+the operating point q = 0 (the levitating pose, where a silent controller leaves the rotor) the
+coil force
 
     F_land = F_hold(0) + M a_land,   a_land = -g (gamma, gamma, beta, 0, 0)
 
-with F_hold(0) the coil force that balances gravity against the permanent magnets at q = 0 and
-M the mass matrix (workpiece included): a pure translation of the rotor, beta g down and gamma g
-towards the -x / -y radial safety bearings, with no angular acceleration. (A bias force of
-beta m g e_z alone would tip the rotor wherever the workpiece's centre of gravity is off the
-axis or above B: M couples translation and tilt.) F_hold(0) is, when the actuators have seen the rotor levitate, the mean of the
-controller's commands near q = 0 (`hold_force_q`: it carries what the model misses, a workpiece
-mass or centre of gravity other than announced, the sensors' offsets), else the model's
-`holding_force_q`. The hand-over matters: the rotor's tilts are as unstable as its z, and a
-moment left over at q = 0 tips it onto an upper safety bearing on one side, where the magnets
-hold it until the currents fade and it then drops the whole clearance and more. The rotor falls onto the lower safety bearings; the work done
-on the way is the bias beta m g h plus the magnets' k_s h^2 / 2 over the clearance h, so it
-touches with about
+- F_hold(0), the coil force that balances gravity against the magnets at q = 0: the mean of the
+  controller's commands while the rotor levitated near q = 0 (`hold_force_q`, measured by the
+  actuators; it carries what the model misses: a workpiece heavier or lighter than announced,
+  its centre of gravity, the sensors' offsets), else the model's `holding_force_q`;
+- M a_land, with M the mass matrix (workpiece included): a pure translation, beta g down and
+  gamma g towards the -x / -y radial safety bearings, no angular acceleration (a force of
+  beta m g along z alone tips the rotor wherever the centre of gravity is off the axis or above
+  B: M couples translation and tilt).
 
-    v_touch = sqrt(2 W / m),  W = -integral of F_net(q) . dq from q = 0 to the landed pose
+The hand-over matters as much. A silent controller's last command stays on the coils until the
+watchdog fires (4 samples); that command carries the loop's noise (about 900 N RMS per axis on
+RTP1), and its push, grown by the instability, tipped 2 of 24 noise seeds onto an upper safety
+bearing on one side, where the magnets held it until the currents faded and it then dropped
+the whole clearance and more. So the landing starts with a counter-pulse as long as the hold
+(`kick_q`, `kick_s`) that takes that push back out of every unstable mode exactly
+(`_counter_force_q`).
 
-(`touchdown_velocity_bound_m_s`, about sqrt(k_s / m) h ~ 20 mm/s on the configured tables; a
-controlled landing by the supervisor touches at < 1 mm/s, docs/operation.md). beta must cover
-the uncertainty of the payload the model assumes: a rotor lighter than modelled by more than
-beta m g would go up instead. After `fall_s` the currents ramp to zero over `release_s`; at zero
-current the rotor on the lower bearings is pressed down by its weight and the magnets
-(k_s h ~ 11 kN on RTP1), so it stays there.
+The rotor then falls onto the lower safety bearings; the work done on the way is the bias
+beta m g h plus the magnets' k_s h^2 / 2 over the clearance h, so z reaches them at about
+
+    v_fall = sqrt(2 W / m),  W = -integral of F_net(q) . dq from q = 0 to the landed pose
+
+(`fall_speed_m_s`, about sqrt(k_s / m) h ~ 25 mm/s on the configured tables). A rotor that
+tips about its first contact meets the bearings faster at the far side; the energy W in the
+one point that moves fastest bounds every contact (`touchdown_bound_m_s`, about 2 v_fall). A
+controlled landing by the supervisor touches at < 2 mm/s (docs/operation.md). After `fall_s`
+the currents ramp to zero over `release_s`; at zero current the rotor on the lower bearings is
+pressed down by its weight and the magnets (k_s h ~ 11 kN on RTP1), so it stays there.
 """
 
 from __future__ import annotations
