@@ -17,3 +17,16 @@ CONFIGS = {"rtp1": ROOT / "config" / "rtp1.yaml", "rtp2": ROOT / "config" / "rtp
 @pytest.fixture(scope="session")
 def rtp1_config() -> Path:
     return CONFIGS["rtp1"]
+
+
+@pytest.fixture
+def context():
+    """A ROS context of its own on the session's domain, shut down after the test."""
+    import rclpy
+
+    ctx = rclpy.Context()
+    rclpy.init(context=ctx, domain_id=int(os.environ["ROS_DOMAIN_ID"]))
+    try:
+        yield ctx
+    finally:
+        rclpy.shutdown(context=ctx)

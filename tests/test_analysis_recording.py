@@ -5,7 +5,6 @@ import os
 import time
 
 import numpy as np
-import pytest
 import rclpy
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from rclpy.executors import SingleThreadedExecutor
@@ -22,14 +21,6 @@ from amb_msgs_py import STATE, TRUTH
 from amb_ros.common import CONTROL_QOS, MONITOR_QOS
 
 N_MESSAGES = 60
-
-
-@pytest.fixture
-def context():
-    ctx = rclpy.Context()
-    rclpy.init(context=ctx, domain_id=int(os.environ["ROS_DOMAIN_ID"]))
-    yield ctx
-    rclpy.shutdown(context=ctx)
 
 
 def spin_until(executor, condition, timeout_s=10.0):

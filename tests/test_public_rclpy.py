@@ -121,16 +121,6 @@ def test_only_rclpy_private_imports_private_rclpy():
 
 # --- the graph on the public backend --------------------------------------------------------------
 
-@pytest.fixture
-def context():
-    ctx = rclpy.Context()
-    rclpy.init(context=ctx, domain_id=int(os.environ["ROS_DOMAIN_ID"]))
-    try:
-        yield ctx
-    finally:
-        rclpy.shutdown(context=ctx)
-
-
 def test_composed_graph_levitates_on_public_rclpy_in_lockstep(rtp1_config):
     clearance = load_table(rtp1_config).clearance_q_m
     ctx = rclpy.Context()

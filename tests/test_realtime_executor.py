@@ -31,14 +31,6 @@ def _busy(seconds: float) -> None:
         pass
 
 
-@pytest.fixture
-def context():
-    ctx = rclpy.Context()
-    rclpy.init(context=ctx, domain_id=int(os.environ["ROS_DOMAIN_ID"]))
-    yield ctx
-    rclpy.shutdown(context=ctx)
-
-
 def _nodes(context):
     namespace = f"amb_rtexec_{os.getpid()}"
     server = rclpy.create_node("server", namespace=namespace, context=context)
