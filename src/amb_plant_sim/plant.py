@@ -526,6 +526,13 @@ class Plant:
         self._sample_k = -1
         self._sensor_faults = [_SensorFaultState(f) for f in self.options.sensor_faults]
 
+    def inject_sensor_fault(self, fault: SensorFault) -> None:
+        """Add a sensor fault to a running plant (e.g. the simulator node's, from a test); its
+        start_s is plant time. ``reset`` keeps only the faults of the options."""
+        if not isinstance(fault, SensorFault):
+            raise TypeError(f"Plant.inject_sensor_fault: expected a SensorFault, got {fault!r}")
+        self._sensor_faults.append(_SensorFaultState(fault))
+
     @property
     def t(self) -> float:
         return self.k * self._h
