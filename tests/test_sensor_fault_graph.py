@@ -52,3 +52,30 @@ def test_a_dropout_is_isolated_and_reported_while_the_table_levitates(levitating
     values = {kv.key: kv.value for kv in status.values}
     assert values["sensors_excluded"] == "S2" and values["degraded"] == "true"
     assert values["pose_observable"] == "true"
+
+
+def test_a_lost_radial_sensor_lands_the_table_through_the_controllers_fault(levitating):
+    """S5 is the only sensor of d_x: its dropout leaves the pose unobservable; the sensors node
+    says so on sensors/health, the controller distrusts its samples (the existing fault path)
+    and the actuators drive their landing currents."""
+    g = levitating
+    t_s = g.plant_node.model.sample_time_s
+    k_fault = g.k + 20
+    g.plant_node.plant.inject_sensor_fault(SensorFault(4, "dropout", start_s=k_fault * t_s,
+                                                       magnitude=-5e-4))
+    g.run_until(lambda: g.controller.side.state is MachineState.FAULT, 30)
+    assert not g.sensors.health.observable
+    assert not g.controller.side.trusted
+    reasons = g.controller.side.supervisor.fault_reasons
+    assert any("sensors: pose unobservable (S5 excluded)" in r for r in reasons), reasons
+    g.run_until(lambda: g.actuators.landing, 30)
+    # at the faulty sample or the next (the health message and the position of the same
+    # sample may be taken in either order)
+    fault_seq = [seq for seq, kind, _ in g.controller.side.input_log if kind == "fault"]
+    assert fault_seq and k_fault <= fault_seq[0] <= k_fault + 1, (fault_seq, k_fault)
+    g.run_samples(1500)
+    truth = np.array(g.truth.values)
+    model = g.plant_node.model
+    d = model.d_op_m + truth[-50:, :5] @ model.A_actuators.T
+    assert np.any(d <= model.d_lower_m + 1e-7)                       # on its bearings
+    assert np.abs(truth[-50:, 5:10] @ model.A_actuators.T).max() < 1e-4   # and still

@@ -25,6 +25,7 @@ from amb_msgs_py import (
     MACHINE_STATE,
     POSITION,
     REFERENCE,
+    SENSOR_HEALTH,
     STATE,
     TRUTH,
     VIBRATION,
@@ -48,6 +49,9 @@ TOPICS = (
      "sets the `workpiece.*` parameters"),
     ("controller/machine_state", MACHINE_STATE, "controller", "CNC", "on change "
      "(latched)"),
+    ("sensors/health", SENSOR_HEALTH, "sensors", "controller, CNC", (
+        "on change (latched): a faulty sensor left out, the pose unobservable (the controller "
+        "lands)")),
     ("controller/vibration", VIBRATION, "controller", "CNC", "every `vibration_decimation` "
      "samples"),
     ("plant_sim/disturbance", DISTURBANCE, "user / CNC demo", "plant_sim", "on change (held): "

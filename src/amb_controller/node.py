@@ -47,6 +47,8 @@ from amb_msgs_py import (
     MACHINE_STATES,
     POSITION,
     REFERENCE,
+    SENSOR_HEALTH,
+    SENSORS,
     STATE,
     VIBRATION,
     WORKPIECE,
@@ -153,6 +155,10 @@ class ControllerNode(params.RefusalsLogged, Node):
                                  CONTROL_QOS, callback_group=group, raw=True)
         self.create_subscription(Float64MultiArray, "controller/reference", self._on_reference,
                                  CONTROL_QOS, callback_group=group, raw=True)
+        # the sensors' fault isolation: an unobservable pose is not trusted (fault, landing);
+        # on the fast path, so that it is taken with the position sample it came with
+        self.create_subscription(Float64MultiArray, "sensors/health", self._on_sensor_health,
+                                 LATCHED_QOS, callback_group=group, raw=True)
         self.create_subscription(Float64MultiArray, "controller/workpiece", self._on_workpiece,
                                  LATCHED_QOS, raw=True)
         self.add_on_set_parameters_callback(self._validate_parameters)
@@ -268,6 +274,20 @@ class ControllerNode(params.RefusalsLogged, Node):
     def _on_stream_lost(self, topic: str) -> None:
         before = self._side.state
         self._side.distrust(f"position stream lost: no publisher on {topic} any more")
+        if self._side.state is not before:
+            self._fault_between_samples()
+
+    def _on_sensor_health(self, msg: bytes) -> None:
+        try:
+            values = SENSOR_HEALTH.unpack_serialized(msg).values
+        except LayoutError as err:
+            self._refuse("sensor_health", err)
+            return
+        if values[SENSOR_HEALTH.index("observable")] or not self._side.trusted:
+            return
+        excluded = ", ".join(name for name, flag in zip(SENSORS, values) if flag)
+        before = self._side.state
+        self._side.distrust(f"sensors: pose unobservable ({excluded} excluded)")
         if self._side.state is not before:
             self._fault_between_samples()
 

@@ -344,8 +344,9 @@ class ClosedLoop:
             return
         self._sensor_health = health
         self._note(f"sensors: {health.reason}")
-        if not health.observable:
-            self.side.distrust(f"sensors: {health.reason}")
+        if not health.observable:   # the reason the controller node gives (sensors/health)
+            excluded = ", ".join(f"S{i + 1}" for i in sorted(health.excluded))
+            self.side.distrust(f"sensors: pose unobservable ({excluded} excluded)")
 
     def _take(self, currents, note) -> None:
         if currents is not None and not self._answered:  # the first answer to a sample acts

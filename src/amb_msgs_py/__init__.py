@@ -15,6 +15,7 @@ from amb_msgs_py.layouts import (  # noqa: F401
     MODES,
     POSITION,
     REFERENCE,
+    SENSOR_HEALTH,
     SENSORS,
     STATE,
     TRUTH,

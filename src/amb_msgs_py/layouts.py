@@ -230,6 +230,12 @@ COMMAND = TopicLayout("command", _per(FORCE, FORCE_UNITS)
                       + (("landing_currents", "1=drive the landing currents"),))
 # Actuators -> plant simulator: coil current references of M1..M10.
 CURRENT_REF = TopicLayout("current_ref", _per(ACTUATORS, "A", "i_"))
+# Sensors -> controller, CNC: which sensors the pose comes from (a faulty one isolated and left
+# out), whether the others still determine the pose, and a residual fault that could not be
+# isolated; the controller lands when the pose is unobservable.
+SENSOR_HEALTH = TopicLayout("sensor_health", _per(SENSORS, "1=excluded", "excluded_") + (
+    ("observable", "1=pose observable from the sensors in use"),
+    ("inconsistent", "1=residual fault not isolated"), ("degraded", "1=excluded or inconsistent")))
 # Controller -> user: per DOF reference, feedback (estimate), error, output; mode; T_sigma per DOF.
 MODES = ("cascade", "sliding_mode", "decoupled")
 STATE = TopicLayout(
@@ -254,4 +260,4 @@ WORKPIECE = TopicLayout("workpiece", (
     ("inertia_x", "kg m^2"), ("inertia_y", "kg m^2"), ("inertia_xy", "kg m^2")))
 
 ALL_LAYOUTS = (GAPS, TRUTH, DISTURBANCE, POSITION, REFERENCE, COMMAND, CURRENT_REF, STATE,
-               MACHINE_STATE, VIBRATION, WORKPIECE)
+               MACHINE_STATE, VIBRATION, WORKPIECE, SENSOR_HEALTH)

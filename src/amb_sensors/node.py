@@ -17,12 +17,20 @@ from diagnostic_msgs.msg import DiagnosticStatus, KeyValue
 from rclpy.node import Node
 from std_msgs.msg import Float64MultiArray
 
-from amb_msgs_py import GAPS, POSITION, Arrival, LayoutError, SequenceMonitor
+from amb_msgs_py import (
+    GAPS,
+    POSITION,
+    SENSOR_HEALTH,
+    Arrival,
+    LayoutError,
+    SequenceMonitor,
+)
 from amb_ros import params
 from amb_ros.common import (
     CONTROL_PUBLISHER_QOS,
     CONTROL_QOS,
     DEFAULT_NAMESPACE,
+    LATCHED_QOS,
     Diagnostics,
     LoopStatistics,
     PublisherPin,
@@ -49,6 +57,9 @@ class SensorsNode(params.RefusalsLogged, Node):
                                  callback_group=FastPathGroup() if fast_path else None, raw=True)
         self._gaps_pin = PublisherPin(self, "plant_sim/gaps", self._stats, "gaps_foreign")
         self._health = self._core.health
+        self._health_pub = self.create_publisher(Float64MultiArray, "sensors/health",
+                                                 LATCHED_QOS)
+        self._publish_health(0, 0.0, time.time())
         self._diagnostics = Diagnostics(self, self._stats, self._diagnostic_status)
 
     @property
@@ -79,8 +90,8 @@ class SensorsNode(params.RefusalsLogged, Node):
             self._stats.count("gaps_missed", since - 1)
         t0 = time.perf_counter()
         q, dq = self._core.update(sample.values, samples_since_last=since)
-        if self._core.health is not self._health:
-            self._health_changed(sample.seq)
+        if self._core.health is not self._health:   # before the position of this sample
+            self._health_changed(sample)
         payload = self._payload          # serialize copies it: one buffer serves every sample
         payload[:5] = q
         payload[5:] = dq
@@ -95,11 +106,21 @@ class SensorsNode(params.RefusalsLogged, Node):
         """The sensors' `SensorHealth` (excluded sensors, observable, reason)."""
         return self._core.health
 
-    def _health_changed(self, seq: int) -> None:
+    def _health_changed(self, sample) -> None:
         health = self._health = self._core.health
         self._stats.count("sensor_health_changes")
         log = self.get_logger().error if not health.observable else self.get_logger().warning
-        log(f"seq {seq}: {health.reason}")
+        log(f"seq {sample.seq}: {health.reason}")
+        self._publish_health(sample.seq, sample.t_sample, sample.t_origin_wall)
+
+    def _publish_health(self, seq: int, t_sample: float, t_origin_wall: float) -> None:
+        health = self._core.health
+        values = np.zeros(SENSOR_HEALTH.size)
+        values[list(health.excluded)] = 1.0
+        values[SENSOR_HEALTH.index("observable")] = health.observable
+        values[SENSOR_HEALTH.index("inconsistent")] = health.inconsistent
+        values[SENSOR_HEALTH.index("degraded")] = health.degraded
+        self._health_pub.publish(SENSOR_HEALTH.serialize(values, seq, t_sample, t_origin_wall))
 
     def _diagnostic_status(self):
         health = self._core.health
