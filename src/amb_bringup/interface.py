@@ -84,7 +84,8 @@ SERVICES = (
 
 #: publisher QoS per topic (amb_ros.common)
 _QOS = {"controller/workpiece": LATCHED_QOS, "plant_sim/workpiece": LATCHED_QOS,
-        "controller/machine_state": LATCHED_QOS, "controller/vibration": MONITOR_QOS,
+        "controller/machine_state": LATCHED_QOS, "sensors/health": LATCHED_QOS,
+        "controller/vibration": MONITOR_QOS,
         "controller/state": MONITOR_QOS, "plant_sim/truth": MONITOR_QOS,
         **dict.fromkeys(("plant_sim/gaps", "sensors/position", "controller/command",
                          "actuators/current_ref"), CONTROL_PUBLISHER_QOS)}
