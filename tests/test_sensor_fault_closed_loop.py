@@ -3,9 +3,10 @@ filter, delay), over several noise seeds: found, isolated, and the table goes on
 the other five; a second failure (or a lost radial sensor) ends in the landing currents.
 
 Bounds (measured with seeds 0-4, see README "A failed sensor"): the excursion against the same
-run without the fault is at most 1.8 um (noise burst), 1.3 um (stuck), 0.9 um (dropout); the
-bound here is 3 um. Detection delays: dropout 0 samples, stuck 10 samples (stuck_samples),
-5 um burst 20-24 ms (bound 40 ms), 1 mm/s drift 6-7.5 ms (bound 15 ms).
+run without the fault is at most 1.8 um (5 um noise burst), 1.3 um (stuck), 0.9 um (dropout);
+the bound here is 3 um. Detection delays: dropout 0 samples, stuck 9-10 samples (stuck_samples;
+one fewer when the healthy signal happened to repeat its value just before), 5 um burst 20-24
+ms (bound 40 ms), 1 mm/s drift 6-7.5 ms (bound 15 ms).
 """
 
 from __future__ import annotations
@@ -31,8 +32,8 @@ def model():
 
 @pytest.mark.parametrize("spec, sensor, word, delay_s", [
     ("dropout:S2:0.05:-5e-4", 1, "dropout", (0.0, 0.0)),
-    ("stuck:S1:0.05", 0, "stuck", (0.005, 0.005)),
-    ("burst:S3:0.05:5e-6", 2, "noise burst", (0.0, 0.04)),
+    ("stuck:S1:0.05", 0, "stuck", (0.0035, 0.005)),
+    ("burst:S3:0.05:5e-6", 2, "jump or noise burst", (0.0, 0.04)),
 ], ids=["dropout", "stuck", "burst"])
 def test_one_failed_sensor_is_isolated_and_the_table_stays_ready(model, spec, sensor, word,
                                                                  delay_s):

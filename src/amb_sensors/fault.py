@@ -12,9 +12,9 @@ of S1..S4 gives the same |r| = |f| / 2.  The residual therefore *detects* a faul
   the sensor, with a margin): isolated in the same sample;
 - stuck: the signal exactly unchanged for ``stuck_samples`` samples while the residual is above
   what quantisation alone can make (or, with no parity left, while the other sensors change);
-- noise burst: the residual above ``threshold_sigmas`` times its noise for ``persist_samples``
-  samples, and one redundant sensor's increment energy (an average of (x_k - x_(k-1))^2)
-  ``burst_ratio`` times above every other's;
+- noise burst (or any jump within the range): the residual above ``threshold_sigmas`` times
+  its noise for ``persist_samples`` samples, and one redundant sensor's increment energy (an
+  average of (x_k - x_(k-1))^2) ``burst_ratio`` times above every other's;
 - drift: the residual's average (time constant ``drift_time_constant_s``) above
   ``threshold_sigmas`` times its own noise: detected, *not* isolated (a slow offset on one of
   S1..S4 is indistinguishable in the six signals from one on another): the health says
@@ -248,7 +248,7 @@ class SensorFaultDetector:
             if self._above >= s.persist_samples and not found:
                 i = self._burst_sensor()
                 if i is not None:
-                    found.append((i, f"noise burst (residual {r * 1e6:.1f} um)"))
+                    found.append((i, f"jump or noise burst (residual {r * 1e6:.1f} um)"))
                 elif not inconsistent:
                     inconsistent = True
                     why = f"residual {r * 1e6:.1f} um, not isolated"
