@@ -43,31 +43,17 @@ import tempfile
 import time
 from pathlib import Path
 
-import numpy as np
 import yaml
 from diagnostic_msgs.msg import DiagnosticStatus, KeyValue
 from rclpy.lifecycle import LifecycleNode, LifecycleState, TransitionCallbackReturn
-from rosgraph_msgs.msg import Clock as ClockMsg
-from std_msgs.msg import Float64MultiArray
 
 from amb_actuators.landing import landing_currents
 from amb_model.schema import TABLE_PARAMETERS, ParamSpec
-from amb_msgs_py import CURRENT_REF, DISTURBANCE, GAPS, TRUTH, WORKPIECE, LayoutError
+from amb_plant_sim import parameters as shared
 from amb_ros import params
-from amb_ros.common import (
-    CONTROL_PUBLISHER_QOS,
-    CONTROL_QOS,
-    DEFAULT_NAMESPACE,
-    LATCHED_QOS,
-    MONITOR_QOS,
-    STEADY,
-    Diagnostics,
-    LoopStatistics,
-    PublisherPin,
-    StartGate,
-    run_node,
-)
+from amb_ros.common import DEFAULT_NAMESPACE, STEADY, Diagnostics, StartGate, run_node
 from amb_ros.executor import FastPathGroup
+from amb_ros.table_topics import TableTopics, attach
 
 from . import emulator
 from .interface import HARDWARE_PARAMETERS, Hardware, HardwareConfig, Reading
@@ -75,32 +61,20 @@ from .sim import SimulatedBoard
 from .udp import UdpBoard
 
 HARDWARE_KINDS = ("sim", "udp")
-TIMING_MODES = ("lockstep", "realtime")
-_SUBSCRIBER_CHECK = 200
 NODE_PARAMETERS = (
     ParamSpec("hardware", "string", "", "sim: the plant simulator behind the hardware contract; "
               "udp: an I/O board over the example UDP transport", default="sim",
               choices=HARDWARE_KINDS),
-    ParamSpec("timing_mode", "string", "", "lockstep: one sample per answered sample, /clock; "
-              "realtime: the board's clock", default="lockstep", choices=TIMING_MODES),
-    ParamSpec("initial_state", "string", "", "levitating: the table starts at the operating "
-              "point; landed: on the safety bearings (the simulator and the emulator)",
-              default="levitating", choices=("levitating", "landed")),
-    ParamSpec("seed", "integer", "", "seed of the simulated sensor noise", default=0, min=0),
+    shared.TIMING_MODE,
+    shared.INITIAL_STATE,
+    shared.SEED,
     ParamSpec("autostart", "bool", "", "configure at start, activate when the control path "
               "runs; false: wait for lifecycle transitions", default=True),
-    ParamSpec("clock_period_s", "double", "s", "lockstep: period of /clock in simulated time",
-              default=0.05, min=0.0005, max=1.0),
-    ParamSpec("resend_timeout_s", "double", "s", "lockstep: publish the newest sample again "
-              "when no answer came for this long (wall clock)", default=0.2, min=0.01, max=10.0),
-    ParamSpec("start_resend_s", "double", "s", "realtime, active until the first answer: the "
-              "newest sample is sent again after this long without an answer (below the "
-              "controller's position_silence_s)", default=0.01, min=0.001, max=1.0),
-    ParamSpec("truth_decimation", "integer", "samples", "simulator: publish plant_sim/truth "
-              "every N samples", default=1, min=1, max=10000, read_only=False),
-    ParamSpec("max_disturbance_fraction", "double", "1", "simulator: plant_sim/disturbance is "
-              "refused beyond this multiple of the table's force limit", default=2.0, min=0.01,
-              max=100.0),
+    shared.CLOCK_PERIOD,
+    shared.RESEND_TIMEOUT,
+    shared.START_RESEND,
+    shared.TRUTH_DECIMATION,
+    shared.MAX_DISTURBANCE_FRACTION,
     ParamSpec("udp.board_port", "integer", "", "UDP port of the board on 127.0.0.1; 0: start "
               "the board emulator (in its test mode in lockstep)", default=0, min=0, max=65535),
     ParamSpec("udp.emulator_fifo_priority", "integer", "", "the started emulator runs under "
@@ -113,7 +87,7 @@ NODE_PARAMETERS = (
 )
 
 
-class HardwareNode(params.RefusalsLogged, LifecycleNode):
+class HardwareNode(params.RefusalsLogged, TableTopics, LifecycleNode):
     """The table's I/O as a lifecycle node (module docstring).
 
     Parameters
@@ -137,59 +111,25 @@ class HardwareNode(params.RefusalsLogged, LifecycleNode):
         self._hardware_config = HardwareConfig.from_parameters(hardware_values)
         self._hardware_values = hardware_values
         values = params.declare(self, NODE_PARAMETERS)
-        for name, choices in (("hardware", HARDWARE_KINDS), ("timing_mode", TIMING_MODES),
-                              ("initial_state", ("levitating", "landed"))):
-            if values[name] not in choices:
-                raise ValueError(f"{name}: expected one of {', '.join(choices)}, "
-                                 f"got {values[name]!r}")
+        shared.check_choices(values, NODE_PARAMETERS)
         self._values = values
         self.kind = values["hardware"]
         self.lockstep = values["timing_mode"] == "lockstep"
-        self._truth_decimation = int(values["truth_decimation"])
-        self._clock_every = max(1, round(values["clock_period_s"] / self._model.sample_time_s))
-        self._resend_timeout = float(values["resend_timeout_s"])
-        self._max_disturbance = values["max_disturbance_fraction"] * self._model.force_limit_q
-        self._stats = LoopStatistics()
-        self._last_deadline = None        # realtime: the previous tick's deadline (overruns)
-        if not self.lockstep:             # reported from the start, zero or not
-            for name in ("late_samples", "command_missing", "overruns"):
-                self._stats.count(name, 0)
+        self._init_table_topics(values)
         self._driver_factory = driver_factory
         self.hardware: Hardware | None = None
         self._emulator = None
         self._active = False
-        self._controller_seen = False
-        self._command_seq = -1
-        self._start_resend_s = float(values["start_resend_s"])
         self._answered = False            # realtime: the first answer since activation came
         self._held_since = 0.0
-        self._last_progress = time.monotonic()
-        self._truth_wanted = True
         self._publishers: list = []
-        self.input_log: list[tuple[int, str, object]] = []
-        self.resends = 0
         # Subscriptions and timers live as long as the node (a control loop's wait sets hold
         # them); they act only while there is something to act on.  Publishers come and go with
         # the configuration, as in the lifecycle demo.
         group = FastPathGroup() if fast_path else None
-        self.create_subscription(Float64MultiArray, "actuators/current_ref", self._on_current_ref,
-                                 CONTROL_QOS, callback_group=group, raw=True)
-        if self.kind == "sim":
-            self.create_subscription(Float64MultiArray, "plant_sim/disturbance",
-                                     self._on_disturbance, CONTROL_QOS, callback_group=group,
-                                     raw=True)
-            self.create_subscription(Float64MultiArray, "plant_sim/workpiece", self._on_workpiece,
-                                     LATCHED_QOS, raw=True)
+        self._subscribe_table_inputs(group, simulator_inputs=self.kind == "sim")
         if self.lockstep:
             self.create_timer(self._resend_timeout, self._resend_if_stalled, clock=STEADY)
-        else:
-            self.create_subscription(Float64MultiArray, "controller/machine_state",
-                                     self._on_machine_state, LATCHED_QOS, raw=True)
-        self.add_post_set_parameters_callback(self._accept_parameters)
-        self._current_ref_pin = PublisherPin(self, "actuators/current_ref", self._stats,
-                                             "current_ref_foreign")
-        self._machine_state_pin = PublisherPin(self, "controller/machine_state", self._stats,
-                                               "machine_state_foreign")
         self._diagnostics = Diagnostics(self, self._stats, status=self._status)
         self.start_gate = StartGate(self, condition=lambda: self._controller_seen,
                                     condition_text="the controller's machine_state")
@@ -199,18 +139,6 @@ class HardwareNode(params.RefusalsLogged, LifecycleNode):
                 self.trigger_activate()
 
     # -- what the tests and tools read ----------------------------------------------------------
-    @property
-    def model(self):
-        return self._model
-
-    @property
-    def sample_time_s(self) -> float:
-        return self._model.sample_time_s
-
-    @property
-    def statistics(self) -> LoopStatistics:
-        return self._stats
-
     @property
     def simulated(self) -> SimulatedBoard | None:
         """The simulator behind the contract (ground truth), or None for a real board."""
@@ -234,17 +162,8 @@ class HardwareNode(params.RefusalsLogged, LifecycleNode):
             self.get_logger().error(f"configure failed: {err}")
             self._close()
             return TransitionCallbackReturn.FAILURE
-        self._gaps_pub = self.create_lifecycle_publisher(Float64MultiArray, "plant_sim/gaps",
-                                                         CONTROL_PUBLISHER_QOS)
-        self._publishers = [self._gaps_pub]
-        self._truth_pub = self._clock_pub = None
-        if self.simulated is not None:
-            self._truth_pub = self.create_lifecycle_publisher(
-                Float64MultiArray, "plant_sim/truth", MONITOR_QOS)
-            self._publishers.append(self._truth_pub)
-        if self.lockstep:
-            self._clock_pub = self.create_lifecycle_publisher(ClockMsg, "/clock", 10)
-            self._publishers.append(self._clock_pub)
+        self._publishers = self._create_table_outputs(self.create_lifecycle_publisher,
+                                                      truth=self.simulated is not None)
         self.get_logger().info(f"configured: {self.kind} I/O open, amplifiers disabled")
         return TransitionCallbackReturn.SUCCESS
 
@@ -343,31 +262,12 @@ class HardwareNode(params.RefusalsLogged, LifecycleNode):
 
     # -- per sample -----------------------------------------------------------------------------
     def _publish(self, reading: Reading) -> None:
-        k, t = reading.seq, reading.t_sample_s
-        wall = time.time()
-        self._gaps_pub.publish(GAPS.serialize(reading.gaps_m, k, t, wall))
+        self._publish_table_sample(reading.gaps_m, reading.seq, reading.t_sample_s, self.plant)
         self._last_progress = time.monotonic()
-        plant = self.plant
-        if plant is not None:
-            if k and k % _SUBSCRIBER_CHECK == 0:
-                self._truth_wanted = self._truth_pub.get_subscription_count() > 0
-            if self._truth_wanted and k % self._truth_decimation == 0:
-                truth = np.concatenate((plant.q, plant.dq, plant.coil_current))
-                self._truth_pub.publish(TRUTH.serialize(truth, k, t, wall))
-        if self._clock_pub is not None and k % self._clock_every == 0:
-            msg = ClockMsg()
-            msg.clock.sec = int(t)
-            msg.clock.nanosec = round((t - int(t)) * 1e9)
-            self._clock_pub.publish(msg)
 
     def _on_current_ref(self, msg: bytes, info: dict) -> None:
-        if self._current_ref_pin.refused(info):
-            return
-        try:
-            sample = CURRENT_REF.unpack_serialized(msg)
-        except LayoutError as err:
-            self._stats.count("current_ref_rejected")
-            self.get_logger().warning(f"current_ref dropped: {err}", throttle_duration_sec=1.0)
+        sample = self._current_ref_sample(msg, info)
+        if sample is None:
             return
         hardware = self.hardware
         if not self._active or hardware is None:
@@ -403,11 +303,6 @@ class HardwareNode(params.RefusalsLogged, LifecycleNode):
             self.hardware.driver.hello()
         self._publish(self.hardware.last)
 
-    def _on_machine_state(self, msg: bytes, info: dict) -> None:
-        if self._machine_state_pin.refused(info):
-            return
-        self._controller_seen = True
-
     def tick(self, deadline: float) -> None:
         """One period of the host's clock (realtime; called by the ControlLoop's pacing)."""
         hardware = self.hardware
@@ -430,13 +325,7 @@ class HardwareNode(params.RefusalsLogged, LifecycleNode):
             self._hold_until_answered()
             self._last_deadline = None
             return
-        previous, self._last_deadline = self._last_deadline, deadline
-        if previous is not None:          # the pacing skips whole missed periods: overruns
-            skipped = round((deadline - previous) / self.sample_time_s) - 1
-            if skipped > 0:
-                self._stats.count("overruns", skipped)
-        if time.monotonic() - deadline > 0.5 * self.sample_time_s:
-            self._stats.count("late_samples")
+        self._count_period(deadline)
         t0 = time.perf_counter()
         hardware.tick()
         newest = None
@@ -475,38 +364,20 @@ class HardwareNode(params.RefusalsLogged, LifecycleNode):
     def _on_disturbance(self, msg: bytes) -> None:
         if self.simulated is None:
             return
-        try:
-            force = DISTURBANCE.unpack_serialized(msg).values
-            over = np.flatnonzero(np.abs(force) > self._max_disturbance)
-            if over.size:
-                j = int(over[0])
-                raise ValueError(f"{DISTURBANCE.names[j]} = {force[j]:.4g} beyond "
-                                 f"max_disturbance_fraction x the force limit "
-                                 f"({self._max_disturbance[j]:.4g})")
-        except (LayoutError, ValueError) as err:
-            self._stats.count("disturbance_rejected")
-            self.get_logger().warning(f"disturbance dropped: {err}", throttle_duration_sec=1.0)
+        force = self._disturbance_force(msg)
+        if force is None:
             return
-        self.simulated.disturbance_q = force.copy()
+        self.simulated.disturbance_q = force
         self.input_log.append((self.plant.k, "disturbance", force.copy()))
 
     def _on_workpiece(self, msg: bytes) -> None:
         if self.simulated is None:
             return
-        try:
-            w = WORKPIECE.unpack_serialized(msg).values
-            model = self._model if w[0] == 0.0 else self._model.with_payload(w[0], w[1:4], w[4:7])
-        except (LayoutError, ValueError) as err:
-            self._stats.count("workpiece_rejected")
-            self.get_logger().warning(f"workpiece dropped: {err}")
+        model = self._workpiece_model(msg)
+        if model is None:
             return
         self.simulated.set_model(model)
         self.input_log.append((self.plant.k, "workpiece", model))
-
-    def _accept_parameters(self, parameters) -> None:
-        for p in parameters:
-            if p.name == "truth_decimation":
-                self._truth_decimation = int(p.value)
 
     # -- diagnostics ----------------------------------------------------------------------------
     def _status(self) -> tuple[int, str, list[KeyValue]]:
@@ -523,12 +394,6 @@ class HardwareNode(params.RefusalsLogged, LifecycleNode):
                        "or corrupted")
             return DiagnosticStatus.WARN, message, values
         return DiagnosticStatus.OK, "active" if self._active else "inactive", values
-
-
-def attach(loop, node: HardwareNode) -> None:
-    """Realtime: the node takes the board's samples every T_S of the host's clock."""
-    if not node.lockstep:
-        loop.set_periodic(node.sample_time_s, node.tick)
 
 
 def main(args=None) -> int:
