@@ -107,13 +107,16 @@ def test_amb_run_levitates_and_stops_cleanly(rtp1_config, composed, tmp_path):
         rclpy.shutdown(context=context)
 
 
-def _graph_runs(namespace: str) -> bool:
-    """A plant_sim/truth sample of the graph arrives within a few seconds."""
+def _graph_runs(namespace: str, past_seq: int = -1) -> bool:
+    """A plant_sim/truth sample of the graph, later than sample `past_seq`, arrives within a
+    few seconds."""
     context = rclpy.Context()
     rclpy.init(context=context, domain_id=int(os.environ["ROS_DOMAIN_ID"]))
     probe = rclpy.create_node("e2e_term_probe", namespace=namespace, context=context)
     got = []
-    probe.create_subscription(Float64MultiArray, "plant_sim/truth", got.append, MONITOR_QOS)
+    probe.create_subscription(
+        Float64MultiArray, "plant_sim/truth",
+        lambda m: got.append(m) if TRUTH.unpack(m).seq > past_seq else None, MONITOR_QOS)
     loop = ControlLoop([probe], context)
     try:
         deadline = time.monotonic() + 5.0
@@ -251,7 +254,8 @@ def test_a_node_that_dies_is_named_and_the_rotor_comes_down(rtp1_config, tmp_pat
     lines = _lines_of(proc)
     try:
         assert _wait_for(lambda: len(_processes_with(namespace)) == 5)
-        assert _wait_for(lambda: _graph_runs(namespace)), "no sample from the graph"
+        # the table's clock runs (realtime: past the start-up handshake's first answers)
+        assert _wait_for(lambda: _graph_runs(namespace, past_seq=400)), "no clock"
         controller = [pid for pid in _processes_with(namespace)
                       if "amb_controller.node" in Path(f"/proc/{pid}/cmdline").read_text()]
         os.kill(controller[0], signal.SIGKILL)
@@ -263,3 +267,28 @@ def test_a_node_that_dies_is_named_and_the_rotor_comes_down(rtp1_config, tmp_pat
         assert _wait_for(lambda: _processes_with(namespace) == [], 30)
     finally:
         _reap(proc, namespace)
+
+
+def test_a_node_dying_before_the_tables_clock_runs_says_so(context):
+    """Realtime: a node dies while the plant still holds the rotor in its start-up handshake
+    (the held sample sent again and again): the final line says that the clock had not
+    started and where the rotor lies, not that it was still moving."""
+    from amb_bringup.run import Monitor, RunOptions, _Aftermath
+
+    monitor = Monitor("amb_e2e_aftermath", context=context)
+    try:
+        after = _Aftermath(monitor, RunOptions(timing="realtime"), [("controller", -9)],
+                           timeout_s=30.0)
+        held = np.zeros(TRUTH.size)
+        held[2], held[7] = 3e-6, 2e-3          # dz = 3 um, moving at 2 mm/s when it was held
+        message = TRUTH.pack(held, 12, 0.006, 0.0)
+        deadline = time.monotonic() + 20.0
+        while not after.finished():
+            assert time.monotonic() < deadline
+            monitor._on_truth(message)             # the plant sends its held sample again
+            time.sleep(0.01)
+        line = after.final_line()
+        assert "controller (exit code -9) died" in line
+        assert "clock had not started" in line and "dz = 0.0, 0.0, 3.0 um" in line, line
+    finally:
+        monitor.destroy_node()

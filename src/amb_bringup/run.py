@@ -123,12 +123,25 @@ class Monitor(Node):
         self.rejected = 0
         self.last_rejection = ""
         self.truth: collections.deque = collections.deque(maxlen=200)
+        self.truth_advanced_at = None     # monotonic time of the newest truth sample index
 
     def watch_truth(self) -> None:
         """Follow the ground truth from now on (the plant publishes it only while someone
         listens, so only after a node died)."""
-        self.create_subscription(Float64MultiArray, "plant_sim/truth",
-                                 lambda m: self.truth.append(TRUTH.unpack(m)), MONITOR_QOS)
+        self.create_subscription(Float64MultiArray, "plant_sim/truth", self._on_truth,
+                                 MONITOR_QOS)
+
+    def _on_truth(self, msg) -> None:
+        sample = TRUTH.unpack(msg)
+        if not self.truth or sample.seq != self.truth[-1].seq:
+            self.truth_advanced_at = time.monotonic()
+        self.truth.append(sample)
+
+    def clock_stands(self, for_s: float = 1.0) -> bool:
+        """The table's clock has not moved for `for_s` (a realtime plant still in its start-up
+        handshake, holding the rotor as it lies, sends its held sample again and again)."""
+        return (self.truth_advanced_at is not None
+                and time.monotonic() - self.truth_advanced_at >= for_s)
 
     def rotor_at_rest(self) -> bool:
         """The last 0.1 s of samples: rotor still (every |v| < 0.1 mm/s, 0.1 mrad/s)."""
@@ -351,6 +364,11 @@ class _Aftermath:
             self.outcome = (f"the rotor came to rest {waited:.1f} s later at dx, dy, dz = "
                             f"{q[0]:.1f}, {q[1]:.1f}, {q[2]:.1f} um, phi_x, phi_y = {q[3]:.1f}, "
                             f"{q[4]:.1f} urad")
+        elif self.monitor.clock_stands():
+            q = self.monitor.truth[-1].values[:5] * 1e6
+            self.outcome = (f"the table's clock had not started (the plant holds the rotor until "
+                            f"the control path answers): the rotor lies as it was, at dx, dy, dz "
+                            f"= {q[0]:.1f}, {q[1]:.1f}, {q[2]:.1f} um")
         elif waited > self.timeout_s:
             self.outcome = f"the rotor was still moving {self.timeout_s:g} s later"
         return self.outcome is not None
