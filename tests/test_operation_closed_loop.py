@@ -29,7 +29,8 @@ from amb_model import load_table
 
 #: Sensor-noise seeds of every landing case (docs/operation.md has 40 seeds).
 SEEDS = range(6)
-FAULTS = DEFAULT_FAULTS + LANDING_CURRENTS_FAULTS
+# the realtime nodes' 30 ms watchdog: its own test below (it may end wedged, tilted)
+FAULTS = DEFAULT_FAULTS + ("sensor_silence", "controller_silence")
 
 CONFIGS = {name: Path(__file__).resolve().parents[1] / "config" / f"{name}.yaml"
            for name in ("rtp1", "rtp2")}
@@ -83,6 +84,24 @@ def test_every_landing_is_soft_for_every_noise_seed(landings, tables, label):
             assert np.all(overshoot < 0.05 * model.clearance_q_m)
         elif kind in reason:
             assert any(reason[kind] in f for f in run["faults"])
+
+
+def test_a_realtime_sensor_silence_lands_below_the_bound_for_every_seed():
+    """The sensors fall silent as the realtime nodes see it: no position sample for their
+    wall-clock watchdog's 30 ms, the coils holding the last command meanwhile. Too long for the
+    counter-pulse: the rotor may tip onto an upper bearing and come to rest wedged, tilted, but
+    every contact stays below the landing currents' bound and the fault landing runs to its
+    end."""
+    result = landing_monte_carlo(("rtp1", "rtp2"), SEEDS, payload_errors=(),
+                                 faults=("sensor_silence_realtime",), jobs=2)
+    for case in result["cases"]:
+        print(case["case"], "touchdown mm/s", case["touchdown_mm_s"], "per seed",
+              case["speeds_mm_s"])
+        assert [r.get("error") for r in case["runs"]] == [None] * len(SEEDS)
+        assert case["over_bound"] == [], case["case"]
+        for run in case["runs"]:
+            assert run["final_state"] == "fault" and run["landing_s"] is not None
+            assert any("60 position samples missing" in f for f in run["faults"])
 
 
 @pytest.mark.parametrize("name", ["rtp1", "rtp2"])

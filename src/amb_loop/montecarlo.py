@@ -17,7 +17,8 @@ Cases, per table:
 - ``fault displacement``, ``fault saturation``: the controlled fault landings after a
   displacement trip or a force-saturation trip (`run_fault`, 900 kg workpiece), which land at
   `fault_gap_velocity_m_s` on the same final approach;
-- on request ``fault sensor_silence``, ``fault controller_silence``: the actuators' open-loop
+- on request ``fault sensor_silence``, ``fault controller_silence``, ``fault
+  sensor_silence_realtime`` (the realtime nodes' 30 ms wall-clock watchdog): the actuators' open-loop
   landing currents, bound `landing_currents_bound_m_s` (the energy of the fall in the point of
   the rotor that moves fastest, `LandingCurrents.touchdown_bound_m_s`, about 52 mm/s).
 
@@ -53,7 +54,7 @@ DEFAULT_PAYLOAD_ERRORS = (0.85, 1.0, 1.18)
 DEFAULT_FAULTS = ("displacement", "saturation")
 #: Faults that end on the actuators' open-loop landing currents: the rotor falls the clearance
 #: against the magnets' pull (docs/operation.md).
-LANDING_CURRENTS_FAULTS = ("sensor_silence", "controller_silence")
+LANDING_CURRENTS_FAULTS = ("sensor_silence", "controller_silence", "sensor_silence_realtime")
 
 
 @dataclass(frozen=True)
@@ -275,7 +276,7 @@ def add_landings_arguments(parser) -> None:
                                              "(0.85,1,1.18); empty: none")
     parser.add_argument("--faults", default=",".join(DEFAULT_FAULTS), metavar="LIST",
                         help="fault landings (run_fault kinds), comma separated "
-                             "(displacement,saturation; also sensor_silence, "
+                             "(displacement,saturation; also sensor_silence, sensor_silence_realtime, "
                              "controller_silence: landing currents, bound about 52 mm/s, "
                              "see docs/operation.md); empty: none")
     parser.add_argument("--jobs", type=int, default=2, metavar="N",

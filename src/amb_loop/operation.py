@@ -37,7 +37,11 @@ from .sim import load_model
 __all__ = ["FAULTS", "OperationResult", "Payload", "demo_program", "operation_loop", "result_of",
            "run_demo", "run_fault", "run_lift_and_land"]
 
-FAULTS = ("displacement", "saturation", "sensor_silence", "controller_silence")
+FAULTS = ("displacement", "saturation", "sensor_silence", "controller_silence",
+          "sensor_silence_realtime")
+#: The nodes' realtime wall-clock watchdog, `position_silence_s` of the controller and the
+#: actuators (s): "sensor_silence_realtime" counts it in samples.
+REALTIME_SILENCE_S = 0.03
 
 
 @dataclass(frozen=True)
@@ -69,15 +73,18 @@ def operation_loop(model: TableModel, payload: Payload | None = None, *,
                    known_payload: Payload | None = None,
                    controller_settings: ControllerSettings | None = None,
                    supervisor_settings: SupervisorSettings | None = None,
-                   plant_options: PlantOptions | None = None) -> ClosedLoop:
+                   plant_options: PlantOptions | None = None,
+                   watchdog_samples: int = 4) -> ClosedLoop:
     """The table resting on its lower bearings with `payload` on it; the controller side and the
-    actuators assume `known_payload` (default: the real one)."""
+    actuators assume `known_payload` (default: the real one); `watchdog_samples`: the
+    controller's `max_missed_samples` and the actuators' `command_timeout_samples`."""
     known = payload if known_payload is None else known_payload
     return ClosedLoop(known.on(model) if known is not None else model,
                       plant_model=payload.on(model) if payload is not None else model,
                       plant_options=plant_options, controller_settings=controller_settings,
                       supervisor_settings=supervisor_settings, initial_state="landed",
-                      measure_touchdown=True)
+                      measure_touchdown=True, max_missed_samples=watchdog_samples,
+                      command_timeout_samples=watchdog_samples)
 
 
 def result_of(loop: ClosedLoop, marks: dict | None = None) -> OperationResult:
@@ -227,12 +234,21 @@ def run_fault(kind: str, config=DEFAULT_CONFIG, payload: Payload | None = Payloa
           asking for them until the fault landing is done.
       "controller_silence": the controller (and its supervisor) stop for good; after
           `command_timeout_samples` the actuators drive their landing currents.
+      "sensor_silence_realtime": the sensors stop as in "sensor_silence", seen as the
+          realtime nodes see it, whose position samples all stop with them: by their
+          wall-clock watchdogs after `REALTIME_SILENCE_S` (counted here in samples), the
+          coils holding the last command until then.
     """
     if kind not in FAULTS:
         raise ValueError(f"run_fault: kind must be one of {', '.join(FAULTS)}, got {kind!r}")
     model = load_model(config)
+    watchdog = 4
+    if kind == "sensor_silence_realtime":
+        watchdog = round(REALTIME_SILENCE_S / model.sample_time_s)
+        silence_s = max(silence_s, 2.0 * REALTIME_SILENCE_S)
     loop = operation_loop(model, payload, controller_settings=controller_settings,
-                          supervisor_settings=supervisor_settings, plant_options=plant_options)
+                          supervisor_settings=supervisor_settings, plant_options=plant_options,
+                          watchdog_samples=watchdog)
     limit_z = float(loop.model.force_limit_q[2])
     loop.run(0.02)
     lift_at = loop.t
@@ -258,7 +274,7 @@ def run_fault(kind: str, config=DEFAULT_CONFIG, payload: Payload | None = Payloa
                 force_n = 1.2 * trip * loop.model.mass_kg / (1.62 * t_sigma**2)   # (22)
             crash[2] = -force_n
             force = lambda t: crash
-        elif kind == "sensor_silence":
+        elif kind in ("sensor_silence", "sensor_silence_realtime"):
             loop.sensor_silent = True
         else:
             loop.controller_silent = True
