@@ -159,7 +159,7 @@ def test_minimal_cnc_example_against_amb_run(rtp1_config, tmp_path):
                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env)
     try:
         out = subprocess.run([sys.executable, str(root / "examples" / "minimal_cnc.py")],
-                             capture_output=True, text=True, timeout=120, env=env)
+                             capture_output=True, text=True, timeout=120, env=env, check=False)
         assert out.returncode == 0, out.stderr
         lines = out.stdout.splitlines()
         for state in ("table: landed", "table: lifting", "table: ready (ready)",
@@ -273,22 +273,26 @@ def test_a_node_dying_before_the_tables_clock_runs_says_so(context):
     """Realtime: a node dies while the plant still holds the rotor in its start-up handshake
     (the held sample sent again and again): the final line says that the clock had not
     started and where the rotor lies, not that it was still moving."""
-    from amb_bringup.run import Monitor, RunOptions, _Aftermath
+    from amb_bringup.run import Aftermath, Monitor, RunOptions
 
-    monitor = Monitor("amb_e2e_aftermath", context=context)
+    namespace = f"amb_e2e_aftermath_{os.getpid()}"
+    monitor = Monitor(namespace, context=context)
+    plant = rclpy.create_node("plant_sim", namespace=namespace, context=context)
+    truth = plant.create_publisher(Float64MultiArray, "plant_sim/truth", MONITOR_QOS)
+    held = np.zeros(TRUTH.size)
+    held[2], held[7] = 3e-6, 2e-3          # dz = 3 um, moving at 2 mm/s when it was held
+    plant.create_timer(0.01, lambda: truth.publish(TRUTH.pack(held, 12, 0.006, 0.0)))
+    loop = ControlLoop([monitor, plant], context)
     try:
-        after = _Aftermath(monitor, RunOptions(timing="realtime"), [("controller", -9)],
-                           timeout_s=30.0)
-        held = np.zeros(TRUTH.size)
-        held[2], held[7] = 3e-6, 2e-3          # dz = 3 um, moving at 2 mm/s when it was held
-        message = TRUTH.pack(held, 12, 0.006, 0.0)
+        after = Aftermath(monitor, RunOptions(timing="realtime"), [("controller", -9)],
+                          timeout_s=30.0)
         deadline = time.monotonic() + 20.0
-        while not after.finished():
-            assert time.monotonic() < deadline
-            monitor._on_truth(message)             # the plant sends its held sample again
-            time.sleep(0.01)
+        loop.spin(until=lambda: after.finished() or time.monotonic() > deadline)
         line = after.final_line()
+        assert monitor.truth, "no held sample came"
         assert "controller (exit code -9) died" in line
         assert "clock had not started" in line and "dz = 0.0, 0.0, 3.0 um" in line, line
     finally:
+        loop.destroy()
+        plant.destroy_node()
         monitor.destroy_node()

@@ -334,7 +334,7 @@ class _Stop(Exception):
 NODE_DIED = 3
 
 
-class _Aftermath:
+class Aftermath:
     """A node process died: the others keep running until the rotor has come to rest (realtime:
     the actuators' watchdogs land it), then `amb run` stops with a final line that says which
     node died and how the rotor came down."""
@@ -449,7 +449,7 @@ def run(options: RunOptions, extra_nodes=None, until=None) -> int:
 
         next_check = [0.0]
         names = {id(c): name for c, name in zip(children, NODE_MODULES)}
-        aftermath: list[_Aftermath] = []
+        aftermath: list[Aftermath] = []
 
         def done() -> bool:
             now = time.monotonic()
@@ -467,7 +467,7 @@ def run(options: RunOptions, extra_nodes=None, until=None) -> int:
                 for name, code in died:
                     print(f"amb run: {name} exited with code {code}; keeping the others "
                           "until the rotor has come down", file=sys.stderr, flush=True)
-                aftermath.append(_Aftermath(monitor, options, died))
+                aftermath.append(Aftermath(monitor, options, died))
             return False
 
         with stop_on_signals(loop):
