@@ -77,10 +77,8 @@ class ActuatorSide:
         self._q = np.zeros(5)
         self._position_seq = -1
         self._command_seq = -1
-        self._hold_z_m = HOLD_BAND * float(model.clearance_q_m[2])
         self._hold_sum = np.zeros(5)
-        self._hold_n = 0
-        self.hold_force_q: np.ndarray | None = None   # mean command levitating near q = 0
+        self._forget_hold(model)
         self._last_f_q = np.zeros(5)                    # the newest command applied
 
     @property
@@ -91,10 +89,14 @@ class ActuatorSide:
         """The workpiece changed: allocation and landing currents for the new weight."""
         self.allocator.set_model(model)
         self.landing = self.landing.replaced(model)
+        self._forget_hold(model)   # the mean was of the old weight
+
+    def _forget_hold(self, model: TableModel) -> None:
+        """No holding-force mean (yet) for `model`'s weight."""
         self._hold_z_m = HOLD_BAND * float(model.clearance_q_m[2])
         self._hold_sum[:] = 0.0
         self._hold_n = 0
-        self.hold_force_q = None   # the mean was of the old weight
+        self.hold_force_q: np.ndarray | None = None   # mean command levitating near q = 0
 
     def _mean_hold(self, f_q, q) -> None:
         """Adds command f_q at pose q to the holding-force mean (contiguous blocks near q = 0)."""
