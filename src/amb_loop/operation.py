@@ -74,17 +74,19 @@ def operation_loop(model: TableModel, payload: Payload | None = None, *,
                    controller_settings: ControllerSettings | None = None,
                    supervisor_settings: SupervisorSettings | None = None,
                    plant_options: PlantOptions | None = None,
-                   watchdog_samples: int = 4) -> ClosedLoop:
+                   watchdog_samples: int | None = None) -> ClosedLoop:
     """The table resting on its lower bearings with `payload` on it; the controller side and the
     actuators assume `known_payload` (default: the real one); `watchdog_samples`: the
-    controller's `max_missed_samples` and the actuators' `command_timeout_samples`."""
+    controller's `max_missed_samples` and the actuators' `command_timeout_samples` (default:
+    `ClosedLoop`'s)."""
     known = payload if known_payload is None else known_payload
+    watchdogs = {} if watchdog_samples is None else {
+        "max_missed_samples": watchdog_samples, "command_timeout_samples": watchdog_samples}
     return ClosedLoop(known.on(model) if known is not None else model,
                       plant_model=payload.on(model) if payload is not None else model,
                       plant_options=plant_options, controller_settings=controller_settings,
                       supervisor_settings=supervisor_settings, initial_state="landed",
-                      measure_touchdown=True, max_missed_samples=watchdog_samples,
-                      command_timeout_samples=watchdog_samples)
+                      measure_touchdown=True, **watchdogs)
 
 
 def result_of(loop: ClosedLoop, marks: dict | None = None) -> OperationResult:
@@ -242,7 +244,7 @@ def run_fault(kind: str, config=DEFAULT_CONFIG, payload: Payload | None = Payloa
     if kind not in FAULTS:
         raise ValueError(f"run_fault: kind must be one of {', '.join(FAULTS)}, got {kind!r}")
     model = load_model(config)
-    watchdog = 4
+    watchdog = None
     if kind == "sensor_silence_realtime":
         watchdog = round(REALTIME_SILENCE_S / model.sample_time_s)
         silence_s = max(silence_s, 2.0 * REALTIME_SILENCE_S)
