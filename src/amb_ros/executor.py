@@ -31,6 +31,7 @@ it is available and otherwise ``public``, with one logged warning that says why.
 
 from __future__ import annotations
 
+import ctypes
 import gc
 import os
 import time
@@ -53,8 +54,14 @@ from rclpy.node import Node
 from amb_ros import rclpy_private
 
 _LOGGER = get_logger("amb_control_loop")
-#: Pacing wakes this much before a deadline and spins the rest (wait timeouts overshoot).
-PACING_LEAD_S = 150e-6
+#: Pacing wakes this much before a deadline and spins the rest: a wait's timeout overshoots by
+#: the thread's timer slack (Linux default 50 us) plus the wake-up. With the slack at 1 ns
+#: (:func:`precise_timeouts`) the overshoot measured here was 29 us p50, 43 us p90 on a busy
+#: 2-core machine (84 / 108 us with the default slack), so 60 us of spinning per period is
+#: enough; every us spun is a us of CPU the other node processes do not get.
+PACING_LEAD_S = 60e-6
+#: prctl(2) option: the calling thread's timer slack in ns.
+_PR_SET_TIMERSLACK = 29
 #: Backend names of :class:`ControlLoop` (``--executor`` of ``amb run``, ``AMB_EXECUTOR``).
 BACKENDS = ("auto", "fast", "public")
 #: Environment variable read when no backend is given (every node's entry point, ``amb run``).
@@ -106,6 +113,16 @@ def resolve_backend(backend: str | None = None) -> tuple[str, str]:
                     f"public rclpy API (a fraction of the rate); set {BACKEND_ENV}=public to "
                     f"silence this", once=True)
     return "public", reason
+
+
+def precise_timeouts() -> bool:
+    """Set this thread's timer slack to 1 ns (Linux; inherited by threads and processes it
+    starts), so that a wait's timeout ends when it is due instead of up to 50 us later.
+    Returns False where prctl is not available (the pacing then spins longer)."""
+    try:
+        return ctypes.CDLL(None, use_errno=True).prctl(_PR_SET_TIMERSLACK, 1, 0, 0, 0) == 0
+    except (OSError, AttributeError):
+        return False
 
 
 def _entity_signature(nodes: Iterable[Node]) -> tuple:
@@ -170,9 +187,11 @@ class ControlLoop:
         """Call ``callback(deadline_monotonic_s)`` every ``period_s`` of wall time (pacing).
 
         The callback gets its deadline so it can tell how late it runs; a deadline missed by
-        more than a period is skipped (the callback sees the next one), never bunched.
+        more than a period is skipped (the callback sees the next one), never bunched.  The
+        calling thread (the one that spins) gets precise timeouts (:func:`precise_timeouts`).
         """
         self._periodic = (period_s, callback)
+        precise_timeouts()
 
     def _build(self) -> None:
         fast, slow_subs, services, timers, clients, guards = [], [], [], [], [], []
