@@ -90,3 +90,29 @@ def test_an_unobservable_pose_ends_in_the_landing_currents(model, faults):
         speeds = [float(text.split(" at ")[1].split()[0]) * 1e-3
                   for _, text in loop.events if text.startswith("touch ")]
         assert speeds and max(speeds) < bound, (seed, speeds, bound)
+
+
+@pytest.mark.parametrize("offset_fraction, ready", [(0.2, True), (0.35, False)],
+                         ids=["zone_A", "zone_B"])
+def test_a_degraded_table_is_ready_only_within_its_vibration_zone(model, offset_fraction, ready):
+    """The CNC holds d_z at an offset of 0.2 (zone A) or 0.35 (zone B) of the clearance, which
+    a healthy table machines at (ready: the error is small); with S2 left out (degraded) the
+    table is ready only in zone A, and in zone B it is held at levitating with the reason."""
+    target = np.zeros(5)
+    target[2] = offset_fraction * model.clearance_q_m[2]
+    for seed in SEEDS:
+        for fault in (None, SensorFault(1, "dropout", 0.3, magnitude=-5e-4)):
+            loop = ClosedLoop(model, initial_state="levitating",
+                              plant_options=PlantOptions(seed=seed, sensor_faults=(
+                                  () if fault is None else (fault,))))
+            loop.side.set_target(target)
+            loop.run(0.6)
+            degraded = fault is not None
+            assert bool(loop.side.degraded) is degraded, (seed, loop.side.degraded)
+            if degraded:
+                assert loop.side.degraded == {"sensors": "S2 excluded"}
+            expect = MachineState.READY if ready or not degraded else MachineState.LEVITATING
+            assert loop.state is expect, (seed, offset_fraction, fault, loop.events[-3:])
+            if expect is MachineState.LEVITATING:
+                assert any("ready lost: degraded (S2 excluded) with vibration in zone B" in text
+                           for _, text in loop.events), loop.events

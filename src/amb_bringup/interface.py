@@ -77,6 +77,8 @@ SERVICES = (
     ("controller/emergency_land", "std_srvs/Trigger", "fault and land at once (then "
      "reset_fault)"),
     ("controller/reset_fault", "std_srvs/Trigger", "after a fault landing: back to landed"),
+    ("sensors/reset_sensor_faults", "std_srvs/Trigger", "a repaired sensor: all six in use "
+     "again (table landed or in fault only)"),
     ("<node>/set_parameters, get_parameters, ...", "rcl_interfaces", "the standard parameter "
      "services of every node (what `ros2 param` and `amb param` call)"),
 )

@@ -12,6 +12,10 @@ loop (`amb_loop`) runs per sample, so the two cannot drift apart. Per sample k (
           + out.f_feedforward                                           (while landing)
     vibration.push(q)
 
+A degraded table (`set_degraded`: a sensor left out, ...) stays or becomes ready only while the
+vibration monitor's worst zone is within `degraded_ready_zone`; otherwise the supervisor holds
+it at levitating (`Supervisor.ready_blocked`) with the reason.
+
 Inputs that arrive between samples (operator requests, CNC targets, parameter changes) take
 effect at the next sample; each is written to `input_log` as ``(seq, kind, value)`` with the
 sample at which it took effect (the last `INPUT_LOG_LENGTH`), so a run of the graph can be
@@ -39,7 +43,7 @@ from .core import Controller
 from .parameters import ControllerSettings
 from .supervisor import MachineState, Supervisor, SupervisorOutput, SupervisorSettings
 from .trajectory import SetpointError
-from .vibration import VibrationMonitor
+from .vibration import ZONES, VibrationMonitor
 
 __all__ = ["INITIAL_STATES", "ControllerSide", "SampleOutcome"]
 
@@ -101,16 +105,23 @@ class ControllerSide:
     trips : bool
         The supervisor's displacement and saturation trips (`Supervisor`; offline studies only
         switch them off).
+    degraded_ready_zone : {"A", "B", "C", "D"}
+        While degraded, the worst vibration zone (ISO 14839-2 manner, `VibrationMonitor`) in
+        which the table may be ready for machining.
     """
 
     def __init__(self, model: TableModel, settings: ControllerSettings | None = None,
                  supervisor_settings: SupervisorSettings | None = None, *,
                  initial_state: str = "landed", reference_shaping: bool = True,
                  vibration_window_s: float = 0.2, max_missed_samples: int = 4,
-                 sample_time_s: float | None = None, f_hold_q=None, trips: bool = True):
+                 sample_time_s: float | None = None, f_hold_q=None, trips: bool = True,
+                 degraded_ready_zone: str = "A"):
         if initial_state not in INITIAL_STATES:
             raise ValueError(f"initial_state: expected one of {', '.join(INITIAL_STATES)}, "
                              f"got {initial_state!r}")
+        if degraded_ready_zone not in ZONES:
+            raise ValueError(f"degraded_ready_zone: expected one of {', '.join(ZONES)}, got "
+                             f"{degraded_ready_zone!r}")
         if int(max_missed_samples) < 1:
             raise ValueError(f"max_missed_samples: expected >= 1, got {max_missed_samples!r}")
         self.model = model
@@ -126,6 +137,9 @@ class ControllerSide:
         self._target_fresh = True   # the supervisor has not seen cnc_target yet
         self.q_ref = np.zeros(5)  # the reference the controller got in the last sample
         self.trusted = True
+        self.degraded_ready_zone = degraded_ready_zone
+        self.degraded: dict[str, str] = {}   # source ("sensors", ...) -> what it lost
+        self.unobservable: str | None = None  # why the sensors cannot give the pose, if so
         # the last INPUT_LOG_LENGTH inputs (bounded: a CNC may stream targets for hours)
         self.input_log: collections.deque = collections.deque(maxlen=INPUT_LOG_LENGTH)
         self.last: SampleOutcome | None = None
@@ -162,6 +176,9 @@ class ControllerSide:
     # -- inputs between samples --------------------------------------------------------------------
     def request(self, command: str) -> tuple[bool, str]:
         """Operator / CNC command (levitate, land, emergency_land, reset_fault)."""
+        if command == "levitate" and self.unobservable is not None:
+            return False, (f"refused: the pose is unobservable ({self.unobservable}); repair "
+                           "the sensor and reset the sensor faults first")
         accepted, message = self.supervisor.request(command)
         if accepted:
             self._log("request", command)
@@ -200,6 +217,33 @@ class ControllerSide:
             self.reference_shaping = bool(enabled)
             self._log("reference_shaping", self.reference_shaping)
 
+    def set_degraded(self, source: str, reason: str | None) -> None:
+        """`source` (``"sensors"``, ...) runs on less than the table has (`reason`), or again on
+        all of it (None); taken at the next sample."""
+        if reason is None and source not in self.degraded:
+            return
+        if reason is not None and self.degraded.get(source) == reason:
+            return
+        if reason is None:
+            del self.degraded[source]
+        else:
+            self.degraded[source] = str(reason)
+        self._log("degraded", (source, reason))
+
+    def sensor_health(self, excluded, observable: bool, inconsistent: bool) -> None:
+        """What the sensors' fault detection says (`amb_sensors.fault.SensorHealth`, or the
+        ``sensors/health`` topic): `excluded` the names of the sensors left out. A pose that is
+        no longer observable is a fault with the landing currents; a sensor left out, or a
+        residual fault that could not be isolated, degrades the table."""
+        names = ", ".join(excluded)
+        self.unobservable = None if observable else f"{names} excluded"
+        if not observable:
+            self.distrust(f"sensors: pose unobservable ({names} excluded)")
+        lost = [f"{names} excluded"] if names else []
+        if inconsistent:
+            lost.append("sensor residual inconsistent, not isolated")
+        self.set_degraded("sensors", "; ".join(lost) or None)
+
     def report_fault(self, reason: str, estimate_valid: bool = False) -> None:
         """A fault detected outside the composition."""
         self._log("fault", (reason, bool(estimate_valid)))
@@ -219,6 +263,8 @@ class ControllerSide:
             self.set_reference_shaping(value)
         elif kind == "fault":
             self.report_fault(*value)
+        elif kind == "degraded":
+            self.set_degraded(*value)
         else:
             raise ValueError(f"replay: unknown input kind {kind!r}")
 
@@ -265,6 +311,10 @@ class ControllerSide:
         target = None
         if self._target_fresh:
             target, self._target_fresh = self.cnc_target, False
+        if self.degraded:
+            sup.ready_blocked = self._ready_blocked()
+        elif sup.ready_blocked is not None:
+            sup.ready_blocked = None
         out = sup.update(q, dq, self._saturated, target)
         if out.controller_reset is not None:
             f_hold, q0 = out.controller_reset
@@ -294,6 +344,16 @@ class ControllerSide:
                                 bool(out.events) or out.state is not before)
         self.last = outcome
         return outcome
+
+    def _ready_blocked(self) -> str | None:
+        """Degraded: why the table may not be ready (its vibration beyond the allowed zone),
+        or None."""
+        zone = self.vibration.worst_zone()
+        if zone <= self.degraded_ready_zone:      # "A" < "B" < "C" < "D"
+            return None
+        lost = "; ".join(self.degraded.values())
+        return (f"degraded ({lost}) with vibration in zone {zone}, beyond "
+                f"{self.degraded_ready_zone}")
 
     # -- coil saturation -----------------------------------------------------------------------------
     def _coil_limits(self, model: TableModel) -> None:

@@ -88,6 +88,10 @@ NODE_PARAMETERS = (
     ParamSpec("max_missed_samples", "integer", "samples", "position samples missing in a row "
               "before the sensors are no longer trusted (fault, actuators' landing currents)",
               default=4, min=1, max=10000),
+    ParamSpec("degraded_ready_zone", "string", "", "running on less than the table has (a "
+              "sensor left out), the worst vibration zone in which the table may be ready for "
+              "machining; beyond it the table is held at levitating",
+              default="A", choices=("A", "B", "C", "D")),
     ParamSpec("position_silence_s", "double", "s", "realtime only: no position sample for this "
               "long (wall clock) and the sensors count as silent: fault, actuators' landing currents (lockstep counts samples "
               "only: a stalled node stops simulated time)", default=0.03, min=0.001, max=1.0),
@@ -133,7 +137,8 @@ class ControllerNode(params.RefusalsLogged, Node):
             initial_state=values["initial_state"],
             reference_shaping=bool(values["reference_shaping"]),
             vibration_window_s=values["vibration_window_s"],
-            max_missed_samples=int(values["max_missed_samples"]))
+            max_missed_samples=int(values["max_missed_samples"]),
+            degraded_ready_zone=values["degraded_ready_zone"])
         self._state_decimation = int(values["state_decimation"])
         self._vibration_decimation = int(values["vibration_decimation"])
         self._recorder = FaultRecorder(values["record_dir"], model.sample_time_s,
@@ -283,13 +288,15 @@ class ControllerNode(params.RefusalsLogged, Node):
         except LayoutError as err:
             self._refuse("sensor_health", err)
             return
-        if values[SENSOR_HEALTH.index("observable")] or not self._side.trusted:
-            return
-        excluded = ", ".join(name for name, flag in zip(SENSORS, values) if flag)
-        before = self._side.state
-        self._side.distrust(f"sensors: pose unobservable ({excluded} excluded)")
-        if self._side.state is not before:
+        side = self._side
+        before, degraded, trusted = side.state, dict(side.degraded), side.trusted
+        side.sensor_health([name for name, flag in zip(SENSORS, values) if flag],
+                           bool(values[SENSOR_HEALTH.index("observable")]),
+                           bool(values[SENSOR_HEALTH.index("inconsistent")]))
+        if side.trusted != trusted and side.state is not before:
             self._fault_between_samples()
+        elif side.degraded != degraded:
+            self._publish_machine_state()
 
     def _fault_between_samples(self) -> None:
         """A fault raised by a watchdog between samples: log, count, dump, tell the CNC."""
@@ -318,7 +325,7 @@ class ControllerNode(params.RefusalsLogged, Node):
         ready = bool(last and last.output and last.output.ready) and state is MachineState.READY
         values = np.array([MACHINE_STATES.index(state), ready,
                            bool(last and last.landing_currents) or not side.trusted,
-                           state is MachineState.FAULT], dtype=float)
+                           state is MachineState.FAULT, bool(side.degraded)], dtype=float)
         seq = side.sequence.last or 0
         self._machine_pub.publish(MACHINE_STATE.serialize(values, seq,
                                                           seq * side.model.sample_time_s,
@@ -440,9 +447,14 @@ class ControllerNode(params.RefusalsLogged, Node):
                  KeyValue(key="t_sigma_ms", value=" ".join(
                      f"{t * 1e3:.2f}" for t in settings.t_sigma_s)),
                  KeyValue(key="position_missed", value=str(monitor.missed)),
-                 KeyValue(key="position_repeated", value=str(monitor.repeated))]
+                 KeyValue(key="position_repeated", value=str(monitor.repeated)),
+                 KeyValue(key="degraded", value="; ".join(side.degraded.values()))]
         if sup.state is MachineState.FAULT:
             return (DiagnosticStatus.ERROR, "fault: " + "; ".join(sup.fault_reasons), extra)
+        if side.degraded:
+            blocked = f" ({sup.ready_blocked})" if sup.ready_blocked else ""
+            return (DiagnosticStatus.WARN, f"{sup.state.value}, {settings.mode}, degraded: "
+                    + "; ".join(side.degraded.values()) + blocked, extra)
         return DiagnosticStatus.OK, f"{sup.state.value}, {settings.mode}", extra
 
 

@@ -475,6 +475,9 @@ class Supervisor:
         self._phase = ""
         self._phase_time = 0.0
         self._settled_s = 0.0
+        # why the table may not be (or stay) ready although it is on target (a degraded table
+        # outside its vibration zone; set by the composition before each sample), else None
+        self.ready_blocked: str | None = None
         self._saturated_s = np.zeros(N_DOF)
         self._saturation_counting = False   # some counter of _saturated_s above zero
         self._fault_reasons: list[str] = []
@@ -657,6 +660,10 @@ class Supervisor:
             self._check_saturation(np.zeros(N_DOF, bool) if sat is None else sat, t_s)
             state = self._state
 
+        if state is MachineState.READY and self.ready_blocked is not None:
+            self._settled_s = 0.0
+            self._change(MachineState.LEVITATING, f"ready lost: {self.ready_blocked}")
+            state = self._state
         if state is MachineState.READY:
             q_ref, v_ref, a_ref = self._cnc.step()           # fresh arrays
             # ready with nothing to do (the usual case): per DOF the ready-drop and the trip
@@ -849,6 +856,7 @@ class Supervisor:
             on_target = self._cnc.at_target and all(
                 abs(q - r) <= tol for q, r, tol in zip(q_list, self._cnc.target.tolist(),
                                                        self._ready_tolerance_list))
+            on_target = on_target and self.ready_blocked is None
             self._settled_s = self._settled_s + t_s if on_target else 0.0
             if on_target and self._settled_s >= s.ready_hold_s:
                 self._change(MachineState.READY, f"settled on target for {s.ready_hold_s:g} s")

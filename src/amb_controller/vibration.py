@@ -82,6 +82,7 @@ class VibrationMonitor:
         self.window_samples = max(1, round(w / t))
         self.window_s = self.window_samples * t
         self.clearance_q_m = c
+        self._clearance_list = c.tolist()
         self.n = c.size
         self.reset()
 
@@ -108,6 +109,13 @@ class VibrationMonitor:
         if self._state_cache is None:
             self._state_cache = self._state()
         return self._state_cache
+
+    def worst_zone(self) -> str:
+        """The worst zone of the window's peaks (what `state` gives as ``zone``), cheaply: from
+        the peak candidates on floats, no statistics computed."""
+        if self._count == 0:
+            return "A"
+        return zone_of(max(p[0][1] / c for p, c in zip(self._peaks, self._clearance_list)))
 
     def push(self, q) -> None:
         """Add one sample q (n,) (m, rad) without computing the statistics (cheap)."""

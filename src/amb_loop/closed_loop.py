@@ -337,16 +337,16 @@ class ClosedLoop:
                     self.events.append((touch.t_s, text))
 
     def _check_sensor_health(self) -> None:
-        """A sensor excluded: an event; the pose unobservable: the controller side no longer
-        trusts its samples (fault, the actuators' landing currents), as the node graph does."""
+        """A changed health: an event, and the controller side told what the graph's
+        ``sensors/health`` tells it (a sensor left out degrades the table; the pose unobservable:
+        fault, the actuators' landing currents)."""
         health = self.sensors.health
         if health is self._sensor_health:
             return
         self._sensor_health = health
         self._note(f"sensors: {health.reason}")
-        if not health.observable:   # the reason the controller node gives (sensors/health)
-            excluded = ", ".join(f"S{i + 1}" for i in sorted(health.excluded))
-            self.side.distrust(f"sensors: pose unobservable ({excluded} excluded)")
+        self.side.sensor_health([f"S{i + 1}" for i in sorted(health.excluded)],
+                                health.observable, health.inconsistent)
 
     def _take(self, currents, note) -> None:
         if currents is not None and not self._answered:  # the first answer to a sample acts

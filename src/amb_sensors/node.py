@@ -16,9 +16,12 @@ import numpy as np
 from diagnostic_msgs.msg import DiagnosticStatus, KeyValue
 from rclpy.node import Node
 from std_msgs.msg import Float64MultiArray
+from std_srvs.srv import Trigger
 
 from amb_msgs_py import (
     GAPS,
+    MACHINE_STATE,
+    MACHINE_STATES,
     POSITION,
     SENSOR_HEALTH,
     Arrival,
@@ -61,6 +64,42 @@ class SensorsNode(params.RefusalsLogged, Node):
                                                  LATCHED_QOS)
         self._publish_health(0, 0.0, time.time())
         self._diagnostics = Diagnostics(self, self._stats, self._diagnostic_status)
+        # a repaired sensor is taken back only with the table down (landed, or in fault, where
+        # the controller does not use the pose): re-admitted while levitating, a sensor that is
+        # still faulty would move the pose until it is found again
+        self._machine_state: str | None = None
+        self.create_subscription(Float64MultiArray, "controller/machine_state",
+                                 self._on_machine_state, LATCHED_QOS, raw=True)
+        self.create_service(Trigger, "~/reset_sensor_faults", self._reset_sensor_faults)
+
+    def _on_machine_state(self, msg: bytes) -> None:
+        try:
+            self._machine_state = MACHINE_STATES[int(
+                MACHINE_STATE.unpack_serialized(msg).values[0])]
+        except (LayoutError, IndexError, ValueError):
+            self._stats.count("machine_state_rejected")
+
+    def _reset_sensor_faults(self, request, response: Trigger.Response) -> Trigger.Response:
+        """All six sensors in use again (after a repair), with the table down."""
+        health = self._core.health
+        if not health.degraded:
+            response.success, response.message = True, "no sensor was left out"
+            return response
+        if self._machine_state not in (None, "landed", "fault"):
+            response.success = False
+            response.message = (f"refused: the table is {self._machine_state}; land it "
+                                "first (a sensor that is still faulty would move the pose)")
+            return response
+        self._core.reset_faults()
+        self._stats.count("sensor_faults_reset")
+        seq = self._monitor.last or 0
+        self.get_logger().warning(f"sensor faults reset ({health.reason} before): all six "
+                                  f"sensors in use again from seq {seq + 1}")
+        self._health = self._core.health
+        self._publish_health(seq, seq * self._model.sample_time_s, time.time())
+        response.success = True
+        response.message = f"all six sensors in use again (before: {health.reason})"
+        return response
 
     @property
     def statistics(self) -> LoopStatistics:
