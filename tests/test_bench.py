@@ -40,6 +40,12 @@ def test_amb_bench_prints_floors_spreads_targets_and_the_machine():
         assert key in realtime, key
     assert "p99" in realtime["lateness_us"]
     assert {"control_path_us_p99", "controller_us_p99"} <= set(report["control_path_compute"])
+    transport = report["udp_transport"]
+    for key in ("round_trip_us_p50", "round_trip_us_p99", "period_lateness_us_p50",
+                "period_lateness_us_p99", "late_or_lost_sample_share", "command_missing_share"):
+        assert set(transport[key]) == {"min", "median", "max", "runs"}, key
+    assert transport["periods"]["median"] > 0
+    assert "UDP transport to the board emulator (medians): round trip" in proc.stderr
     assert {t["target"] for t in report["targets"]} == TARGETS
     for target in report["targets"]:
         assert {"reached", "goal", "ratio", "met", "note"} <= set(target)

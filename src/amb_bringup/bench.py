@@ -21,7 +21,11 @@ max:
   composed graph (publish included);
 - realtime, composed, paced at T_S: late samples, samples without a fresh command, the samples
   per second (missed periods are skipped) and the lateness of the sample instants (jitter);
-- `amb sim`'s speed for one scenario on the full plant.
+- `amb sim`'s speed for one scenario on the full plant;
+- the example UDP transport to the board emulator (`amb_hardware.probe`, no ROS): the round
+  trip sample -> current reference and the lateness of the board's sample instants (its
+  jitter), p50 / p99, and the shares of samples the host got late or never and of periods
+  without a fresh reference at the board.
 
 Then each target of the issue "The paper's 2 kHz with margin on any machine of this kind" with
 the figure reached, its ratio to the target and whether it is met, the CPU model and the core
@@ -62,6 +66,7 @@ from amb_bringup.run import (
 )
 from amb_controller.composition import ControllerSide
 from amb_controller.parameters import ControllerSettings
+from amb_hardware import probe
 from amb_model import load_table
 from amb_model.configs import DEFAULT_CONFIG, config_path
 from amb_msgs_py import COMMAND, CURRENT_REF, GAPS, POSITION, STATE
@@ -605,6 +610,7 @@ def main(config: Path, seconds: float = 5.0, realtime_seconds: float = 10.0,
         measure("realtime_composed", lambda: composed(config, realtime_seconds, fast_path=True,
                                                       timing="realtime"))
         measure("control_path_compute", lambda: _emulated(model, samples))
+        measure("udp_transport", lambda: udp_transport(config, realtime_seconds))
         measure("sim_s_per_wall_s", lambda: sim_rate(model, sim_seconds))
     for name in (*(f"ring_{kind}" for kind in RING_KINDS), "ring_processes",
                  "sim_s_per_wall_s"):
@@ -612,7 +618,7 @@ def main(config: Path, seconds: float = 5.0, realtime_seconds: float = 10.0,
             report[name] = spread(rounds[name])
     for name in ("lockstep_composed", "lockstep_composed_default_executor",
                  "lockstep_composed_public_backend", "lockstep_processes",
-                 "control_path_compute"):
+                 "control_path_compute", "udp_transport"):
         if rounds.get(name):
             report[name] = _merge(rounds[name])
     if rounds.get("realtime_composed"):
@@ -626,7 +632,36 @@ def main(config: Path, seconds: float = 5.0, realtime_seconds: float = 10.0,
     report["targets"] = targets(report)
     print(json.dumps(report, indent=2, default=lambda x: float(np.asarray(x))))
     print(_format_targets(report), file=sys.stderr)
+    print(_format_transport(report), file=sys.stderr)
     return report
+
+
+def udp_transport(config: Path, seconds: float) -> dict:
+    """The example transport's timing (`amb_hardware.probe.measure`), flattened: round trip
+    and period lateness p50 / p99 (us), and the shares of late or lost samples (host) and of
+    periods without a fresh reference (board)."""
+    figures = probe.measure(config, seconds)
+    board, host = figures["board"], figures["host"]
+    periods = max(board["periods"], 1)
+    out = {"late_or_lost_sample_share": (host["late"] + host["lost"]) / periods,
+           "command_missing_share": board["command_missing_share"],
+           "periods": board["periods"]}
+    for name in ("round_trip", "period_lateness"):
+        values = board[name] or {"p50_us": math.nan, "p99_us": math.nan}
+        out[f"{name}_us_p50"], out[f"{name}_us_p99"] = values["p50_us"], values["p99_us"]
+    return out
+
+
+def _format_transport(report: dict) -> str:
+    t = report.get("udp_transport")
+    if not t:
+        return "UDP transport to the board emulator: not measured"
+    return (f"UDP transport to the board emulator (medians): round trip p50 / p99 "
+            f"{t['round_trip_us_p50']['median']:.0f} / {t['round_trip_us_p99']['median']:.0f} "
+            f"us, sample lateness (jitter) p50 / p99 {t['period_lateness_us_p50']['median']:.0f}"
+            f" / {t['period_lateness_us_p99']['median']:.0f} us, samples late or lost at the "
+            f"host {100 * t['late_or_lost_sample_share']['median']:.1f} %, periods without a "
+            f"fresh reference {100 * t['command_missing_share']['median']:.1f} %")
 
 
 def _emulated(model, samples: int) -> dict:
