@@ -20,7 +20,7 @@ from rclpy.parameter import Parameter, parameter_value_to_python
 from std_msgs.msg import Float64MultiArray
 from std_srvs.srv import Trigger
 
-from amb_bringup.run import RunOptions, make_nodes
+from amb_bringup.run import NODE_MODULES, RunOptions, make_node, make_nodes
 from amb_msgs_py import DISTURBANCE, REFERENCE, STATE, TRUTH
 from amb_ros.common import CONTROL_QOS, MONITOR_QOS
 from amb_ros.executor import ControlLoop, FastPathGroup
@@ -46,10 +46,10 @@ class Graph:
         rclpy.init(context=self.context, domain_id=int(os.environ["ROS_DOMAIN_ID"]),
                    args=["--ros-args", "--params-file", str(config)])
         self.record_dir = record_dir or Path(tempfile.mkdtemp(prefix="amb_records_"))
-        self.nodes = make_nodes(RunOptions(config=config, namespace=self.namespace,
-                                           timing=timing, initial_state=initial_state,
-                                           record_dir=self.record_dir), self.context,
-                                fast_path=composed_fast_path)
+        self.options = RunOptions(config=config, namespace=self.namespace, timing=timing,
+                                  initial_state=initial_state, record_dir=self.record_dir)
+        self._fast_path = composed_fast_path
+        self.nodes = make_nodes(self.options, self.context, fast_path=composed_fast_path)
         self.plant_node, self.sensors, self.controller, self.actuators = self.nodes
         self.probe = rclpy.create_node("probe", namespace=self.namespace, context=self.context)
         self.truth = Recording()
@@ -120,6 +120,29 @@ class Graph:
     def publish_disturbance(self, f_q) -> None:
         self._disturbance_pub.publish(DISTURBANCE.pack(np.asarray(f_q, float), self.k, 0.0,
                                                        time.time()))
+
+    def restart(self, name: str, pause_s: float = 0.0) -> None:
+        """Destroy node `name` (a key of NODE_MODULES), keep the others spinning for `pause_s`
+        of wall time, then start a fresh one with the same parameters (a process restarted
+        while the rest of the graph runs on)."""
+        index = list(NODE_MODULES).index(name)
+        self.nodes[index].destroy_node()
+        others = [n for i, n in enumerate(self.nodes) if i != index]
+        self.loop.destroy()
+        self.loop = ControlLoop(others + [self.probe], self.context)
+        self._pace()
+        deadline = time.monotonic() + pause_s
+        self.loop.spin(until=lambda: time.monotonic() > deadline)
+        self.nodes[index] = make_node(name, self.options, self.context, self._fast_path)
+        self.plant_node, self.sensors, self.controller, self.actuators = self.nodes
+        self.loop.destroy()
+        self.loop = ControlLoop(self.nodes + [self.probe], self.context)
+        self._pace()
+
+    def _pace(self) -> None:
+        """Realtime: the plant's clock paces the loop (what `amb run --composed` does)."""
+        if self.options.timing == "realtime":
+            self.loop.set_periodic(self.plant_node.sample_time_s, self.plant_node.tick)
 
     def close(self) -> None:
         self.loop.destroy()

@@ -48,6 +48,7 @@ from .vibration import ZONES, VibrationMonitor
 __all__ = ["INITIAL_STATES", "ControllerSide", "SampleOutcome"]
 
 INITIAL_STATES = ("levitating", "landed")
+_DOF = ("dx", "dy", "dz", "phi_x", "phi_y")
 INPUT_LOG_LENGTH = 20_000
 _AIRBORNE = (MachineState.LEVITATING, MachineState.READY)
 
@@ -147,6 +148,8 @@ class ControllerSide:
         self._pending_settings: ControllerSettings | None = None
         self._pending_model: TableModel | None = None
         self._coil_limits(model)
+        # a levitating start is checked against the first sample (`_check_levitating_start`)
+        self._levitating_start = initial_state == "levitating"
         if initial_state == "levitating":
             # In equilibrium at the operating point: the coils hold what the permanent magnets
             # do not (the rotor's cog moment), so the first samples do not let it tilt.
@@ -305,6 +308,8 @@ class ControllerSide:
                            f"before seq {seq}")
         self._take_pending()
         sup = self.supervisor
+        if self._levitating_start:
+            self._check_levitating_start(q)
         before = sup.state
         # the target only when it is new: the supervisor keeps the last one it judged (an
         # unchanged target would only be compared again, every sample)
@@ -344,6 +349,20 @@ class ControllerSide:
                                 bool(out.events) or out.state is not before)
         self.last = outcome
         return outcome
+
+    def _check_levitating_start(self, q) -> None:
+        """The first sample of a levitating start: a rotor beyond the displacement trip limit is
+        not at the operating point (a controller started again after the landing currents put
+        the rotor down, while the rest of the graph ran on): landed, not a displacement fault."""
+        self._levitating_start = False
+        sup = self.supervisor
+        limit = sup.settings.trip_clearance_fraction * np.asarray(self.model.clearance_q_m)
+        q = np.asarray(q, dtype=float)
+        if sup.state is MachineState.LEVITATING and np.any(np.abs(q) > limit):
+            j = int(np.argmax(np.abs(q) / limit))
+            sup.assume_landed(f"started landed: the first sample finds the rotor off its "
+                              f"operating point ({_DOF[j]} = {q[j] * 1e6:.1f} "
+                              f"{'um' if j < 3 else 'urad'}), not levitating")
 
     def _ready_blocked(self) -> str | None:
         """Degraded: why the table may not be ready (its vibration beyond the allowed zone),

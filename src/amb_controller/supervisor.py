@@ -555,6 +555,16 @@ class Supervisor:
         self._cnc.reset(np.zeros(N_DOF))
         self._change(MachineState.LEVITATING, "started levitating at the operating point")
 
+    def assume_landed(self, reason: str) -> None:
+        """A levitating start (`assume_levitating`) that finds the rotor elsewhere before its
+        first sample (a controller restarted after the landing currents put the rotor down):
+        landed after all, with the reason; the next lift-off starts from where it lies."""
+        if self._state is not MachineState.LEVITATING:
+            raise RuntimeError(f"assume_landed: only from a levitating start, not "
+                               f"{self._state.value}")
+        self._q_ref = np.array(self.model.landed_q_m, dtype=float)
+        self._change(MachineState.LANDED, reason)
+
     # -- commands --------------------------------------------------------------------------------
     def request(self, command: str) -> tuple[bool, str]:
         """Operator / CNC command; returns (accepted, message). Refused requests change nothing."""
