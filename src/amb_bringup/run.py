@@ -330,6 +330,13 @@ class _Stop(Exception):
     pass
 
 
+#: printed by `amb run --timing realtime` without --composed (README, "Realtime start-up")
+REALTIME_PROCESSES_WARNING = (
+    "amb run: realtime with one process per node: a round of the four hops between processes "
+    "took 595-640 us on a 2-core machine of this kind with no work per hop, more than T_S = "
+    "500 us, so commands come a sample late and, with anything else running, samples are lost "
+    "and the controller faults on the gap; --composed runs the graph in one process")
+
 #: exit code of `amb run` when a node died (the final line says which and how the rotor ended)
 NODE_DIED = 3
 
@@ -423,6 +430,8 @@ def run(options: RunOptions, extra_nodes=None, until=None) -> int:
                 os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(fifo))
             nodes = make_nodes(options, context)
         else:
+            if options.timing == "realtime":
+                print(REALTIME_PROCESSES_WARNING, file=sys.stderr, flush=True)
             for name in NODE_MODULES:
                 children.append(subprocess.Popen(
                     child_command(name, options), preexec_fn=child_setup(fifo, nice),  # noqa: PLW1509
