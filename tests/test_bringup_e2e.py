@@ -62,14 +62,17 @@ def _lines_of(proc) -> list[str]:
     return lines
 
 
-@pytest.mark.parametrize("composed", [False, True], ids=["processes", "composed"])
-def test_amb_run_levitates_and_stops_cleanly(rtp1_config, composed, tmp_path):
-    namespace = f"amb_e2e_{os.getpid()}_{int(composed)}"
+@pytest.mark.parametrize("layout", ["processes", "control_path_process", "composed"])
+def test_amb_run_levitates_and_stops_cleanly(rtp1_config, layout, tmp_path):
+    namespace = f"amb_e2e_{os.getpid()}_{layout}"
     record = tmp_path / "run.mcap"
     cmd = [sys.executable, "-m", "amb_bringup.cli", "run", "--config", str(rtp1_config),
            "--namespace", namespace, "--record-dir", str(tmp_path / "records")]
+    composed = layout == "composed"
     if composed:
         cmd += ["--composed", "--record", str(record)]
+    elif layout == "control_path_process":
+        cmd += ["--control-path-process"]
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     lines = _lines_of(proc)
     context = rclpy.Context()
@@ -89,6 +92,8 @@ def test_amb_run_levitates_and_stops_cleanly(rtp1_config, composed, tmp_path):
         q = np.array([s.values[:5] for s in truth[-1000:]])
         assert np.abs(q[:, :3]).max() < 5e-6
         assert truth[-1].seq > 1000
+        children = _processes_with(f"__ns:=/{namespace} ")
+        assert len(children) == {"processes": 4, "control_path_process": 2, "composed": 0}[layout]
         # Stop it as a user does (Ctrl-C) and check nothing is left behind.
         proc.send_signal(signal.SIGINT)
         proc.wait(timeout=60)

@@ -54,6 +54,10 @@ NODE_MODULES = {  # node name -> module with main()
     "controller": "amb_controller.node",
     "actuators": "amb_actuators.node",
 }
+#: the nodes of the control path, in one process with --control-path-process
+CONTROL_PATH_NODES = ("sensors", "controller", "actuators")
+#: the module that runs several nodes in one process (`python -m amb_bringup.group NAME...`)
+GROUP_MODULE = "amb_bringup.group"
 from amb_model.configs import DEFAULT_CONFIG
 
 
@@ -79,6 +83,10 @@ class RunOptions:
     # realtime: niceness (-20..19) of the node processes (--composed: of this one); None: as
     # inherited. -20 lets the loop preempt ordinary work without SCHED_FIFO's throttling.
     nice: int | None = None
+    # without `composed`: the sensors, controller and actuators in one process (the control
+    # path), the table (plant simulator or hardware node) in its own: two process hops per
+    # sample instead of four
+    control_path_process: bool = False
 
 
 def node_overrides(name: str, options: RunOptions) -> dict[str, object]:
@@ -267,15 +275,31 @@ def fifo_allowed(priority: int) -> str | None:
 
 
 def child_command(name: str, options: RunOptions) -> list[str]:
-    module = NODE_MODULES[name]
-    if name == "plant_sim" and options.hardware is not None:
-        module = "amb_hardware.node"
-    cmd = [sys.executable, "-m", module, "--ros-args",
+    """The command of a child process: one node (a key of NODE_MODULES) or, for
+    ``"control_path"``, the CONTROL_PATH_NODES in one process (GROUP_MODULE)."""
+    members = CONTROL_PATH_NODES if name == "control_path" else (name,)
+    if name == "control_path":
+        head = ["-m", GROUP_MODULE, *members]
+    elif name == "plant_sim" and options.hardware is not None:
+        head = ["-m", "amb_hardware.node"]
+    else:
+        head = ["-m", NODE_MODULES[name]]
+    cmd = [sys.executable, *head, "--ros-args",
            "-r", f"__ns:=/{options.namespace}", "--params-file", str(options.config)]
-    for key, value in node_overrides(name, options).items():
+    overrides: dict[str, object] = {}
+    for member in members:  # the members' overrides do not disagree (node_overrides)
+        overrides.update(node_overrides(member, options))
+    for key, value in overrides.items():
         text = str(value).lower() if isinstance(value, bool) else str(value)
         cmd += ["-p", f"{key}:={text}"]
     return cmd
+
+
+def child_names(options: RunOptions) -> list[str]:
+    """The child processes `amb run` starts without --composed (arguments of child_command)."""
+    if options.control_path_process:
+        return ["plant_sim", "control_path"]
+    return list(NODE_MODULES)
 
 
 def child_env(options: RunOptions) -> dict[str, str]:
@@ -301,10 +325,10 @@ def stop_children(children: list[subprocess.Popen], grace_s: float = 5.0) -> Non
                 child.wait(max(0.0, deadline - time.monotonic()))
 
 
-def make_node(name: str, options: RunOptions, context, fast_path: bool = True) -> Node:
-    """One node of the graph (a key of NODE_MODULES) with the bringup's overrides, in this
-    process."""
-    if name == "plant_sim" and options.hardware is not None:
+def node_class(name: str, hardware: str | None = None) -> type[Node]:
+    """The class of node `name` (a key of NODE_MODULES; the table's node is the hardware node
+    when `hardware` is given)."""
+    if name == "plant_sim" and hardware is not None:
         from amb_hardware.node import HardwareNode as cls
     elif name == "plant_sim":
         from amb_plant_sim.node import PlantSimNode as cls
@@ -316,6 +340,13 @@ def make_node(name: str, options: RunOptions, context, fast_path: bool = True) -
         from amb_actuators.node import ActuatorsNode as cls
     else:
         raise ValueError(f"no node {name!r}: one of {', '.join(NODE_MODULES)}")
+    return cls
+
+
+def make_node(name: str, options: RunOptions, context, fast_path: bool = True) -> Node:
+    """One node of the graph (a key of NODE_MODULES) with the bringup's overrides, in this
+    process."""
+    cls = node_class(name, options.hardware)
     overrides = [Parameter(k, value=v) for k, v in node_overrides(name, options).items()]
     return cls(fast_path=fast_path, context=context, namespace=options.namespace,
                parameter_overrides=overrides)
@@ -430,9 +461,9 @@ def run(options: RunOptions, extra_nodes=None, until=None) -> int:
                 os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(fifo))
             nodes = make_nodes(options, context)
         else:
-            if options.timing == "realtime":
+            if options.timing == "realtime" and not options.control_path_process:
                 print(REALTIME_PROCESSES_WARNING, file=sys.stderr, flush=True)
-            for name in NODE_MODULES:
+            for name in child_names(options):
                 children.append(subprocess.Popen(
                     child_command(name, options), preexec_fn=child_setup(fifo, nice),  # noqa: PLW1509
                     env=child_env(options)))
@@ -457,7 +488,7 @@ def run(options: RunOptions, extra_nodes=None, until=None) -> int:
                                  clock=STEADY)
 
         next_check = [0.0]
-        names = {id(c): name for c, name in zip(children, NODE_MODULES)}
+        names = {id(c): name for c, name in zip(children, child_names(options))}
         aftermath: list[Aftermath] = []
 
         def done() -> bool:
@@ -521,6 +552,10 @@ def add_run_parser(subparsers) -> None:
                    help="lockstep: the plant waits for each command (sim time, /clock); "
                         "realtime: the plant is paced by the wall clock at T_S")
     p.add_argument("--composed", action="store_true", help="all nodes in this process")
+    p.add_argument("--control-path-process", action="store_true",
+                   help="the sensors, controller and actuators in one process, the table (plant "
+                        "simulator or hardware node) in its own: two process hops per sample "
+                        "instead of four (without --composed)")
     p.add_argument("--duration", type=float, default=None, metavar="S",
                    help="stop after S seconds of wall time (default: run until stopped)")
     p.add_argument("--landed", action="store_true",
@@ -554,4 +589,5 @@ def add_run_parser(subparsers) -> None:
         duration_s=a.duration, status=not a.no_status,
         initial_state="landed" if a.landed else "levitating", record=a.record,
         record_dir=a.record_dir, executor=a.executor, hardware=a.hardware,
-        fifo_priority=a.fifo_priority, nice=a.nice)))
+        fifo_priority=a.fifo_priority, nice=a.nice,
+        control_path_process=a.control_path_process)))

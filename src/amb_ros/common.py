@@ -333,25 +333,34 @@ def run_node(factory: Callable[..., Node], args=None,
     comes from ``AMB_EXECUTOR`` (``auto``, ``fast``, ``public``: :mod:`amb_ros.executor`); an
     unknown or unavailable one is refused like a bad configuration (exit code 2).
     """
+    return run_nodes([factory], args,
+                     None if on_loop is None else lambda loop, nodes: on_loop(loop, nodes[0]))
+
+
+def run_nodes(factories, args=None,
+              on_loop: Callable[[ControlLoop, list], None] | None = None) -> int:
+    """`run_node` for several nodes in this process, on one control loop (in this order)."""
     rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
-    node = None
+    nodes: list[Node] = []
     loop = None
     try:
-        node = factory()
-        loop = ControlLoop([node], node.context)
+        for factory in factories:
+            nodes.append(factory())
+        loop = ControlLoop(nodes, nodes[0].context)
         if on_loop is not None:
-            on_loop(loop, node)
+            on_loop(loop, nodes)
         with stop_on_signals(loop):
             loop.spin()
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     except ValueError as err:  # configuration refused: say why, exit non-zero
-        print(f"{getattr(node, 'get_name', lambda: 'amb')()}: {err}", file=sys.stderr)
+        name = nodes[-1].get_name() if nodes else "amb"
+        print(f"{name}: {err}", file=sys.stderr)
         return 2
     finally:
         if loop is not None:
             loop.destroy()
-        if node is not None:
+        for node in nodes:
             node.destroy_node()
         rclpy.try_shutdown()
     return 0
