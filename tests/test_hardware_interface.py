@@ -15,8 +15,8 @@ from amb_hardware.interface import (
     HardwareConfig,
     RawSample,
 )
-from amb_hardware.sim import SimulatedBoard, holding_currents
-from amb_model import load_table
+from amb_hardware.sim import SimulatedBoard
+from amb_model import holding_currents, load_table
 from amb_model.config import load_parameters
 from amb_plant_sim import Plant, PlantOptions
 

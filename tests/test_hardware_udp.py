@@ -15,9 +15,8 @@ from amb_actuators.landing import landing_currents
 from amb_hardware import emulator, frames
 from amb_hardware.emulator import BoardEmulator
 from amb_hardware.interface import Hardware, HardwareConfig
-from amb_hardware.sim import holding_currents
 from amb_hardware.udp import LOOPBACK, UdpBoard
-from amb_model import load_table
+from amb_model import holding_currents, load_table
 from amb_plant_sim import Plant, PlantOptions
 
 ROOT = Path(__file__).resolve().parents[1]

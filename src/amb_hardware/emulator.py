@@ -41,14 +41,13 @@ from pathlib import Path
 import numpy as np
 
 from amb_actuators.landing import landing_currents
-from amb_model import TableModel, load_table
+from amb_model import TableModel, holding_currents, load_table
 from amb_model.config import load_parameters
 from amb_model.configs import DEFAULT_CONFIG, config_path
 from amb_plant_sim.plant import Plant, PlantOptions
 
 from . import frames
 from .interface import HardwareConfig
-from .sim import holding_currents
 from .udp import LOOPBACK
 
 READY_PREFIX = "amb board emulator: listening on "

@@ -18,23 +18,12 @@ from __future__ import annotations
 
 import numpy as np
 
-from amb_model import TableModel, holding_force_q
-from amb_model import force_law as fl
+from amb_model import TableModel, holding_currents
 from amb_plant_sim.plant import Plant, PlantOptions
 
 from .interface import Driver, HardwareConfig, RawSample
 
 CLOCKS = ("lockstep", "host")
-
-
-def holding_currents(model: TableModel) -> np.ndarray:
-    """Coil currents (10,) (A) that hold the rotor at rest at the operating point (the holding
-    force allocated by J_BAF (3), the force law (8) inverted at the operating gaps): what a
-    table started levitating carries before its first reference arrives."""
-    current, _ = fl.current_for_force_increment(model.J_BAF @ holding_force_q(model),
-                                                model.d_op_m, model.a, model.h0, model.k1,
-                                                model.k2)
-    return np.clip(current, -model.current_limit_a, model.current_limit_a)
 
 
 class SimulatedBoard(Driver):

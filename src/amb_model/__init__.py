@@ -7,9 +7,9 @@ derived :class:`TableModel`.  No rclpy.
 """
 
 from .config import ConfigError, TableConfig, load_parameters
-from .holding import holding_force_q
+from .holding import holding_currents, holding_force_q
 from .model import TableModel, load_table
 from .schema import TABLE_PARAMETERS, ParamSpec
 
 __all__ = ["TABLE_PARAMETERS", "ConfigError", "ParamSpec", "TableConfig", "TableModel",
-           "holding_force_q", "load_parameters", "load_table"]
+           "holding_currents", "holding_force_q", "load_parameters", "load_table"]

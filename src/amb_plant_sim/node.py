@@ -36,8 +36,7 @@ import time
 import numpy as np
 from rclpy.node import Node
 
-from amb_model import TableModel, holding_force_q
-from amb_model import force_law as fl
+from amb_model import holding_currents
 from amb_model.schema import ParamSpec
 from amb_plant_sim import parameters as shared
 from amb_plant_sim.plant import Plant, PlantOptions
@@ -242,15 +241,6 @@ class PlantSimNode(params.RefusalsLogged, TableTopics, Node):
         self._plant.set_model(model)
         self.input_log.append((self._plant.k, "workpiece", model))
         self.get_logger().info(f"workpiece on the table: {model.payload_mass_kg:.0f} kg")
-
-
-def holding_currents(model: TableModel) -> np.ndarray:
-    """Coil currents (10,) (A) that hold the rotor at rest at the operating point: the holding
-    force (8) allocated by J_BAF (3) and the inverse of the force law at the operating gaps."""
-    current, _ = fl.current_for_force_increment(model.J_BAF @ holding_force_q(model),
-                                                model.d_op_m, model.a, model.h0, model.k1,
-                                                model.k2)
-    return np.clip(current, -model.current_limit_a, model.current_limit_a)
 
 
 def main(args=None) -> int:
