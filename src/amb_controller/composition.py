@@ -10,6 +10,7 @@ loop (`amb_loop`) runs per sample, so the two cannot drift apart. Per sample k (
     out = supervisor.update(q, dq, saturated[k-1], cnc_target if new)
     F   = out.force_scale * controller.update(q, q_ref, v_ref, f_ref)   (if enabled)
           + out.f_feedforward                                           (while landing)
+          + harmonic.update(q - q_ref)          (levitating / ready, the spindle turning)
     vibration.push(q)
 
 Inputs that arrive between samples (operator requests, CNC targets, parameter changes) take
@@ -36,6 +37,7 @@ from amb_model.force_law import force_increment_range
 from amb_msgs_py.sequence import Arrival, SequenceMonitor
 
 from .core import Controller
+from .harmonic import HarmonicFeedforward, HarmonicSettings
 from .parameters import ControllerSettings
 from .supervisor import MachineState, Supervisor, SupervisorOutput, SupervisorSettings
 from .trajectory import SetpointError
@@ -101,13 +103,17 @@ class ControllerSide:
     trips : bool
         The supervisor's displacement and saturation trips (`Supervisor`; offline studies only
         switch them off).
+    harmonic_settings : HarmonicSettings, optional
+        The adaptive feed-forward of periodic machining forces (`amb_controller.harmonic`),
+        driven by `set_spindle`.
     """
 
     def __init__(self, model: TableModel, settings: ControllerSettings | None = None,
                  supervisor_settings: SupervisorSettings | None = None, *,
                  initial_state: str = "landed", reference_shaping: bool = True,
                  vibration_window_s: float = 0.2, max_missed_samples: int = 4,
-                 sample_time_s: float | None = None, f_hold_q=None, trips: bool = True):
+                 sample_time_s: float | None = None, f_hold_q=None, trips: bool = True,
+                 harmonic_settings: HarmonicSettings | None = None):
         if initial_state not in INITIAL_STATES:
             raise ValueError(f"initial_state: expected one of {', '.join(INITIAL_STATES)}, "
                              f"got {initial_state!r}")
@@ -117,6 +123,7 @@ class ControllerSide:
         self.settings = (settings or ControllerSettings()).validated(model)
         self.controller = Controller(model, self.settings, sample_time_s=sample_time_s)
         self.supervisor = Supervisor(model, supervisor_settings, trips=trips)
+        self.harmonic = HarmonicFeedforward(model, self.settings, harmonic_settings)
         self.vibration = VibrationMonitor(model.sample_time_s, vibration_window_s,
                                           model.clearance_q_m)
         self.reference_shaping = bool(reference_shaping)
@@ -195,6 +202,17 @@ class ControllerSide:
         self._pending_model = model
         self._log("model", model)
 
+    def set_spindle(self, speed_rpm: float, teeth: int) -> None:
+        """The CNC's spindle speed (rpm) and cutting edges per revolution; raises
+        `SpindleError` for a value out of range (the previous one stays)."""
+        self.harmonic.set_spindle(speed_rpm, teeth)
+        self._log("spindle", (float(speed_rpm), int(teeth)))
+
+    def apply_harmonic(self, settings: HarmonicSettings) -> None:
+        """New harmonic feed-forward settings (validated here), from the next sample."""
+        self.harmonic.apply(settings)
+        self._log("harmonic", self.harmonic.settings)
+
     def set_reference_shaping(self, enabled: bool) -> None:
         if bool(enabled) != self.reference_shaping:
             self.reference_shaping = bool(enabled)
@@ -219,6 +237,10 @@ class ControllerSide:
             self.set_reference_shaping(value)
         elif kind == "fault":
             self.report_fault(*value)
+        elif kind == "spindle":
+            self.set_spindle(*value)
+        elif kind == "harmonic":
+            self.apply_harmonic(value)
         else:
             raise ValueError(f"replay: unknown input kind {kind!r}")
 
@@ -281,6 +303,7 @@ class ControllerSide:
                 command = scale * command
             if out.f_feedforward is not None:  # landing: the static force outside the controller
                 command = command + out.f_feedforward
+            command = self._add_harmonic(out.state, q, command)
             saturated = self.controller.saturated
             coil = self._coil_saturated(command, q)
             self._saturated = saturated if coil is None else saturated | coil
@@ -288,12 +311,21 @@ class ControllerSide:
             command = np.zeros(5)
             self._saturated = np.zeros(5, bool)
             self.q_ref = out.q_ref
+            self.harmonic.stop()
         self.vibration.push(q)
         entered_fault = out.state is MachineState.FAULT and before is not MachineState.FAULT
         outcome = SampleOutcome(command, out.use_landing_currents, arrival, out, entered_fault,
                                 bool(out.events) or out.state is not before)
         self.last = outcome
         return outcome
+
+    def _add_harmonic(self, state: MachineState, q, command) -> np.ndarray:
+        """The harmonic feed-forward, while levitating or ready (off at once otherwise)."""
+        if state not in _AIRBORNE:
+            self.harmonic.stop()
+            return command
+        f_ff = self.harmonic.update(np.subtract(q, self.q_ref))
+        return command if f_ff is None else command + f_ff
 
     # -- coil saturation -----------------------------------------------------------------------------
     def _coil_limits(self, model: TableModel) -> None:
@@ -328,7 +360,8 @@ class ControllerSide:
 
     def _take_pending(self) -> None:
         """Swap in what was accepted since the last sample."""
-        if self._pending_model is not None:
+        model_changed = self._pending_model is not None
+        if model_changed:
             model, self._pending_model = self._pending_model, None
             self.model = model
             self.controller.set_model(model)
@@ -337,6 +370,9 @@ class ControllerSide:
         if self._pending_settings is not None:
             self.controller.apply(self._pending_settings)
             self.settings, self._pending_settings = self._pending_settings, None
+            self.harmonic.set_loop(self.model, self.settings)
+        elif model_changed:
+            self.harmonic.set_loop(self.model, self.settings)
 
 
 def _fmt(values) -> str:

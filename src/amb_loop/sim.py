@@ -29,6 +29,7 @@ from pathlib import Path
 
 import numpy as np
 
+from amb_controller.harmonic import HarmonicSettings
 from amb_controller.parameters import ControllerSettings
 from amb_model import holding_force_q, load_table
 from amb_model.configs import DEFAULT_CONFIG, config_path
@@ -171,14 +172,18 @@ def run_signals(model, *, n_samples: int, settings: ControllerSettings, plant: s
                 plant_model=None, seed: int = 0, noise: bool = True, settle_s: float = 0.1,
                 sample_time_s: float | None = None, q_ref=None, f_dist=None, q_inject=None,
                 f_inject=None, switch: tuple[int, ControllerSettings] | None = None,
-                sensor_faults: tuple = (), events: list | None = None
+                sensor_faults: tuple = (), events: list | None = None, spindle=None,
+                harmonic_settings: HarmonicSettings | None = None
                 ) -> tuple[LoopRecord, float]:
     """Settle `settle_s` levitating at the operating point, then run `n_samples` samples with
     per-sample signals (arrays (n, 5) or None): the reference q_ref (m, rad, as given), the
     disturbance f_dist (N, N m), q_inject / f_inject added at the controller's input / output;
     `switch` = (sample, settings) changes the controller settings in the measured part;
     `sensor_faults` (`SensorFault`, start_s from the measured part's t = 0) are the plant's;
-    the loop's events (t in the measured part's time) are appended to `events` if given.
+    the loop's events (t in the measured part's time) are appended to `events` if given;
+    `spindle` (n, 2): the CNC's spindle speed (rpm) and teeth per sample, NaN where it is
+    silent, given to the controller side as the CNC publishes it (`spindle_messages`), with
+    `harmonic_settings` for its feed-forward.
 
     `model` is what the controller and the actuators assume, `plant_model` what the plant
     carries (default: the same). Returns the record of the measured part (k from 0) and its
@@ -203,10 +208,13 @@ def run_signals(model, *, n_samples: int, settings: ControllerSettings, plant: s
                       controller_settings=settings, initial_state="levitating",
                       reference_shaping=False, trips=False,
                       sample_time_s=sample_time_s if plant == "linear" else None,
-                      f_hold_q=np.zeros(5) if plant == "linear" else holding_force_q(plant_model))
+                      f_hold_q=np.zeros(5) if plant == "linear" else holding_force_q(plant_model),
+                      harmonic_settings=harmonic_settings)
     for _ in range(round(settle_s / loop.sample_time_s)):
         loop.step()
     k0 = loop.k
+    for k, speed_rpm, teeth in spindle_messages(spindle, n_samples, loop.sample_time_s):
+        loop.schedule(k0 + k, "spindle", (speed_rpm, teeth))
     if switch is not None:
         loop.schedule(k0 + switch[0], "settings", switch[1])
     zeros = np.zeros(5)
@@ -226,6 +234,31 @@ def run_signals(model, *, n_samples: int, settings: ControllerSettings, plant: s
     record.k = record.k - k0
     record.t = record.t - k0 * loop.sample_time_s
     return record, wall
+
+
+#: the CNC publishes its spindle speed at this period (s) and on every change
+SPINDLE_PERIOD_S = 0.05
+
+
+def spindle_messages(spindle, n_samples: int, sample_time_s: float):
+    """(k, speed_rpm, teeth) of the messages a CNC publishes for a per-sample spindle signal
+    (n, 2) (rpm, teeth; NaN: silent): every `SPINDLE_PERIOD_S` and whenever it changes."""
+    if spindle is None:
+        return []
+    spindle = np.asarray(spindle, dtype=float)
+    if spindle.shape != (n_samples, 2):
+        raise ValueError(f"spindle: expected shape ({n_samples}, 2) (rpm, teeth), "
+                         f"got {spindle.shape}")
+    period = max(1, round(SPINDLE_PERIOD_S / sample_time_s))
+    messages, last, due = [], None, 0
+    for k, (speed, teeth) in enumerate(spindle.tolist()):
+        if math.isnan(speed):
+            last = None
+            continue
+        if (speed, teeth) != last or k >= due:
+            messages.append((k, speed, int(teeth)))
+            last, due = (speed, teeth), k + period
+    return messages
 
 
 def simulate(scenario: Scenario | None = None, *, model=None, **options) -> SimResult:
