@@ -10,15 +10,21 @@ harmonic vanishes (an LMS filter per harmonic, phase-corrected through the known
 "filtered-x" in the adaptive-control literature)::
 
     f_ff(k)      = g(k) Re( sum_m theta_m e^{j m phi_k} )                        (added to F_q)
-    theta_m    <- theta_m - mu P_m^-1 2 e(k) e^{-j m phi_k},   mu = T_S / adaptation_s
+    E_m          = mean over the last revolution of 2 e(k) e^{-j m phi_k}
+    theta_m    <- theta_m - mu P_m^-1 E_m   once per revolution,  mu = T_rev / adaptation_s
 
 with e = q - q_ref (the controller's input) and P_m = P(j m omega) the response of the measured
 position to a feed-forward force at that frequency through the loop the controller closes
 (`loop_response`): with the cascade's law (18)-(20) on the rigid body of the model's mass
 matrix (the observer's prediction removes the delay from the feedback path, not from the
 feed-forward), the command delay, the current loop (9) and the sensor filter T_F. With the
-exact P_m the error phasor of each harmonic decays as (1 - mu)^k; a phase error of P_m below
-90 degrees still converges. The fade gain g goes to 0 over `fade_s` when the spindle stops
+exact P_m the error phasor of each harmonic decays by (1 - mu) per revolution; a phase error of
+P_m below 90 degrees still converges. The mean over a whole revolution matters: all orders are
+integer multiples of the spindle frequency, so the cross terms e^{j (m' - m) phi} of the other
+harmonics average out exactly. Updated every sample instead, the high orders (small
+compliance, large P_m^-1) fed back at the low ones, where the compliance is large: with
+orders 1 and 2 of the drill at T_S / mu = 0.1 s the loop diverged. The applied phasors move
+to each revolution's new value over the next revolution (no step in the force). The fade gain g goes to 0 over `fade_s` when the spindle stops
 (speed 0), its topic is silent for `silence_s` (counted in samples) or the feed-forward is
 switched off, and the phasors are forgotten when it reaches 0; it comes back over the same
 time. Across a speed change the phasors stay (they are forces at the spindle angle, which both
@@ -201,6 +207,10 @@ class HarmonicFeedforward:
         self.orders = np.zeros(0, dtype=int)
         self.theta = np.zeros((0, 5), dtype=complex)
         self._since = math.inf          # samples since the last spindle message
+        self._target = np.zeros((0, 5), dtype=complex)    # theta after the last revolution
+        self._ramp = np.zeros((0, 5), dtype=complex)      # per-sample step towards it
+        self._sum = np.zeros((0, 5), dtype=complex)       # sum of 2 e e^{-j m phi}, this turn
+        self._count = 0
         self._correction = np.zeros((0, 5, 5), dtype=complex)
         self._output = np.zeros(5)
         self.set_loop(model, controller_settings)
@@ -237,8 +247,13 @@ class HarmonicFeedforward:
         if self.gain == 0.0 and not self.theta.any():
             return
         self.gain = 0.0
-        self.theta[:] = 0.0
+        self._forget()
         self._output = np.zeros(5)
+
+    def _forget(self) -> None:
+        for array in (self.theta, self._target, self._ramp, self._sum):
+            array[:] = 0.0
+        self._count = 0
 
     # -- per sample --------------------------------------------------------------------------------
     @property
@@ -258,22 +273,38 @@ class HarmonicFeedforward:
         self._since += 1
         live = self.live
         if not live and self.gain == 0.0:
-            if self.theta.size and self.theta.any():
-                self.theta[:] = 0.0          # faded out: forget
+            if self._count or self.theta.any():
+                self._forget()               # faded out: forget
             return None
         step = self.sample_time_s / self.settings.fade_s
         self.gain = min(1.0, self.gain + step) if live else max(0.0, self.gain - step)
-        self.phase_rad = (self.phase_rad + 2.0 * math.pi * self.speed_rpm / 60.0
-                          * self.sample_time_s) % (2.0 * math.pi)
+        self.phase_rad += 2.0 * math.pi * self.speed_rpm / 60.0 * self.sample_time_s
         rotor = np.exp(1j * self.orders * self.phase_rad)                      # e^{j m phi}
         if live:
             e = np.asarray(error_q, dtype=float)
-            demodulated = 2.0 * e[None, :] * rotor.conj()[:, None]             # (H, 5)
-            mu = self.sample_time_s / self.settings.adaptation_s
-            self.theta -= mu * np.einsum("hij,hj->hi", self._correction, demodulated)
-            self._bound()
+            self._sum += 2.0 * e[None, :] * rotor.conj()[:, None]              # (H, 5)
+            self._count += 1
+            self.theta += self._ramp
+        else:
+            self._sum[:] = 0.0
+            self._count = 0
+        if self.phase_rad >= 2.0 * math.pi:   # a revolution completed
+            self.phase_rad -= 2.0 * math.pi
+            if self._count:
+                self._adapt()
         self._output = self.gain * (self.theta * rotor[:, None]).real.sum(axis=0)
         return self._output
+
+    def _adapt(self) -> None:
+        """theta_m <- theta_m - mu P_m^-1 E_m, applied over the next revolution."""
+        samples = self._count
+        mu = min(0.5, samples * self.sample_time_s / self.settings.adaptation_s)
+        mean = self._sum / samples
+        self._target = self._target - mu * np.einsum("hij,hj->hi", self._correction, mean)
+        self._bound()
+        self._ramp = (self._target - self.theta) / samples
+        self._sum[:] = 0.0
+        self._count = 0
 
     # -- internals ---------------------------------------------------------------------------------
     def _retune(self) -> None:
@@ -284,11 +315,15 @@ class HarmonicFeedforward:
         spindle_hz = self.speed_rpm / 60.0
         orders = orders[orders * spindle_hz <= settings.max_frequency_hz]
         theta = np.zeros((orders.size, 5), dtype=complex)
+        target = theta.copy()
         for i, m in enumerate(orders):
             old = np.flatnonzero(self.orders == m)
             if old.size:
-                theta[i] = self.theta[old[0]]
-        self.orders, self.theta = orders, theta
+                theta[i], target[i] = self.theta[old[0]], self._target[old[0]]
+        self.orders, self.theta, self._target = orders, theta, target
+        self._ramp = np.zeros_like(theta)
+        self._sum = np.zeros_like(theta)
+        self._count = 0
         if orders.size and spindle_hz > 0.0:
             omega = 2.0 * np.pi * spindle_hz * orders
             self._correction = np.linalg.inv(loop_response(self._model, self._law, omega))
@@ -296,8 +331,9 @@ class HarmonicFeedforward:
             self._correction = np.zeros((orders.size, 5, 5), dtype=complex)
 
     def _bound(self) -> None:
+        """The target's amplitudes summed per DOF within force_fraction of the force limit."""
         limit = self.settings.force_fraction * self._limit
-        total = np.abs(self.theta).sum(axis=0)
+        total = np.abs(self._target).sum(axis=0)
         over = total > limit
         if over.any():
-            self.theta[:, over] *= limit[over] / total[over]
+            self._target[:, over] *= limit[over] / total[over]
