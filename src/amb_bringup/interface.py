@@ -12,6 +12,7 @@ import argparse
 from pathlib import Path
 
 from amb_actuators.node import NODE_PARAMETERS as ACTUATOR_NODE_PARAMETERS
+from amb_controller.harmonic import HARMONIC_PARAMETERS
 from amb_controller.node import NODE_PARAMETERS as CONTROLLER_NODE_PARAMETERS
 from amb_controller.parameters import CONTROLLER_PARAMETERS
 from amb_controller.supervisor import SUPERVISOR_PARAMETERS
@@ -26,6 +27,7 @@ from amb_msgs_py import (
     POSITION,
     REFERENCE,
     SENSOR_HEALTH,
+    SPINDLE,
     STATE,
     TRUTH,
     VIBRATION,
@@ -47,6 +49,10 @@ TOPICS = (
      "target, range-checked, shaped by the trajectory generator (v_ref, i_ref pre-steering)"),
     ("controller/workpiece", WORKPIECE, "CNC", "controller, actuators", "on change (latched): "
      "sets the `workpiece.*` parameters"),
+    ("controller/spindle", SPINDLE, "CNC", "controller", "while the spindle turns, at least "
+     "every `harmonic.silence_s` (e.g. 20 Hz) and on a change: the harmonic feed-forward "
+     "cancels the periodic cutting force at the spindle and tooth-passing harmonics; speed 0 "
+     "or silence: it fades out over `harmonic.fade_s`"),
     ("controller/machine_state", MACHINE_STATE, "controller", "CNC", "on change "
      "(latched)"),
     ("sensors/health", SENSOR_HEALTH, "sensors", "controller, CNC", (
@@ -157,6 +163,7 @@ def render() -> str:
               "| --- | --- | --- | --- | --- | --- | --- | --- |"]
     lines += parameter_rows("controller", CONTROLLER_PARAMETERS + CONTROLLER_NODE_PARAMETERS)
     lines += parameter_rows("controller", SUPERVISOR_PARAMETERS)
+    lines += parameter_rows("controller", HARMONIC_PARAMETERS)
     lines += parameter_rows("actuators", ACTUATOR_NODE_PARAMETERS)
     lines += parameter_rows("plant_sim", PLANT_NODE_PARAMETERS)
     lines += parameter_rows("all four", TABLE_PARAMETERS)

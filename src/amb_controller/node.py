@@ -22,6 +22,7 @@ from std_msgs.msg import Float64MultiArray
 from std_srvs.srv import Trigger
 
 from amb_controller.composition import INITIAL_STATES, ControllerSide
+from amb_controller.harmonic import HARMONIC_PARAMETERS, HarmonicSettings, SpindleError
 from amb_controller.parameters import (
     CONTROLLER_PARAMETERS,
     MODES,
@@ -49,6 +50,7 @@ from amb_msgs_py import (
     REFERENCE,
     SENSOR_HEALTH,
     SENSORS,
+    SPINDLE,
     STATE,
     VIBRATION,
     WORKPIECE,
@@ -123,6 +125,7 @@ class ControllerNode(params.RefusalsLogged, Node):
             for spec in CONTROLLER_PARAMETERS + NODE_PARAMETERS)
         values = params.declare(self, specs)
         supervision = params.declare(self, SUPERVISOR_PARAMETERS)
+        harmonic = params.declare(self, HARMONIC_PARAMETERS)
         if values["initial_state"] not in INITIAL_STATES:
             raise ValueError(f"initial_state: expected one of {', '.join(INITIAL_STATES)}, "
                              f"got {values['initial_state']!r}")
@@ -133,7 +136,8 @@ class ControllerNode(params.RefusalsLogged, Node):
             initial_state=values["initial_state"],
             reference_shaping=bool(values["reference_shaping"]),
             vibration_window_s=values["vibration_window_s"],
-            max_missed_samples=int(values["max_missed_samples"]))
+            max_missed_samples=int(values["max_missed_samples"]),
+            harmonic_settings=HarmonicSettings.from_parameters(harmonic))
         self._state_decimation = int(values["state_decimation"])
         self._vibration_decimation = int(values["vibration_decimation"])
         self._recorder = FaultRecorder(values["record_dir"], model.sample_time_s,
@@ -159,6 +163,8 @@ class ControllerNode(params.RefusalsLogged, Node):
         # on the fast path, so that it is taken with the position sample it came with
         self.create_subscription(Float64MultiArray, "sensors/health", self._on_sensor_health,
                                  LATCHED_QOS, callback_group=group, raw=True)
+        self.create_subscription(Float64MultiArray, "controller/spindle", self._on_spindle,
+                                 CONTROL_QOS, callback_group=group, raw=True)
         self.create_subscription(Float64MultiArray, "controller/workpiece", self._on_workpiece,
                                  LATCHED_QOS, raw=True)
         self.add_on_set_parameters_callback(self._validate_parameters)
@@ -330,6 +336,13 @@ class ControllerNode(params.RefusalsLogged, Node):
         except (LayoutError, SetpointError) as err:
             self._refuse("reference", err)
 
+    def _on_spindle(self, msg: bytes) -> None:
+        try:
+            speed_rpm, teeth = SPINDLE.unpack_serialized(msg).values
+            self._side.set_spindle(speed_rpm, teeth)
+        except (LayoutError, SpindleError) as err:
+            self._refuse("spindle", err)
+
     def _on_workpiece(self, msg: bytes) -> None:
         try:
             w = WORKPIECE.unpack_serialized(msg).values
@@ -379,11 +392,18 @@ class ControllerNode(params.RefusalsLogged, Node):
                              f"{list(values['workpiece.cog_m'])}")
         return self._with_workpiece(values)
 
+    def _candidate_harmonic(self, parameters: list[Parameter]) -> HarmonicSettings:
+        """The harmonic feed-forward's settings with ``parameters`` applied (validated)."""
+        return HarmonicSettings.from_parameters(self._current(sorted(_HARMONIC_NAMES),
+                                                              parameters))
+
     def _validate_parameters(self, parameters: list[Parameter]) -> SetParametersResult:
         names = {p.name for p in parameters}
         try:
             if names & _CONTROLLER_NAMES:
                 self._candidate(parameters)
+            if names & _HARMONIC_NAMES:
+                self._candidate_harmonic(parameters)
             if names & set(_WORKPIECE_NAMES):
                 model = self._candidate_model(parameters)
                 ControllerSettings.from_parameters(self._current(
@@ -405,6 +425,8 @@ class ControllerNode(params.RefusalsLogged, Node):
             self._side.set_model(self._candidate_model(parameters))
         if names & _CONTROLLER_NAMES:
             self._side.apply(self._candidate(parameters))
+        if names & _HARMONIC_NAMES:
+            self._side.apply_harmonic(self._candidate_harmonic(parameters))
         values = params.values_of(parameters)  # plain JSON values, not array('d', ...)
         text = ", ".join(f"{name}={value}" for name, value in values.items())
         self.get_logger().info(f"parameters accepted: {text}")
@@ -447,6 +469,7 @@ class ControllerNode(params.RefusalsLogged, Node):
 
 
 _CONTROLLER_NAMES = {spec.name for spec in CONTROLLER_PARAMETERS}
+_HARMONIC_NAMES = {spec.name for spec in HARMONIC_PARAMETERS}
 _WORKPIECE_NAMES = ["workpiece.mass_kg", "workpiece.cog_m", "workpiece.inertia_kgm2"]
 
 

@@ -17,6 +17,7 @@ from amb_msgs_py.layouts import (  # noqa: F401
     REFERENCE,
     SENSOR_HEALTH,
     SENSORS,
+    SPINDLE,
     STATE,
     TRUTH,
     VIBRATION,

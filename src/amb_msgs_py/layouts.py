@@ -259,5 +259,9 @@ WORKPIECE = TopicLayout("workpiece", (
     ("mass", "kg"), ("cog_x", "m"), ("cog_y", "m"), ("cog_z", "m"),
     ("inertia_x", "kg m^2"), ("inertia_y", "kg m^2"), ("inertia_xy", "kg m^2")))
 
+# CNC -> controller: the spindle speed and the cutting edges per revolution (drill lips, mill
+# teeth), published while the spindle turns (the harmonic feed-forward fades out without it).
+SPINDLE = TopicLayout("spindle", (("speed", "rpm"), ("teeth", "1=cutting edges per revolution")))
+
 ALL_LAYOUTS = (GAPS, TRUTH, DISTURBANCE, POSITION, REFERENCE, COMMAND, CURRENT_REF, STATE,
-               MACHINE_STATE, VIBRATION, WORKPIECE, SENSOR_HEALTH)
+               MACHINE_STATE, VIBRATION, WORKPIECE, SENSOR_HEALTH, SPINDLE)
