@@ -14,8 +14,10 @@ from amb_controller.harmonic import (
     HarmonicParameterError,
     HarmonicSettings,
     SpindleError,
+    adaptation_rates,
     harmonic_orders,
     loop_response,
+    notch_change,
 )
 from amb_controller.parameters import ControllerSettings
 from amb_model import load_table
@@ -54,8 +56,8 @@ def test_loop_response_is_the_disturbance_compliance_22_times_the_chain(model):
 
 
 def test_one_harmonic_converges_to_minus_the_disturbance_on_the_model_itself(model):
-    """The core against its own P: e = Re(P (theta + D) e^{j phi}) per sample. After n
-    revolutions the error phasor has shrunk by about (1 - mu)^n."""
+    """The core against its own P: e = Re(P (theta + D) e^{j phi}) per sample. After the first
+    revolution (the mean fills) the error phasor decays as exp(-rate t)."""
     settings = HarmonicSettings(spindle_harmonics=1, tooth_harmonics=0, adaptation_s=0.2)
     law = ControllerSettings(t_sigma_s=5e-3)
     ff = HarmonicFeedforward(model, law, settings)
@@ -64,7 +66,7 @@ def test_one_harmonic_converges_to_minus_the_disturbance_on_the_model_itself(mod
     d = np.array([100.0, -50.0, 20.0, 5.0, 0.0]) * np.exp(0.7j)  # the cutting force phasor
     f = np.zeros(5)
     t_s = model.sample_time_s
-    for k in range(round(2.0 / t_s)):
+    for k in range(round(5.0 / t_s)):
         if k % 100 == 0:
             ff.set_spindle(600.0, 0)
         phi = 2 * np.pi * 10.0 * (k + 1) * t_s     # the core's phase after this sample's step
@@ -72,12 +74,29 @@ def test_one_harmonic_converges_to_minus_the_disturbance_on_the_model_itself(mod
         f = ff.update(e)
     assert f is not None
     residual = np.abs(ff.theta[0] + d).max() / np.abs(d).max()
-    mu = 0.1 / 0.2                                             # T_rev / adaptation_s
-    assert residual < 3 * (1 - mu) ** 15                       # 20 revolutions, margin
+    rate = ff.rates[0]
+    assert 0.2 < rate <= 1 / 0.2                               # the rise bound slows it
+    assert residual < 2 * np.exp(-rate * (5.0 - 0.1 - 0.05))   # minus a revolution, its lag
+    assert residual < 0.1                                      # -20 dB within 5 s
+
+
+def test_the_rates_keep_the_predicted_sensitivity_rise_within_the_bound(model):
+    law = ControllerSettings(t_sigma_s=5e-3)
+    settings = HarmonicSettings(max_sensitivity_rise_db=0.5, adaptation_s=0.05)
+    orders = np.array([1, 2, 6])
+    rates = adaptation_rates(model, law, 10.0, orders, settings)
+    assert np.all(rates < 1 / 0.05)                           # the bound, not the cap, decides
+    for m, rate in zip(orders, rates):
+        w0 = 2 * np.pi * 10.0 * m
+        grid = w0 + np.linspace(-40.0, 40.0, 161) + 0.1
+        rise = notch_change(model, law, w0, rate, 0.1, grid)
+        assert 20 * np.log10(rise.max()) <= 0.5 + 0.05
+        faster = notch_change(model, law, w0, 3 * rate, 0.1, grid)
+        assert 20 * np.log10(faster.max()) > 0.5                # and it is not far from it
 
 
 def test_silence_fades_the_feedforward_out_and_forgets_it(model):
-    settings = HarmonicSettings(silence_s=0.05, fade_s=0.1, adaptation_s=0.05)
+    settings = HarmonicSettings(silence_s=0.05, fade_s=0.1)
     ff = HarmonicFeedforward(model, ControllerSettings(), settings)
     ff.set_spindle(1200.0, 4)
     rng = np.random.default_rng(0)

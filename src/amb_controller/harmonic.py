@@ -10,21 +10,27 @@ harmonic vanishes (an LMS filter per harmonic, phase-corrected through the known
 "filtered-x" in the adaptive-control literature)::
 
     f_ff(k)      = g(k) Re( sum_m theta_m e^{j m phi_k} )                        (added to F_q)
-    E_m          = mean over the last revolution of 2 e(k) e^{-j m phi_k}
-    theta_m    <- theta_m - mu P_m^-1 E_m   once per revolution,  mu = T_rev / adaptation_s
+    E_m(k)       = mean over the last revolution of 2 e(i) e^{-j m phi_i}
+    theta_m    <- theta_m - T_S rate_m P_m^-1 E_m(k)
 
 with e = q - q_ref (the controller's input) and P_m = P(j m omega) the response of the measured
 position to a feed-forward force at that frequency through the loop the controller closes
 (`loop_response`): with the cascade's law (18)-(20) on the rigid body of the model's mass
 matrix (the observer's prediction removes the delay from the feedback path, not from the
 feed-forward), the command delay, the current loop (9) and the sensor filter T_F. With the
-exact P_m the error phasor of each harmonic decays by (1 - mu) per revolution; a phase error of
-P_m below 90 degrees still converges. The mean over a whole revolution matters: all orders are
+exact P_m the error phasor of each harmonic decays at rate_m; a phase error of P_m below 90
+degrees still converges. The mean over the last whole revolution matters: all orders are
 integer multiples of the spindle frequency, so the cross terms e^{j (m' - m) phi} of the other
-harmonics average out exactly. Updated every sample instead, the high orders (small
+harmonics average out exactly. With the raw product instead, the high orders (small
 compliance, large P_m^-1) fed back at the low ones, where the compliance is large: with
-orders 1 and 2 of the drill at T_S / mu = 0.1 s the loop diverged. The applied phasors move
-to each revolution's new value over the next revolution (no step in the force). The fade gain g goes to 0 over `fade_s` when the spindle stops
+orders 1 and 2 of the drill at rate 10/s the loop diverged.
+
+How fast: a harmonic adapting at rate r is a notch of about r rad/s in the sensitivity, and
+beside it the sensitivity rises (waterbed), most where the loop's sensitivity is high: the
+drill's 8 Hz lies on the flank of the RTP2 + 900 kg, 12 ms sensitivity peak (5.5 Hz), where
+r = 1/0.3 s raised the measured peak by 6.8 dB. `adaptation_rates` picks per harmonic the
+fastest rate up to 1 / adaptation_s whose rise `notch_change` predicts on the model within
+max_sensitivity_rise_db. The fade gain g goes to 0 over `fade_s` when the spindle stops
 (speed 0), its topic is silent for `silence_s` (counted in samples) or the feed-forward is
 switched off, and the phasors are forgotten when it reaches 0; it comes back over the same
 time. Across a speed change the phasors stay (they are forces at the spindle angle, which both
@@ -43,12 +49,16 @@ import numpy as np
 from amb_model.schema import ParamSpec
 
 __all__ = ["HARMONIC_PARAMETERS", "HarmonicFeedforward", "HarmonicParameterError",
-           "HarmonicSettings", "SpindleError", "harmonic_orders", "loop_response"]
+           "HarmonicSettings", "SpindleError", "adaptation_rates", "harmonic_orders",
+           "loop_response", "notch_change"]
 
 #: highest spindle speed accepted from the CNC (rpm)
 MAX_SPINDLE_RPM = 60_000.0
 #: most cutting edges per revolution accepted
 MAX_TEETH = 100
+#: below this spindle speed (rpm) the feed-forward stays off (a revolution's mean would need
+#: more than 2000 samples at 2 kHz)
+MIN_SPINDLE_RPM = 60.0
 
 
 class HarmonicParameterError(ValueError):
@@ -73,6 +83,8 @@ class HarmonicSettings:
     fade_s : the feed-forward fades out (and back in) over this time (s)
     force_fraction : the sum of the harmonics' amplitudes per DOF is kept within this fraction
         of the model's force limit
+    max_sensitivity_rise_db : each harmonic adapts at most as fast as keeps the sensitivity's
+        rise next to its notch within this bound on the model (`adaptation_rates`)
     """
 
     enabled: bool = True
@@ -83,6 +95,7 @@ class HarmonicSettings:
     silence_s: float = 0.25
     fade_s: float = 0.2
     force_fraction: float = 0.25
+    max_sensitivity_rise_db: float = 0.5
 
     def validated(self) -> HarmonicSettings:
         """These settings, or HarmonicParameterError naming the one refused (never clamped)."""
@@ -96,7 +109,8 @@ class HarmonicSettings:
                                              f"[{low}, {high}], got {value!r}")
         for name, low, high in (("adaptation_s", 0.005, 10.0), ("max_frequency_hz", 1.0, 500.0),
                                 ("silence_s", 0.001, 10.0), ("fade_s", 0.001, 10.0),
-                                ("force_fraction", 0.0, 1.0)):
+                                ("force_fraction", 0.0, 1.0),
+                                ("max_sensitivity_rise_db", 0.05, 6.0)):
             value = getattr(self, name)
             if (isinstance(value, bool) or not isinstance(value, (int, float, np.floating))
                     or not math.isfinite(value) or not low <= value <= high):
@@ -128,9 +142,13 @@ HARMONIC_PARAMETERS: tuple[ParamSpec, ...] = (
     ParamSpec("harmonic.tooth_harmonics", "integer", "1", "harmonics 1..N of the tooth-passing "
               "frequency z n / 60", default=_DEFAULT.tooth_harmonics, min=0, max=20,
               read_only=False),
-    ParamSpec("harmonic.adaptation_s", "double", "s", "time constant of each harmonic's "
-              "adaptation (T_S / mu); shorter adapts faster and widens the notch it puts into "
-              "the sensitivity", default=_DEFAULT.adaptation_s, min=0.005, max=10.0,
+    ParamSpec("harmonic.adaptation_s", "double", "s", "shortest time constant of a harmonic's "
+              "adaptation (T_rev / mu); near the sensitivity peak "
+              "`harmonic.max_sensitivity_rise_db` makes it slower", default=_DEFAULT.adaptation_s,
+              min=0.005, max=10.0, read_only=False),
+    ParamSpec("harmonic.max_sensitivity_rise_db", "double", "dB", "bound on the rise of the "
+              "sensitivity next to each harmonic's notch (on the loop model): sets how fast each "
+              "harmonic may adapt", default=_DEFAULT.max_sensitivity_rise_db, min=0.05, max=6.0,
               read_only=False),
     ParamSpec("harmonic.max_frequency_hz", "double", "Hz", "harmonics above this frequency are "
               "left out", default=_DEFAULT.max_frequency_hz, min=1.0, max=500.0, read_only=False),
@@ -185,6 +203,59 @@ def loop_response(model, controller_settings, omega_rad_s) -> np.ndarray:
     return sensor[:, :, None] * response
 
 
+def notch_change(model, controller_settings, omega0_rad_s: float, rate_per_s: float,
+                 revolution_s: float, omega_rad_s) -> np.ndarray:
+    """sigma_max of N(j omega) (n,): how the loop's sensitivity changes when one harmonic at
+    omega0 adapts at `rate_per_s` (S' = S N).
+
+    The adaptation is the controller ``f = K(s) e`` with, near omega0,
+    ``K = -rate (P0^-1 H(s - j w0) / (s - j w0) + conj(P0^-1) H(s + j w0) / (s + j w0))``:
+    the integrator of each phasor and ``H(d) = (1 - e^{-d T}) / (d T)`` for the mean over the
+    last revolution T; ``N = (I - P(s) K(s))^-1``.
+    """
+    omega = np.atleast_1d(np.asarray(omega_rad_s, dtype=float))
+    s = 1j * omega
+    p = loop_response(model, controller_settings, omega)
+    p0_inv = np.linalg.inv(loop_response(model, controller_settings, [omega0_rad_s])[0])
+    k = np.zeros_like(p)
+    for d, gain in ((s - 1j * omega0_rad_s, p0_inv), (s + 1j * omega0_rad_s, p0_inv.conj())):
+        d = np.where(np.abs(d) < 1e-9, 1e-9, d)     # at omega0 itself: N -> 0 (the notch)
+        x = d * revolution_s
+        h = (1.0 - np.exp(-x)) / x
+        k -= rate_per_s * gain[None] * (h / d)[:, None, None]
+    n = np.linalg.inv(np.eye(5)[None] - p @ k)
+    return np.linalg.svd(n, compute_uv=False)[:, 0]
+
+
+def adaptation_rates(model, controller_settings, spindle_hz: float, orders,
+                     settings: HarmonicSettings) -> np.ndarray:
+    """Per order (H,): the adaptation rate (1/s), at most 1/adaptation_s, that keeps
+    `notch_change` within max_sensitivity_rise_db on 80 frequencies either side of the
+    harmonic (bisection on log rate, 8 steps)."""
+    bound = 10.0 ** (settings.max_sensitivity_rise_db / 20.0)
+    rate_max = 1.0 / settings.adaptation_s
+    revolution_s = 1.0 / spindle_hz
+    rates = []
+    for m in np.asarray(orders):
+        w0 = 2.0 * np.pi * spindle_hz * m
+        offsets = np.linspace(-8.0, 8.0, 160) * rate_max
+        grid = w0 + offsets[np.abs(offsets) < 0.5 * w0]
+
+        def ok(rate, w0=w0, grid=grid):
+            return notch_change(model, controller_settings, w0, rate, revolution_s,
+                                grid).max() <= bound
+
+        if ok(rate_max):
+            rates.append(rate_max)
+            continue
+        low, high = rate_max / 1000.0, rate_max
+        for _ in range(8):
+            mid = math.sqrt(low * high)
+            low, high = (mid, high) if ok(mid) else (low, mid)
+        rates.append(low)
+    return np.array(rates)
+
+
 class HarmonicFeedforward:
     """The adaptive harmonic feed-forward, one `update` per sample (module docstring).
 
@@ -206,11 +277,13 @@ class HarmonicFeedforward:
         self.gain = 0.0                 # g, the fade
         self.orders = np.zeros(0, dtype=int)
         self.theta = np.zeros((0, 5), dtype=complex)
+        self.rates = np.zeros(0)        # adaptation rate per order (1/s)
         self._since = math.inf          # samples since the last spindle message
-        self._target = np.zeros((0, 5), dtype=complex)    # theta after the last revolution
-        self._ramp = np.zeros((0, 5), dtype=complex)      # per-sample step towards it
-        self._sum = np.zeros((0, 5), dtype=complex)       # sum of 2 e e^{-j m phi}, this turn
-        self._count = 0
+        # the last revolution of 2 e e^{-j m phi} (ring, its sum, next slot, slots filled)
+        self._ring = np.zeros((0, 0, 5), dtype=complex)
+        self._sum = np.zeros((0, 5), dtype=complex)
+        self._slot = 0
+        self._filled = 0
         self._correction = np.zeros((0, 5, 5), dtype=complex)
         self._output = np.zeros(5)
         self.set_loop(model, controller_settings)
@@ -237,7 +310,7 @@ class HarmonicFeedforward:
         self._retune()
 
     def set_loop(self, model, controller_settings) -> None:
-        """The model or the law changed: P_m again, and the force bound."""
+        """The model or the law changed: P_m and the rates again, and the force bound."""
         self._model, self._law = model, controller_settings
         self._limit = np.asarray(model.force_limit_q, dtype=float)
         self._retune()
@@ -247,19 +320,15 @@ class HarmonicFeedforward:
         if self.gain == 0.0 and not self.theta.any():
             return
         self.gain = 0.0
-        self._forget()
+        self.theta[:] = 0.0
+        self._clear_mean()
         self._output = np.zeros(5)
-
-    def _forget(self) -> None:
-        for array in (self.theta, self._target, self._ramp, self._sum):
-            array[:] = 0.0
-        self._count = 0
 
     # -- per sample --------------------------------------------------------------------------------
     @property
     def live(self) -> bool:
         """Adapting: enabled, the spindle turning, its messages not silent."""
-        return (self.settings.enabled and self.speed_rpm > 0.0 and self.orders.size > 0
+        return (self.settings.enabled and self.orders.size > 0
                 and self._since * self.sample_time_s <= self.settings.silence_s)
 
     @property
@@ -273,67 +342,76 @@ class HarmonicFeedforward:
         self._since += 1
         live = self.live
         if not live and self.gain == 0.0:
-            if self._count or self.theta.any():
-                self._forget()               # faded out: forget
+            if self._filled or self.theta.any():
+                self.theta[:] = 0.0           # faded out: forget
+                self._clear_mean()
             return None
         step = self.sample_time_s / self.settings.fade_s
         self.gain = min(1.0, self.gain + step) if live else max(0.0, self.gain - step)
-        self.phase_rad += 2.0 * math.pi * self.speed_rpm / 60.0 * self.sample_time_s
+        self.phase_rad = (self.phase_rad + 2.0 * math.pi * self.speed_rpm / 60.0
+                          * self.sample_time_s) % (2.0 * math.pi)
         rotor = np.exp(1j * self.orders * self.phase_rad)                      # e^{j m phi}
         if live:
-            e = np.asarray(error_q, dtype=float)
-            self._sum += 2.0 * e[None, :] * rotor.conj()[:, None]              # (H, 5)
-            self._count += 1
-            self.theta += self._ramp
-        else:
-            self._sum[:] = 0.0
-            self._count = 0
-        if self.phase_rad >= 2.0 * math.pi:   # a revolution completed
-            self.phase_rad -= 2.0 * math.pi
-            if self._count:
-                self._adapt()
+            self._adapt(np.asarray(error_q, dtype=float), rotor)
+        elif self._filled:
+            self._clear_mean()
         self._output = self.gain * (self.theta * rotor[:, None]).real.sum(axis=0)
         return self._output
 
-    def _adapt(self) -> None:
-        """theta_m <- theta_m - mu P_m^-1 E_m, applied over the next revolution."""
-        samples = self._count
-        mu = min(0.5, samples * self.sample_time_s / self.settings.adaptation_s)
-        mean = self._sum / samples
-        self._target = self._target - mu * np.einsum("hij,hj->hi", self._correction, mean)
-        self._bound()
-        self._ramp = (self._target - self.theta) / samples
-        self._sum[:] = 0.0
-        self._count = 0
-
     # -- internals ---------------------------------------------------------------------------------
+    def _adapt(self, e: np.ndarray, rotor: np.ndarray) -> None:
+        """E_m = mean of 2 e e^{-j m phi} over the last revolution; once a whole revolution is
+        in, theta_m <- theta_m - T_S rate_m P_m^-1 E_m every sample."""
+        demodulated = 2.0 * e[None, :] * rotor.conj()[:, None]                 # (H, 5)
+        ring = self._ring
+        self._sum += demodulated - ring[self._slot]
+        ring[self._slot] = demodulated
+        self._slot = (self._slot + 1) % ring.shape[0]
+        if self._filled < ring.shape[0]:
+            self._filled += 1
+            return
+        mean = self._sum / ring.shape[0]
+        mu = (self.sample_time_s * self.rates)[:, None]
+        self.theta -= mu * np.einsum("hij,hj->hi", self._correction, mean)
+        self._bound()
+
+    def _clear_mean(self) -> None:
+        self._ring[:] = 0.0
+        self._sum[:] = 0.0
+        self._slot = self._filled = 0
+
     def _retune(self) -> None:
-        """Orders and P_m^-1 for the present speed, teeth and settings; phasors of the orders
-        that stay are kept."""
+        """Orders, P_m^-1, the rates and the revolution's ring for the present speed, teeth and
+        settings; phasors of the orders that stay are kept."""
         settings = self.settings
-        orders = harmonic_orders(self.teeth, settings)
         spindle_hz = self.speed_rpm / 60.0
+        orders = harmonic_orders(self.teeth, settings)
+        if spindle_hz < MIN_SPINDLE_RPM / 60.0:
+            orders = orders[:0]
         orders = orders[orders * spindle_hz <= settings.max_frequency_hz]
         theta = np.zeros((orders.size, 5), dtype=complex)
-        target = theta.copy()
         for i, m in enumerate(orders):
             old = np.flatnonzero(self.orders == m)
             if old.size:
-                theta[i], target[i] = self.theta[old[0]], self._target[old[0]]
-        self.orders, self.theta, self._target = orders, theta, target
-        self._ramp = np.zeros_like(theta)
-        self._sum = np.zeros_like(theta)
-        self._count = 0
-        if orders.size and spindle_hz > 0.0:
+                theta[i] = self.theta[old[0]]
+        self.orders, self.theta = orders, theta
+        if orders.size:
             omega = 2.0 * np.pi * spindle_hz * orders
             self._correction = np.linalg.inv(loop_response(self._model, self._law, omega))
+            self.rates = adaptation_rates(self._model, self._law, spindle_hz, orders, settings)
+            samples = max(1, round(1.0 / (spindle_hz * self.sample_time_s)))
         else:
-            self._correction = np.zeros((orders.size, 5, 5), dtype=complex)
+            self._correction = np.zeros((0, 5, 5), dtype=complex)
+            self.rates = np.zeros(0)
+            samples = 1
+        self._ring = np.zeros((samples, orders.size, 5), dtype=complex)
+        self._sum = np.zeros((orders.size, 5), dtype=complex)
+        self._slot = self._filled = 0
 
     def _bound(self) -> None:
-        """The target's amplitudes summed per DOF within force_fraction of the force limit."""
+        """The amplitudes summed per DOF within force_fraction of the force limit."""
         limit = self.settings.force_fraction * self._limit
-        total = np.abs(self._target).sum(axis=0)
+        total = np.abs(self.theta).sum(axis=0)
         over = total > limit
         if over.any():
-            self._target[:, over] *= limit[over] / total[over]
+            self.theta[:, over] *= limit[over] / total[over]
