@@ -19,6 +19,7 @@ import sys
 
 from amb_analysis.cli import add_parsers as add_analysis_parsers
 from amb_controller.parameters import ESTIMATORS, MODES, SLIDING_LAWS, STIFFNESS_COMPENSATIONS
+from amb_loop.machining import MACHINING_CASES, machining_summary
 from amb_loop.sim import (
     AXES,
     DEFAULT_CONFIG,
@@ -59,7 +60,8 @@ def add_sim_parser(subparsers) -> None:
                    help="default: with a reference step half the duration, else --ref-step-at")
     p.add_argument("--added-mass", type=float, default=0.0, metavar="KG",
                    help="workpiece the plant carries while the controller keeps the nominal model")
-    p.add_argument("--duration", type=float, default=0.3, metavar="S")
+    p.add_argument("--duration", type=float, default=None, metavar="S",
+                   help="default 0.3 s; with --machining the case's (8 s drilling, 5 s milling)")
     p.add_argument("--plant", choices=PLANTS, default="full",
                    help="full: nonlinear force law, current loops, sensor filter, delay, noise; "
                         "ideal: the paper's (16), linear force law and allocation, no small "
@@ -87,10 +89,38 @@ def add_sim_parser(subparsers) -> None:
                         "dropout:S2:0.1:-5e-4; the summary adds the detection delay and the "
                         "excursion against the same run without the fault")
     p.add_argument("--csv", default=None, metavar="FILE", help="write the time series")
+    p.add_argument("--machining", choices=sorted(MACHINING_CASES), default=None,
+                   help="periodic cutting forces with the CNC's spindle messages (drilling: Fig. "
+                        "14, RTP2 + 900 kg, 12 ms; milling: RTP1, 5 ms, 600 rpm, 6 teeth) and the "
+                        "harmonic feed-forward; the summary gives the displacement at each "
+                        "harmonic against the cascade alone (attenuation_db); --config, --mode, "
+                        "--t-sigma and the steps do not apply")
+    p.add_argument("--no-harmonic-ff", action="store_true",
+                   help="with --machining: no spindle messages (the cascade alone)")
+    p.add_argument("--spindle-silent-at", type=float, default=None, metavar="S",
+                   help="with --machining: the spindle messages stop at S (the cut goes on)")
+    p.add_argument("--spindle-change-at", type=float, default=None, metavar="S",
+                   help="with --machining: the spindle speed changes at S by --spindle-factor")
+    p.add_argument("--spindle-factor", type=float, default=1.2, metavar="F")
     p.set_defaults(func=_run_sim)
 
 
+def _run_machining(args) -> int:
+    summary = machining_summary(args.machining, seed=args.seed, duration_s=args.duration,
+                                feedforward=not args.no_harmonic_ff,
+                                change_at_s=args.spindle_change_at,
+                                speed_factor=args.spindle_factor,
+                                silent_at_s=args.spindle_silent_at)
+    json.dump(summary, sys.stdout, indent=2)
+    sys.stdout.write("\n")
+    return EXIT_CODES[summary["outcome"]]
+
+
 def _run_sim(args) -> int:
+    if args.machining is not None:
+        return _run_machining(args)
+    if args.duration is None:
+        args.duration = 0.3
     switch_at = args.switch_at
     if switch_at is None and (args.switch_mode or args.t_sigma_change):
         switch_at = args.duration / 2

@@ -33,7 +33,11 @@ from . import sim
 from .closed_loop import LoopRecord
 
 __all__ = ["MACHINING_CASES", "MachiningCase", "MachiningRun", "attenuation_db",
-           "harmonic_amplitudes", "noise_floor", "run_machining"]
+           "harmonic_amplitudes", "machining_summary", "noise_floor", "run_machining"]
+
+#: default run length and start of the measured window per case (s): the slowest harmonic
+#: adapts in about 2 s on the drill, 0.9 s on the mill's tooth passing
+DEFAULT_RUNS = {"drilling": (8.0, 5.0), "milling": (5.0, 3.0)}
 
 
 @dataclass(frozen=True)
@@ -146,3 +150,33 @@ def attenuation_db(cascade: MachiningRun, feedforward: MachiningRun, t0_s: float
             "db": 20.0 * np.log10(b / a), "above_floor_db": 20.0 * np.log10(a / floor),
             "floor": floor}
 
+
+
+def machining_summary(case: str = "drilling", *, seed: int = 0, duration_s: float | None = None,
+                      feedforward: bool = True, change_at_s: float | None = None,
+                      speed_factor: float = 1.0, silent_at_s: float | None = None) -> dict:
+    """`amb sim --machining`: the run and the cascade alone with the same noise; per order and
+    DOF the amplitudes (m, rad), the attenuation (dB) and the cascade's line above its noise
+    floor (dB) over the last `DEFAULT_RUNS` window (the last 40 % of a run of another length);
+    outcome as `amb_loop.sim.classify`."""
+    default_duration, default_t0 = DEFAULT_RUNS[case]
+    duration = default_duration if duration_s is None else float(duration_s)
+    t0 = default_t0 if duration_s is None else 0.6 * duration
+    options = {"seed": seed, "duration_s": duration, "change_at_s": change_at_s,
+               "speed_factor": speed_factor, "silent_at_s": silent_at_s}
+    run = run_machining(case, feedforward=feedforward, **options)
+    cascade = run_machining(case, feedforward=False, **options)
+    result = attenuation_db(cascade, run, t0, duration)
+    model = MACHINING_CASES[case].model()
+    record = run.record
+    outcome = sim.classify(record.q, np.abs(record.q - record.q_ref), record.contact,
+                           model.clearance_q_m)
+    return {"machining": case, "seed": seed, "duration_s": duration, "window_s": [t0, duration],
+            "harmonic_feedforward": feedforward, "spindle_hz": run.spindle_hz,
+            "orders": result["orders"], "outcome": outcome, "contact": bool(record.contact.any()),
+            "amplitude": result["feedforward"].tolist(),
+            "amplitude_cascade": result["cascade"].tolist(),
+            "attenuation_db": result["db"].tolist(),
+            "above_floor_db": result["above_floor_db"].tolist(),
+            "peak_displacement": np.abs(record.q).max(axis=0).tolist(),
+            "peak_displacement_cascade": np.abs(cascade.record.q).max(axis=0).tolist()}

@@ -1,0 +1,102 @@
+"""The harmonic feed-forward in the node graph (lockstep, real rclpy nodes in one process): a CNC
+probe publishes the milling force on plant_sim/disturbance every sample and the spindle speed
+on controller/spindle at 20 Hz; the controller cancels the tooth-passing harmonic, and fades
+out when the spindle topic goes silent."""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+from graph_harness import Graph
+from std_msgs.msg import Float64MultiArray
+
+from amb_controller.supervisor import MachineState
+from amb_loop.machining import MACHINING_CASES
+from amb_msgs_py import DISTURBANCE, POSITION, SPINDLE
+from amb_ros.common import CONTROL_QOS
+from amb_ros.executor import FastPathGroup
+
+
+class Cnc:
+    """Cuts with the mill from its first position sample on; spindle messages every 100
+    samples while `announcing`."""
+
+    def __init__(self, graph: Graph):
+        self.case = MACHINING_CASES["milling"]
+        self.t_s = graph.plant_node.model.sample_time_s
+        self.k0 = None
+        self.announcing = True
+        self.seq: list[int] = []
+        self.q: list[np.ndarray] = []
+        self._force = graph.probe.create_publisher(Float64MultiArray, "plant_sim/disturbance",
+                                                   CONTROL_QOS)
+        self._spindle = graph.probe.create_publisher(Float64MultiArray, "controller/spindle",
+                                                     CONTROL_QOS)
+        graph.probe.create_subscription(Float64MultiArray, "sensors/position", self.on_position,
+                                        CONTROL_QOS, callback_group=FastPathGroup(), raw=True)
+
+    def on_position(self, msg: bytes) -> None:
+        sample = POSITION.unpack_serialized(msg)
+        if self.k0 is None:
+            self.k0 = sample.seq
+        k = sample.seq - self.k0
+        header = (sample.seq, sample.t_sample, time.time())
+        self._force.publish(DISTURBANCE.serialize(self.case.process.force_q(k * self.t_s),
+                                                  *header))
+        if self.announcing and k % 100 == 0:
+            self._spindle.publish(SPINDLE.serialize(
+                np.array([self.case.speed_rpm, self.case.teeth], dtype=float), *header))
+        self.seq.append(sample.seq)
+        self.q.append(sample.values[:5].copy())
+
+    def line(self, k_from: int, k_to: int, hz: float) -> tuple[np.ndarray, np.ndarray]:
+        """Amplitude (5,) of the measured q at hz over samples [k_from, k_to) of the cut, and
+        the mean of the lines 1..3 bins either side (the noise next to it)."""
+        seq = np.array(self.seq) - self.k0
+        sel = (seq >= k_from) & (seq < k_to)
+        t, q = seq[sel] * self.t_s, np.array(self.q)[sel]
+        bin_hz = 1.0 / ((k_to - k_from) * self.t_s)
+
+        def amplitude(f):
+            return np.abs(2.0 * np.mean(q * np.exp(-2j * np.pi * f * t)[:, None], axis=0))
+
+        floor = np.mean([amplitude(hz + j * bin_hz) for j in (-3, -2, -1, 1, 2, 3)], axis=0)
+        return amplitude(hz), floor
+
+
+def test_the_graph_cancels_the_tooth_passing_harmonic_and_fades_out_in_silence(rtp1_config,
+                                                                               tmp_path):
+    g = Graph(rtp1_config, initial_state="levitating", record_dir=tmp_path)
+    try:
+        g.run_until(lambda: g.controller.side.state is MachineState.READY, 60)
+        assert all(r.successful for r in g.set_controller_parameters(
+            **{"harmonic.enabled": False}))
+        cnc = Cnc(g)
+        tooth_hz = cnc.case.speed_rpm / 60.0 * cnc.case.teeth
+        per_s = round(1.0 / cnc.t_s)
+        g.run_samples(round(1.5 * per_s), timeout_s=120)
+        cascade, floor = cnc.line(round(0.5 * per_s), round(1.5 * per_s), tooth_hz)
+        assert g.controller.side.harmonic.gain == 0.0        # off: the cascade alone
+        measurable = cascade >= 20 * floor                    # 26 dB above the noise
+        assert measurable.sum() >= 2, (cascade, floor)
+
+        assert all(r.successful for r in g.set_controller_parameters(
+            **{"harmonic.enabled": True}))
+        g.run_samples(round(3.5 * per_s), timeout_s=240)
+        ff, _ = cnc.line(round(4.0 * per_s), round(5.0 * per_s), tooth_hz)
+        attenuation_db = 20 * np.log10(ff[measurable] / cascade[measurable])
+        assert np.all(attenuation_db <= -20.0), attenuation_db
+        assert g.controller.side.state is MachineState.READY
+        assert any(kind == "spindle" for _, kind, _ in g.controller.side.input_log)
+
+        cnc.announcing = False                                # the spindle topic goes silent
+        g.run_samples(round(1.6 * per_s), timeout_s=120)
+        harmonic = g.controller.side.harmonic
+        assert harmonic.gain == 0.0 and not harmonic.theta.any()
+        silent, _ = cnc.line(round(5.6 * per_s), round(6.6 * per_s), tooth_hz)
+        back_db = 20 * np.log10(silent[measurable] / cascade[measurable])
+        assert np.all(np.abs(back_db) <= 3.0), back_db       # the cascade's motion again
+        assert g.controller.side.state is MachineState.READY
+    finally:
+        g.close()
