@@ -5,9 +5,12 @@ silent spindle topic do no harm. The README's figures come from `amb_loop.machin
 
 from __future__ import annotations
 
+import json
+
 import numpy as np
 import pytest
 
+from amb_bringup import cli
 from amb_loop.machining import attenuation_db, harmonic_amplitudes, run_machining
 
 #: (case, run length, start of the measured window): the slowest harmonic's adaptation time
@@ -78,3 +81,15 @@ def test_a_speed_change_does_no_harm_and_the_new_harmonics_are_cancelled_again(c
     measurable = result["above_floor_db"] >= 20.0
     assert measurable.any()
     assert np.all(result["db"][measurable] <= -10.0), (result["orders"], result["db"])
+
+
+def test_amb_sim_machining_prints_the_attenuation_per_harmonic(capsys):
+    status = cli.main(["sim", "--machining", "milling", "--duration", "1.5", "--seed", "3"])
+    summary = json.loads(capsys.readouterr().out)
+    assert status == 0 and summary["outcome"] == "stable" and not summary["contact"]
+    assert summary["orders"] == [1, 2, 6, 12] and summary["spindle_hz"] == 10.0
+    tooth = summary["orders"].index(6)
+    cascade = np.array(summary["amplitude_cascade"][tooth])
+    j = int(np.argmax(cascade))                     # the largest line of the tooth passing
+    assert summary["attenuation_db"][tooth][j] < -6.0   # on its way down after 1.5 s
+    assert cli.main(["sim", "--machining", "milling", "--spindle-factor", "0"]) == 2
