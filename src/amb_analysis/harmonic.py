@@ -35,9 +35,10 @@ __all__ = ["attenuation_over_seeds", "sensitivity_with_spindle"]
 
 def attenuation_over_seeds(case: str, seeds=range(10), excited_db: float = 20.0) -> dict:
     """Per order and DOF over the seeds: the cascade's median amplitude, the worst (largest)
-    attenuation in dB of the lines excited in every seed, and the peak |q| ratio."""
+    attenuation in dB of the lines excited in every seed, and per DOF the largest ratios of
+    peak |q| and of the RMS over the window (feed-forward / cascade)."""
     duration, t0 = DEFAULT_RUNS[case]
-    results, peaks = [], []
+    results, peaks, rms = [], [], []
     for seed in seeds:
         cascade = run_machining(case, seed=seed, duration_s=duration, feedforward=False)
         ff = run_machining(case, seed=seed, duration_s=duration)
@@ -45,6 +46,8 @@ def attenuation_over_seeds(case: str, seeds=range(10), excited_db: float = 20.0)
         late = cascade.record.t >= t0
         peaks.append(np.abs(ff.record.q[late]).max(axis=0)
                      / np.abs(cascade.record.q[late]).max(axis=0))
+        rms.append(np.sqrt(np.mean(ff.record.q[late] ** 2, axis=0)
+                           / np.mean(cascade.record.q[late] ** 2, axis=0)))
     above = np.array([r["above_floor_db"] for r in results])
     db = np.array([r["db"] for r in results])
     excited = np.all(above >= excited_db, axis=0)
@@ -56,7 +59,8 @@ def attenuation_over_seeds(case: str, seeds=range(10), excited_db: float = 20.0)
             "attenuation_worst_db": db.max(axis=0).tolist(),
             "attenuation_median_db": np.median(db, axis=0).tolist(),
             "worst_excited_db": float(db.max(axis=0)[excited].max()),
-            "peak_ratio_max": np.max(peaks, axis=0).tolist()}
+            "peak_ratio_max": np.max(peaks, axis=0).tolist(),
+            "rms_ratio_max": np.max(rms, axis=0).tolist()}
 
 
 def sensitivity_with_spindle(case: str, axis: str, f_max_hz: float, seed: int = 0,
