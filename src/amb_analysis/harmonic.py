@@ -20,6 +20,7 @@ import json
 
 import numpy as np
 
+from amb_controller.harmonic import HarmonicSettings
 from amb_controller.parameters import ControllerSettings
 from amb_loop import sim
 from amb_loop.machining import (
@@ -64,9 +65,10 @@ def attenuation_over_seeds(case: str, seeds=range(10), excited_db: float = 20.0)
 
 
 def sensitivity_with_spindle(case: str, axis: str, f_max_hz: float, seed: int = 0,
-                             transient_s: float = 6.0) -> dict:
+                             transient_s: float = 6.0,
+                             harmonic: HarmonicSettings | None = None) -> dict:
     """Peak of |S| of `axis` (1 Hz .. f_max_hz, 0.25 Hz lines) for the cascade alone and with
-    the feed-forward while the spindle of `case` turns."""
+    the feed-forward (`harmonic` settings) while the spindle of `case` turns."""
     spec = MACHINING_CASES[case]
     model = spec.model()
     j = sim.AXES.index(axis)
@@ -86,7 +88,7 @@ def sensitivity_with_spindle(case: str, axis: str, f_max_hz: float, seed: int = 
                        if spindle_on else None)
             record, _ = sim.run_signals(model, n_samples=n, settings=settings, seed=seed,
                                         settle_s=0.05 + 25.0 * spec.t_sigma_s, q_inject=q_inject,
-                                        spindle=spindle)
+                                        spindle=spindle, harmonic_settings=harmonic)
             return record.q_controller[:, j:j + 1]
 
         frf = measure_matrix(run, excitation, n_periods=2,
@@ -111,11 +113,15 @@ def main(argv=None) -> int:
     s.add_argument("--case", choices=sorted(MACHINING_CASES), default="drilling")
     s.add_argument("--axis", choices=sim.AXES, default="dy")
     s.add_argument("--f-max", type=float, default=80.0, metavar="HZ")
+    s.add_argument("--max-rise-db", type=float, default=None, metavar="DB",
+                   help="harmonic.max_sensitivity_rise_db (default: the parameter's)")
     args = parser.parse_args(argv)
     if args.what == "attenuation":
         result = attenuation_over_seeds(args.case, range(args.seeds))
     else:
-        result = sensitivity_with_spindle(args.case, args.axis, args.f_max)
+        harmonic = (None if args.max_rise_db is None
+                    else HarmonicSettings(max_sensitivity_rise_db=args.max_rise_db))
+        result = sensitivity_with_spindle(args.case, args.axis, args.f_max, harmonic=harmonic)
     print(json.dumps(result, indent=1))
     return 0
 

@@ -76,7 +76,7 @@ class HarmonicSettings:
     enabled : adapt and add the feed-forward while the spindle turns
     spindle_harmonics : N_s, harmonics 1..N_s of the spindle frequency
     tooth_harmonics : N_t, harmonics 1..N_t of the tooth-passing frequency z n / 60
-    adaptation_s : time constant of each harmonic's adaptation, T_S / mu (s)
+    adaptation_s : shortest time constant of a harmonic's adaptation, 1 / rate (s)
     max_frequency_hz : harmonics above it are left out (the loop model's phase is uncertain
         there and the displacement of the mass line is small)
     silence_s : no spindle message for this long (counted in samples): fade out
@@ -143,7 +143,7 @@ HARMONIC_PARAMETERS: tuple[ParamSpec, ...] = (
               "frequency z n / 60", default=_DEFAULT.tooth_harmonics, min=0, max=20,
               read_only=False),
     ParamSpec("harmonic.adaptation_s", "double", "s", "shortest time constant of a harmonic's "
-              "adaptation (T_rev / mu); near the sensitivity peak "
+              "adaptation (1 / rate); near the sensitivity peak "
               "`harmonic.max_sensitivity_rise_db` makes it slower", default=_DEFAULT.adaptation_s,
               min=0.005, max=10.0, read_only=False),
     ParamSpec("harmonic.max_sensitivity_rise_db", "double", "dB", "bound on the rise of the "
