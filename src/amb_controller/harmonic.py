@@ -27,8 +27,8 @@ orders 1 and 2 of the drill at rate 10/s the loop diverged.
 
 How fast: a harmonic adapting at rate r is a notch of about r rad/s in the sensitivity, and
 beside it the sensitivity rises (waterbed), most where the loop's sensitivity is high: the
-drill's 8 Hz lies on the flank of the RTP2 + 900 kg, 12 ms sensitivity peak (5.5 Hz), where
-r = 1/0.3 s raised the measured peak by 6.8 dB. `adaptation_rates` picks per harmonic the
+drill's 8 Hz lies on the flank of the RTP2 + 900 kg, 12 ms sensitivity peak (6.5 Hz), where
+time constants of 0.1-0.2 s raised the measured peak by 7.4 dB (README). `adaptation_rates` picks per harmonic the
 fastest rate up to 1 / adaptation_s whose rise `notch_change` predicts on the model within
 max_sensitivity_rise_db. The fade gain g goes to 0 over `fade_s` when the spindle stops
 (speed 0), its topic is silent for `silence_s` (counted in samples) or the feed-forward is
