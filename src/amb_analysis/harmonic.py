@@ -113,6 +113,7 @@ def main(argv=None) -> int:
     s.add_argument("--case", choices=sorted(MACHINING_CASES), default="drilling")
     s.add_argument("--axis", choices=sim.AXES, default="dy")
     s.add_argument("--f-max", type=float, default=80.0, metavar="HZ")
+    s.add_argument("--seed", type=int, default=0)
     s.add_argument("--max-rise-db", type=float, default=None, metavar="DB",
                    help="harmonic.max_sensitivity_rise_db (default: the parameter's)")
     args = parser.parse_args(argv)
@@ -121,7 +122,8 @@ def main(argv=None) -> int:
     else:
         harmonic = (None if args.max_rise_db is None
                     else HarmonicSettings(max_sensitivity_rise_db=args.max_rise_db))
-        result = sensitivity_with_spindle(args.case, args.axis, args.f_max, harmonic=harmonic)
+        result = sensitivity_with_spindle(args.case, args.axis, args.f_max, seed=args.seed,
+                                          harmonic=harmonic)
     print(json.dumps(result, indent=1))
     return 0
 
