@@ -137,4 +137,5 @@ def test_a_repaired_sensor_is_taken_back_with_the_table_down(levitating):
     assert g.trigger("reset_fault").success
     assert g.trigger("levitate").success
     g.run_until(lambda: g.controller.side.state is MachineState.READY, 60)
-    assert not g.sensors.health.degraded and states[-1]["ready"] == 1.0
+    g.run_until(lambda: states[-1]["ready"] == 1.0, 10)    # the CNC's copy of it
+    assert not g.sensors.health.degraded and states[-1]["degraded"] == 0.0
