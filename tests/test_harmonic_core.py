@@ -4,6 +4,7 @@ fade, bad input."""
 from __future__ import annotations
 
 import math
+import pickle
 
 import numpy as np
 import pytest
@@ -18,6 +19,7 @@ from amb_controller.harmonic import (
     harmonic_orders,
     loop_response,
     notch_change,
+    plan_tuning,
 )
 from amb_controller.parameters import ControllerSettings
 from amb_model import load_table
@@ -155,3 +157,27 @@ def test_parameters_round_trip_through_the_settings():
     assert changed.adaptation_s == 0.5 and changed.tooth_harmonics == 3
     for spec in HARMONIC_PARAMETERS:
         assert not spec.read_only and spec.description
+
+
+def test_a_deferred_retune_waits_for_its_install_and_gives_the_same_tuning():
+    """Deferred (a realtime node): a speed change only asks for the retune (`pending`, the
+    arguments of `plan_tuning`, picklable for a worker process) and the present tuning stays;
+    installing plan_tuning(*pending) gives what the immediate retune gives."""
+    model = load_table(config_path("rtp1"))
+    law = ControllerSettings().validated(model)
+    now = HarmonicFeedforward(model, law)
+    later = HarmonicFeedforward(model, law, deferred=True)
+    now.set_spindle(600.0, 6)
+    later.set_spindle(600.0, 6)
+    assert later.orders.size == 0 and later.pending is not None and not later.live
+    request = pickle.loads(pickle.dumps(later.pending))      # as a worker process gets it
+    later.install(plan_tuning(*request))
+    assert later.pending is None
+    np.testing.assert_array_equal(later.orders, now.orders)
+    np.testing.assert_allclose(later.rates, now.rates, rtol=1e-12)
+    # a newer request replaces an older one; the older's tuning does not clear it
+    later.set_spindle(720.0, 6)
+    old = later.pending
+    later.set_spindle(480.0, 6)
+    later.install(plan_tuning(*old))
+    assert later.pending is not None and later.pending[3:] == (480.0, 6)

@@ -1,7 +1,8 @@
 """The harmonic feed-forward in the node graph (lockstep, real rclpy nodes in one process): a CNC
 probe publishes the milling force on plant_sim/disturbance every sample and the spindle speed
 on controller/spindle at 20 Hz; the controller cancels the tooth-passing harmonic, and fades
-out when the spindle topic goes silent."""
+out when the spindle topic goes silent; in realtime the retune is computed in the controller's
+worker process and installed between samples."""
 
 from __future__ import annotations
 
@@ -11,6 +12,7 @@ import numpy as np
 from graph_harness import Graph
 from std_msgs.msg import Float64MultiArray
 
+from amb_controller.harmonic import HarmonicFeedforward
 from amb_controller.supervisor import MachineState
 from amb_loop.machining import MACHINING_CASES
 from amb_msgs_py import DISTURBANCE, POSITION, SPINDLE
@@ -98,5 +100,31 @@ def test_the_graph_cancels_the_tooth_passing_harmonic_and_fades_out_in_silence(r
         back_db = 20 * np.log10(silent[measurable] / cascade[measurable])
         assert np.all(np.abs(back_db) <= 3.0), back_db       # the cascade's motion again
         assert g.controller.side.state is MachineState.READY
+    finally:
+        g.close()
+
+
+def test_in_realtime_a_retune_is_computed_in_a_worker_and_installed_between_samples(
+        rtp1_config, tmp_path):
+    """Realtime (in one process, paced at T_S): a spindle message only asks for the retune;
+    the controller node computes it in its worker process and installs it a later sample
+    (input log: `spindle` at one seq, `harmonic_tuning` at a later one), with the tuning the
+    immediate computation gives."""
+    g = Graph(rtp1_config, timing="realtime", record_dir=tmp_path)
+    try:
+        g.loop.set_periodic(g.plant_node.sample_time_s, g.plant_node.tick)
+        side = g.controller.side
+        g.run_until(lambda: side.state is MachineState.READY, 60)
+        spindle = g.probe.create_publisher(Float64MultiArray, "controller/spindle", CONTROL_QOS)
+        g.run_until(lambda: spindle.get_subscription_count() > 0, 10)
+        spindle.publish(SPINDLE.serialize(np.array([600.0, 6.0]), g.k, 0.0, 0.0))
+        g.run_until(lambda: side.harmonic.orders.size > 0, 60)
+        kinds = {kind: seq for seq, kind, _ in side.input_log}
+        assert kinds["harmonic_tuning"] > kinds["spindle"], kinds
+        immediate = HarmonicFeedforward(side.model, side.settings, side.harmonic.settings)
+        immediate.set_spindle(600.0, 6)
+        np.testing.assert_array_equal(side.harmonic.orders, immediate.orders)
+        np.testing.assert_allclose(side.harmonic.rates, immediate.rates, rtol=1e-12)
+        assert side.state is MachineState.READY
     finally:
         g.close()

@@ -41,7 +41,7 @@ from amb_model.force_law import force_increment_range
 from amb_msgs_py.sequence import Arrival, SequenceMonitor
 
 from .core import Controller
-from .harmonic import HarmonicFeedforward, HarmonicSettings
+from .harmonic import HarmonicFeedforward, HarmonicSettings, HarmonicTuning
 from .parameters import ControllerSettings
 from .supervisor import MachineState, Supervisor, SupervisorOutput, SupervisorSettings
 from .trajectory import SetpointError
@@ -111,6 +111,10 @@ class ControllerSide:
     degraded_ready_zone : {"A", "B", "C", "D"}
         While degraded, the worst vibration zone (ISO 14839-2 manner, `VibrationMonitor`) in
         which the table may be ready for machining.
+    harmonic_deferred : bool
+        The feed-forward's retunes are asked for and installed by the owner
+        (`install_harmonic`) instead of computed at once (`HarmonicFeedforward`, deferred):
+        a realtime node, whose samples must not wait for them.
     harmonic_settings : HarmonicSettings, optional
         The adaptive feed-forward of periodic machining forces (`amb_controller.harmonic`),
         driven by `set_spindle`.
@@ -122,7 +126,8 @@ class ControllerSide:
                  vibration_window_s: float = 0.2, max_missed_samples: int = 4,
                  sample_time_s: float | None = None, f_hold_q=None, trips: bool = True,
                  degraded_ready_zone: str = "A",
-                 harmonic_settings: HarmonicSettings | None = None):
+                 harmonic_settings: HarmonicSettings | None = None,
+                 harmonic_deferred: bool = False):
         if initial_state not in INITIAL_STATES:
             raise ValueError(f"initial_state: expected one of {', '.join(INITIAL_STATES)}, "
                              f"got {initial_state!r}")
@@ -135,7 +140,8 @@ class ControllerSide:
         self.settings = (settings or ControllerSettings()).validated(model)
         self.controller = Controller(model, self.settings, sample_time_s=sample_time_s)
         self.supervisor = Supervisor(model, supervisor_settings, trips=trips)
-        self.harmonic = HarmonicFeedforward(model, self.settings, harmonic_settings)
+        self.harmonic = HarmonicFeedforward(model, self.settings, harmonic_settings,
+                                            deferred=harmonic_deferred)
         self.vibration = VibrationMonitor(model.sample_time_s, vibration_window_s,
                                           model.clearance_q_m)
         self.reference_shaping = bool(reference_shaping)
@@ -228,6 +234,12 @@ class ControllerSide:
         self.harmonic.set_spindle(speed_rpm, teeth)
         self._log("spindle", (float(speed_rpm), int(teeth)))
 
+    def install_harmonic(self, tuning: HarmonicTuning) -> None:
+        """A retune computed away from the sample path (`amb_controller.harmonic.plan_tuning`
+        of `harmonic.pending`), from the next sample."""
+        self.harmonic.install(tuning)
+        self._log("harmonic_tuning", tuning)
+
     def apply_harmonic(self, settings: HarmonicSettings) -> None:
         """New harmonic feed-forward settings (validated here), from the next sample."""
         self.harmonic.apply(settings)
@@ -290,6 +302,8 @@ class ControllerSide:
             self.set_spindle(*value)
         elif kind == "harmonic":
             self.apply_harmonic(value)
+        elif kind == "harmonic_tuning":
+            self.install_harmonic(value)
         else:
             raise ValueError(f"replay: unknown input kind {kind!r}")
 

@@ -49,8 +49,8 @@ import numpy as np
 from amb_model.schema import ParamSpec
 
 __all__ = ["HARMONIC_PARAMETERS", "HarmonicFeedforward", "HarmonicParameterError",
-           "HarmonicSettings", "SpindleError", "adaptation_rates", "harmonic_orders",
-           "loop_response", "notch_change"]
+           "HarmonicSettings", "HarmonicTuning", "SpindleError", "adaptation_rates",
+           "harmonic_orders", "loop_response", "notch_change", "plan_tuning"]
 
 #: highest spindle speed accepted from the CNC (rpm)
 MAX_SPINDLE_RPM = 60_000.0
@@ -256,6 +256,39 @@ def adaptation_rates(model, controller_settings, spindle_hz: float, orders,
     return np.array(rates)
 
 
+@dataclass(frozen=True)
+class HarmonicTuning:
+    """What a speed, teeth, settings and loop give (`plan_tuning`): the orders m (H,), the
+    phase correction P_m^-1 (H, 5, 5), the adaptation rates (H,) (1/s) and the samples of one
+    revolution (the mean's ring)."""
+
+    key: tuple
+    orders: np.ndarray
+    correction: np.ndarray
+    rates: np.ndarray
+    ring_samples: int
+
+
+def plan_tuning(model, controller_settings, settings: HarmonicSettings, speed_rpm: float,
+                teeth: int) -> HarmonicTuning:
+    """The expensive part of a retune (the loop at the harmonics and `adaptation_rates`: tens
+    to hundreds of ms), a pure function of its arguments, so that a node can compute it away
+    from the sample path (`HarmonicFeedforward(deferred=True)`)."""
+    spindle_hz = speed_rpm / 60.0
+    orders = harmonic_orders(teeth, settings)
+    if spindle_hz < MIN_SPINDLE_RPM / 60.0:
+        orders = orders[:0]
+    orders = orders[orders * spindle_hz <= settings.max_frequency_hz]
+    key = (speed_rpm, teeth)
+    if not orders.size:
+        return HarmonicTuning(key, orders, np.zeros((0, 5, 5), dtype=complex), np.zeros(0), 1)
+    omega = 2.0 * np.pi * spindle_hz * orders
+    return HarmonicTuning(
+        key, orders, np.linalg.inv(loop_response(model, controller_settings, omega)),
+        adaptation_rates(model, controller_settings, spindle_hz, orders, settings),
+        max(1, round(1.0 / (spindle_hz * model.sample_time_s))))
+
+
 class HarmonicFeedforward:
     """The adaptive harmonic feed-forward, one `update` per sample (module docstring).
 
@@ -266,9 +299,17 @@ class HarmonicFeedforward:
     controller_settings : ControllerSettings
         The law whose closed loop phase-corrects the adaptation (`loop_response`).
     settings : HarmonicSettings, optional
+    deferred : bool
+        False: a retune (new speed, teeth, settings or loop) is computed at once. True: it is
+        only asked for (`pending`, the arguments of `plan_tuning`) and the present tuning stays
+        until the owner `install` s the result (a realtime node computes it in a worker process
+        so that no sample waits for it).
     """
 
-    def __init__(self, model, controller_settings, settings: HarmonicSettings | None = None):
+    def __init__(self, model, controller_settings, settings: HarmonicSettings | None = None,
+                 deferred: bool = False):
+        self.deferred = bool(deferred)
+        self.pending: tuple | None = None   # plan_tuning's arguments of an asked-for retune
         self.settings = (settings or HarmonicSettings()).validated()
         self.sample_time_s = float(model.sample_time_s)
         self.speed_rpm = 0.0
@@ -381,30 +422,28 @@ class HarmonicFeedforward:
         self._slot = self._filled = 0
 
     def _retune(self) -> None:
-        """Orders, P_m^-1, the rates and the revolution's ring for the present speed, teeth and
-        settings; phasors of the orders that stay are kept."""
-        settings = self.settings
-        spindle_hz = self.speed_rpm / 60.0
-        orders = harmonic_orders(self.teeth, settings)
-        if spindle_hz < MIN_SPINDLE_RPM / 60.0:
-            orders = orders[:0]
-        orders = orders[orders * spindle_hz <= settings.max_frequency_hz]
+        """A retune for the present speed, teeth, settings and loop: at once, or asked for
+        (`deferred`)."""
+        request = (self._model, self._law, self.settings, self.speed_rpm, self.teeth)
+        if self.deferred:
+            self.pending = request
+        else:
+            self.install(plan_tuning(*request))
+
+    def install(self, tuning: HarmonicTuning) -> None:
+        """Take the orders, P_m^-1, the rates and the revolution's ring of `tuning`; phasors of
+        the orders that stay are kept. Clears `pending` if `tuning` answers it."""
+        if self.pending is not None and tuning.key == self.pending[3:]:
+            self.pending = None
+        orders = tuning.orders
         theta = np.zeros((orders.size, 5), dtype=complex)
         for i, m in enumerate(orders):
             old = np.flatnonzero(self.orders == m)
             if old.size:
                 theta[i] = self.theta[old[0]]
         self.orders, self.theta = orders, theta
-        if orders.size:
-            omega = 2.0 * np.pi * spindle_hz * orders
-            self._correction = np.linalg.inv(loop_response(self._model, self._law, omega))
-            self.rates = adaptation_rates(self._model, self._law, spindle_hz, orders, settings)
-            samples = max(1, round(1.0 / (spindle_hz * self.sample_time_s)))
-        else:
-            self._correction = np.zeros((0, 5, 5), dtype=complex)
-            self.rates = np.zeros(0)
-            samples = 1
-        self._ring = np.zeros((samples, orders.size, 5), dtype=complex)
+        self._correction, self.rates = tuning.correction, tuning.rates
+        self._ring = np.zeros((tuning.ring_samples, orders.size, 5), dtype=complex)
         self._sum = np.zeros((orders.size, 5), dtype=complex)
         self._slot = self._filled = 0
 

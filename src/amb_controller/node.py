@@ -11,7 +11,10 @@ the start of the next sample, so every sample works from one consistent set of p
 from __future__ import annotations
 
 import dataclasses
+import multiprocessing
+import os
 import time
+from concurrent.futures import ProcessPoolExecutor
 
 import numpy as np
 from diagnostic_msgs.msg import DiagnosticStatus, KeyValue
@@ -22,7 +25,12 @@ from std_msgs.msg import Float64MultiArray
 from std_srvs.srv import Trigger
 
 from amb_controller.composition import INITIAL_STATES, ControllerSide
-from amb_controller.harmonic import HARMONIC_PARAMETERS, HarmonicSettings, SpindleError
+from amb_controller.harmonic import (
+    HARMONIC_PARAMETERS,
+    HarmonicSettings,
+    SpindleError,
+    plan_tuning,
+)
 from amb_controller.parameters import (
     CONTROLLER_PARAMETERS,
     MODES,
@@ -64,6 +72,7 @@ from amb_ros.common import (
     DEFAULT_NAMESPACE,
     LATCHED_QOS,
     MONITOR_QOS,
+    STEADY,
     Diagnostics,
     LoopStatistics,
     PublisherPin,
@@ -142,7 +151,9 @@ class ControllerNode(params.RefusalsLogged, Node):
             vibration_window_s=values["vibration_window_s"],
             max_missed_samples=int(values["max_missed_samples"]),
             degraded_ready_zone=values["degraded_ready_zone"],
-            harmonic_settings=HarmonicSettings.from_parameters(harmonic))
+            harmonic_settings=HarmonicSettings.from_parameters(harmonic),
+            # realtime: no sample may wait for a retune (tens to hundreds of ms)
+            harmonic_deferred=not self.get_parameter("use_sim_time").value)
         self._state_decimation = int(values["state_decimation"])
         self._vibration_decimation = int(values["vibration_decimation"])
         self._recorder = FaultRecorder(values["record_dir"], model.sample_time_s,
@@ -189,6 +200,10 @@ class ControllerNode(params.RefusalsLogged, Node):
                                       self._on_position_silence, self._on_stream_lost)
         self._gaps = StreamWatch(self, "plant_sim/gaps", model.sample_time_s, silence,
                                  lambda due: None, self._on_stream_lost)  # the table's I/O
+        # realtime: the harmonic feed-forward's retunes in a worker process (deferred above)
+        self._retunes = _Retunes(self._side, self.get_logger())
+        if self._side.harmonic.deferred:
+            self.create_timer(_RETUNE_POLL_S, self._retunes.poll, clock=STEADY)
         self._publish_machine_state()
         settings = self._side.settings
         self._recorder.event("controller started", state=self._side.state.value,
@@ -199,6 +214,8 @@ class ControllerNode(params.RefusalsLogged, Node):
 
     def destroy_node(self) -> None:
         self._recorder.flush()  # pre-fault buffers still being written
+        if hasattr(self, "_retunes"):
+            self._retunes.close()
         super().destroy_node()
 
     @property
@@ -478,6 +495,58 @@ class ControllerNode(params.RefusalsLogged, Node):
             return (DiagnosticStatus.WARN, f"{sup.state.value}, {settings.mode}, degraded: "
                     + "; ".join(side.degraded.values()) + blocked, extra)
         return DiagnosticStatus.OK, f"{sup.state.value}, {settings.mode}", extra
+
+
+#: how often a realtime controller looks for a finished retune of the harmonic feed-forward (s)
+_RETUNE_POLL_S = 0.01
+
+
+def _lowest_priority() -> None:  # runs in the worker process before its first task
+    os.nice(19)
+
+
+class _Retunes:
+    """A realtime controller's harmonic retunes (`plan_tuning` of `harmonic.pending`) in one
+    worker process at the lowest priority, started on the first one: a retune takes tens to
+    hundreds of ms, which no sample may wait for. The result is installed between two samples
+    (`ControllerSide.install_harmonic`, logged at the next sample for the replay); a request
+    that a newer one replaced meanwhile is dropped, and the newer one is computed next."""
+
+    def __init__(self, side: ControllerSide, logger):
+        self._side, self._logger = side, logger
+        self._pool: ProcessPoolExecutor | None = None
+        self._future = None
+        self._asked = None
+
+    def poll(self) -> None:
+        side = self._side
+        pending = side.harmonic.pending
+        if self._future is not None:
+            if not self._future.done():
+                return
+            future, asked = self._future, self._asked
+            self._future = self._asked = None
+            try:
+                tuning = future.result()
+            except Exception as err:  # noqa: BLE001 - a lost worker: log, ask again
+                self._logger.error(f"harmonic retune failed: {err!r}")
+                self.close()
+                return
+            if pending is asked:
+                side.install_harmonic(tuning)
+                return
+        if pending is not None:
+            if self._pool is None:
+                self._pool = ProcessPoolExecutor(
+                    1, mp_context=multiprocessing.get_context("spawn"),
+                    initializer=_lowest_priority)
+            self._future, self._asked = self._pool.submit(plan_tuning, *pending), pending
+
+    def close(self) -> None:
+        if self._pool is not None:
+            self._pool.shutdown(wait=False, cancel_futures=True)
+            self._pool = None
+        self._future = self._asked = None
 
 
 _CONTROLLER_NAMES = {spec.name for spec in CONTROLLER_PARAMETERS}

@@ -228,6 +228,10 @@ class TableConfig:
         _check_consistency(values)
         return cls(MappingProxyType(values))
 
+    def __reduce__(self):
+        """Pickled as its values (a read-only mapping does not pickle): for a worker process."""
+        return _config_of, (dict(self.values),)
+
     def __getitem__(self, name: str) -> object:
         if not name.startswith(TABLE_PREFIX):
             name = TABLE_PREFIX + name
@@ -250,3 +254,8 @@ class TableConfig:
         for name, value in changes.items():
             params[name if name.startswith(TABLE_PREFIX) else TABLE_PREFIX + name] = value
         return TableConfig.from_parameters(params)
+
+
+def _config_of(values: dict) -> TableConfig:
+    """A TableConfig from the values of one already validated (`TableConfig.__reduce__`)."""
+    return TableConfig(MappingProxyType(values))

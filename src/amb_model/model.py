@@ -56,6 +56,7 @@ class TableModel:
         if not isinstance(config, TableConfig):
             raise TypeError(f"TableModel: expected a TableConfig, got {type(config).__name__}")
         self.config = config
+        self._payload = payload
         c = config
         self.name = str(c["name"])
         self.sample_time_s = float(c["sample_time_s"])
@@ -134,6 +135,10 @@ class TableModel:
         self.mass_matrix_diagonal = _frozen(mass_matrix_diagonal(self.mass_kg, self.inertia_kgm2))
         self.gravity_q = _frozen(gravity_force_q(self.mass_kg, self.r_bc_m, self.gravity_m_s2))
         self._init_done = True
+
+    def __reduce__(self):
+        """Pickled as what it is built from (for a worker process)."""
+        return TableModel, (self.config, self._payload)
 
     @classmethod
     def from_config(cls, config: TableConfig) -> TableModel:
