@@ -40,6 +40,7 @@ from .parameters import ControllerSettings
 from .supervisor import MachineState, Supervisor, SupervisorOutput, SupervisorSettings
 from .trajectory import SetpointError
 from .vibration import VibrationMonitor
+from .workpiece import WorkpieceEstimator, payload_cog_m, payload_inertia_kgm2
 
 __all__ = ["INITIAL_STATES", "ControllerSide", "SampleOutcome"]
 
@@ -101,13 +102,17 @@ class ControllerSide:
     trips : bool
         The supervisor's displacement and saturation trips (`Supervisor`; offline studies only
         switch them off).
+    workpiece_estimation : bool
+        Estimate the workpiece from the holding force while ready and take it as the model
+        (`set_workpiece_estimation`, `amb_controller.workpiece`).
     """
 
     def __init__(self, model: TableModel, settings: ControllerSettings | None = None,
                  supervisor_settings: SupervisorSettings | None = None, *,
                  initial_state: str = "landed", reference_shaping: bool = True,
                  vibration_window_s: float = 0.2, max_missed_samples: int = 4,
-                 sample_time_s: float | None = None, f_hold_q=None, trips: bool = True):
+                 sample_time_s: float | None = None, f_hold_q=None, trips: bool = True,
+                 workpiece_estimation: bool = False):
         if initial_state not in INITIAL_STATES:
             raise ValueError(f"initial_state: expected one of {', '.join(INITIAL_STATES)}, "
                              f"got {initial_state!r}")
@@ -133,6 +138,10 @@ class ControllerSide:
         self._pending_settings: ControllerSettings | None = None
         self._pending_model: TableModel | None = None
         self._coil_limits(model)
+        self.estimator: WorkpieceEstimator | None = None
+        #: the workpiece estimates taken as the model: (seq, PayloadEstimate)
+        self.workpiece_updates: list = []
+        self.set_workpiece_estimation(workpiece_estimation)
         if initial_state == "levitating":
             # In equilibrium at the operating point: the coils hold what the permanent magnets
             # do not (the rotor's cog moment), so the first samples do not let it tilt.
@@ -195,6 +204,13 @@ class ControllerSide:
         self._pending_model = model
         self._log("model", model)
 
+    def set_workpiece_estimation(self, enabled: bool) -> None:
+        """Workpiece estimation on or off (from the next block of samples at rest)."""
+        if bool(enabled) == (self.estimator is not None):
+            return
+        self.estimator = WorkpieceEstimator(self.model) if enabled else None
+        self._log("workpiece_estimation", bool(enabled))
+
     def set_reference_shaping(self, enabled: bool) -> None:
         if bool(enabled) != self.reference_shaping:
             self.reference_shaping = bool(enabled)
@@ -217,6 +233,8 @@ class ControllerSide:
             self.set_model(value)
         elif kind == "reference_shaping":
             self.set_reference_shaping(value)
+        elif kind == "workpiece_estimation":
+            self.set_workpiece_estimation(value)
         elif kind == "fault":
             self.report_fault(*value)
         else:
@@ -288,12 +306,41 @@ class ControllerSide:
             command = np.zeros(5)
             self._saturated = np.zeros(5, bool)
             self.q_ref = out.q_ref
+        if self.estimator is not None:
+            note = self._estimate_workpiece(int(seq), command, q, out)
+            if note:
+                out = out._replace(events=out.events + (note,))
         self.vibration.push(q)
         entered_fault = out.state is MachineState.FAULT and before is not MachineState.FAULT
         outcome = SampleOutcome(command, out.use_landing_currents, arrival, out, entered_fault,
                                 bool(out.events) or out.state is not before)
         self.last = outcome
         return outcome
+
+    # -- workpiece estimation -----------------------------------------------------------------------
+    def _estimate_workpiece(self, seq: int, command, q, out: SupervisorOutput) -> str:
+        """Samples at rest (ready, no landing feed-forward) into the holding-force mean; an estimate
+        far from the assumed workpiece becomes the model at the next sample (bumpless, as an
+        announced one; not logged as an input: a replay with estimation on finds it itself)."""
+        estimator = self.estimator
+        if out.state is not MachineState.READY or out.f_feedforward is not None:
+            estimator.restart()
+            return ""
+        model = self._pending_model or self.model
+        estimate = estimator.push(command, q, cog_z_m=float(payload_cog_m(estimator.base,
+                                                                           model)[2]))
+        if estimate is None or not estimator.differs(estimate, model):
+            return ""
+        try:
+            new = estimator.model_for(estimate, payload_inertia_kgm2(estimator.base, model))
+            self.pending_settings.validated(new)
+        except ValueError as err:
+            return f"workpiece estimate not taken: {err}"
+        self._pending_model = new
+        self.workpiece_updates.append((seq, estimate))
+        return (f"workpiece estimated: {estimate.mass_kg:.1f} kg at cog "
+                f"({estimate.cog_m[0]:.4f}, {estimate.cog_m[1]:.4f}) m; taken as the "
+                f"model (was {model.payload_mass_kg:.1f} kg)")
 
     # -- coil saturation -----------------------------------------------------------------------------
     def _coil_limits(self, model: TableModel) -> None:
@@ -330,6 +377,8 @@ class ControllerSide:
         """Swap in what was accepted since the last sample."""
         if self._pending_model is not None:
             model, self._pending_model = self._pending_model, None
+            if self.estimator is not None:
+                self.estimator.restart()
             self.model = model
             self.controller.set_model(model)
             self.supervisor.set_model(model)
