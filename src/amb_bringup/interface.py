@@ -52,6 +52,9 @@ TOPICS = (
     ("sensors/health", SENSOR_HEALTH, "sensors", "controller, CNC", (
         "on change (latched): a faulty sensor left out, the pose unobservable (the controller "
         "lands)")),
+    ("controller/workpiece_estimate", WORKPIECE, "controller", "CNC", "on change (latched): "
+     "the workpiece the controller estimated from the holding force and took as its model "
+     "(`workpiece_estimation`; cog_z and the inertia as announced)"),
     ("controller/vibration", VIBRATION, "controller", "CNC", "every `vibration_decimation` "
      "samples"),
     ("plant_sim/disturbance", DISTURBANCE, "user / CNC demo", "plant_sim", "on change (held): "
@@ -85,6 +88,7 @@ SERVICES = (
 #: publisher QoS per topic (amb_ros.common)
 _QOS = {"controller/workpiece": LATCHED_QOS, "plant_sim/workpiece": LATCHED_QOS,
         "controller/machine_state": LATCHED_QOS, "sensors/health": LATCHED_QOS,
+        "controller/workpiece_estimate": LATCHED_QOS,
         "controller/vibration": MONITOR_QOS,
         "controller/state": MONITOR_QOS, "plant_sim/truth": MONITOR_QOS,
         **dict.fromkeys(("plant_sim/gaps", "sensors/position", "controller/command",

@@ -161,6 +161,11 @@ class ControllerSide:
         return 0 if last is None else last + 1
 
     @property
+    def pending_model(self) -> TableModel:
+        """The model the next sample will use (with the workpiece it assumes)."""
+        return self._pending_model or self.model
+
+    @property
     def pending_settings(self) -> ControllerSettings:
         """The settings the next sample will use."""
         return self._pending_settings or self.settings

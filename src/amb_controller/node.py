@@ -37,6 +37,7 @@ from amb_controller.supervisor import (
 )
 from amb_controller.trajectory import SetpointError
 from amb_controller.vibration import ZONES
+from amb_controller.workpiece import payload_cog_m, payload_inertia_kgm2
 from amb_model import TableModel
 from amb_model.schema import ParamSpec
 from amb_msgs_py import (
@@ -80,6 +81,11 @@ NODE_PARAMETERS = (
               "trajectory generator (rate and acceleration limits, v_ref and i_ref pre-steering); "
               "false: the reference acts as given, a step is a step (the paper's experiments, "
               "frequency-response measurements)", default=True, read_only=False),
+    ParamSpec("workpiece_estimation", "bool", "", "estimate the workpiece's mass and centre of "
+              "gravity (x, y) from the holding force while ready and take it as the model "
+              "(mass scaling, decoupling mass matrix (32)) when it differs from the announced one "
+              "by more than 1 % of the rated payload or 2 mm; published on "
+              "controller/workpiece_estimate", default=False, read_only=False),
     ParamSpec("vibration_window_s", "double", "s", "sliding window of the vibration RMS and peak",
               default=0.2, min=0.001, max=60.0),
     ParamSpec("initial_state", "string", "", "levitating: start levitating at the operating "
@@ -133,7 +139,8 @@ class ControllerNode(params.RefusalsLogged, Node):
             initial_state=values["initial_state"],
             reference_shaping=bool(values["reference_shaping"]),
             vibration_window_s=values["vibration_window_s"],
-            max_missed_samples=int(values["max_missed_samples"]))
+            max_missed_samples=int(values["max_missed_samples"]),
+            workpiece_estimation=bool(values["workpiece_estimation"]))
         self._state_decimation = int(values["state_decimation"])
         self._vibration_decimation = int(values["vibration_decimation"])
         self._recorder = FaultRecorder(values["record_dir"], model.sample_time_s,
@@ -151,6 +158,9 @@ class ControllerNode(params.RefusalsLogged, Node):
                                                   LATCHED_QOS)
         self._vibration_pub = self.create_publisher(Float64MultiArray, "controller/vibration",
                                                     MONITOR_QOS)
+        self._estimate_pub = self.create_publisher(Float64MultiArray,
+                                                   "controller/workpiece_estimate", LATCHED_QOS)
+        self._estimates_published = 0
         self.create_subscription(Float64MultiArray, "sensors/position", self._on_position,
                                  CONTROL_QOS, callback_group=group, raw=True)
         self.create_subscription(Float64MultiArray, "controller/reference", self._on_reference,
@@ -243,6 +253,8 @@ class ControllerNode(params.RefusalsLogged, Node):
         self._recorder.append(row)
         if result.changed:
             self._on_events(out, sample, entered_fault=result.entered_fault)
+        if len(self._side.workpiece_updates) != self._estimates_published:
+            self._publish_workpiece_estimate(sample)
         if sample.seq % self._state_decimation == 0:
             self._publish_state(sample)
         if sample.seq % self._vibration_decimation == 0:
@@ -262,6 +274,16 @@ class ControllerNode(params.RefusalsLogged, Node):
             path = self._recorder.dump(reasons, sample.seq)
             self.get_logger().error(f"fault ({reasons}): pre-fault buffer written to {path}")
         self._publish_machine_state()
+
+    def _publish_workpiece_estimate(self, sample) -> None:
+        """The workpiece estimate the controller took as its model (latched, on change)."""
+        self._estimates_published = len(self._side.workpiece_updates)
+        model = self._side.pending_model
+        base = self._side.estimator.base if self._side.estimator else self._table
+        values = np.concatenate(([model.payload_mass_kg], payload_cog_m(base, model),
+                                 payload_inertia_kgm2(base, model)))
+        self._estimate_pub.publish(WORKPIECE.serialize(values, sample.seq, sample.t_sample,
+                                                       sample.t_origin_wall))
 
     def _on_position_silence(self, due_seq: int) -> None:
         if self._side.trusted:
@@ -401,6 +423,8 @@ class ControllerNode(params.RefusalsLogged, Node):
                 self._vibration_decimation = int(p.value)
             elif p.name == "reference_shaping":
                 self._side.set_reference_shaping(bool(p.value))
+            elif p.name == "workpiece_estimation":
+                self._side.set_workpiece_estimation(bool(p.value))
         if names & set(_WORKPIECE_NAMES):
             self._side.set_model(self._candidate_model(parameters))
         if names & _CONTROLLER_NAMES:

@@ -32,9 +32,17 @@ from . import force_law as fl
 from .holding import holding_force_q
 from .model import TableModel
 
-__all__ = ["IdentificationError", "AxisFit", "PayloadEstimate", "command_as_measured",
-           "fit_cog_height", "fit_gain_and_stiffness", "magnet_force_q", "payload_from_holding_force",
-           "state_variable_filter"]
+__all__ = [
+    "AxisFit",
+    "IdentificationError",
+    "PayloadEstimate",
+    "command_as_measured",
+    "fit_cog_height",
+    "fit_gain_and_stiffness",
+    "magnet_force_q",
+    "payload_from_holding_force",
+    "state_variable_filter",
+]
 
 
 class IdentificationError(ValueError):
@@ -159,7 +167,7 @@ def fit_gain_and_stiffness(model: TableModel, q_meas, u, *, mass_matrix=None,
                                   f"and {u.shape}")
     if not np.all(np.isfinite(q_meas)) or not np.all(np.isfinite(u)):
         raise IdentificationError("q_meas and u: expected finite samples")
-    skip = int(round(10 * tau_s / model.sample_time_s))
+    skip = round(10 * tau_s / model.sample_time_s)
     if len(q_meas) < skip + 200:
         raise IdentificationError(f"{len(q_meas)} samples: expected at least {skip + 200}")
     mass = np.asarray(model.mass_matrix if mass_matrix is None else mass_matrix, dtype=float)
@@ -186,7 +194,7 @@ def fit_cog_height(model: TableModel, q_meas, u, fit: AxisFit, mass_kg: float, *
     excitation, with alpha and K_s of `fit`: the x and y rows of (32),
     ``m x'' + m r_z phi_y'' = ...`` and ``m y'' - m r_z phi_x'' = ...``, by least squares."""
     q_meas, u = np.asarray(q_meas, dtype=float), np.asarray(u, dtype=float)
-    skip = int(round(10 * tau_s / model.sample_time_s))
+    skip = round(10 * tau_s / model.sample_time_s)
     _lq, lqdd, lu, lf, ones = _filtered(model, q_meas, u, tau_s, skip)
     beta = np.diag(fit.stiffness_q) / np.diag(np.asarray(model.stiffness_q, dtype=float))
     rows, rhs = [], []
