@@ -4,6 +4,8 @@ model in the offline closed loop (full plant, noise seeds) and in the lockstep n
 
 from __future__ import annotations
 
+import json
+
 import numpy as np
 import pytest
 from graph_harness import Graph
@@ -150,3 +152,20 @@ def test_a_workpiece_20_percent_off_in_the_lockstep_graph(rtp1_config, tmp_path)
         assert (np.abs(truth[after, :3]).max() < np.abs(truth[before, :3]).max() + 2e-6)
     finally:
         g.close()
+
+
+def test_amb_sim_workpiece_estimation_flag(capsys):
+    """`amb sim --workpiece-estimation`: the estimate in the JSON summary, with the excursion
+    against the same run without estimation."""
+    from amb_bringup.cli import main
+
+    code = main(["sim", "--added-mass", "900", "--added-mass-cog", "0.05", "-0.03", "0.15",
+                 "--announced-mass", "720", "--workpiece-estimation", "--duration", "1.0",
+                 "--seed", "3"])
+    summary = json.loads(capsys.readouterr().out)
+    assert code == 0 and summary["outcome"] == "stable" and summary["final_state"] == "ready"
+    (estimate,) = summary["workpiece_estimates"]
+    assert abs(estimate["mass_kg"] - 900.0) < 9.0
+    np.testing.assert_allclose(estimate["cog_m"], (0.05, -0.03, 0.15), atol=2e-3)
+    assert summary["announced_mass_kg"] == 720.0
+    assert 0.0 < summary["workpiece_estimation_excursion"] < 3e-6

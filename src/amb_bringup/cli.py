@@ -59,6 +59,14 @@ def add_sim_parser(subparsers) -> None:
                    help="default: with a reference step half the duration, else --ref-step-at")
     p.add_argument("--added-mass", type=float, default=0.0, metavar="KG",
                    help="workpiece the plant carries while the controller keeps the nominal model")
+    p.add_argument("--added-mass-cog", type=float, nargs=3, default=(0.0, 0.0, 0.0),
+                   metavar=("X", "Y", "Z"), help="centre of gravity of --added-mass relative to B (m)")
+    p.add_argument("--announced-mass", type=float, default=None, metavar="KG",
+                   help="workpiece the controller is told about (centred; default none)")
+    p.add_argument("--workpiece-estimation", action="store_true",
+                   help="the controller estimates the workpiece from the holding force while "
+                        "ready and takes it as its model; the summary adds the estimates and the "
+                        "excursion against the same run without estimation")
     p.add_argument("--duration", type=float, default=0.3, metavar="S")
     p.add_argument("--plant", choices=PLANTS, default="full",
                    help="full: nonlinear force law, current loops, sensor filter, delay, noise; "
@@ -103,7 +111,9 @@ def _run_sim(args) -> int:
         switch_mode=args.switch_mode, switch_at_s=switch_at, t_sigma_change=args.t_sigma_change,
         seed=args.seed, noise=not args.no_noise, sliding_u_max_fraction=args.sliding_u_max,
         stiffness_compensation=args.stiffness_compensation,
-        sensor_faults=tuple(parse_sensor_fault(f) for f in args.sensor_fault))
+        sensor_faults=tuple(parse_sensor_fault(f) for f in args.sensor_fault),
+        added_mass_cog_m=tuple(args.added_mass_cog), announced_mass_kg=args.announced_mass,
+        workpiece_estimation=args.workpiece_estimation)
     summary = run_scenario(scenario, csv_path=args.csv)
     json.dump(summary, sys.stdout, indent=2)
     sys.stdout.write("\n")

@@ -112,4 +112,6 @@ def payload_inertia_kgm2(base: TableModel, model: TableModel) -> np.ndarray:
         return np.zeros(3)
     rx, ry, rz = payload_cog_m(base, model)
     about_b = np.asarray(model.inertia_kgm2) - np.asarray(base.inertia_kgm2)
-    return about_b - m_w * np.array([ry**2 + rz**2, rx**2 + rz**2, -rx * ry])
+    own = about_b - m_w * np.array([ry**2 + rz**2, rx**2 + rz**2, -rx * ry])
+    own[:2] = np.maximum(own[:2], 0.0)      # a point mass: 0, not the -1e-14 of the round-off
+    return own

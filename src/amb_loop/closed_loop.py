@@ -186,7 +186,7 @@ class ClosedLoop:
         Plant and controller side start resting on the lower bearings, or in equilibrium at the
         operating point (`f_hold_q`: the controller's preload, default its model's holding force).
     controller_settings, supervisor_settings, reference_shaping, vibration_window_s,
-    max_missed_samples, sample_time_s, trips : see `ControllerSide`.
+    max_missed_samples, sample_time_s, trips, workpiece_estimation : see `ControllerSide`.
     command_timeout_samples : int
         The actuators' controller watchdog (`ActuatorSide`).
     measure_touchdown : bool
@@ -200,7 +200,8 @@ class ClosedLoop:
                  initial_state: str = "landed", reference_shaping: bool = True,
                  vibration_window_s: float = 0.2, max_missed_samples: int = 4,
                  command_timeout_samples: int = 4, sample_time_s: float | None = None,
-                 f_hold_q=None, trips: bool = True, measure_touchdown: bool = False):
+                 f_hold_q=None, trips: bool = True, measure_touchdown: bool = False,
+                 workpiece_estimation: bool = False):
         if plant not in PLANTS:
             raise ValueError(f"plant: expected one of {', '.join(PLANTS)}, got {plant!r}")
         if sample_time_s is not None and plant != "linear":
@@ -224,7 +225,8 @@ class ClosedLoop:
                                    reference_shaping=reference_shaping,
                                    vibration_window_s=vibration_window_s,
                                    max_missed_samples=max_missed_samples,
-                                   sample_time_s=sample_time_s, f_hold_q=f_hold_q, trips=trips)
+                                   sample_time_s=sample_time_s, f_hold_q=f_hold_q, trips=trips,
+                                   workpiece_estimation=workpiece_estimation)
         self.sample_time_s = float(sample_time_s or model.sample_time_s)
         self.meter = TouchdownMeter(self.plant) if measure_touchdown else None
         self.n_act = len(self.plant.coil_current)

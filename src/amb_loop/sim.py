@@ -86,6 +86,12 @@ class Scenario:
     disturbance_signal: np.ndarray | None = None  # (n, 5) added to the disturbance force
     # sensor faults of the plant (`SensorFault`), start_s counted from t = 0 of the measured part
     sensor_faults: tuple = ()
+    # the added mass's centre of gravity relative to B (m); the controller's workpiece (None:
+    # none, the nominal model) and its estimation from the holding force (README "A workpiece
+    # nobody announced")
+    added_mass_cog_m: tuple = (0.0, 0.0, 0.0)
+    announced_mass_kg: float | None = None
+    workpiece_estimation: bool = False
 
     def controller_settings(self) -> ControllerSettings:
         if self.settings is not None:
@@ -171,14 +177,17 @@ def run_signals(model, *, n_samples: int, settings: ControllerSettings, plant: s
                 plant_model=None, seed: int = 0, noise: bool = True, settle_s: float = 0.1,
                 sample_time_s: float | None = None, q_ref=None, f_dist=None, q_inject=None,
                 f_inject=None, switch: tuple[int, ControllerSettings] | None = None,
-                sensor_faults: tuple = (), events: list | None = None
+                sensor_faults: tuple = (), events: list | None = None,
+                workpiece_estimation: bool = False, estimates: list | None = None
                 ) -> tuple[LoopRecord, float]:
     """Settle `settle_s` levitating at the operating point, then run `n_samples` samples with
     per-sample signals (arrays (n, 5) or None): the reference q_ref (m, rad, as given), the
     disturbance f_dist (N, N m), q_inject / f_inject added at the controller's input / output;
     `switch` = (sample, settings) changes the controller settings in the measured part;
     `sensor_faults` (`SensorFault`, start_s from the measured part's t = 0) are the plant's;
-    the loop's events (t in the measured part's time) are appended to `events` if given.
+    the loop's events (t in the measured part's time) are appended to `events` if given;
+    `workpiece_estimation` switches the controller side's on from the start, and the estimates it
+    took as its model are appended to `estimates` as (t, PayloadEstimate), t as the events'.
 
     `model` is what the controller and the actuators assume, `plant_model` what the plant
     carries (default: the same). Returns the record of the measured part (k from 0) and its
@@ -203,7 +212,8 @@ def run_signals(model, *, n_samples: int, settings: ControllerSettings, plant: s
                       controller_settings=settings, initial_state="levitating",
                       reference_shaping=False, trips=False,
                       sample_time_s=sample_time_s if plant == "linear" else None,
-                      f_hold_q=np.zeros(5) if plant == "linear" else holding_force_q(plant_model))
+                      f_hold_q=np.zeros(5) if plant == "linear" else holding_force_q(plant_model),
+                      workpiece_estimation=workpiece_estimation)
     for _ in range(round(settle_s / loop.sample_time_s)):
         loop.step()
     k0 = loop.k
@@ -219,9 +229,12 @@ def run_signals(model, *, n_samples: int, settings: ControllerSettings, plant: s
                   q_inject=None if q_inject is None else q_inject[k],
                   f_inject=None if f_inject is None else f_inject[k])
     wall = time.perf_counter() - t0
+    t_0 = k0 * loop.sample_time_s
     if events is not None:
-        t_0 = k0 * loop.sample_time_s
         events.extend((t - t_0, text) for t, text in loop.events if t >= t_0)
+    if estimates is not None:
+        estimates.extend((seq * loop.sample_time_s - t_0, estimate)
+                         for seq, estimate in side.workpiece_updates)
     record = loop.record().since(k0)
     record.k = record.k - k0
     record.t = record.t - k0 * loop.sample_time_s
@@ -244,8 +257,12 @@ def simulate(scenario: Scenario | None = None, *, model=None, **options) -> SimR
     if scenario.axis not in AXES:
         raise ValueError(f"axis: expected one of {', '.join(AXES)}, got {scenario.axis!r}")
     model = model if model is not None else load_model(scenario.config)
-    plant_model = (model.with_payload(scenario.added_mass_kg) if scenario.added_mass_kg
-                   else model)
+    plant_model = (model.with_payload(scenario.added_mass_kg, scenario.added_mass_cog_m)
+                   if scenario.added_mass_kg else model)
+    known = model
+    if scenario.announced_mass_kg:     # the workpiece the controller is told about (centred)
+        known = model.with_payload(scenario.announced_mass_kg,
+                                   (0.0, 0.0, float(scenario.added_mass_cog_m[2])))
     settings = scenario.controller_settings()
     switched = scenario.switched_settings(settings)
     if switched is not None:
@@ -274,12 +291,14 @@ def simulate(scenario: Scenario | None = None, *, model=None, **options) -> SimR
     if dist_signal is not None:
         f_dist = f_dist + dist_signal
     events: list = []
+    estimates: list = []
     record, wall = run_signals(
-        model, n_samples=n, settings=settings, plant=scenario.plant, plant_model=plant_model,
+        known, n_samples=n, settings=settings, plant=scenario.plant, plant_model=plant_model,
         seed=scenario.seed, noise=scenario.noise, settle_s=settle_s,
         sample_time_s=scenario.sample_time_s, q_ref=q_ref, f_dist=f_dist,
         switch=(k_switch, switched) if switched is not None else None,
-        sensor_faults=tuple(scenario.sensor_faults), events=events)
+        sensor_faults=tuple(scenario.sensor_faults), events=events,
+        workpiece_estimation=scenario.workpiece_estimation, estimates=estimates)
     result = SimResult(scenario, record.t, q=record.q, q_meas=record.q_meas, q_ref=record.q_ref,
                        f_q=record.f_q, f_dist=record.f_dist, i_ref=record.i_ref,
                        coil_current=record.coil_current, saturated=record.saturated,
@@ -294,6 +313,11 @@ def simulate(scenario: Scenario | None = None, *, model=None, **options) -> SimR
         result.summary["sensor_faults"] = [dataclasses.asdict(f) for f in scenario.sensor_faults]
         result.summary["sensor_events"] = [{"t_s": t, "health": text} for t, text in found]
         result.summary["detection_delay_s"] = (found[0][0] - first) if found else None
+        result.summary["final_state"] = record.states_named()[-1] if n else None
+    if scenario.workpiece_estimation or scenario.announced_mass_kg:
+        result.summary["announced_mass_kg"] = scenario.announced_mass_kg or 0.0
+        result.summary["added_mass_cog_m"] = list(scenario.added_mass_cog_m)
+        result.summary["workpiece_estimates"] = [dict(t_s=t, **e.to_dict()) for t, e in estimates]
         result.summary["final_state"] = record.states_named()[-1] if n else None
     if result.summary["outcome"] == "contact":
         # pushed onto a bearing by the inputs, or diverging on its own? The same loop without
@@ -430,6 +454,9 @@ def run_scenario(scenario: Scenario | None = None, *, model=None, csv_path=None,
                  **options) -> dict:
     """Run a scenario and return its summary; with a switch, also the worst switch excursion.
 
+    With workpiece estimation, `workpiece_estimation_excursion` is the largest translation
+    difference (m; `..._q` per DOF) between the run and the same run without it.
+
     With sensor faults, `sensor_fault_excursion` is the largest translation difference (m;
     `sensor_fault_excursion_q` per DOF) between the run and the same run without the faults.
 
@@ -461,6 +488,13 @@ def run_scenario(scenario: Scenario | None = None, *, model=None, csv_path=None,
         diff = np.max(np.abs(result.q - reference.q), axis=0)
         summary["sensor_fault_excursion"] = float(np.max(diff[:3]))
         summary["sensor_fault_excursion_q"] = diff.tolist()
+        summary["wall_s"] += reference.wall_s
+    if scenario.workpiece_estimation:
+        # the excursion the model update causes: the same run (same noise) without estimation
+        reference = simulate(scenario, model=model, workpiece_estimation=False)
+        diff = np.max(np.abs(result.q - reference.q), axis=0)
+        summary["workpiece_estimation_excursion"] = float(np.max(diff[:3]))
+        summary["workpiece_estimation_excursion_q"] = diff.tolist()
         summary["wall_s"] += reference.wall_s
     if csv_path is not None:
         result.to_csv(csv_path)
