@@ -46,7 +46,7 @@ class _Progress:
 
 
 def add_parsers(subparsers) -> None:
-    """Add `figures`, `plot` and `probe` to an argparse subparsers object."""
+    """Add `figures`, `plot`, `probe` and `commission` to an argparse subparsers object."""
     from .figures import FIGURES
 
     p = subparsers.add_parser(
@@ -89,6 +89,9 @@ def add_parsers(subparsers) -> None:
                         "of the force limit")
     p.add_argument("--timeout", type=float, default=300.0, metavar="S")
     p.set_defaults(func=_run_probe)
+
+    from .commission import add_commission_parser
+    add_commission_parser(subparsers)
 
 
 def _run_figures(args) -> int:

@@ -44,7 +44,7 @@ def run_excited(*, config: str | Path = sim.DEFAULT_CONFIG, model=None,
                 t_sigma_s=5e-3, reference_prefilter: bool = True, plant: str = "full",
                 added_mass_kg: float = 0.0, adapt_mass: bool = False, n_samples: int | None = None,
                 q_ref=None, f_dist=None, q_inject=None, f_inject=None, settle_s: float = 0.1,
-                seed: int = 0, noise: bool = True) -> LoopRecord:
+                seed: int = 0, noise: bool = True, plant_model=None) -> LoopRecord:
     """Run the loop with per-sample excitation (arrays (n, 5), None for zero); the record of
     the measured part (`amb_loop.closed_loop.LoopRecord`, k from 0).
 
@@ -59,18 +59,27 @@ def run_excited(*, config: str | Path = sim.DEFAULT_CONFIG, model=None,
         Otherwise it keeps the nominal model, as `amb sim --added-mass` does.
     settings : ControllerSettings, optional
         Overrides mode / t_sigma_s / reference_prefilter.
+    plant_model : TableModel, optional
+        What the plant really is (another force law, a workpiece anywhere), while the controller
+        keeps `model` (`amb commission`); overrides `added_mass_kg` and `adapt_mass`.
     """
     signals = [q_ref, f_dist, q_inject, f_inject]
     n = n_samples or next((len(s) for s in signals if s is not None), None)
     if n is None:
         raise ValueError("run_excited: give n_samples or at least one excitation array")
     nominal = model if model is not None else sim.load_model(config)
-    plant_model = nominal.with_payload(added_mass_kg) if added_mass_kg else nominal
+    known = None
+    if plant_model is not None:
+        known = nominal
+    else:
+        plant_model = nominal.with_payload(added_mass_kg) if added_mass_kg else nominal
     scenario = sim.Scenario(config=config, mode=mode, t_sigma_s=t_sigma_s, plant=plant, seed=seed,
                             noise=noise, reference_prefilter=reference_prefilter,
                             settings=settings)
+    if known is None:
+        known = plant_model if adapt_mass else nominal
     record, _wall = sim.run_signals(
-        plant_model if adapt_mass else nominal, n_samples=n,
+        known, n_samples=n,
         settings=scenario.controller_settings(), plant=plant, plant_model=plant_model,
         seed=seed, noise=noise, settle_s=settle_s, q_ref=q_ref, f_dist=f_dist,
         q_inject=q_inject, f_inject=f_inject)

@@ -34,6 +34,7 @@ from .model import TableModel
 
 __all__ = [
     "AxisFit",
+    "BodyFit",
     "IdentificationError",
     "PayloadEstimate",
     "command_as_measured",
@@ -71,29 +72,44 @@ class AxisFit(NamedTuple):
 
 
 def payload_from_holding_force(base: TableModel, f_hold_q, q=None, *, cog_z_m: float = 0.0,
-                               gain_ratio=None, min_mass_kg: float = 1.0) -> PayloadEstimate:
+                               gain_ratio=None, empty=None,
+                               min_mass_kg: float = 1.0) -> PayloadEstimate:
     """The workpiece that the holding force f_hold_q (5,) (N, N m; the controller's mean command
     at rest at pose q) carries beyond the empty table `base`.
 
-    ``gain_ratio`` (5,) alpha: the real current gain over the model's (default 1); the force law's
-    shape is taken as right, so the real magnet force is alpha times the model's too.  ``cog_z_m``
-    is returned as the height (a static force cannot give it).  Below ``min_mass_kg`` the centre
-    of gravity is undefined and returned as (0, 0, cog_z_m).
+    ``gain_ratio`` (5,) alpha: the real current gain over the model's (default 1).  ``empty`` =
+    (f_empty_q, q_empty): the empty table's holding force as measured (commissioning); the
+    workpiece is then the difference, ``alpha (f_hold - f_empty)`` less the model's magnet force
+    change between the two poses, and the magnets' own force cancels.  Without it the model's
+    holding force of the empty table is the reference (its magnets taken as alpha times the
+    model's).  ``cog_z_m`` is returned as the height (a static force cannot give it).  Below
+    ``min_mass_kg`` the centre of gravity is undefined and returned as (0, 0, cog_z_m).
     """
-    f_hold = np.asarray(f_hold_q, dtype=float).reshape(-1)
-    if f_hold.shape != (5,) or not np.all(np.isfinite(f_hold)):
-        raise IdentificationError(f"holding force: expected 5 finite values, got {f_hold_q!r}")
-    alpha = np.ones(5) if gain_ratio is None else np.asarray(gain_ratio, dtype=float).reshape(5)
-    q = np.zeros(5) if q is None else np.asarray(q, dtype=float).reshape(5)
-    # what holds the empty table at q: -(F_g,rotor + alpha A^T F_hyb(0, d(q))) (8), (31)
-    magnets = -(holding_force_q(base, q) + np.asarray(base.gravity_q, dtype=float))
-    extra = alpha * f_hold + alpha * magnets + np.asarray(base.gravity_q, dtype=float)
+    f_hold = _five(f_hold_q, "holding force")
+    alpha = np.ones(5) if gain_ratio is None else _five(gain_ratio, "gain_ratio")
+    q = np.zeros(5) if q is None else _five(q, "pose")
+    gravity = np.asarray(base.gravity_q, dtype=float)
+    if empty is None:
+        # what holds the empty table at q: -(F_g,rotor + alpha A^T F_hyb(0, d(q))) (8), (31)
+        magnets = -(holding_force_q(base, q) + gravity)
+        extra = alpha * f_hold + alpha * magnets + gravity
+    else:
+        f_empty, q_empty = _five(empty[0], "empty holding force"), _five(empty[1], "empty pose")
+        extra = alpha * (f_hold - f_empty - holding_force_q(base, q)
+                         + holding_force_q(base, q_empty))
     weight = float(extra[2])                                   # w = m_w g
     mass = weight / base.gravity_m_s2
     if mass < min_mass_kg:
         return PayloadEstimate(mass, np.array([0.0, 0.0, float(cog_z_m)]))
     return PayloadEstimate(mass, np.array([-extra[4] / weight, extra[3] / weight,
                                            float(cog_z_m)]))
+
+
+def _five(values, name: str) -> np.ndarray:
+    array = np.asarray(values, dtype=float).reshape(-1)
+    if array.shape != (5,) or not np.all(np.isfinite(array)):
+        raise IdentificationError(f"{name}: expected 5 finite values, got {values!r}")
+    return array
 
 
 def state_variable_filter(x, sample_time_s: float, tau_s: float):
@@ -188,26 +204,46 @@ def fit_gain_and_stiffness(model: TableModel, q_meas, u, *, mass_matrix=None,
     return AxisFit(alpha, stiffness, offset, residual)
 
 
-def fit_cog_height(model: TableModel, q_meas, u, fit: AxisFit, mass_kg: float, *,
-                   tau_s: float = 8e-3) -> float:
-    """r_z (m) of the whole levitated body (rotor and workpiece, mass ``mass_kg``) from a lateral
-    excitation, with alpha and K_s of `fit`: the x and y rows of (32),
-    ``m x'' + m r_z phi_y'' = ...`` and ``m y'' - m r_z phi_x'' = ...``, by least squares."""
+class BodyFit(NamedTuple):
+    """`fit_cog_height`: r_z (m) of the whole levitated body and its (J_x, J_y, J_xy) about B
+    (kg m^2)."""
+
+    r_z_m: float
+    inertia_kgm2: np.ndarray
+
+
+def fit_cog_height(model: TableModel, q_meas, u, fit: AxisFit, mass_kg: float, r_xy_m, *,
+                   tau_s: float = 8e-3) -> BodyFit:
+    """r_z and the inertia of the whole levitated body (rotor and workpiece: mass ``mass_kg``,
+    cog x, y ``r_xy_m`` from the holding force) from a lateral and tilt excitation, with alpha
+    and K_s of `fit`: the tilt rows of (32),
+
+        J_x phi_x'' + J_xy phi_y'' - m r_z y'' + m r_y z'' = alpha u_phix + (K_s q)_phix + d
+        J_xy phi_x'' + J_y phi_y'' + m r_z x'' - m r_x z'' = alpha u_phiy + (K_s q)_phiy + d
+
+    by least squares (m r_z and J_xy shared).  A lateral acceleration needs the moment m r_z x''
+    to keep the table level: that is where r_z shows (in the x, y rows it is a 1 % term)."""
     q_meas, u = np.asarray(q_meas, dtype=float), np.asarray(u, dtype=float)
     skip = round(10 * tau_s / model.sample_time_s)
+    if len(q_meas) < skip + 200:
+        raise IdentificationError(f"{len(q_meas)} samples: expected at least {skip + 200}")
     _lq, lqdd, lu, lf, ones = _filtered(model, q_meas, u, tau_s, skip)
     beta = np.diag(fit.stiffness_q) / np.diag(np.asarray(model.stiffness_q, dtype=float))
-    rows, rhs = [], []
-    for j, tilt, sign in ((0, 4, 1.0), (1, 3, -1.0)):
-        known = fit.gain_ratio[j] * lu[:, j] + beta[j] * lf[:, j] - mass_kg * lqdd[:, j]
-        # m r_z (sign phi'') - d_j = known, unknowns (m r_z, d_x, d_y)
-        column = np.zeros((len(ones), 3))
-        column[:, 0] = sign * lqdd[:, tilt]
-        column[:, 1 + j] = -ones
-        rows.append(column)
-        rhs.append(known)
-    a, b = np.vstack(rows), np.concatenate(rhs)
-    if not np.any(a[:, 0]):
-        raise IdentificationError("cog height: no tilt acceleration in the data")
-    theta, *_ = np.linalg.lstsq(a, b, rcond=None)
-    return float(theta[0] / mass_kg)
+    m = float(mass_kg)
+    r_x, r_y = (float(v) for v in r_xy_m)
+    n = len(ones)
+    # unknowns: m r_z, J_x, J_y, J_xy, d_phix, d_phiy
+    a = np.zeros((2 * n, 6))
+    b = np.zeros(2 * n)
+    rows = slice(0, n)
+    a[rows, 0], a[rows, 1], a[rows, 3], a[rows, 4] = -lqdd[:, 1], lqdd[:, 3], lqdd[:, 4], -ones
+    b[rows] = fit.gain_ratio[3] * lu[:, 3] + beta[3] * lf[:, 3] - m * r_y * lqdd[:, 2]
+    rows = slice(n, 2 * n)
+    a[rows, 0], a[rows, 2], a[rows, 3], a[rows, 5] = lqdd[:, 0], lqdd[:, 4], lqdd[:, 3], -ones
+    b[rows] = fit.gain_ratio[4] * lu[:, 4] + beta[4] * lf[:, 4] + m * r_x * lqdd[:, 2]
+    scale = np.sqrt(np.mean(a**2, axis=0))
+    if np.any(scale == 0.0) or np.linalg.matrix_rank(a / scale) < 6:
+        raise IdentificationError("cog height: the data do not excite x, y and the tilts")
+    theta, *_ = np.linalg.lstsq(a / scale, b, rcond=None)
+    theta = theta / scale
+    return BodyFit(float(theta[0] / m), theta[1:4].copy())

@@ -1,0 +1,409 @@
+"""`amb commission`: what an engineer does with a new table or workpiece, as one procedure on the
+one closed loop (`amb_loop.ClosedLoop`, offline; README "amb commission").
+
+The controller knows only the table's config (the nominal model, no workpiece); the plant is
+the table as it really is (`real_table`: another force-law gain, a workpiece nobody announced).
+The procedure uses only what the controller side measures (the sensors' q and its own command):
+
+1. table (empty, levitating): a random binary force command added at the controller output per
+   DOF (the small current steps, ``i = F / k_i``) -> alpha (real / model current gain) and the
+   magnets' stiffness per axis (`amb_model.identification.fit_gain_and_stiffness`, the rotor's
+   mass matrix known), and the empty table's holding force;
+2. workpiece: lift-off from the bearings with the workpiece on, ready, the holding force ->
+   mass and cog x, y relative to the empty table's (`payload_from_holding_force`); a lateral and
+   tilt excitation -> the cog height (`fit_cog_height`);
+3. sensitivity per axis (ISO 14839-3, `sensitivity_frf` at the controller input) for a scan of
+   T_sigma, each axis' T_sigma chosen for the target zone (the largest that meets it, else the
+   one with the lowest peak), and one more measurement with the chosen per-axis tuning: the zone
+   reported is that measurement's;
+4. files: ``commission.yaml`` (ROS 2 parameters the nodes load with ``--params-file`` after the
+   table config: the identified force-law gain per pair for every node, the controller's
+   per-axis ``t_sigma`` and the workpiece), ``commission.json`` (the report) and
+   ``sensitivity.png``.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from amb_controller.parameters import ControllerSettings, t_sigma_min_s
+from amb_controller.supervisor import MachineState
+from amb_loop.closed_loop import ClosedLoop
+from amb_model import TableModel
+from amb_model.config import TableConfig, load_parameters
+from amb_model.configs import config_path
+from amb_model.identification import (
+    fit_cog_height,
+    fit_gain_and_stiffness,
+    payload_from_holding_force,
+)
+from amb_plant_sim.plant import PlantOptions
+
+from .frf import ISO_14839_3_ZONE_LIMITS, Multisine
+from .offline import AXES, sensitivity_frf, sensitivity_peaks
+
+__all__ = ["ZONES", "CommissionReport", "commission", "real_table", "write_outputs"]
+
+ZONES = tuple(zone for zone, _ in ISO_14839_3_ZONE_LIMITS) + ("D",)
+#: T_sigma scan (s) of step 3 (from the admissible bound up)
+T_SIGMA_SCAN_S = (2.5e-3, 3e-3, 4e-3, 5e-3, 6e-3, 8e-3)
+#: random binary force command of step 1 as a share of the force limit per DOF (x, y carry one
+#: radial sensor each: more excitation against the noise)
+TABLE_EXCITATION = (0.1, 0.1, 0.02, 0.02, 0.02)
+#: ... of step 2 (lateral and tilt)
+BODY_EXCITATION = (0.1, 0.1, 0.0, 0.02, 0.02)
+EXCITATION_SAMPLES = 1500   # per DOF (0.75 s)
+SWITCH_SAMPLES = 8          # the random binary level holds 4 ms
+SETTLE_S = 0.5              # after ready, before the holding force is averaged
+
+
+def real_table(config, force_law_gain: float = 1.0, workpiece=None) -> TableModel:
+    """The simulated table as it really is: the config's force law with every pair's gain a
+    times `force_law_gain`, carrying `workpiece` = (mass_kg, cog_m, inertia_kgm2) or None."""
+    params = load_parameters(config_path(config))
+    params["table.actuators.force_law_a"] = [float(v) * force_law_gain
+                                             for v in params["table.actuators.force_law_a"]]
+    model = TableModel(TableConfig.from_parameters(params))
+    return model.with_payload(*workpiece) if workpiece else model
+
+
+@dataclass
+class CommissionReport:
+    """What `commission` found (SI units); `to_dict` is commission.json."""
+
+    table: str
+    gain_ratio: np.ndarray
+    k_i_q: np.ndarray
+    k_s_q: np.ndarray
+    fit_residual: np.ndarray
+    mass_kg: float
+    cog_m: np.ndarray
+    inertia_about_b_kgm2: np.ndarray
+    scan: dict          # {t_sigma_s: {axis: peak_db}}
+    scan_frequency_hz: dict
+    chosen_t_sigma_s: np.ndarray
+    chosen_peaks: dict  # {axis: SensitivityPeak}
+    target_zone: str
+    mode: str
+    model_a: np.ndarray
+    notes: list = field(default_factory=list)
+    curves: dict = field(default_factory=dict)   # {label: (freq (5, n), |S| (5, n))}
+
+    @property
+    def zones(self) -> dict:
+        return {axis: peak.zone for axis, peak in self.chosen_peaks.items()}
+
+    @property
+    def target_met(self) -> bool:
+        return all(ZONES.index(z) <= ZONES.index(self.target_zone) for z in self.zones.values())
+
+    def force_law_a(self) -> np.ndarray:
+        """The force-law gain a per pair (10,) that makes the model's k_i the identified one:
+        the supporting pairs (M1-M8) take the mean alpha of z and the tilts, M9 that of x, M10
+        that of y."""
+        supporting = float(np.mean(self.gain_ratio[2:]))
+        ratio = np.array([supporting] * 8 + [self.gain_ratio[0], self.gain_ratio[1]])
+        return self.model_a * ratio
+
+    def to_dict(self) -> dict:
+        return {
+            "table": self.table, "mode": self.mode,
+            "identified": {
+                "current_gain_ratio": self.gain_ratio.tolist(),
+                "k_i_q": dict(zip(AXES, self.k_i_q.tolist())),
+                "k_s_q": dict(zip(AXES, self.k_s_q.tolist())),
+                "fit_residual": dict(zip(AXES, self.fit_residual.tolist())),
+                "force_law_a": self.force_law_a().tolist(),
+            },
+            "workpiece": {"mass_kg": self.mass_kg, "cog_m": self.cog_m.tolist(),
+                          "inertia_about_b_kgm2_whole_body": self.inertia_about_b_kgm2.tolist()},
+            "sensitivity_scan_db": {f"{t * 1e3:g} ms": peaks for t, peaks in self.scan.items()},
+            "tuning": {"t_sigma_s": dict(zip(AXES, self.chosen_t_sigma_s.tolist())),
+                       "sensitivity": {a: p.to_dict() for a, p in self.chosen_peaks.items()},
+                       "target_zone": self.target_zone, "target_met": self.target_met,
+                       "slope_db_per_ms": self.slopes()},
+            "notes": self.notes,
+        }
+
+    def slopes(self) -> dict:
+        """d(peak dB)/d(T_sigma ms) per axis at the chosen T_sigma, from the scan's neighbours:
+        how much the zone moves if the tuning is off by a millisecond."""
+        times = sorted(self.scan)
+        out = {}
+        for j, axis in enumerate(AXES):
+            t = float(self.chosen_t_sigma_s[j])
+            i = int(np.argmin([abs(t - x) for x in times]))
+            lo, hi = times[max(i - 1, 0)], times[min(i + 1, len(times) - 1)]
+            out[axis] = ((self.scan[hi][axis] - self.scan[lo][axis]) / ((hi - lo) * 1e3)
+                         if hi > lo else None)
+        return out
+
+
+def _binary_force(model: TableModel, axes, shares, n_per_axis: int, rng) -> np.ndarray:
+    """Random binary levels (+-share of the force limit), one DOF after the other."""
+    limit = np.asarray(model.force_limit_q, dtype=float)
+    rows = []
+    for j in axes:
+        levels = rng.choice((-1.0, 1.0), size=-(-n_per_axis // SWITCH_SAMPLES))
+        block = np.zeros((n_per_axis, 5))
+        block[:, j] = np.repeat(levels, SWITCH_SAMPLES)[:n_per_axis] * shares[j] * limit[j]
+        rows.append(block)
+    return np.vstack(rows)
+
+
+def _play(loop: ClosedLoop, f_inject: np.ndarray):
+    k0 = loop.k
+    for row in f_inject:
+        loop.step(f_inject=row)
+    return loop.record().since(k0)
+
+
+def _rest(loop: ClosedLoop, duration_s: float):
+    """Mean command and pose over `duration_s` at rest."""
+    k0 = loop.k
+    loop.run(duration_s)
+    record = loop.record().since(k0)
+    return record.f_q.mean(axis=0), record.q_meas.mean(axis=0)
+
+
+def _lift(loop: ClosedLoop, timeout_s: float = 3.0) -> None:
+    ok, message = loop.request("levitate")
+    if not ok:
+        raise RuntimeError(f"commission: lift-off refused: {message}")
+    loop.run(timeout_s, until=lambda lp: lp.state is MachineState.READY)
+    if loop.state is not MachineState.READY:
+        raise RuntimeError(f"commission: the table did not reach ready within {timeout_s} s "
+                           f"(state {loop.state.value})")
+    loop.side.set_reference_shaping(False)
+    loop.run(SETTLE_S)     # the integrators settle on the holding force
+
+
+def commission(model: TableModel, real: TableModel, *, real_empty: TableModel | None = None,
+               mode: str = "cascade", target_zone: str = "A", seed: int = 0,
+               t_sigma_scan_s=T_SIGMA_SCAN_S, sensitivity_period_s: float = 1.0,
+               progress=None) -> CommissionReport:
+    """Run the procedure of the module docstring.
+
+    Parameters
+    ----------
+    model : TableModel
+        The controller's model (the table config, no workpiece).
+    real : TableModel
+        The plant: the real table with its workpiece (`real_table`).
+    real_empty : TableModel, optional
+        The real table without the workpiece, for step 1 (default: `real` without payload,
+        i.e. built from its config).
+    """
+    if target_zone not in ZONES:
+        raise ValueError(f"target_zone: expected one of {', '.join(ZONES)}, got {target_zone!r}")
+    say = progress or (lambda text: None)
+    rng = np.random.default_rng(1000 + seed)
+    base = TableModel(model.config)
+    empty = real_empty or TableModel(real.config)
+    notes = []
+
+    # 1. the empty table: current gain and stiffness per axis, its holding force
+    say("table: levitating empty, force steps per axis")
+    loop = ClosedLoop(base, plant_model=empty, plant_options=PlantOptions(seed=seed),
+                      initial_state="landed")
+    _lift(loop)
+    f_empty, q_empty = _rest(loop, 0.25)
+    record = _play(loop, _binary_force(base, range(5), TABLE_EXCITATION, EXCITATION_SAMPLES, rng))
+    fit = fit_gain_and_stiffness(base, record.q_meas, record.f_q)
+    k_i = fit.gain_ratio * np.asarray(base.k_i_q)
+    k_s = np.diag(fit.stiffness_q).copy()
+
+    # 2. the workpiece: mass and cog from the holding force, the height from an excitation
+    say("workpiece: lift-off, holding force, lateral and tilt excitation")
+    loop = ClosedLoop(base, plant_model=real, plant_options=PlantOptions(seed=seed + 1),
+                      initial_state="landed")
+    _lift(loop)
+    f_hold, q_hold = _rest(loop, 0.5)
+    # relative to the empty table's holding force: the magnets' own force cancels
+    payload = payload_from_holding_force(base, f_hold, q_hold, gain_ratio=fit.gain_ratio,
+                                         empty=(f_empty, q_empty))
+    mass, cog = payload.mass_kg, payload.cog_m.copy()
+    inertia = np.asarray(base.inertia_kgm2, dtype=float)
+    if mass > 0.01 * base.max_payload_kg:
+        total = base.mass_kg + mass
+        r_xy = (base.mass_kg * np.asarray(base.r_bc_m[:2]) + mass * cog[:2]) / total
+        record = _play(loop, _binary_force(base, (0, 1, 3, 4), BODY_EXCITATION,
+                                           EXCITATION_SAMPLES, rng))
+        body = fit_cog_height(base, record.q_meas, record.f_q, fit, total, r_xy)
+        cog[2] = (total * body.r_z_m - base.mass_kg * float(base.r_bc_m[2])) / mass
+        inertia = body.inertia_kgm2
+    else:
+        mass, cog = 0.0, np.zeros(3)
+        notes.append("no workpiece found (holding force within 1 % of the rated payload of the "
+                     "empty table's)")
+    known = base.with_payload(mass, cog) if mass > 0.0 else base
+
+    # 3. sensitivity per axis over a T_sigma scan, then the chosen per-axis tuning
+    excitation = Multisine.log_spaced(base.sample_time_s, sensitivity_period_s, 4.0, 150.0, 24,
+                                      amplitude=0.02 * np.asarray(base.clearance_q_m),
+                                      n_inputs=5, simultaneous=True)
+    bound = t_sigma_min_s(base)
+    scan, freqs, curves = {}, {}, {}
+    for t_sigma in t_sigma_scan_s:
+        if t_sigma < bound:
+            notes.append(f"T_sigma {t_sigma * 1e3:g} ms below the bound {bound * 1e3:.2f} ms: "
+                         "not scanned")
+            continue
+        say(f"sensitivity at T_sigma = {t_sigma * 1e3:g} ms")
+        peaks, curve = _sensitivity(known, real, mode, t_sigma, excitation, seed)
+        scan[t_sigma] = {a: p.peak_db for a, p in peaks.items()}
+        freqs[t_sigma] = {a: p.frequency_hz for a, p in peaks.items()}
+        curves[f"{t_sigma * 1e3:g} ms"] = curve
+    if not scan:
+        raise ValueError("t_sigma_scan_s: no value at or above the bound")
+    chosen = np.array([_choose(scan, axis, target_zone) for axis in AXES])
+    say("sensitivity with the chosen per-axis T_sigma")
+    chosen_peaks, curve = _sensitivity(known, real, mode, tuple(chosen.tolist()), excitation,
+                                       seed)
+    curves["chosen"] = curve
+    report = CommissionReport(
+        table=base.name, gain_ratio=fit.gain_ratio, k_i_q=k_i, k_s_q=k_s,
+        fit_residual=fit.residual, mass_kg=float(mass), cog_m=cog,
+        inertia_about_b_kgm2=np.asarray(inertia, dtype=float), scan=scan,
+        scan_frequency_hz=freqs, chosen_t_sigma_s=chosen, chosen_peaks=chosen_peaks,
+        target_zone=target_zone, mode=mode, model_a=np.asarray(base.a, dtype=float),
+        notes=notes, curves=curves)
+    if not report.target_met:
+        report.notes.append(f"zone {target_zone} not reached on every axis with the laws "
+                            f"offered (per-axis T_sigma); the tuning written is the lowest "
+                            f"peak found per axis")
+    return report
+
+
+def _sensitivity(known, real, mode, t_sigma, excitation, seed):
+    settings = ControllerSettings(mode=mode, t_sigma_s=t_sigma)
+    frf = sensitivity_frf(excitation, n_periods=2, model=known, plant_model=real,
+                          settings=settings, seed=seed)
+    freq, diag = frf.diagonal()
+    return sensitivity_peaks(frf), (freq, np.abs(diag))
+
+
+def _choose(scan: dict, axis: str, target_zone: str) -> float:
+    """The largest T_sigma whose peak on `axis` is in the target zone, else the lowest peak."""
+    limit = dict(ISO_14839_3_ZONE_LIMITS).get(target_zone)
+    meeting = [t for t, peaks in scan.items()
+               if limit is None or 10 ** (peaks[axis] / 20) < limit]
+    if meeting:
+        return max(meeting)
+    return min(scan, key=lambda t: scan[t][axis])
+
+
+def write_outputs(report: CommissionReport, outdir, table_config: str = "") -> dict:
+    """commission.yaml, commission.json and sensitivity.png in `outdir`; returns their paths."""
+    outdir = Path(outdir)
+    outdir.mkdir(parents=True, exist_ok=True)
+    paths = {name: outdir / name for name in ("commission.yaml", "commission.json",
+                                              "sensitivity.png")}
+    a = ", ".join(f"{v:.6e}" for v in report.force_law_a())
+    t_sigma = ", ".join(f"{t:g}" for t in report.chosen_t_sigma_s)
+    cog = ", ".join(f"{v:.4f}" for v in report.cog_m)
+    zones = ", ".join(f"{axis} {zone}" for axis, zone in report.zones.items())
+    lines = [
+        f"# written by amb commission for {report.table}: load after the table config,",
+        f"#   --ros-args --params-file {table_config or 'config/<table>.yaml'} "
+        f"--params-file {paths['commission.yaml'].name}",
+        "# identified: current gain alpha (real / model) per axis "
+        + ", ".join(f"{v:.4f}" for v in report.gain_ratio),
+        f"# sensitivity with this tuning: {zones} (target {report.target_zone})",
+        "/**:",
+        "  ros__parameters:",
+        "    table:",
+        "      actuators:",
+        f"        force_law_a: [{a}]   # N m^2/A^2: the config's a x the identified alpha",
+        "/**/controller:",
+        "  ros__parameters:",
+        f"    mode: \"{report.mode}\"",
+        f"    t_sigma: [{t_sigma}]   # s, per axis (dx, dy, dz, phi_x, phi_y)",
+        "    workpiece:",
+        f"      mass_kg: {report.mass_kg:.2f}",
+        f"      cog_m: [{cog}]",
+        "      inertia_kgm2: [0.0, 0.0, 0.0]   # as a point mass at its cog",
+    ]
+    paths["commission.yaml"].write_text("\n".join(lines) + "\n", encoding="utf-8")
+    data = report.to_dict()
+    data["files"] = {k: str(v) for k, v in paths.items()}
+    paths["commission.json"].write_text(json.dumps(data, indent=2) + "\n", encoding="utf-8")
+    _plot(report, paths["sensitivity.png"])
+    return {k: str(v) for k, v in paths.items()}
+
+
+def _plot(report: CommissionReport, path: Path) -> None:
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 5, figsize=(17, 3.6), sharey=True)
+    for j, (ax, axis) in enumerate(zip(axes, AXES)):
+        for label, (freq, mag) in report.curves.items():
+            style = dict(color="k", lw=2.0) if label == "chosen" else dict(lw=0.8, alpha=0.7)
+            ax.semilogx(freq[j], 20 * np.log10(mag[j]), label=label, **style)
+        for zone, limit in ISO_14839_3_ZONE_LIMITS:
+            ax.axhline(20 * np.log10(limit), ls=":", color="grey")
+            ax.text(4.2, 20 * np.log10(limit) - 1.2, f"{zone}/", fontsize=7, color="grey")
+        ax.set_title(f"{axis}: {report.chosen_t_sigma_s[j] * 1e3:g} ms, zone "
+                     f"{report.chosen_peaks[axis].zone}")
+        ax.set_xlabel("f [Hz]")
+        ax.grid(True, which="both", alpha=0.3)
+    axes[0].set_ylabel("|S| [dB]")
+    axes[-1].legend(fontsize=7, title="T_sigma")
+    fig.suptitle(f"{report.table}: sensitivity per axis (ISO 14839-3), {report.mode}")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def add_commission_parser(subparsers) -> None:
+    p = subparsers.add_parser(
+        "commission", help="identify k_i, k_s, the workpiece; choose per-axis tuning; write a "
+                           "params file, a JSON report and a plot",
+        description="Commissioning on the offline closed loop: lift-off, k_i and k_s per axis "
+                    "from force (current) steps, mass and centre of gravity from the holding "
+                    "force and an excitation, the sensitivity per axis over a T_sigma scan, "
+                    "per-axis T_sigma for the target zone; writes commission.yaml (load with "
+                    "--params-file after the table config), commission.json, sensitivity.png.",
+        epilog="exit status: 0 target zone met on every axis, 1 not met (files written), "
+               "2 invalid arguments")
+    p.add_argument("outdir", metavar="OUTDIR")
+    p.add_argument("--config", default="rtp1", help="table config (rtp1, rtp2 or a file)")
+    p.add_argument("--mode", default="cascade", choices=("cascade", "decoupled", "sliding_mode"))
+    p.add_argument("--target-zone", default="A", choices=ZONES)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--real-force-law-gain", type=float, default=1.0, metavar="RATIO",
+                   help="the simulated real table: every pair's force-law gain a times RATIO "
+                        "(hidden from the procedure)")
+    p.add_argument("--real-workpiece", type=float, nargs=4, default=None,
+                   metavar=("KG", "X", "Y", "Z"),
+                   help="the simulated real table carries this workpiece (hidden from the "
+                        "procedure): mass and cog relative to B")
+    p.set_defaults(func=_run_commission)
+
+
+def _run_commission(args) -> int:
+    import sys
+
+    from amb_loop.sim import load_model
+
+    model = load_model(args.config)
+    workpiece = None
+    if args.real_workpiece:
+        mass, *cog = args.real_workpiece
+        workpiece = (mass, tuple(cog), (0.0, 0.0, 0.0))
+    real = real_table(args.config, args.real_force_law_gain, workpiece)
+    report = commission(model, real, mode=args.mode, target_zone=args.target_zone,
+                        seed=args.seed,
+                        progress=lambda text: print(f"[commission] {text}", file=sys.stderr))
+    files = write_outputs(report, args.outdir, str(config_path(args.config)))
+    data = report.to_dict()
+    data["files"] = files
+    json.dump(data, sys.stdout, indent=2)
+    sys.stdout.write("\n")
+    return 0 if report.target_met else 1
