@@ -12,10 +12,11 @@ The procedure uses only what the controller side measures (the sensors' q and it
 2. workpiece: lift-off from the bearings with the workpiece on, ready, the holding force ->
    mass and cog x, y relative to the empty table's (`payload_from_holding_force`); a lateral and
    tilt excitation -> the cog height (`fit_cog_height`);
-3. sensitivity per axis (ISO 14839-3, `sensitivity_frf` at the controller input) for a scan of
-   T_sigma, each axis' T_sigma chosen for the target zone (the largest that meets it, else the
-   one with the lowest peak), and one more measurement with the chosen per-axis tuning: the zone
-   reported is that measurement's;
+3. sensitivity per axis (ISO 14839-3, `sensitivity_frf` at the controller input, with the
+   model the written file gives the nodes) for a scan of T_sigma, each axis' T_sigma chosen for
+   the target zone (the largest that meets it, else the one with the lowest peak), and the
+   chosen per-axis tuning measured again with `VERIFY_SEEDS` noise seeds: the zone reported is
+   that of the worst peak with a 1 dB allowance for the measurement's spread;
 4. files: ``commission.yaml`` (ROS 2 parameters the nodes load with ``--params-file`` after the
    table config: the identified force-law gain per pair for every node, the controller's
    per-axis ``t_sigma`` and the workpiece), ``commission.json`` (the report) and
@@ -27,6 +28,7 @@ from __future__ import annotations
 import json
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 
@@ -43,10 +45,12 @@ from amb_model.identification import (
 )
 from amb_plant_sim.plant import PlantOptions
 
-from .frf import ISO_14839_3_ZONE_LIMITS, Multisine
+from .frf import ISO_14839_3_ZONE_LIMITS, Multisine, SensitivityPeak, iso14839_zone
 from .offline import AXES, sensitivity_frf, sensitivity_peaks
 
-__all__ = ["ZONES", "CommissionReport", "commission", "real_table", "write_outputs"]
+__all__ = ["ZONES", "CommissionReport", "Identification", "commission", "identify", "pair_force_law_a",
+           "real_table",
+           "write_outputs"]
 
 ZONES = tuple(zone for zone, _ in ISO_14839_3_ZONE_LIMITS) + ("D",)
 #: T_sigma scan (s) of step 3 (from the admissible bound up)
@@ -57,7 +61,14 @@ TABLE_EXCITATION = (0.1, 0.1, 0.02, 0.02, 0.02)
 #: ... of step 2 (lateral and tilt)
 BODY_EXCITATION = (0.1, 0.1, 0.0, 0.02, 0.02)
 EXCITATION_SAMPLES = 1500   # per DOF (0.75 s)
+BODY_SAMPLES = 6000         # per DOF of step 2 (3 s)
 SWITCH_SAMPLES = 8          # the random binary level holds 4 ms
+BODY_TAU_S = 8e-3          # state-variable filter of the cog height fit (against the noise in x'')
+#: the chosen tuning is measured with this many noise seeds; the zone reported is that of the
+#: worst peak raised by ZONE_ALLOWANCE (1 dB: the peaks of one tuning spread by up to 0.8 dB
+#: over seeds 0, 7, 8 on RTP1 with a 900 kg workpiece)
+VERIFY_SEEDS = 3
+ZONE_ALLOWANCE = 10 ** (1.0 / 20)
 SETTLE_S = 0.5              # after ready, before the holding force is averaged
 
 
@@ -82,6 +93,7 @@ class CommissionReport:
     fit_residual: np.ndarray
     mass_kg: float
     cog_m: np.ndarray
+    inertia_kgm2: np.ndarray
     inertia_about_b_kgm2: np.ndarray
     scan: dict          # {t_sigma_s: {axis: peak_db}}
     scan_frequency_hz: dict
@@ -102,12 +114,8 @@ class CommissionReport:
         return all(ZONES.index(z) <= ZONES.index(self.target_zone) for z in self.zones.values())
 
     def force_law_a(self) -> np.ndarray:
-        """The force-law gain a per pair (10,) that makes the model's k_i the identified one:
-        the supporting pairs (M1-M8) take the mean alpha of z and the tilts, M9 that of x, M10
-        that of y."""
-        supporting = float(np.mean(self.gain_ratio[2:]))
-        ratio = np.array([supporting] * 8 + [self.gain_ratio[0], self.gain_ratio[1]])
-        return self.model_a * ratio
+        """The force-law gain a per pair (10,) of the written file (`pair_force_law_a`)."""
+        return self.model_a * _pair_ratio(self.gain_ratio)
 
     def to_dict(self) -> dict:
         return {
@@ -120,6 +128,7 @@ class CommissionReport:
                 "force_law_a": self.force_law_a().tolist(),
             },
             "workpiece": {"mass_kg": self.mass_kg, "cog_m": self.cog_m.tolist(),
+                          "inertia_kgm2": self.inertia_kgm2.tolist(),
                           "inertia_about_b_kgm2_whole_body": self.inertia_about_b_kgm2.tolist()},
             "sensitivity_scan_db": {f"{t * 1e3:g} ms": peaks for t, peaks in self.scan.items()},
             "tuning": {"t_sigma_s": dict(zip(AXES, self.chosen_t_sigma_s.tolist())),
@@ -141,6 +150,18 @@ class CommissionReport:
             out[axis] = ((self.scan[hi][axis] - self.scan[lo][axis]) / ((hi - lo) * 1e3)
                          if hi > lo else None)
         return out
+
+
+def _pair_ratio(gain_ratio) -> np.ndarray:
+    """alpha per pair (10,): the supporting pairs (M1-M8) take the mean alpha of z and the
+    tilts, M9 that of x, M10 that of y."""
+    gain_ratio = np.asarray(gain_ratio, dtype=float)
+    return np.array([float(np.mean(gain_ratio[2:]))] * 8 + [gain_ratio[0], gain_ratio[1]])
+
+
+def pair_force_law_a(base: TableModel, gain_ratio) -> np.ndarray:
+    """The force-law gain a per pair (10,) that makes the model's k_i the identified one."""
+    return np.asarray(base.a, dtype=float) * _pair_ratio(gain_ratio)
 
 
 def _binary_force(model: TableModel, axes, shares, n_per_axis: int, rng) -> np.ndarray:
@@ -182,30 +203,30 @@ def _lift(loop: ClosedLoop, timeout_s: float = 3.0) -> None:
     loop.run(SETTLE_S)     # the integrators settle on the holding force
 
 
-def commission(model: TableModel, real: TableModel, *, real_empty: TableModel | None = None,
-               mode: str = "cascade", target_zone: str = "A", seed: int = 0,
-               t_sigma_scan_s=T_SIGMA_SCAN_S, sensitivity_period_s: float = 1.0,
-               progress=None) -> CommissionReport:
-    """Run the procedure of the module docstring.
+class Identification(NamedTuple):
+    """Steps 1 and 2 of `commission`: the fit (`AxisFit`), k_i, k_s per axis (5,), the
+    workpiece's mass (kg), cog (3,) (m, from B; 0 if none found) and (J_x, J_y, J_xy) about its
+    own cog (kg m^2), the whole body's inertia about B (3,) and notes."""
 
-    Parameters
-    ----------
-    model : TableModel
-        The controller's model (the table config, no workpiece).
-    real : TableModel
-        The plant: the real table with its workpiece (`real_table`).
-    real_empty : TableModel, optional
-        The real table without the workpiece, for step 1 (default: `real` without payload,
-        i.e. built from its config).
-    """
-    if target_zone not in ZONES:
-        raise ValueError(f"target_zone: expected one of {', '.join(ZONES)}, got {target_zone!r}")
+    base: TableModel
+    fit: object
+    k_i_q: np.ndarray
+    k_s_q: np.ndarray
+    mass_kg: float
+    cog_m: np.ndarray
+    inertia_kgm2: np.ndarray
+    inertia_about_b_kgm2: np.ndarray
+    notes: tuple
+
+
+def identify(model: TableModel, real: TableModel, *, real_empty: TableModel | None = None,
+             seed: int = 0, progress=None) -> Identification:
+    """Steps 1 and 2 of the module docstring (parameters as `commission`)."""
     say = progress or (lambda text: None)
     rng = np.random.default_rng(1000 + seed)
     base = TableModel(model.config)
     empty = real_empty or TableModel(real.config)
     notes = []
-
     # 1. the empty table: current gain and stiffness per axis, its holding force
     say("table: levitating empty, force steps per axis")
     loop = ClosedLoop(base, plant_model=empty, plant_options=PlantOptions(seed=seed),
@@ -231,16 +252,52 @@ def commission(model: TableModel, real: TableModel, *, real_empty: TableModel | 
     if mass > 0.01 * base.max_payload_kg:
         total = base.mass_kg + mass
         r_xy = (base.mass_kg * np.asarray(base.r_bc_m[:2]) + mass * cog[:2]) / total
-        record = _play(loop, _binary_force(base, (0, 1, 3, 4), BODY_EXCITATION,
-                                           EXCITATION_SAMPLES, rng))
-        body = fit_cog_height(base, record.q_meas, record.f_q, fit, total, r_xy)
+        record = _play(loop, _binary_force(base, (0, 1, 3, 4), BODY_EXCITATION, BODY_SAMPLES,
+                                           rng))
+        body = fit_cog_height(base, record.q_meas, record.f_q, fit, total, r_xy,
+                              tau_s=BODY_TAU_S)
         cog[2] = (total * body.r_z_m - base.mass_kg * float(base.r_bc_m[2])) / mass
         inertia = body.inertia_kgm2
+        # the workpiece's own (J_x, J_y, J_xy) about its cog: the body's less the rotor's and
+        # the point mass's (parallel-axis theorem); J_x, J_y not below 0
+        own = inertia - np.asarray(base.with_payload(mass, cog).inertia_kgm2, dtype=float)
+        own[:2] = np.maximum(own[:2], 0.0)
     else:
-        mass, cog = 0.0, np.zeros(3)
+        mass, cog, own = 0.0, np.zeros(3), np.zeros(3)
         notes.append("no workpiece found (holding force within 1 % of the rated payload of the "
                      "empty table's)")
-    known = base.with_payload(mass, cog) if mass > 0.0 else base
+    return Identification(base, fit, k_i, k_s, float(mass), cog, own,
+                          np.asarray(inertia, dtype=float), tuple(notes))
+
+
+def commission(model: TableModel, real: TableModel, *, real_empty: TableModel | None = None,
+               mode: str = "cascade", target_zone: str = "A", seed: int = 0,
+               t_sigma_scan_s=T_SIGMA_SCAN_S, sensitivity_period_s: float = 1.0,
+               progress=None) -> CommissionReport:
+    """Run the procedure of the module docstring.
+
+    Parameters
+    ----------
+    model : TableModel
+        The controller's model (the table config, no workpiece).
+    real : TableModel
+        The plant: the real table with its workpiece (`real_table`).
+    real_empty : TableModel, optional
+        The real table without the workpiece, for step 1 (default: `real` without payload,
+        i.e. built from its config).
+    """
+    if target_zone not in ZONES:
+        raise ValueError(f"target_zone: expected one of {', '.join(ZONES)}, got {target_zone!r}")
+    say = progress or (lambda text: None)
+    found = identify(model, real, real_empty=real_empty, seed=seed, progress=progress)
+    base, fit, notes = found.base, found.fit, list(found.notes)
+    k_i, k_s, mass, cog, inertia = found.k_i_q, found.k_s_q, found.mass_kg, found.cog_m, \
+        found.inertia_about_b_kgm2
+    # the model the written file gives the nodes: the identified force law, the workpiece
+    identified = TableModel(base.config.replace(
+        {"table.actuators.force_law_a": pair_force_law_a(base, fit.gain_ratio).tolist()}))
+    known = (identified.with_payload(mass, cog, found.inertia_kgm2) if mass > 0.0
+             else identified)
 
     # 3. sensitivity per axis over a T_sigma scan, then the chosen per-axis tuning
     excitation = Multisine.log_spaced(base.sample_time_s, sensitivity_period_s, 4.0, 150.0, 24,
@@ -261,13 +318,20 @@ def commission(model: TableModel, real: TableModel, *, real_empty: TableModel | 
     if not scan:
         raise ValueError("t_sigma_scan_s: no value at or above the bound")
     chosen = np.array([_choose(scan, axis, target_zone) for axis in AXES])
-    say("sensitivity with the chosen per-axis T_sigma")
-    chosen_peaks, curve = _sensitivity(known, real, mode, tuple(chosen.tolist()), excitation,
-                                       seed)
-    curves["chosen"] = curve
+    say(f"sensitivity with the chosen per-axis T_sigma ({VERIFY_SEEDS} noise seeds)")
+    runs = [_sensitivity(known, real, mode, tuple(chosen.tolist()), excitation, seed + i)
+            for i in range(VERIFY_SEEDS)]
+    curves["chosen"] = runs[0][1]
+    # per axis the worst of the seeds, its zone with the allowance for the measurement's spread
+    chosen_peaks = {}
+    for axis in AXES:
+        worst = max((peaks[axis] for peaks, _ in runs), key=lambda p: p.peak)
+        chosen_peaks[axis] = SensitivityPeak(worst.peak, worst.peak_db, worst.frequency_hz,
+                                             iso14839_zone(worst.peak * ZONE_ALLOWANCE))
     report = CommissionReport(
         table=base.name, gain_ratio=fit.gain_ratio, k_i_q=k_i, k_s_q=k_s,
         fit_residual=fit.residual, mass_kg=float(mass), cog_m=cog,
+        inertia_kgm2=found.inertia_kgm2,
         inertia_about_b_kgm2=np.asarray(inertia, dtype=float), scan=scan,
         scan_frequency_hz=freqs, chosen_t_sigma_s=chosen, chosen_peaks=chosen_peaks,
         target_zone=target_zone, mode=mode, model_a=np.asarray(base.a, dtype=float),
@@ -307,10 +371,11 @@ def write_outputs(report: CommissionReport, outdir, table_config: str = "") -> d
     t_sigma = ", ".join(f"{t:g}" for t in report.chosen_t_sigma_s)
     cog = ", ".join(f"{v:.4f}" for v in report.cog_m)
     zones = ", ".join(f"{axis} {zone}" for axis, zone in report.zones.items())
+    inertia = ", ".join(f"{v:.2f}" for v in report.inertia_kgm2)
     lines = [
         f"# written by amb commission for {report.table}: load after the table config,",
-        f"#   --ros-args --params-file {table_config or 'config/<table>.yaml'} "
-        f"--params-file {paths['commission.yaml'].name}",
+        (f"#   --ros-args --params-file {table_config or 'config/<table>.yaml'} "
+         f"--params-file {paths['commission.yaml'].name}"),
         "# identified: current gain alpha (real / model) per axis "
         + ", ".join(f"{v:.4f}" for v in report.gain_ratio),
         f"# sensitivity with this tuning: {zones} (target {report.target_zone})",
@@ -326,7 +391,7 @@ def write_outputs(report: CommissionReport, outdir, table_config: str = "") -> d
         "    workpiece:",
         f"      mass_kg: {report.mass_kg:.2f}",
         f"      cog_m: [{cog}]",
-        "      inertia_kgm2: [0.0, 0.0, 0.0]   # as a point mass at its cog",
+        f"      inertia_kgm2: [{inertia}]   # J_x, J_y, J_xy about its own cog",
     ]
     paths["commission.yaml"].write_text("\n".join(lines) + "\n", encoding="utf-8")
     data = report.to_dict()
@@ -344,7 +409,8 @@ def _plot(report: CommissionReport, path: Path) -> None:
     fig, axes = plt.subplots(1, 5, figsize=(17, 3.6), sharey=True)
     for j, (ax, axis) in enumerate(zip(axes, AXES)):
         for label, (freq, mag) in report.curves.items():
-            style = dict(color="k", lw=2.0) if label == "chosen" else dict(lw=0.8, alpha=0.7)
+            style = ({"color": "k", "lw": 2.0} if label == "chosen"
+                     else {"lw": 0.8, "alpha": 0.7})
             ax.semilogx(freq[j], 20 * np.log10(mag[j]), label=label, **style)
         for zone, limit in ISO_14839_3_ZONE_LIMITS:
             ax.axhline(20 * np.log10(limit), ls=":", color="grey")
@@ -377,6 +443,9 @@ def add_commission_parser(subparsers) -> None:
     p.add_argument("--mode", default="cascade", choices=("cascade", "decoupled", "sliding_mode"))
     p.add_argument("--target-zone", default="A", choices=ZONES)
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--t-sigma-scan", type=float, nargs="+", default=None, metavar="MS",
+                   help="T_sigma values of the sensitivity scan (ms; default "
+                        + " ".join(f"{t * 1e3:g}" for t in T_SIGMA_SCAN_S) + ")")
     p.add_argument("--real-force-law-gain", type=float, default=1.0, metavar="RATIO",
                    help="the simulated real table: every pair's force-law gain a times RATIO "
                         "(hidden from the procedure)")
@@ -398,8 +467,10 @@ def _run_commission(args) -> int:
         mass, *cog = args.real_workpiece
         workpiece = (mass, tuple(cog), (0.0, 0.0, 0.0))
     real = real_table(args.config, args.real_force_law_gain, workpiece)
+    scan = T_SIGMA_SCAN_S if args.t_sigma_scan is None else tuple(
+        t * 1e-3 for t in args.t_sigma_scan)
     report = commission(model, real, mode=args.mode, target_zone=args.target_zone,
-                        seed=args.seed,
+                        seed=args.seed, t_sigma_scan_s=scan,
                         progress=lambda text: print(f"[commission] {text}", file=sys.stderr))
     files = write_outputs(report, args.outdir, str(config_path(args.config)))
     data = report.to_dict()
