@@ -338,8 +338,8 @@ def commission(model: TableModel, real: TableModel, *, real_empty: TableModel | 
         notes=notes, curves=curves)
     if not report.target_met:
         report.notes.append(f"zone {target_zone} not reached on every axis with the laws "
-                            f"offered (per-axis T_sigma); the tuning written is the lowest "
-                            f"peak found per axis")
+                            f"offered (per-axis T_sigma); where it is missed the T_sigma with the "
+                            f"lowest peak of the scan is written")
     return report
 
 
@@ -352,10 +352,11 @@ def _sensitivity(known, real, mode, t_sigma, excitation, seed):
 
 
 def _choose(scan: dict, axis: str, target_zone: str) -> float:
-    """The largest T_sigma whose peak on `axis` is in the target zone, else the lowest peak."""
+    """The largest T_sigma whose peak on `axis`, with the allowance, is in the target zone, else
+    the one with the lowest peak."""
     limit = dict(ISO_14839_3_ZONE_LIMITS).get(target_zone)
     meeting = [t for t, peaks in scan.items()
-               if limit is None or 10 ** (peaks[axis] / 20) < limit]
+               if limit is None or 10 ** (peaks[axis] / 20) * ZONE_ALLOWANCE < limit]
     if meeting:
         return max(meeting)
     return min(scan, key=lambda t: scan[t][axis])
