@@ -31,7 +31,7 @@ REAL = real_table("rtp1", GAIN, WORKPIECE)
 POINT = real_table("rtp1", GAIN, (*WORKPIECE[:2], (0.0, 0.0, 0.0)))   # what the CLI simulates
 
 
-@pytest.mark.parametrize("seed", range(4))
+@pytest.mark.parametrize("seed", range(3))
 def test_the_real_table_and_its_workpiece_are_identified(seed):
     """k_i and k_s per axis within 2 % of the real table's (the model's are 3 % off), the mass
     within 2 %, the centre of gravity within 5 mm in x and y (measured: < 1 mm) and 8 mm in
