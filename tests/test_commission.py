@@ -35,7 +35,7 @@ POINT = real_table("rtp1", GAIN, (*WORKPIECE[:2], (0.0, 0.0, 0.0)))   # what the
 def test_the_real_table_and_its_workpiece_are_identified(seed):
     """k_i and k_s per axis within 2 % of the real table's (the model's are 3 % off), the mass
     within 2 %, the centre of gravity within 5 mm in x and y (measured: < 1 mm) and 8 mm in
-    height (measured over seeds 0-8: 0.6-5.7 mm; the issue's 5 mm is not met on every seed)."""
+    height (measured over seeds 0-7: up to 5.7 mm; the issue's 5 mm is not met on every seed)."""
     report = identify(MODEL, REAL, seed=seed)
     np.testing.assert_allclose(report.k_i_q, EMPTY.k_i_q, rtol=0.02)
     np.testing.assert_allclose(report.k_s_q, np.diag(EMPTY.stiffness_q), rtol=0.02)
