@@ -52,9 +52,9 @@ TOPICS = (
     ("sensors/health", SENSOR_HEALTH, "sensors", "controller, CNC", (
         "on change (latched): a faulty sensor left out, the pose unobservable (the controller "
         "lands)")),
-    ("controller/workpiece_estimate", WORKPIECE, "controller", "CNC", "on change (latched): "
-     "the workpiece the controller estimated from the holding force and took as its model "
-     "(`workpiece_estimation`; cog_z and the inertia as announced)"),
+    ("controller/workpiece_estimate", WORKPIECE, "controller", "CNC", (
+        "on change (latched): the workpiece the controller estimated from the holding force "
+        "and took as its model (`workpiece_estimation`; cog_z and the inertia as announced)")),
     ("controller/vibration", VIBRATION, "controller", "CNC", "every `vibration_decimation` "
      "samples"),
     ("plant_sim/disturbance", DISTURBANCE, "user / CNC demo", "plant_sim", "on change (held): "
