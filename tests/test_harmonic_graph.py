@@ -6,6 +6,8 @@ worker process and installed between samples."""
 
 from __future__ import annotations
 
+import contextlib
+import os
 import time
 
 import numpy as np
@@ -110,6 +112,9 @@ def test_in_realtime_a_retune_is_computed_in_a_worker_and_installed_between_samp
     the controller node computes it in its worker process and installs it a later sample
     (input log: `spindle` at one seq, `harmonic_tuning` at a later one), with the tuning the
     immediate computation gives."""
+    niceness = os.getpriority(os.PRIO_PROCESS, 0)
+    with contextlib.suppress(OSError):     # as `amb run --nice -20` runs a realtime graph
+        os.setpriority(os.PRIO_PROCESS, 0, -20)
     g = Graph(rtp1_config, timing="realtime", record_dir=tmp_path)
     try:
         g.loop.set_periodic(g.plant_node.sample_time_s, g.plant_node.tick)
@@ -128,3 +133,5 @@ def test_in_realtime_a_retune_is_computed_in_a_worker_and_installed_between_samp
         assert side.state is MachineState.READY
     finally:
         g.close()
+        with contextlib.suppress(OSError):
+            os.setpriority(os.PRIO_PROCESS, 0, niceness)

@@ -46,6 +46,7 @@ from .parameters import ControllerSettings
 from .supervisor import MachineState, Supervisor, SupervisorOutput, SupervisorSettings
 from .trajectory import SetpointError
 from .vibration import ZONES, VibrationMonitor
+from .workpiece import WorkpieceEstimator, payload_cog_m, payload_inertia_kgm2
 
 __all__ = ["INITIAL_STATES", "ControllerSide", "SampleOutcome"]
 
@@ -118,6 +119,9 @@ class ControllerSide:
     harmonic_settings : HarmonicSettings, optional
         The adaptive feed-forward of periodic machining forces (`amb_controller.harmonic`),
         driven by `set_spindle`.
+    workpiece_estimation : bool
+        Estimate the workpiece from the holding force while ready and take it as the model
+        (`set_workpiece_estimation`, `amb_controller.workpiece`).
     """
 
     def __init__(self, model: TableModel, settings: ControllerSettings | None = None,
@@ -127,7 +131,7 @@ class ControllerSide:
                  sample_time_s: float | None = None, f_hold_q=None, trips: bool = True,
                  degraded_ready_zone: str = "A",
                  harmonic_settings: HarmonicSettings | None = None,
-                 harmonic_deferred: bool = False):
+                 harmonic_deferred: bool = False, workpiece_estimation: bool = False):
         if initial_state not in INITIAL_STATES:
             raise ValueError(f"initial_state: expected one of {', '.join(INITIAL_STATES)}, "
                              f"got {initial_state!r}")
@@ -163,6 +167,10 @@ class ControllerSide:
         self._coil_limits(model)
         # a levitating start is checked against the first sample (`_check_levitating_start`)
         self._levitating_start = initial_state == "levitating"
+        self.estimator: WorkpieceEstimator | None = None
+        #: the workpiece estimates taken as the model: (seq, PayloadEstimate)
+        self.workpiece_updates: list = []
+        self.set_workpiece_estimation(workpiece_estimation)
         if initial_state == "levitating":
             # In equilibrium at the operating point: the coils hold what the permanent magnets
             # do not (the rotor's cog moment), so the first samples do not let it tilt.
@@ -180,6 +188,11 @@ class ControllerSide:
         """The sample at which an input given now takes effect."""
         last = self.sequence.last
         return 0 if last is None else last + 1
+
+    @property
+    def pending_model(self) -> TableModel:
+        """The model the next sample will use (with the workpiece it assumes)."""
+        return self._pending_model or self.model
 
     @property
     def pending_settings(self) -> ControllerSettings:
@@ -244,6 +257,12 @@ class ControllerSide:
         """New harmonic feed-forward settings (validated here), from the next sample."""
         self.harmonic.apply(settings)
         self._log("harmonic", self.harmonic.settings)
+    def set_workpiece_estimation(self, enabled: bool) -> None:
+        """Workpiece estimation on or off (from the next block of samples at rest)."""
+        if bool(enabled) == (self.estimator is not None):
+            return
+        self.estimator = WorkpieceEstimator(self.model) if enabled else None
+        self._log("workpiece_estimation", bool(enabled))
 
     def set_reference_shaping(self, enabled: bool) -> None:
         if bool(enabled) != self.reference_shaping:
@@ -294,6 +313,8 @@ class ControllerSide:
             self.set_model(value)
         elif kind == "reference_shaping":
             self.set_reference_shaping(value)
+        elif kind == "workpiece_estimation":
+            self.set_workpiece_estimation(value)
         elif kind == "fault":
             self.report_fault(*value)
         elif kind == "degraded":
@@ -381,6 +402,10 @@ class ControllerSide:
             self._saturated = np.zeros(5, bool)
             self.q_ref = out.q_ref
             self.harmonic.stop()
+        if self.estimator is not None:
+            note = self._estimate_workpiece(int(seq), command, q, out)
+            if note:
+                out = out._replace(events=out.events + (note,))
         self.vibration.push(q)
         entered_fault = out.state is MachineState.FAULT and before is not MachineState.FAULT
         outcome = SampleOutcome(command, out.use_landing_currents, arrival, out, entered_fault,
@@ -418,6 +443,30 @@ class ControllerSide:
             return command
         f_ff = self.harmonic.update(np.subtract(q, self.q_ref))
         return command if f_ff is None else command + f_ff
+    # -- workpiece estimation -----------------------------------------------------------------------
+    def _estimate_workpiece(self, seq: int, command, q, out: SupervisorOutput) -> str:
+        """Samples at rest (ready, no landing feed-forward) into the holding-force mean; an estimate
+        far from the assumed workpiece becomes the model at the next sample (bumpless, as an
+        announced one; not logged as an input: a replay with estimation on finds it itself)."""
+        estimator = self.estimator
+        if out.state is not MachineState.READY or out.f_feedforward is not None:
+            estimator.restart()
+            return ""
+        model = self._pending_model or self.model
+        estimate = estimator.push(command, q, cog_z_m=float(payload_cog_m(estimator.base,
+                                                                           model)[2]))
+        if estimate is None or not estimator.differs(estimate, model):
+            return ""
+        try:
+            new = estimator.model_for(estimate, payload_inertia_kgm2(estimator.base, model))
+            self.pending_settings.validated(new)
+        except ValueError as err:
+            return f"workpiece estimate not taken: {err}"
+        self._pending_model = new
+        self.workpiece_updates.append((seq, estimate))
+        return (f"workpiece estimated: {estimate.mass_kg:.1f} kg at cog "
+                f"({estimate.cog_m[0]:.4f}, {estimate.cog_m[1]:.4f}) m; taken as the "
+                f"model (was {model.payload_mass_kg:.1f} kg)")
 
     # -- coil saturation -----------------------------------------------------------------------------
     def _coil_limits(self, model: TableModel) -> None:
@@ -455,6 +504,8 @@ class ControllerSide:
         model_changed = self._pending_model is not None
         if model_changed:
             model, self._pending_model = self._pending_model, None
+            if self.estimator is not None:
+                self.estimator.restart()
             self.model = model
             self.controller.set_model(model)
             self.supervisor.set_model(model)
