@@ -22,15 +22,22 @@ the flag hands the coils back to the controller.
 Hand-over: the landing currents start from the force that held the rotor, the mean command of the
 last `HOLD_BLOCK_SAMPLES` samples the rotor levitated within `HOLD_BAND` of the z clearance of
 q = 0 (`hold_force_q`; the model's holding force until there is one).
+
+A failed coil pair (README "A failed coil pair"): ``on_currents(k, i_meas)`` with the currents
+the amplifiers measured at sample k feeds the current residual (`CoilMonitor`); a pair found
+failed is left out of the allocation from the next command on (minimum norm over the others,
+current limits respected, its measured current's force accounted for), and `coil_health` says
+whether the others can still hold the table (`force_envelope`); the controller lands it if not.
 """
 
 from __future__ import annotations
 
 import numpy as np
 
-from amb_model import TableModel
+from amb_model import TableModel, holding_force_q
 from amb_msgs_py.sequence import Arrival, SequenceMonitor
 
+from .coil_fault import CoilFaultSettings, CoilHealth, CoilMonitor, force_envelope
 from .core import ActuatorAllocator
 from .landing import LandingCurrents
 
@@ -60,10 +67,14 @@ class ActuatorSide:
         Linear current law i = F_A / k_i (the ideal plant (16)) instead of inverting (8).
     """
 
-    def __init__(self, model: TableModel, timeout_samples: int = 4, *, linear: bool = False):
+    def __init__(self, model: TableModel, timeout_samples: int = 4, *, linear: bool = False,
+                 coil_fault_settings: CoilFaultSettings | None = None):
         if int(timeout_samples) < 1:
             raise ValueError(f"timeout_samples: expected >= 1, got {timeout_samples!r}")
         self.allocator = ActuatorAllocator(model, linear=linear)
+        self.coil_monitor = CoilMonitor(model, coil_fault_settings)
+        self.coil_health = CoilHealth()
+        self._model = model
         self.landing = LandingCurrents(model)
         self.timeout_samples = int(timeout_samples)
         self.sequence = SequenceMonitor()
@@ -87,7 +98,10 @@ class ActuatorSide:
 
     def set_model(self, model: TableModel) -> None:
         """The workpiece changed: allocation and landing currents for the new weight."""
+        self._model = model
         self.allocator.set_model(model)
+        if self.coil_health.failed:
+            self.allocator.set_failed(model, self.coil_health.failed_pairs)
         self.landing = self.landing.replaced(model)
         self._forget_hold(model)   # the mean was of the old weight
 
@@ -117,6 +131,7 @@ class ActuatorSide:
     def _landing_currents(self, seq: int) -> np.ndarray:
         elapsed = (seq - self.landing_since) * self.landing.model.sample_time_s
         self.last_currents = self.landing.current_ref(max(elapsed, 0.0))
+        self.coil_monitor.sent(seq, self.last_currents)
         return self.last_currents
 
     def _start_landing(self, seq: int, why: str, asked: bool) -> str:
@@ -193,7 +208,12 @@ class ActuatorSide:
         if q is None:  # the command overtook its position sample: the newest pose
             self._count("pose_not_matched")
             q = self._q
-        currents, self.saturated = self.allocator.currents(f_q, q)
+        if self.allocator.failed:
+            currents, self.saturated = self.allocator.currents_with_failed(
+                f_q, q, self.coil_monitor.current_a)
+        else:
+            currents, self.saturated = self.allocator.currents(f_q, q)
+        self.coil_monitor.sent(seq, currents)
         self._mean_hold(f_q, q)
         self._last_f_q[:] = f_q
         # any coil saturated: the bytes of the bool array against all-false (a numpy
@@ -202,3 +222,34 @@ class ActuatorSide:
             self._count("current_saturated")
         self.last_currents = currents
         return currents, note
+
+    # -- a failed coil pair (module docstring) -----------------------------------------------------
+    def on_currents(self, seq: int, i_meas) -> CoilHealth | None:
+        """Currents M1..M10 (A) the amplifiers measured at sample `seq`. Returns the new
+        `coil_health` when a pair was found failed at this sample, else None."""
+        new = self.coil_monitor.measured(seq, i_meas)
+        if not new:
+            return None
+        monitor = self.coil_monitor
+        failed = tuple(sorted(monitor.failed.items()))
+        pairs = tuple(j for j, _ in failed)
+        self.allocator.set_failed(self._model, pairs)
+        hold = self.hold_force_q if self.hold_force_q is not None else holding_force_q(self._model)
+        possible, uncontrollable, share = force_envelope(
+            self._model, pairs, monitor.current_a, hold, monitor.settings.hold_share)
+        names = self._model.actuator_names
+        what = ", ".join(f"{names[j]} {'open circuit' if kind == 'open' else 'stuck current'}"
+                         f" ({monitor.current_a[j]:.1f} A)" for j, kind in failed)
+        if uncontrollable:
+            why = f"{', '.join(uncontrollable)} no longer controllable"
+        elif not possible:
+            why = (f"the other {10 - len(pairs)} pairs cannot hold the table within "
+                   f"{monitor.settings.hold_share:.0%} of their force range")
+        else:
+            why = (f"{10 - len(pairs)} pairs carry it, the holding force takes {share:.0%} of "
+                   f"the most loaded one's range")
+        self.coil_health = CoilHealth(failed=failed, levitation_possible=possible,
+                                      uncontrollable=uncontrollable,
+                                      reason=f"{what}: {why}", seq=int(seq))
+        self._count("coil_failed")
+        return self.coil_health

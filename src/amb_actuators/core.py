@@ -13,7 +13,13 @@ import math
 import numpy as np
 
 from amb_model import TableModel
-from amb_model.force_law import MIN_GAP_M
+from amb_model.allocation import bounded_minimum_norm, reduced_allocation
+from amb_model.force_law import (
+    MIN_GAP_M,
+    current_for_force_increment,
+    force_increment_range,
+    hybrid_force,
+)
 
 
 class ActuatorAllocator:
@@ -32,7 +38,11 @@ class ActuatorAllocator:
     ----------
     force_pair_n : ndarray (10,)
         Pair forces F_A of the last call (N).
+    failed : tuple of int
+        Pairs left out of the allocation (`set_failed`; none by default).
     """
+
+    failed: tuple = ()
 
     def __init__(self, model: TableModel, *, linear: bool = False) -> None:
         self.linear = bool(linear)
@@ -140,3 +150,60 @@ class ActuatorAllocator:
             clipped = np.minimum(np.maximum(current, self._neg_limit), limit)
         self.force_pair_n = force
         return clipped, saturated
+
+    # -- failed pairs (README "A failed coil pair"), apart from the healthy path above ----------
+    def set_failed(self, model: TableModel, failed) -> None:
+        """Allocate over the pairs not in `failed` (0-based) from now on: J_r = pinv(A_r^T) (3)
+        (`amb_model.allocation`); () is every pair again. Call it again after `set_model`."""
+        self.failed = tuple(sorted(int(j) for j in failed))
+        self._law = (np.array(model.a), np.array(model.h0), np.array(model.k1),
+                     np.array(model.k2))
+        self._j_reduced = reduced_allocation(self._a_act, self.failed)
+        self._free = np.ones(self._n, bool)
+        self._free[list(self.failed)] = False
+
+    def currents_with_failed(self, f_q, q, i_failed):
+        """`currents` over the pairs that still follow, after `set_failed`.
+
+        The failed pairs carry their measured currents `i_failed` (10,) (A): their force at the
+        measured gap, F_hyb(i, d) - F_hyb(0, d) (8) (k_i i with ``linear``), is subtracted, the
+        rest allocated by minimum norm over the others (3); a pair beyond its current limit is
+        held there and the rest solved again (`amb_model.allocation.bounded_minimum_norm`).
+        The failed pairs' references are 0 A.
+        """
+        law = self._law
+        f_q = np.asarray(f_q, dtype=float)
+        q = np.asarray(q, dtype=float)
+        if f_q.shape != (5,) or q.shape != (5,) or not (np.isfinite(f_q).all()
+                                                      and np.isfinite(q).all()):
+            raise ValueError(f"ActuatorAllocator.currents_with_failed: expected 5 finite "
+                             f"forces and 5 finite pose values, got f_q={f_q!r}, q={q!r}")
+        failed = list(self.failed)
+        i_failed = np.asarray(i_failed, dtype=float)
+        d = np.clip(self._d_op + self._a_act @ q, self._d_lo, self._d_hi)
+        fixed = np.zeros(self._n)
+        if self.linear:
+            fixed[failed] = self._k_i[failed] * i_failed[failed]                 # (13)
+            hi = self._k_i * self._limit
+            lo = -hi
+        else:
+            i_f = i_failed[failed]
+            part = [np.asarray(x)[failed] for x in law]
+            fixed[failed] = hybrid_force(i_f, d[failed], *part) - hybrid_force(0.0 * i_f,
+                                                                               d[failed], *part)
+            lo, hi = force_increment_range(d, self._limit, *law)
+        rest = f_q - self._a_act.T @ fixed
+        force = self._j_reduced @ rest                                           # (3)
+        held = np.zeros(self._n, bool)
+        free = self._free
+        if np.any(free & ((force > hi) | (force < lo))):
+            force, held, _ = bounded_minimum_norm(self._a_act, rest, lo, hi, free)
+        if self.linear:
+            current = force / self._k_i
+        else:
+            current, reachable = current_for_force_increment(force, d, *law)
+            held |= free & ~reachable
+        current[failed] = 0.0
+        clipped = np.clip(current, self._neg_limit, self._limit)
+        self.force_pair_n = force + fixed
+        return clipped, held | (clipped != current)

@@ -32,6 +32,7 @@ from typing import NamedTuple
 import numpy as np
 
 from amb_model import TableModel, holding_force_q
+from amb_model.allocation import reduced_allocation
 from amb_model.force_law import force_increment_range
 from amb_msgs_py.sequence import Arrival, SequenceMonitor
 
@@ -132,6 +133,7 @@ class ControllerSide:
         self._saturated = np.zeros(5, bool)
         self._pending_settings: ControllerSettings | None = None
         self._pending_model: TableModel | None = None
+        self.failed_pairs: tuple[int, ...] = ()   # coil pairs the actuators left out
         self._coil_limits(model)
         if initial_state == "levitating":
             # In equilibrium at the operating point: the coils hold what the permanent magnets
@@ -219,6 +221,8 @@ class ControllerSide:
             self.set_reference_shaping(value)
         elif kind == "fault":
             self.report_fault(*value)
+        elif kind == "coil_failures":
+            self.set_coil_failures(value)
         else:
             raise ValueError(f"replay: unknown input kind {kind!r}")
 
@@ -296,8 +300,22 @@ class ControllerSide:
         return outcome
 
     # -- coil saturation -----------------------------------------------------------------------------
+    def set_coil_failures(self, failed, reason: str | None = None) -> None:
+        """The actuators left the coil pairs `failed` (0-based) out of the allocation
+        (`actuators/health`): the saturation check allocates as they do from the next sample;
+        with `reason` (the other pairs cannot hold the table) a fault with a controlled landing
+        (the estimate is still good)."""
+        failed = tuple(sorted(int(j) for j in failed))
+        if failed != self.failed_pairs:
+            self.failed_pairs = failed
+            self._log("coil_failures", failed)
+            self._coil_limits(self.model)
+        if reason is not None and self.supervisor.state is not MachineState.FAULT:
+            self.report_fault(reason, estimate_valid=True)
+
     def _coil_limits(self, model: TableModel) -> None:
-        self._j_baf = np.array(model.J_BAF, dtype=float)
+        self._j_baf = (np.array(model.J_BAF, dtype=float) if not self.failed_pairs
+                       else reduced_allocation(model.A_actuators, self.failed_pairs))
         share = np.abs(self._j_baf)
         # coil p counts for DOF j if it carries a substantial share of j's force (J_BAF also
         # couples, e.g., the supporting coils into d_x through the centering pairs' tilt arm)

@@ -39,6 +39,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from amb_actuators.coil_fault import CoilFaultSettings
 from amb_actuators.composition import ActuatorSide
 from amb_controller.composition import ControllerSide
 from amb_controller.parameters import ControllerSettings
@@ -216,8 +217,12 @@ class ClosedLoop:
                 (plant_options or PlantOptions()).seed) if plant == "ideal" else plant_options
             self.plant = Plant(self.plant_model, options)
             self.sensors = SensorTransform(model)
+            # the coil-fault residual models the plant's own current loop and delay
+            opts = self.plant.options
+            coil = CoilFaultSettings(current_loop=opts.current_loop,
+                                     delay_samples=opts.command_delay_samples)
             self.actuators = ActuatorSide(model, command_timeout_samples,
-                                          linear=plant == "ideal")
+                                          linear=plant == "ideal", coil_fault_settings=coil)
         self.plant.reset(landed=initial_state == "landed")
         self.side = ControllerSide(model, controller_settings, supervisor_settings,
                                    initial_state=initial_state,
@@ -293,6 +298,8 @@ class ClosedLoop:
         q_c = _NANS
         f_q = _ZEROS
         self._answered = False
+        if self.n_act:   # the amplifiers' measured currents: the coil-fault residual
+            self._check_coil_health(self.actuators.on_currents(k, coil))
         if self.sensor_silent:
             # nothing arrives; the nodes' own sample clocks notice (realtime watchdogs)
             if not self.controller_silent and side.check_silence(k):
@@ -347,6 +354,17 @@ class ClosedLoop:
         if not health.observable:   # the reason the controller node gives (sensors/health)
             excluded = ", ".join(f"S{i + 1}" for i in sorted(health.excluded))
             self.side.distrust(f"sensors: pose unobservable ({excluded} excluded)")
+
+    def _check_coil_health(self, health) -> None:
+        """A coil pair found failed: an event; the controller side allocates as the actuators
+        do, and lands the table (controlled) if the others cannot hold it, as the controller
+        node does on `actuators/health`."""
+        if health is None:
+            return
+        self._note(f"actuators: {health.reason}")
+        self.side.set_coil_failures(
+            health.failed_pairs,
+            None if health.levitation_possible else f"actuators: {health.reason}")
 
     def _take(self, currents, note) -> None:
         if currents is not None and not self._answered:  # the first answer to a sample acts

@@ -9,6 +9,8 @@ Continuous model (``Plant.derivative``), per sample period T_S:
 - sensor signals ``x_s = C q`` through the first-order filter T_F, then offset, noise and
   quantisation at the sample instants, then any injected sensor faults (`SensorFault`: stuck,
   drift, noise burst, dropout; none by default, and then the signals are bit-identical);
+- coil faults (`CoilFault`: open circuit, stuck current; none by default): the pair's current
+  no longer follows its reference;
 - safety bearings: one stiff, damped, one-sided contact per pair and side.
 
 Integrator (``Plant.step``): the linear part (rigid body with the magnet stiffness linearised at
@@ -112,6 +114,70 @@ class SensorFault:
 
 
 SENSOR_FAULT_KINDS = ("stuck", "drift", "burst", "dropout")
+COIL_FAULT_KINDS = ("open", "stuck")
+
+
+@dataclass(frozen=True)
+class CoilFault:
+    """A fault of one coil pair's amplifier or winding, injected where the plant applies the
+    currents (`Plant.step`): from then on the pair's current no longer follows its reference.
+
+    Attributes
+    ----------
+    pair : int
+        0..9 for M1..M10.
+    kind : {"open", "stuck"}
+        "open": open circuit, the current is zero from the first faulty period on (the
+        permanent magnets' force (8) at i = 0 remains); "stuck": the current holds
+        ``magnitude`` (A), or, with ``magnitude`` NaN (the default), the value it had at the
+        start of the fault.
+    start_s : float
+        Plant time (s, >= 0) of the first faulty period.
+    duration_s : float
+        How long (s, > 0; inf: for good).
+    magnitude : float
+        The stuck current (A) or NaN; unused for "open".
+    """
+
+    pair: int
+    kind: str
+    start_s: float
+    duration_s: float = math.inf
+    magnitude: float = math.nan
+
+    def __post_init__(self) -> None:
+        if self.kind not in COIL_FAULT_KINDS:
+            raise ValueError(f"CoilFault.kind: expected one of {COIL_FAULT_KINDS}, "
+                             f"got {self.kind!r}")
+        if not (isinstance(self.pair, int) and 0 <= self.pair < 10):
+            raise ValueError(f"CoilFault.pair: expected 0..9 (M1..M10), got {self.pair!r}")
+        if not (math.isfinite(self.start_s) and self.start_s >= 0.0):
+            raise ValueError(f"CoilFault.start_s: expected a finite time >= 0 s, "
+                             f"got {self.start_s!r}")
+        if not self.duration_s > 0.0:
+            raise ValueError(f"CoilFault.duration_s: expected > 0 s, got {self.duration_s!r}")
+        if math.isinf(self.magnitude):
+            raise ValueError(f"CoilFault.magnitude: expected a finite current (A) or NaN, "
+                             f"got {self.magnitude!r}")
+
+
+class _CoilFaultState:
+    """One `CoilFault` while it runs: the current it forces on its pair (`Plant.step`)."""
+
+    def __init__(self, fault: CoilFault) -> None:
+        self.fault = fault
+        self._held: float | None = None
+
+    def current(self, t: float, i_now: float) -> float | None:
+        """The pair's forced current over the period from t (A), or None (not faulty then)."""
+        f = self.fault
+        if t < f.start_s - 1e-12 or t >= f.start_s + f.duration_s - 1e-12:
+            return None
+        if f.kind == "open":
+            return 0.0
+        if self._held is None:
+            self._held = i_now if math.isnan(f.magnitude) else float(f.magnitude)
+        return self._held
 
 
 class _SensorFaultState:
@@ -162,6 +228,8 @@ class PlantOptions:
         Seed of the sensor noise; ``reset`` restarts the same sequence.
     sensor_faults : tuple of SensorFault
         Sensor faults injected after noise and quantisation (none by default).
+    coil_faults : tuple of CoilFault
+        Coil pairs whose current no longer follows the reference (none by default).
     """
 
     current_loop: str = "second_order"
@@ -173,6 +241,7 @@ class PlantOptions:
     sensor_offset_m: Sequence[float] | None = None
     seed: int = 0
     sensor_faults: tuple[SensorFault, ...] = ()
+    coil_faults: tuple[CoilFault, ...] = ()
 
     def __post_init__(self) -> None:
         if self.current_loop not in CURRENT_LOOPS:
@@ -198,6 +267,9 @@ class PlantOptions:
         if not all(isinstance(f, SensorFault) for f in self.sensor_faults):
             raise ValueError("PlantOptions.sensor_faults: expected a tuple of SensorFault, "
                              f"got {self.sensor_faults!r}")
+        if not all(isinstance(f, CoilFault) for f in self.coil_faults):
+            raise ValueError("PlantOptions.coil_faults: expected a tuple of CoilFault, "
+                             f"got {self.coil_faults!r}")
 
 
 class StateLayout(NamedTuple):
@@ -525,6 +597,14 @@ class Plant:
         self._noise_block_index = -1
         self._sample_k = -1
         self._sensor_faults = [_SensorFaultState(f) for f in self.options.sensor_faults]
+        self._coil_faults = [_CoilFaultState(f) for f in self.options.coil_faults]
+
+    def inject_coil_fault(self, fault: CoilFault) -> None:
+        """Add a coil fault to a running plant (e.g. the simulator node's, from a test); its
+        start_s is plant time. ``reset`` keeps only the faults of the options."""
+        if not isinstance(fault, CoilFault):
+            raise TypeError(f"Plant.inject_coil_fault: expected a CoilFault, got {fault!r}")
+        self._coil_faults.append(_CoilFaultState(fault))
 
     def inject_sensor_fault(self, fault: SensorFault) -> None:
         """Add a sensor fault to a running plant (e.g. the simulator node's, from a test); its
@@ -642,9 +722,29 @@ class Plant:
             z[n + 1:] = queue.popleft()
         else:
             z[n + 1:] = i_ref
+        if self._coil_faults:
+            self._apply_coil_faults()
         if self._any_active or not self._step_free(f):
             self._step_with_contacts(f)
         self.k += 1
+
+    def _apply_coil_faults(self) -> None:
+        """A faulty pair's current is forced over this period: its reference replaced by the
+        fault's current and the loop's state set to it (an open winding carries no current, a
+        stuck amplifier holds its value whatever the reference)."""
+        z, n, lay = self._z, self._n, self.layout
+        t = self.k * self._h
+        current = self._z[self._cur_slice]
+        for fault in self._coil_faults:
+            j = fault.fault.pair
+            forced = fault.current(t, float(current[j]))
+            if forced is None:
+                continue
+            z[n + 1 + j] = forced
+            if not self._ideal:
+                z[lay.current.start + j] = forced
+                if lay.current_rate.stop > lay.current_rate.start:
+                    z[lay.current_rate.start + j] = 0.0
 
     def _step_free(self, f) -> bool:
         """The period without bearing contact, if none is found at its start or at the predicted

@@ -1,0 +1,255 @@
+"""A coil pair that no longer follows its current reference: detection from the current
+residual, and whether the other pairs can still carry the table (README "A failed coil pair").
+No rclpy.
+
+Residual: the amplifiers' measured currents against a parallel model of the current loop driven
+by the references the actuators sent, ``r_j = i_meas,j - i_model,j``. The model is the loop of
+the config, (9) (second order, T_f per pair) by default, discretised exactly once, with the
+plant's command delay d; it runs for d - 1, d and d + 1 samples of delay at once and the
+residual is the smallest of the three, so one sample of timing jitter (realtime) is no fault.
+A pair whose |r| exceeds ``residual_fraction`` of its current limit for ``samples`` samples in a
+row has failed (latched): an open winding if its measured current stayed within
+``open_fraction`` of the limit, else a stuck current. Each pair has its own measurement, so the
+residual isolates as it detects; a pair whose reference stays within the threshold of what it
+carries (an open pair asked for almost no current) is not seen, and needs no other force.
+
+Envelope (`force_envelope`): the remaining pairs must control all five DOF (A_r of rank 5) and
+make the holding force with at most ``hold_share`` of each pair's reachable force at the
+operating gap (the rest is the controller's reserve), the failed pairs carrying what they
+measure. Otherwise the table cannot levitate on them: the controller lands it (controlled).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.linalg import expm
+
+from amb_model import TableModel
+from amb_model.allocation import bounded_minimum_norm, controllable_dof
+from amb_model.force_law import force_increment_range, hybrid_force
+
+__all__ = ["COIL_FAULT_KINDS", "CURRENT_LOOP_MODELS", "CoilFaultSettings", "CoilHealth",
+           "CoilMonitor", "force_envelope"]
+
+COIL_FAULT_KINDS = ("open", "stuck")
+CURRENT_LOOP_MODELS = ("second_order", "first_order", "ideal")
+DOF_NAMES = ("d_x", "d_y", "d_z", "phi_x", "phi_y")
+
+
+@dataclass(frozen=True)
+class CoilFaultSettings:
+    """Thresholds of the coil-fault detection (module docstring).
+
+    residual_fraction : |residual| threshold, share of the pair's current limit (0.03: 2.1 A of
+        70 A, 0.9 A of 30 A).
+    samples : consecutive samples above it before the pair counts as failed.
+    open_fraction : |measured current| below this share of the limit throughout: open winding.
+    hold_share : largest share of a pair's reachable force the holding force may take after a
+        failure (the rest is the controller's reserve).
+    current_loop : the amplifiers' current loop the model follows ((9), (10) or ideal).
+    delay_samples : command delay of the model (None: the table model's).
+    """
+
+    residual_fraction: float = 0.03
+    samples: int = 4
+    open_fraction: float = 0.01
+    hold_share: float = 0.8
+    current_loop: str = "second_order"
+    delay_samples: int | None = None
+
+    def __post_init__(self) -> None:
+        for name in ("residual_fraction", "open_fraction", "hold_share"):
+            value = getattr(self, name)
+            if not (isinstance(value, (int, float)) and 0.0 < value <= 1.0):
+                raise ValueError(f"CoilFaultSettings.{name}: expected a share in (0, 1], "
+                                 f"got {value!r}")
+        if not (isinstance(self.samples, int) and self.samples >= 1):
+            raise ValueError(f"CoilFaultSettings.samples: expected an int >= 1, "
+                             f"got {self.samples!r}")
+        if self.current_loop not in CURRENT_LOOP_MODELS:
+            raise ValueError(f"CoilFaultSettings.current_loop: expected one of "
+                             f"{CURRENT_LOOP_MODELS}, got {self.current_loop!r}")
+        if self.delay_samples is not None and not (
+                isinstance(self.delay_samples, int) and self.delay_samples >= 0):
+            raise ValueError(f"CoilFaultSettings.delay_samples: expected None or an int >= 0, "
+                             f"got {self.delay_samples!r}")
+
+
+@dataclass(frozen=True)
+class CoilHealth:
+    """What the actuators know about their coil pairs (published on `actuators/health`).
+
+    failed : ((pair, kind), ...) with pair 0..9 (M1..M10) and kind in COIL_FAULT_KINDS.
+    levitation_possible : the other pairs control every DOF and hold the table (module docstring).
+    uncontrollable : names of the DOF no pair can push any more.
+    reason : one line for logs and /diagnostics.
+    seq : the sample at which it changed (None: from the start).
+    """
+
+    failed: tuple = ()
+    levitation_possible: bool = True
+    uncontrollable: tuple = ()
+    reason: str = "all coil pairs follow their references"
+    seq: int | None = None
+
+    @property
+    def failed_pairs(self) -> tuple[int, ...]:
+        return tuple(j for j, _ in self.failed)
+
+    @property
+    def degraded(self) -> bool:
+        return bool(self.failed)
+
+
+def _discrete_loops(model: TableModel, kind: str):
+    """Per pair (Ad (10, n, n), Bd (10, n)) of the current loop over T_S with a held
+    reference (exact, expm), n = 2 for (9), 1 for (10), 0 for the ideal loop."""
+    h = model.sample_time_s
+    ad, bd = [], []
+    for tf in np.asarray(model.current_loop_tf_s, dtype=float):
+        if kind == "second_order":                                   # (9)
+            a = np.array([[0.0, 1.0], [-1.0 / (2 * tf**2), -1.0 / tf]])
+            b = np.array([0.0, 1.0 / (2 * tf**2)])
+        elif kind == "first_order":                                  # (10), T_i = 2 T_f
+            a = np.array([[-1.0 / (2 * tf)]])
+            b = np.array([1.0 / (2 * tf)])
+        else:
+            return None
+        n = a.shape[0]
+        block = np.zeros((n + 1, n + 1))
+        block[:n, :n], block[:n, n] = a, b
+        e = expm(block * h)
+        ad.append(e[:n, :n])
+        bd.append(e[:n, n])
+    return np.array(ad), np.array(bd)
+
+
+class CoilMonitor:
+    """Current residual per pair against the parallel current-loop model (module docstring).
+
+    Call ``sent(seq, i_ref)`` with the reference answered for each sample (the first one) and
+    ``measured(seq, i_meas)`` with the currents measured at sample seq; ``measured`` returns
+    the pairs found failed at this sample.
+    """
+
+    def __init__(self, model: TableModel, settings: CoilFaultSettings | None = None):
+        self.settings = settings or CoilFaultSettings()
+        s = self.settings
+        self._limit = np.array(model.current_limit_a, dtype=float)
+        self._threshold = s.residual_fraction * self._limit
+        self._open = s.open_fraction * self._limit
+        delay = model.command_delay_samples if s.delay_samples is None else s.delay_samples
+        self.delays = tuple(d for d in (delay - 1, delay, delay + 1) if d >= 0)
+        self._loops = _discrete_loops(model, s.current_loop)
+        n_state = 0 if self._loops is None else self._loops[0].shape[1]
+        self._x = np.zeros((len(self.delays), 10, n_state))
+        self._model_i = np.zeros((len(self.delays), 10))
+        self._sent: dict[int, np.ndarray] = {}
+        self._last_input = np.zeros(10)
+        self._seq: int | None = None
+        self._count = np.zeros(10, int)
+        self._all_open = np.ones(10, bool)
+        self.failed: dict[int, str] = {}          # pair -> kind, latched
+        self.detected_seq: dict[int, int] = {}
+        self.residual_a = np.zeros(10)            # of the last measured sample
+        self.current_a = np.zeros(10)             # measured, last sample
+
+    def sent(self, seq: int, i_ref) -> None:
+        """The reference answered for sample `seq` (only the first counts, as in the plant)."""
+        self._sent.setdefault(int(seq), np.clip(np.asarray(i_ref, dtype=float), -self._limit,
+                                                self._limit))
+
+    def _input(self, seq: int) -> np.ndarray:
+        """Reference of sample `seq`, or the last one before it (the plant holds it)."""
+        got = self._sent.get(seq)
+        if got is not None:
+            self._last_input = got
+        return self._last_input
+
+    def _advance(self, seq: int) -> None:
+        """Model from t_(seq-1) to t_seq: the reference of sample seq - 1 - d acted."""
+        for h, d in enumerate(self.delays):
+            u = self._input(seq - 1 - d) if seq - 1 - d >= 0 else np.zeros(10)
+            if self._loops is None:
+                self._model_i[h] = u
+                continue
+            ad, bd = self._loops
+            x = self._x[h]
+            x[:] = np.einsum("pij,pj->pi", ad, x) + bd * u[:, None]
+            self._model_i[h] = x[:, 0]
+
+    def measured(self, seq: int, i_meas) -> list[int]:
+        """Currents measured at sample `seq` (A, (10,)). Returns the pairs failed just now."""
+        seq = int(seq)
+        i_meas = np.asarray(i_meas, dtype=float)
+        if i_meas.shape != (10,) or not np.all(np.isfinite(i_meas)):
+            raise ValueError(f"CoilMonitor.measured: expected 10 finite currents (A), "
+                             f"got {i_meas!r}")
+        if self._seq is not None and seq <= self._seq:
+            return []                                # repeated or stale: nothing new
+        start = 1 if self._seq is None else self._seq + 1
+        for s in range(max(start, seq - 64), seq + 1):   # a long gap: the last 64 samples
+            self._advance(s)
+        self._seq = seq
+        for old in [k for k in self._sent if k < seq - 2 - max(self.delays)]:
+            del self._sent[old]
+        self.current_a = i_meas.copy()
+        residual = i_meas - self._model_i
+        pick = np.argmin(np.abs(residual), axis=0)
+        self.residual_a = residual[pick, np.arange(10)]
+        over = np.abs(self.residual_a) > self._threshold
+        self._count = np.where(over, self._count + 1, 0)
+        self._all_open = np.where(self._count == 1, True, self._all_open)
+        self._all_open &= (np.abs(i_meas) < self._open) | ~over
+        new = [int(j) for j in np.flatnonzero(self._count >= self.settings.samples)
+               if int(j) not in self.failed]
+        for j in new:
+            self.failed[j] = "open" if self._all_open[j] else "stuck"
+            self.detected_seq[j] = seq
+        return new
+
+
+def failed_pair_forces(model: TableModel, failed, i_failed, q=None) -> np.ndarray:
+    """(10,) current-produced force F_hyb(i, d) - F_hyb(0, d) (8) of the `failed` pairs at
+    their measured currents `i_failed` (10,), zero for the others (N)."""
+    d = np.asarray(model.d_op_m, dtype=float)
+    if q is not None:
+        d = np.clip(d + np.asarray(model.A_actuators) @ np.asarray(q, dtype=float),
+                    model.d_lower_m, model.d_upper_m)
+    f = np.zeros(10)
+    idx = list(failed)
+    if idx:
+        i = np.asarray(i_failed, dtype=float)[idx]
+        law = (np.asarray(model.a)[idx], np.asarray(model.h0)[idx],
+               np.asarray(model.k1)[idx], np.asarray(model.k2)[idx])
+        f[idx] = hybrid_force(i, d[idx], *law) - hybrid_force(0.0 * i, d[idx], *law)
+    return f
+
+
+def force_envelope(model: TableModel, failed, i_failed, f_hold_q, hold_share: float):
+    """Can the pairs not in `failed` hold the table? (module docstring)
+
+    Returns (possible, uncontrollable DOF names, largest share of a pair's reachable force
+    the holding force `f_hold_q` (5,) takes).
+    """
+    a = np.asarray(model.A_actuators, dtype=float)
+    free = np.ones(10, bool)
+    free[list(failed)] = False
+    ok = controllable_dof(a, failed)
+    uncontrollable = tuple(DOF_NAMES[i] for i in np.flatnonzero(~ok))
+    if uncontrollable:
+        return False, uncontrollable, math.inf
+    lo, hi = force_increment_range(model.d_op_m, model.current_limit_a, model.a, model.h0,
+                                   model.k1, model.k2)
+    f_fixed = failed_pair_forces(model, failed, i_failed)
+    rest = np.asarray(f_hold_q, dtype=float) - a.T @ f_fixed
+    _, _, unmet = bounded_minimum_norm(a, rest, hold_share * lo, hold_share * hi, free)
+    f_unbounded, _, _ = bounded_minimum_norm(a, rest, np.full(10, -np.inf), np.full(10, np.inf),
+                                             free)
+    share = float(np.max(np.where(free, np.maximum(f_unbounded / hi, f_unbounded / lo), 0.0)))
+    scale = max(float(np.max(np.abs(hi))), 1.0)
+    possible = bool(np.max(np.abs(unmet)) < 1e-6 * scale)
+    return possible, (), share
