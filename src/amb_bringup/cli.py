@@ -25,6 +25,7 @@ from amb_loop.sim import (
     EXIT_CODES,
     PLANTS,
     Scenario,
+    parse_coil_fault,
     parse_sensor_fault,
     run_scenario,
 )
@@ -86,6 +87,12 @@ def add_sim_parser(subparsers) -> None:
                         "m/s), burst (noise, m), dropout (reads MAGNITUDE m), e.g. "
                         "dropout:S2:0.1:-5e-4; the summary adds the detection delay and the "
                         "excursion against the same run without the fault")
+    p.add_argument("--coil-fault", action="append", default=[],
+                   metavar="KIND:PAIR:AT[:MAGNITUDE[:DURATION]]",
+                   help="a plant-side coil-pair fault (repeatable): open (no current), stuck "
+                        "(holds its current, or MAGNITUDE A), e.g. open:M3:0.1; the summary "
+                        "adds the detection delay, the final state and the excursion against "
+                        "the same run without the fault")
     p.add_argument("--csv", default=None, metavar="FILE", help="write the time series")
     p.set_defaults(func=_run_sim)
 
@@ -103,7 +110,8 @@ def _run_sim(args) -> int:
         switch_mode=args.switch_mode, switch_at_s=switch_at, t_sigma_change=args.t_sigma_change,
         seed=args.seed, noise=not args.no_noise, sliding_u_max_fraction=args.sliding_u_max,
         stiffness_compensation=args.stiffness_compensation,
-        sensor_faults=tuple(parse_sensor_fault(f) for f in args.sensor_fault))
+        sensor_faults=tuple(parse_sensor_fault(f) for f in args.sensor_fault),
+        coil_faults=tuple(parse_coil_fault(f) for f in args.coil_fault))
     summary = run_scenario(scenario, csv_path=args.csv)
     json.dump(summary, sys.stdout, indent=2)
     sys.stdout.write("\n")

@@ -32,12 +32,18 @@ import numpy as np
 from amb_controller.parameters import ControllerSettings
 from amb_model import holding_force_q, load_table
 from amb_model.configs import DEFAULT_CONFIG, config_path
-from amb_plant_sim.plant import SENSOR_FAULT_KINDS, PlantOptions, SensorFault
+from amb_plant_sim.plant import (
+    COIL_FAULT_KINDS,
+    SENSOR_FAULT_KINDS,
+    CoilFault,
+    PlantOptions,
+    SensorFault,
+)
 
 from .closed_loop import PLANTS, ClosedLoop, LoopRecord
 
 __all__ = ["AXES", "DEFAULT_CONFIG", "EXIT_CODES", "OUTCOMES", "PLANTS", "Scenario", "SimResult",
-           "is_stable", "load_model", "parse_sensor_fault", "run_scenario", "run_signals", "signal_array", "simulate",
+           "is_stable", "load_model", "parse_coil_fault", "parse_sensor_fault", "run_scenario", "run_signals", "signal_array", "simulate",
            "stable_t_sigma_range", "step_metrics", "summarise"]
 
 AXES = ("dx", "dy", "dz", "phi_x", "phi_y")
@@ -86,6 +92,8 @@ class Scenario:
     disturbance_signal: np.ndarray | None = None  # (n, 5) added to the disturbance force
     # sensor faults of the plant (`SensorFault`), start_s counted from t = 0 of the measured part
     sensor_faults: tuple = ()
+    # coil faults of the plant (`CoilFault`), start_s counted from t = 0 of the measured part
+    coil_faults: tuple = ()
 
     def controller_settings(self) -> ControllerSettings:
         if self.settings is not None:
@@ -171,13 +179,14 @@ def run_signals(model, *, n_samples: int, settings: ControllerSettings, plant: s
                 plant_model=None, seed: int = 0, noise: bool = True, settle_s: float = 0.1,
                 sample_time_s: float | None = None, q_ref=None, f_dist=None, q_inject=None,
                 f_inject=None, switch: tuple[int, ControllerSettings] | None = None,
-                sensor_faults: tuple = (), events: list | None = None
-                ) -> tuple[LoopRecord, float]:
+                sensor_faults: tuple = (), events: list | None = None,
+                coil_faults: tuple = ()) -> tuple[LoopRecord, float]:
     """Settle `settle_s` levitating at the operating point, then run `n_samples` samples with
     per-sample signals (arrays (n, 5) or None): the reference q_ref (m, rad, as given), the
     disturbance f_dist (N, N m), q_inject / f_inject added at the controller's input / output;
     `switch` = (sample, settings) changes the controller settings in the measured part;
-    `sensor_faults` (`SensorFault`, start_s from the measured part's t = 0) are the plant's;
+    `sensor_faults` (`SensorFault`) and `coil_faults` (`CoilFault`), start_s from the measured
+    part's t = 0, are the plant's;
     the loop's events (t in the measured part's time) are appended to `events` if given.
 
     `model` is what the controller and the actuators assume, `plant_model` what the plant
@@ -191,14 +200,17 @@ def run_signals(model, *, n_samples: int, settings: ControllerSettings, plant: s
     options = None
     t_settle = round(settle_s / (sample_time_s or model.sample_time_s)) * model.sample_time_s
     faults = tuple(dataclasses.replace(f, start_s=f.start_s + t_settle) for f in sensor_faults)
+    coils = tuple(dataclasses.replace(f, start_s=f.start_s + t_settle) for f in coil_faults)
     if faults and plant == "linear":
         raise ValueError("sensor_faults: the linear plant has no sensors (use full or ideal)")
+    if coils and plant == "linear":
+        raise ValueError("coil_faults: the linear plant has no coils (use full or ideal)")
     if plant == "full":
-        options = PlantOptions(seed=seed, sensor_faults=faults)
+        options = PlantOptions(seed=seed, sensor_faults=faults, coil_faults=coils)
         if not noise:
             options = dataclasses.replace(options, noise_std_m=0.0, quantisation_m=0.0)
     elif plant == "ideal":
-        options = PlantOptions(seed=seed, sensor_faults=faults)
+        options = PlantOptions(seed=seed, sensor_faults=faults, coil_faults=coils)
     loop = ClosedLoop(model, plant=plant, plant_model=plant_model, plant_options=options,
                       controller_settings=settings, initial_state="levitating",
                       reference_shaping=False, trips=False,
@@ -279,7 +291,8 @@ def simulate(scenario: Scenario | None = None, *, model=None, **options) -> SimR
         seed=scenario.seed, noise=scenario.noise, settle_s=settle_s,
         sample_time_s=scenario.sample_time_s, q_ref=q_ref, f_dist=f_dist,
         switch=(k_switch, switched) if switched is not None else None,
-        sensor_faults=tuple(scenario.sensor_faults), events=events)
+        sensor_faults=tuple(scenario.sensor_faults), events=events,
+        coil_faults=tuple(scenario.coil_faults))
     result = SimResult(scenario, record.t, q=record.q, q_meas=record.q_meas, q_ref=record.q_ref,
                        f_q=record.f_q, f_dist=record.f_dist, i_ref=record.i_ref,
                        coil_current=record.coil_current, saturated=record.saturated,
@@ -294,6 +307,14 @@ def simulate(scenario: Scenario | None = None, *, model=None, **options) -> SimR
         result.summary["sensor_faults"] = [dataclasses.asdict(f) for f in scenario.sensor_faults]
         result.summary["sensor_events"] = [{"t_s": t, "health": text} for t, text in found]
         result.summary["detection_delay_s"] = (found[0][0] - first) if found else None
+        result.summary["final_state"] = record.states_named()[-1] if n else None
+    if scenario.coil_faults:
+        first = min(f.start_s for f in scenario.coil_faults)
+        found = [(t, text[len("actuators: "):]) for t, text in events
+                 if text.startswith("actuators: M")]
+        result.summary["coil_faults"] = [dataclasses.asdict(f) for f in scenario.coil_faults]
+        result.summary["coil_events"] = [{"t_s": t, "health": text} for t, text in found]
+        result.summary["coil_detection_delay_s"] = (found[0][0] - first) if found else None
         result.summary["final_state"] = record.states_named()[-1] if n else None
     if result.summary["outcome"] == "contact":
         # pushed onto a bearing by the inputs, or diverging on its own? The same loop without
@@ -321,6 +342,23 @@ def parse_sensor_fault(text: str) -> SensorFault:
     return SensorFault(sensor=int(name[1:]) - 1, kind=parts[0], start_s=values[0],
                        magnitude=values[1] if len(values) > 1 else 0.0,
                        duration_s=values[2] if len(values) > 2 else math.inf)
+
+
+def parse_coil_fault(text: str) -> CoilFault:
+    """``KIND:PAIR:AT[:MAGNITUDE[:DURATION]]`` -> `CoilFault`, e.g. ``open:M3:0.1``,
+    ``stuck:M5:0.1`` (holds its current), ``stuck:M5:0.1:70`` (stuck at 70 A); AT and
+    DURATION in s from the measured part's t = 0."""
+    parts = text.split(":")
+    if not 3 <= len(parts) <= 5 or parts[0] not in COIL_FAULT_KINDS:
+        raise ValueError(f"coil fault: expected KIND:PAIR:AT[:MAGNITUDE[:DURATION]] with "
+                         f"KIND one of {', '.join(COIL_FAULT_KINDS)}, got {text!r}")
+    name = parts[1].upper()
+    if name not in tuple(f"M{k}" for k in range(1, 11)):
+        raise ValueError(f"coil fault: expected a pair M1..M10, got {parts[1]!r}")
+    values = [float(v) for v in parts[2:]]
+    return CoilFault(pair=int(name[1:]) - 1, kind=parts[0], start_s=values[0],
+                     magnitude=values[1] if len(values) > 1 else math.nan,
+                     duration_s=values[2] if len(values) > 2 else math.inf)
 
 
 # -- metrics --------------------------------------------------------------------------------------
@@ -431,7 +469,8 @@ def run_scenario(scenario: Scenario | None = None, *, model=None, csv_path=None,
     """Run a scenario and return its summary; with a switch, also the worst switch excursion.
 
     With sensor faults, `sensor_fault_excursion` is the largest translation difference (m;
-    `sensor_fault_excursion_q` per DOF) between the run and the same run without the faults.
+    `sensor_fault_excursion_q` per DOF) between the run and the same run without the faults;
+    with coil faults the same as `coil_fault_excursion(_q)`.
 
     The excursion is the largest |q| difference (any DOF, m or rad; `switch_excursion_q` per
     DOF) between the run and the same run (same seed, same noise) without the switch. It
@@ -461,6 +500,13 @@ def run_scenario(scenario: Scenario | None = None, *, model=None, csv_path=None,
         diff = np.max(np.abs(result.q - reference.q), axis=0)
         summary["sensor_fault_excursion"] = float(np.max(diff[:3]))
         summary["sensor_fault_excursion_q"] = diff.tolist()
+        summary["wall_s"] += reference.wall_s
+    if scenario.coil_faults:
+        # the excursion at the switch-over: the same run (same seed, same noise) without them
+        reference = simulate(scenario, model=model, coil_faults=())
+        diff = np.max(np.abs(result.q - reference.q), axis=0)
+        summary["coil_fault_excursion"] = float(np.max(diff[:3]))
+        summary["coil_fault_excursion_q"] = diff.tolist()
         summary["wall_s"] += reference.wall_s
     if csv_path is not None:
         result.to_csv(csv_path)
