@@ -7,19 +7,37 @@ applied; the open-loop landing currents of :class:`amb_actuators.landing.Landing
 command asks for them (the controller no longer trusts its estimate) or when the controller falls
 silent (no command for ``command_timeout_samples`` position samples; counted in samples, so a
 stalled lockstep graph, where no samples come, never fires it).
+
+A failed coil pair (README "A failed coil pair"): the currents measured at each sample
+(``plant_sim/currents``) feed the composition's current residual; a pair found failed is left
+out of the allocation, ``actuators/health`` (latched, on change) says which and whether the
+others still hold the table, and /diagnostics WARN ``degraded: ...`` (ERROR when they cannot).
 """
 
 from __future__ import annotations
 
 import time
 
+import numpy as np
+from diagnostic_msgs.msg import DiagnosticStatus, KeyValue
 from rclpy.node import Node
 from std_msgs.msg import Float64MultiArray
 
+from amb_actuators.coil_fault import CoilFaultSettings
 from amb_actuators.composition import BACK, ActuatorSide
 from amb_actuators.landing import LandingCurrents
 from amb_model.schema import ParamSpec
-from amb_msgs_py import COMMAND, CURRENT_REF, POSITION, WORKPIECE, LayoutError
+from amb_msgs_py import (
+    ACTUATORS,
+    COIL_FAULT_CODES,
+    COIL_HEALTH,
+    COMMAND,
+    CURRENT_REF,
+    CURRENTS,
+    POSITION,
+    WORKPIECE,
+    LayoutError,
+)
 from amb_ros import params
 from amb_ros.common import (
     CONTROL_PUBLISHER_QOS,
@@ -42,6 +60,12 @@ NODE_PARAMETERS = (
     ParamSpec("position_silence_s", "double", "s", "realtime only: no position sample for this "
               "long (wall clock) and the sensors count as silent: the landing currents take over (lockstep counts samples "
               "only: a stalled node stops simulated time)", default=0.03, min=0.001, max=1.0),
+    ParamSpec("coil_fault_residual_fraction", "double", "1", "a coil pair whose measured "
+              "current differs from the current-loop model of its reference by more than this "
+              "share of its current limit ...", default=0.03, min=0.001, max=1.0),
+    ParamSpec("coil_fault_samples", "integer", "samples", "... for this many samples in a row "
+              "has failed: it is left out of the allocation (latched until restart)",
+              default=4, min=1, max=1000),
 )
 
 
@@ -51,7 +75,10 @@ class ActuatorsNode(params.RefusalsLogged, Node):
         super().__init__("actuators", **kwargs)
         self._table = params.declare_table(self)
         values = params.declare(self, NODE_PARAMETERS)
-        self._side = ActuatorSide(self._table, int(values["command_timeout_samples"]))
+        coil = CoilFaultSettings(residual_fraction=float(values["coil_fault_residual_fraction"]),
+                                 samples=int(values["coil_fault_samples"]))
+        self._side = ActuatorSide(self._table, int(values["command_timeout_samples"]),
+                                  coil_fault_settings=coil)
         self._stats = LoopStatistics()
         self._counted: dict[str, int] = {}
         group = FastPathGroup() if fast_path else None
@@ -63,11 +90,16 @@ class ActuatorsNode(params.RefusalsLogged, Node):
                                  CONTROL_QOS, callback_group=group, raw=True)
         self.create_subscription(Float64MultiArray, "controller/workpiece", self._on_workpiece,
                                  LATCHED_QOS, raw=True)
+        self.create_subscription(Float64MultiArray, "plant_sim/currents", self._on_currents,
+                                 CONTROL_QOS, callback_group=group, raw=True)
+        self._health_pub = self.create_publisher(Float64MultiArray, "actuators/health",
+                                                 LATCHED_QOS)
+        self._publish_health(0, 0.0, time.time())
         self._position_pin = PublisherPin(self, "sensors/position", self._stats,
                                           "position_foreign")
         self._command_pin = PublisherPin(self, "controller/command", self._stats,
                                          "command_foreign")
-        self._diagnostics = Diagnostics(self, self._stats)
+        self._diagnostics = Diagnostics(self, self._stats, self._diagnostic_status)
         # realtime: the position samples' silence on the wall clock (the coils must not hold
         # the last current while nobody measures); both timings: their process gone
         self._positions = StreamWatch(self, "sensors/position", self._table.sample_time_s,
@@ -154,6 +186,49 @@ class ActuatorsNode(params.RefusalsLogged, Node):
         elif note:
             self.get_logger().error(f"driving the landing currents: {note}")
         self._sync_counts()
+
+    @property
+    def coil_health(self):
+        """`amb_actuators.coil_fault.CoilHealth`: the pairs left out, whether the others hold."""
+        return self._side.coil_health
+
+    def _on_currents(self, msg: bytes) -> None:
+        try:
+            sample = CURRENTS.unpack_serialized(msg)
+        except LayoutError as err:
+            self._drop("currents", err)
+            return
+        health = self._side.on_currents(sample.seq, sample.values)
+        if health is not None:
+            log = (self.get_logger().warning if health.levitation_possible
+                   else self.get_logger().error)
+            log(f"seq {sample.seq}: {health.reason}")
+            self._sync_counts()
+            self._publish_health(sample.seq, sample.t_sample, sample.t_origin_wall)
+
+    def _publish_health(self, seq: int, t_sample: float, t_origin_wall: float) -> None:
+        health = self._side.coil_health
+        values = np.zeros(COIL_HEALTH.size)
+        for j, kind in health.failed:
+            values[j] = COIL_FAULT_CODES.index(kind)
+        values[COIL_HEALTH.index("levitation_possible")] = health.levitation_possible
+        values[COIL_HEALTH.index("degraded")] = health.degraded
+        self._health_pub.publish(COIL_HEALTH.serialize(values, seq, t_sample, t_origin_wall))
+
+    def _diagnostic_status(self):
+        health = self._side.coil_health
+        extra = [KeyValue(key="coils_failed",
+                          value=" ".join(f"{ACTUATORS[j]}:{kind}" for j, kind in health.failed)),
+                 KeyValue(key="degraded", value=str(health.degraded).lower()),
+                 KeyValue(key="levitation_possible",
+                          value=str(health.levitation_possible).lower()),
+                 KeyValue(key="current_residual_a", value=" ".join(
+                     f"{r:.2f}" for r in self._side.coil_monitor.residual_a))]
+        if not health.levitation_possible:
+            return DiagnosticStatus.ERROR, f"cannot levitate: {health.reason}", extra
+        if health.degraded:
+            return DiagnosticStatus.WARN, f"degraded: {health.reason}", extra
+        return DiagnosticStatus.OK, "running", extra
 
     def _on_workpiece(self, msg: bytes) -> None:
         """The landing currents are sized for the weight the table carries."""

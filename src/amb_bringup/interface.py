@@ -17,8 +17,10 @@ from amb_controller.parameters import CONTROLLER_PARAMETERS
 from amb_controller.supervisor import SUPERVISOR_PARAMETERS
 from amb_model.schema import TABLE_PARAMETERS
 from amb_msgs_py import (
+    COIL_HEALTH,
     COMMAND,
     CURRENT_REF,
+    CURRENTS,
     DISTURBANCE,
     GAPS,
     HEADER_SIZE,
@@ -52,6 +54,11 @@ TOPICS = (
     ("sensors/health", SENSOR_HEALTH, "sensors", "controller, CNC", (
         "on change (latched): a faulty sensor left out, the pose unobservable (the controller "
         "lands)")),
+    ("plant_sim/currents", CURRENTS, "plant_sim", "actuators", "every sample, before the "
+     "gaps: the amplifiers' measured coil currents (the coil-fault residual)"),
+    ("actuators/health", COIL_HEALTH, "actuators", "controller, CNC", (
+        "on change (latched): a failed coil pair left out of the allocation, whether the "
+        "others still hold the table (the controller lands if not)")),
     ("controller/vibration", VIBRATION, "controller", "CNC", "every `vibration_decimation` "
      "samples"),
     ("plant_sim/disturbance", DISTURBANCE, "user / CNC demo", "plant_sim", "on change (held): "
@@ -85,10 +92,11 @@ SERVICES = (
 #: publisher QoS per topic (amb_ros.common)
 _QOS = {"controller/workpiece": LATCHED_QOS, "plant_sim/workpiece": LATCHED_QOS,
         "controller/machine_state": LATCHED_QOS, "sensors/health": LATCHED_QOS,
+        "actuators/health": LATCHED_QOS,
         "controller/vibration": MONITOR_QOS,
         "controller/state": MONITOR_QOS, "plant_sim/truth": MONITOR_QOS,
         **dict.fromkeys(("plant_sim/gaps", "sensors/position", "controller/command",
-                         "actuators/current_ref"), CONTROL_PUBLISHER_QOS)}
+                         "actuators/current_ref", "plant_sim/currents"), CONTROL_PUBLISHER_QOS)}
 
 
 def _qos(topic: str) -> str:

@@ -40,6 +40,9 @@ from amb_controller.vibration import ZONES
 from amb_model import TableModel
 from amb_model.schema import ParamSpec
 from amb_msgs_py import (
+    ACTUATORS,
+    COIL_FAULT_CODES,
+    COIL_HEALTH,
     COMMAND,
     DOF,
     FORCE,
@@ -158,6 +161,10 @@ class ControllerNode(params.RefusalsLogged, Node):
         # the sensors' fault isolation: an unobservable pose is not trusted (fault, landing);
         # on the fast path, so that it is taken with the position sample it came with
         self.create_subscription(Float64MultiArray, "sensors/health", self._on_sensor_health,
+                                 LATCHED_QOS, callback_group=group, raw=True)
+        # the actuators' coil-fault detection: allocate as they do; land (controlled) when the
+        # other pairs cannot hold the table
+        self.create_subscription(Float64MultiArray, "actuators/health", self._on_coil_health,
                                  LATCHED_QOS, callback_group=group, raw=True)
         self.create_subscription(Float64MultiArray, "controller/workpiece", self._on_workpiece,
                                  LATCHED_QOS, raw=True)
@@ -291,9 +298,30 @@ class ControllerNode(params.RefusalsLogged, Node):
         if self._side.state is not before:
             self._fault_between_samples()
 
-    def _fault_between_samples(self) -> None:
-        """A fault raised by a watchdog between samples: log, count, dump, tell the CNC."""
-        self._stats.count("sensor_watchdog")
+    def _on_coil_health(self, msg: bytes) -> None:
+        try:
+            values = COIL_HEALTH.unpack_serialized(msg).values
+        except LayoutError as err:
+            self._refuse("coil_health", err)
+            return
+        codes = [int(v) for v in values[:len(ACTUATORS)]]
+        if not any(codes):
+            return
+        failed = ", ".join(f"{name} {COIL_FAULT_CODES[c] if 0 <= c < 3 else c}"
+                           for name, c in zip(ACTUATORS, codes) if c)
+        possible = bool(values[COIL_HEALTH.index("levitation_possible")])
+        before = self._side.state
+        self._side.set_coil_failures(
+            [j for j, c in enumerate(codes) if c],
+            None if possible else f"actuators: {failed}: the other pairs cannot hold the table")
+        self.get_logger().warning(f"coil pairs left out of the allocation: {failed}")
+        if self._side.state is not before:
+            self._fault_between_samples("coil_fault")
+
+    def _fault_between_samples(self, counter: str = "sensor_watchdog") -> None:
+        """A fault raised between samples (a watchdog, a failed coil pair): log, count, dump,
+        tell the CNC."""
+        self._stats.count(counter)
         self._stats.count("faults")
         seq = self._side.sequence.last or 0
         reasons = "; ".join(self._side.supervisor.fault_reasons)

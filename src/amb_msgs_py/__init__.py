@@ -3,8 +3,11 @@
 from amb_msgs_py.layouts import (  # noqa: F401
     ACTUATORS,
     ALL_LAYOUTS,
+    COIL_FAULT_CODES,
+    COIL_HEALTH,
     COMMAND,
     CURRENT_REF,
+    CURRENTS,
     DISTURBANCE,
     DOF,
     FORCE,

@@ -236,6 +236,15 @@ CURRENT_REF = TopicLayout("current_ref", _per(ACTUATORS, "A", "i_"))
 SENSOR_HEALTH = TopicLayout("sensor_health", _per(SENSORS, "1=excluded", "excluded_") + (
     ("observable", "1=pose observable from the sensors in use"),
     ("inconsistent", "1=residual fault not isolated"), ("degraded", "1=excluded or inconsistent")))
+# Plant simulator (amplifiers) -> actuators: the coil currents M1..M10 measured at the sample.
+CURRENTS = TopicLayout("currents", _per(ACTUATORS, "A", "i_"))
+# Actuators -> controller, CNC: which coil pairs no longer follow their current reference (left
+# out of the allocation), and whether the others still hold the table; the controller lands
+# (controlled) when they cannot.
+COIL_FAULT_CODES = ("follows", "open", "stuck")
+COIL_HEALTH = TopicLayout("coil_health", _per(ACTUATORS, "0=follows,1=open,2=stuck", "failed_") + (
+    ("levitation_possible", "1=the other pairs control every DOF and hold the table"),
+    ("degraded", "1=a pair left out")))
 # Controller -> user: per DOF reference, feedback (estimate), error, output; mode; T_sigma per DOF.
 MODES = ("cascade", "sliding_mode", "decoupled")
 STATE = TopicLayout(
@@ -260,4 +269,4 @@ WORKPIECE = TopicLayout("workpiece", (
     ("inertia_x", "kg m^2"), ("inertia_y", "kg m^2"), ("inertia_xy", "kg m^2")))
 
 ALL_LAYOUTS = (GAPS, TRUTH, DISTURBANCE, POSITION, REFERENCE, COMMAND, CURRENT_REF, STATE,
-               MACHINE_STATE, VIBRATION, WORKPIECE, SENSOR_HEALTH)
+               MACHINE_STATE, VIBRATION, WORKPIECE, SENSOR_HEALTH, CURRENTS, COIL_HEALTH)

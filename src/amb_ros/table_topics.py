@@ -18,7 +18,15 @@ from rosgraph_msgs.msg import Clock as ClockMsg
 from std_msgs.msg import Float64MultiArray
 
 from amb_model import TableModel
-from amb_msgs_py import CURRENT_REF, DISTURBANCE, GAPS, TRUTH, WORKPIECE, LayoutError
+from amb_msgs_py import (
+    CURRENT_REF,
+    CURRENTS,
+    DISTURBANCE,
+    GAPS,
+    TRUTH,
+    WORKPIECE,
+    LayoutError,
+)
 
 from .common import (
     CONTROL_PUBLISHER_QOS,
@@ -64,17 +72,20 @@ class TableTopics:
         self._controller_seen = False     # realtime: the controller's machine_state heard
         self._last_progress = time.monotonic()
         self._truth_wanted = True
-        self._gaps_pub = self._truth_pub = self._clock_pub = None
+        self._gaps_pub = self._truth_pub = self._clock_pub = self._currents_pub = None
         self.resends = 0  # lockstep: samples published again for want of an answer
         #: (k, kind, value) of every input taken, with the sample whose step it acts on first
         self.input_log: list[tuple[int, str, object]] = []
 
     def _create_table_outputs(self, create_publisher, truth: bool) -> list:
-        """``plant_sim/gaps``, ``plant_sim/truth`` if `truth`, ``/clock`` in lockstep, made by
-        ``create_publisher`` (a node's or a lifecycle node's); returns the publishers made."""
+        """``plant_sim/gaps``, ``plant_sim/currents``, ``plant_sim/truth`` if `truth`, ``/clock``
+        in lockstep, made by ``create_publisher`` (a node's or a lifecycle node's); returns the publishers made."""
         self._gaps_pub = create_publisher(Float64MultiArray, "plant_sim/gaps",
                                           CONTROL_PUBLISHER_QOS)
-        made = [self._gaps_pub]
+        # the amplifiers' measured coil currents: the actuators' coil-fault residual
+        self._currents_pub = create_publisher(Float64MultiArray, "plant_sim/currents",
+                                              CONTROL_PUBLISHER_QOS)
+        made = [self._gaps_pub, self._currents_pub]
         self._truth_pub = self._clock_pub = None
         if truth:
             self._truth_pub = create_publisher(Float64MultiArray, "plant_sim/truth", MONITOR_QOS)
@@ -123,10 +134,14 @@ class TableTopics:
 
     # -- per sample -----------------------------------------------------------------------------
     def _publish_table_sample(self, gaps_m: np.ndarray, k: int, t: float, plant) -> None:
-        """Sample k, taken at t (s): ``plant_sim/gaps``; the ground truth of ``plant`` (a
-        simulator's; None: a board, no truth) every truth_decimation samples while
-        ``plant_sim/truth`` has subscribers; ``/clock`` every clock_period_s in lockstep."""
+        """Sample k, taken at t (s): ``plant_sim/currents`` (the coil currents of a simulator's
+        ``plant``; before the gaps, so the actuators have them before the command of sample k),
+        ``plant_sim/gaps``; the ground truth of ``plant`` (None: a board, no truth) every
+        truth_decimation samples while ``plant_sim/truth`` has subscribers; ``/clock`` every
+        clock_period_s in lockstep."""
         wall = time.time()
+        if plant is not None:
+            self._currents_pub.publish(CURRENTS.serialize(plant.coil_current, k, t, wall))
         self._gaps_pub.publish(GAPS.serialize(gaps_m, k, t, wall))
         if plant is not None:
             if k and k % _SUBSCRIBER_CHECK == 0:  # ground truth is for analysis: none unless wanted
