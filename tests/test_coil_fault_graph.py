@@ -9,12 +9,12 @@ import numpy as np
 import pytest
 from diagnostic_msgs.msg import DiagnosticArray
 from graph_harness import Graph
+from std_msgs.msg import Float64MultiArray
 
 from amb_controller.supervisor import MachineState
 from amb_msgs_py import COIL_HEALTH
 from amb_plant_sim.plant import CoilFault
 from amb_ros.common import LATCHED_QOS
-from std_msgs.msg import Float64MultiArray
 
 
 @pytest.fixture
