@@ -21,6 +21,7 @@ measure. Otherwise the table cannot levitate on them: the controller lands it (c
 
 from __future__ import annotations
 
+import collections
 import math
 from dataclasses import dataclass
 
@@ -105,26 +106,24 @@ class CoilHealth:
 
 
 def _discrete_loops(model: TableModel, kind: str):
-    """Per pair (Ad (10, n, n), Bd (10, n)) of the current loop over T_S with a held
-    reference (exact, expm), n = 2 for (9), 1 for (10), 0 for the ideal loop."""
-    h = model.sample_time_s
-    ad, bd = [], []
-    for tf in np.asarray(model.current_loop_tf_s, dtype=float):
-        if kind == "second_order":                                   # (9)
-            a = np.array([[0.0, 1.0], [-1.0 / (2 * tf**2), -1.0 / tf]])
-            b = np.array([0.0, 1.0 / (2 * tf**2)])
-        elif kind == "first_order":                                  # (10), T_i = 2 T_f
-            a = np.array([[-1.0 / (2 * tf)]])
-            b = np.array([1.0 / (2 * tf)])
-        else:
-            return None
-        n = a.shape[0]
-        block = np.zeros((n + 1, n + 1))
-        block[:n, :n], block[:n, n] = a, b
-        e = expm(block * h)
-        ad.append(e[:n, :n])
-        bd.append(e[:n, n])
-    return np.array(ad), np.array(bd)
+    """(Phi, Gamma) of the ten current loops over T_S with a held reference (exact, expm):
+    state [i (10), di/dt (10)] for (9), [i (10)] for (10), None for the ideal loop (i = u)."""
+    tf = np.asarray(model.current_loop_tf_s, dtype=float)
+    n = tf.size
+    if kind == "ideal":
+        return None
+    if kind == "second_order":                                     # (9)
+        a = np.block([[np.zeros((n, n)), np.eye(n)],
+                      [np.diag(-1.0 / (2 * tf**2)), np.diag(-1.0 / tf)]])
+        b = np.vstack([np.zeros((n, n)), np.diag(1.0 / (2 * tf**2))])
+    else:                                                          # (10), T_i = 2 T_f
+        a = np.diag(-1.0 / (2 * tf))
+        b = np.diag(1.0 / (2 * tf))
+    m = a.shape[0]
+    block = np.zeros((m + n, m + n))
+    block[:m, :m], block[:m, m:] = a, b
+    e = expm(block * model.sample_time_s)
+    return e[:m, :m], e[:m, m:]
 
 
 class CoilMonitor:
@@ -133,20 +132,23 @@ class CoilMonitor:
     Call ``sent(seq, i_ref)`` with the reference answered for each sample (the first one) and
     ``measured(seq, i_meas)`` with the currents measured at sample seq; ``measured`` returns
     the pairs found failed at this sample.
+
+    The model runs once, without delay: y_k is the current at t_k after the reference of
+    sample k - 1 acted over [t_(k-1), t_k]; with a delay of d samples the model current is
+    y_(k-d), so the three delays are three entries of y's history.
     """
 
     def __init__(self, model: TableModel, settings: CoilFaultSettings | None = None):
-        self.settings = settings or CoilFaultSettings()
-        s = self.settings
+        self.settings = s = settings or CoilFaultSettings()
         self._limit = np.array(model.current_limit_a, dtype=float)
         self._threshold = s.residual_fraction * self._limit
         self._open = s.open_fraction * self._limit
         delay = model.command_delay_samples if s.delay_samples is None else s.delay_samples
         self.delays = tuple(d for d in (delay - 1, delay, delay + 1) if d >= 0)
         self._loops = _discrete_loops(model, s.current_loop)
-        n_state = 0 if self._loops is None else self._loops[0].shape[1]
-        self._x = np.zeros((len(self.delays), 10, n_state))
-        self._model_i = np.zeros((len(self.delays), 10))
+        self._x = None if self._loops is None else np.zeros(self._loops[0].shape[0])
+        self._history = collections.deque([np.zeros(10)] * (max(self.delays) + 1),
+                                          maxlen=max(self.delays) + 1)
         self._sent: dict[int, np.ndarray] = {}
         self._last_input = np.zeros(10)
         self._seq: int | None = None
@@ -154,53 +156,56 @@ class CoilMonitor:
         self._all_open = np.ones(10, bool)
         self.failed: dict[int, str] = {}          # pair -> kind, latched
         self.detected_seq: dict[int, int] = {}
-        self.residual_a = np.zeros(10)            # of the last measured sample
+        self._residuals = np.zeros((len(self.delays), 10))
         self.current_a = np.zeros(10)             # measured, last sample
+
+    @property
+    def residual_a(self) -> np.ndarray:
+        """(10,) residual of the last measured sample (A): of the delay that fits best."""
+        pick = np.abs(self._residuals).argmin(axis=0)
+        return self._residuals[pick, np.arange(10)]
 
     def sent(self, seq: int, i_ref) -> None:
         """The reference answered for sample `seq` (only the first counts, as in the plant)."""
-        self._sent.setdefault(int(seq), np.clip(np.asarray(i_ref, dtype=float), -self._limit,
-                                                self._limit))
-
-    def _input(self, seq: int) -> np.ndarray:
-        """Reference of sample `seq`, or the last one before it (the plant holds it)."""
-        got = self._sent.get(seq)
-        if got is not None:
-            self._last_input = got
-        return self._last_input
+        seq = int(seq)
+        if seq not in self._sent:
+            self._sent[seq] = np.minimum(np.maximum(i_ref, -self._limit), self._limit)
 
     def _advance(self, seq: int) -> None:
-        """Model from t_(seq-1) to t_seq: the reference of sample seq - 1 - d acted."""
-        for h, d in enumerate(self.delays):
-            u = self._input(seq - 1 - d) if seq - 1 - d >= 0 else np.zeros(10)
-            if self._loops is None:
-                self._model_i[h] = u
-                continue
-            ad, bd = self._loops
-            x = self._x[h]
-            x[:] = np.einsum("pij,pj->pi", ad, x) + bd * u[:, None]
-            self._model_i[h] = x[:, 0]
+        """y from t_(seq-1) to t_seq: the reference of sample seq - 1 acted (the last one
+        before it where none came: the plant holds it)."""
+        u = self._sent.pop(seq - 1, None)
+        if u is not None:
+            self._last_input = u
+        if self._loops is None:
+            self._history.append(self._last_input)
+            return
+        phi, gamma = self._loops
+        self._x = phi.dot(self._x) + gamma.dot(self._last_input)
+        self._history.append(self._x[:10])
 
     def measured(self, seq: int, i_meas) -> list[int]:
         """Currents measured at sample `seq` (A, (10,)). Returns the pairs failed just now."""
         seq = int(seq)
         i_meas = np.asarray(i_meas, dtype=float)
-        if i_meas.shape != (10,) or not np.all(np.isfinite(i_meas)):
+        if i_meas.shape != (10,) or not math.isfinite(sum(i_meas.tolist())):
             raise ValueError(f"CoilMonitor.measured: expected 10 finite currents (A), "
                              f"got {i_meas!r}")
         if self._seq is not None and seq <= self._seq:
             return []                                # repeated or stale: nothing new
         start = 1 if self._seq is None else self._seq + 1
-        for s in range(max(start, seq - 64), seq + 1):   # a long gap: the last 64 samples
-            self._advance(s)
+        for k in range(max(start, seq - 64), seq + 1):   # a long gap: the last 64 samples
+            self._advance(k)
         self._seq = seq
-        for old in [k for k in self._sent if k < seq - 2 - max(self.delays)]:
-            del self._sent[old]
-        self.current_a = i_meas.copy()
-        residual = i_meas - self._model_i
-        pick = np.argmin(np.abs(residual), axis=0)
-        self.residual_a = residual[pick, np.arange(10)]
-        over = np.abs(self.residual_a) > self._threshold
+        if len(self._sent) > 64:                     # references of samples never measured
+            for old in [k for k in self._sent if k < seq]:
+                del self._sent[old]
+        self.current_a = i_meas
+        history = self._history
+        self._residuals = residual = np.array([i_meas - history[-1 - d] for d in self.delays])
+        over = np.abs(residual).min(axis=0) > self._threshold
+        if not over.any() and not self._count.any():   # the usual case
+            return []
         self._count = np.where(over, self._count + 1, 0)
         self._all_open = np.where(self._count == 1, True, self._all_open)
         self._all_open &= (np.abs(i_meas) < self._open) | ~over
