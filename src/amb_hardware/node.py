@@ -262,7 +262,8 @@ class HardwareNode(params.RefusalsLogged, TableTopics, LifecycleNode):
 
     # -- per sample -----------------------------------------------------------------------------
     def _publish(self, reading: Reading) -> None:
-        self._publish_table_sample(reading.gaps_m, reading.seq, reading.t_sample_s, self.plant)
+        self._publish_table_sample(reading.gaps_m, reading.seq, reading.t_sample_s, self.plant,
+                                   reading.currents_a)
         self._last_progress = time.monotonic()
 
     def _on_current_ref(self, msg: bytes, info: dict) -> None:

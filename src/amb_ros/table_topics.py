@@ -133,15 +133,19 @@ class TableTopics:
         return self._model.sample_time_s
 
     # -- per sample -----------------------------------------------------------------------------
-    def _publish_table_sample(self, gaps_m: np.ndarray, k: int, t: float, plant) -> None:
-        """Sample k, taken at t (s): ``plant_sim/currents`` (the coil currents of a simulator's
-        ``plant``; before the gaps, so the actuators have them before the command of sample k),
+    def _publish_table_sample(self, gaps_m: np.ndarray, k: int, t: float, plant,
+                              currents_a: np.ndarray | None = None) -> None:
+        """Sample k, taken at t (s): ``plant_sim/currents`` (`currents_a`, a board's measured
+        coil currents, or those of a simulator's ``plant``; none if neither; before the gaps,
+        so the actuators have them before the command of sample k),
         ``plant_sim/gaps``; the ground truth of ``plant`` (None: a board, no truth) every
         truth_decimation samples while ``plant_sim/truth`` has subscribers; ``/clock`` every
         clock_period_s in lockstep."""
         wall = time.time()
-        if plant is not None:
-            self._currents_pub.publish(CURRENTS.serialize(plant.coil_current, k, t, wall))
+        if currents_a is None and plant is not None:
+            currents_a = plant.coil_current
+        if currents_a is not None:
+            self._currents_pub.publish(CURRENTS.serialize(currents_a, k, t, wall))
         self._gaps_pub.publish(GAPS.serialize(gaps_m, k, t, wall))
         if plant is not None:
             if k and k % _SUBSCRIBER_CHECK == 0:  # ground truth is for analysis: none unless wanted
