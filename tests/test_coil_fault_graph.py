@@ -12,7 +12,7 @@ from graph_harness import Graph
 from std_msgs.msg import Float64MultiArray
 
 from amb_controller.supervisor import MachineState
-from amb_msgs_py import COIL_HEALTH
+from amb_msgs_py import COIL_HEALTH, MACHINE_STATE, MACHINE_STATES
 from amb_plant_sim.plant import CoilFault
 from amb_ros.common import LATCHED_QOS
 
@@ -30,11 +30,14 @@ def levitating(rtp1_config, tmp_path):
 
 def test_an_open_supporting_pair_is_left_out_and_the_table_stays_ready(levitating):
     g = levitating
-    statuses, health = [], []
+    statuses, health, machine = [], [], []
     g.probe.create_subscription(DiagnosticArray, "/diagnostics",
                                 lambda m: statuses.extend(m.status), 10)
     g.probe.create_subscription(Float64MultiArray, "actuators/health",
                                 lambda m: health.append(COIL_HEALTH.unpack(m).values.copy()),
+                                LATCHED_QOS)
+    g.probe.create_subscription(Float64MultiArray, "controller/machine_state",
+                                lambda m: machine.append(MACHINE_STATE.unpack(m).values.copy()),
                                 LATCHED_QOS)
     t_s = g.plant_node.model.sample_time_s
     k_fault = g.k + 20
@@ -53,6 +56,10 @@ def test_an_open_supporting_pair_is_left_out_and_the_table_stays_ready(levitatin
     last = health[-1]
     assert last[COIL_HEALTH.index("levitation_possible")] == 1.0
     assert last[COIL_HEALTH.index("degraded")] == 1.0
+    # what the CNC reads: still ready, degraded
+    g.run_until(lambda: machine and machine[-1][MACHINE_STATE.index("degraded")] == 1.0, 10)
+    assert MACHINE_STATES[int(machine[-1][0])] == "ready"
+    assert machine[-1][MACHINE_STATE.index("ready")] == 1.0
     name = g.actuators.get_fully_qualified_name()
     g.run_until(lambda: any(s.name == name and s.message.startswith("degraded")
                             for s in statuses), 10)

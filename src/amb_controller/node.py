@@ -150,6 +150,7 @@ class ControllerNode(params.RefusalsLogged, Node):
         self._command_pub = self.create_publisher(Float64MultiArray, "controller/command",
                                                   CONTROL_PUBLISHER_QOS)
         self._state_pub = self.create_publisher(Float64MultiArray, "~/state", MONITOR_QOS)
+        self._sensors_degraded = False   # sensors/health: a sensor left out or inconsistent
         self._machine_pub = self.create_publisher(Float64MultiArray, "controller/machine_state",
                                                   LATCHED_QOS)
         self._vibration_pub = self.create_publisher(Float64MultiArray, "controller/vibration",
@@ -290,6 +291,10 @@ class ControllerNode(params.RefusalsLogged, Node):
         except LayoutError as err:
             self._refuse("sensor_health", err)
             return
+        degraded = bool(values[SENSOR_HEALTH.index("degraded")])
+        if degraded != self._sensors_degraded:   # the CNC reads it in machine_state
+            self._sensors_degraded = degraded
+            self._publish_machine_state()
         if values[SENSOR_HEALTH.index("observable")] or not self._side.trusted:
             return
         excluded = ", ".join(name for name, flag in zip(SENSORS, values) if flag)
@@ -311,12 +316,15 @@ class ControllerNode(params.RefusalsLogged, Node):
                            for name, c in zip(ACTUATORS, codes) if c)
         possible = bool(values[COIL_HEALTH.index("levitation_possible")])
         before = self._side.state
+        newly = not self._side.failed_pairs
         self._side.set_coil_failures(
             [j for j, c in enumerate(codes) if c],
             None if possible else f"actuators: {failed}: the other pairs cannot hold the table")
         self.get_logger().warning(f"coil pairs left out of the allocation: {failed}")
         if self._side.state is not before:
             self._fault_between_samples("coil_fault")
+        elif newly:                               # degraded, in machine_state
+            self._publish_machine_state()
 
     def _fault_between_samples(self, counter: str = "sensor_watchdog") -> None:
         """A fault raised between samples (a watchdog, a failed coil pair): log, count, dump,
@@ -346,7 +354,8 @@ class ControllerNode(params.RefusalsLogged, Node):
         ready = bool(last and last.output and last.output.ready) and state is MachineState.READY
         values = np.array([MACHINE_STATES.index(state), ready,
                            bool(last and last.landing_currents) or not side.trusted,
-                           state is MachineState.FAULT], dtype=float)
+                           state is MachineState.FAULT,
+                           self._sensors_degraded or bool(side.failed_pairs)], dtype=float)
         seq = side.sequence.last or 0
         self._machine_pub.publish(MACHINE_STATE.serialize(values, seq,
                                                           seq * side.model.sample_time_s,

@@ -258,7 +258,8 @@ MACHINE_STATES = ("landed", "lifting", "levitating", "ready", "landing", "fault"
 MACHINE_STATE = TopicLayout("machine_state", (
     ("state", "0=landed,1=lifting,2=levitating,3=ready,4=landing,5=fault"),
     ("ready", "1=ready for machining"), ("landing_currents", "1=actuators drive landing currents"),
-    ("fault", "1=fault latched")))
+    ("fault", "1=fault latched"),
+    ("degraded", "1=a sensor or coil pair left out (sensors/health, actuators/health)")))
 # Controller -> CNC: vibration per DOF over a sliding window, zone 0..3 = A..D (ISO 14839-2 manner).
 VIBRATION = TopicLayout("vibration", _per(DOF, DOF_UNITS, "rms_") + _per(DOF, DOF_UNITS, "peak_")
                         + _per(DOF, "0=A,1=B,2=C,3=D", "zone_"))
