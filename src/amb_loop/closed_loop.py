@@ -13,6 +13,8 @@ reference acts from t_k+1 on (the plant holds the one sample of computation dela
 `command_delay_samples`), exactly as in the graph, where the plant's ``gaps`` and ``truth``
 messages of seq k carry the same instant. Per sample::
 
+    actuators.on_currents(k, plant.coil_current)      (a failed coil pair found and left
+                                                       out; cannot hold: controller lands)
     x_s = plant.sample()                              (+ sensor fault hook)
     q, dq = sensors.update(x_s)                       (a faulty sensor found and left out;
                                                        pose unobservable: controller distrusts)
@@ -27,7 +29,8 @@ the first message of each sample).
 Hooks: a disturbance force per step; q_inject / f_inject at the controller's input and output
 (the loop broken for sensitivity measurements); fault injection (`sensor_silent`,
 `controller_silent`, `stale_sample`, `sensor_fault(k, x_s) -> x_s`, `coil_fault(k, i_ref) ->
-i_ref`; the plant's own sensor faults are `PlantOptions.sensor_faults`); inputs of the controller side scheduled at a sample (`schedule`, e.g. a graph's
+i_ref`, which the actuators' current residual sees as a coil fault; the plant's own sensor and
+coil faults are `PlantOptions.sensor_faults`, `PlantOptions.coil_faults`); inputs of the controller side scheduled at a sample (`schedule`, e.g. a graph's
 `input_log` replayed).
 """
 
