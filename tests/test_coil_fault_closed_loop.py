@@ -57,3 +57,23 @@ def test_the_only_centering_pair_of_x_lost_lands_controlled(heaviest, seed):
     d = model.d_op_m + rec.q[-50:] @ np.array(model.A_actuators).T
     assert np.all(d[:, :8] <= model.d_lower_m[:8] + 1e-7)            # on the lower bearings
     assert np.abs(rec.dq[-50:]).max() < 1e-4                         # and still
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_landing_currents_after_a_coil_failure_leave_the_pair_out(heaviest, seed):
+    """Open M5, then the sensors fall silent: the open-loop landing currents are allocated over
+    the other nine (M5 gets 0 A) and every touch stays under their bound, none on an upper
+    bearing."""
+    loop = ClosedLoop(heaviest, plant_options=PlantOptions(
+        seed=seed, coil_faults=(CoilFault(4, "open", T_FAULT_S),)), initial_state="levitating",
+        measure_touchdown=True)
+    loop.run(0.5)
+    loop.sensor_silent = True
+    loop.run(1.0)
+    assert loop.actuators.landing_active
+    landing = loop.actuators.landing
+    assert landing.failed_pairs == (4,) and landing.currents_a[4] == 0.0
+    touches = [text for _, text in loop.events if text.startswith("touch")]
+    speeds = [float(text.split(" at ")[1].split()[0]) * 1e-3 for text in touches]
+    assert speeds and max(speeds) < landing.touchdown_bound_m_s(), touches
+    assert not any(" upper " in text for text in touches), touches

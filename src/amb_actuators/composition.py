@@ -234,6 +234,7 @@ class ActuatorSide:
         failed = tuple(sorted(monitor.failed.items()))
         pairs = tuple(j for j, _ in failed)
         self.allocator.set_failed(self._model, pairs)
+        self.landing = self.landing.replaced(failed_pairs=pairs)   # if they are needed later
         hold = self.hold_force_q if self.hold_force_q is not None else holding_force_q(self._model)
         possible, uncontrollable, share = force_envelope(
             self._model, pairs, monitor.current_a, hold, monitor.settings.hold_share)

@@ -49,6 +49,7 @@ from scipy.integrate import quad
 
 from amb_model import TableModel, holding_force_q
 from amb_model import force_law as fl
+from amb_model.allocation import reduced_allocation
 
 __all__ = ["LandingCurrents", "landing_currents"]
 
@@ -89,7 +90,7 @@ class LandingCurrents:
     def __init__(self, model: TableModel, down_force_fraction: float = 0.1,
                  radial_force_fraction: float = 0.02, fall_s: float = 0.3,
                  release_s: float = 0.2, hold_force_q=None, kick_q=None,
-                 kick_s: float = 0.0) -> None:
+                 kick_s: float = 0.0, failed_pairs: tuple = ()) -> None:
         checks = (("down_force_fraction", down_force_fraction, 0.0, 1.0, True),
                   ("radial_force_fraction", radial_force_fraction, 0.0, 1.0, False),
                   ("fall_s", fall_s, 0.0, 60.0, True), ("release_s", release_s, 0.0, 60.0, False))
@@ -99,6 +100,11 @@ class LandingCurrents:
                 raise ValueError(f"LandingCurrents.{name}: expected a value in "
                                  f"{'(' if open_low else '['}{low:g}, {high:g}], got {value!r}")
         self.model = model
+        # pairs that no longer follow their reference (README "A failed coil pair"): the
+        # others make the force, minimum norm (3) over them
+        self.failed_pairs = tuple(sorted(int(j) for j in failed_pairs))
+        self._allocation = (np.asarray(model.J_BAF, dtype=float) if not self.failed_pairs
+                            else reduced_allocation(model.A_actuators, self.failed_pairs))
         self.down_force_fraction = float(down_force_fraction)
         self.radial_force_fraction = float(radial_force_fraction)
         self.fall_s = float(fall_s)
@@ -122,8 +128,8 @@ class LandingCurrents:
 
     def _currents(self, force_q) -> np.ndarray:
         m = self.model
-        current, _ = fl.current_for_force_increment(m.J_BAF @ force_q, m.d_op_m, m.a, m.h0,
-                                                    m.k1, m.k2)
+        current, _ = fl.current_for_force_increment(self._allocation @ force_q, m.d_op_m, m.a,
+                                                    m.h0, m.k1, m.k2)
         limit = np.asarray(m.current_limit_a, dtype=float)
         current = np.clip(current, -limit, limit)
         current.flags.writeable = False
@@ -147,12 +153,13 @@ class LandingCurrents:
         return -m.mass_matrix @ expm @ np.linalg.solve(m.mass_matrix, np.asarray(kick_q, float))
 
     def replaced(self, model: TableModel | None = None, hold_force_q=None, kick_q=None,
-                 kick_s: float = 0.0) -> LandingCurrents:
+                 kick_s: float = 0.0, failed_pairs: tuple | None = None) -> LandingCurrents:
         """The same landing for another `model` (workpiece), a measured `hold_force_q`, a held
-        `kick_q` (see the class)."""
+        `kick_q` (see the class), `failed_pairs` left out (default: the same as now)."""
         return LandingCurrents(self.model if model is None else model, self.down_force_fraction,
                                self.radial_force_fraction, self.fall_s, self.release_s,
-                               hold_force_q, kick_q, kick_s)
+                               hold_force_q, kick_q, kick_s,
+                               self.failed_pairs if failed_pairs is None else failed_pairs)
 
     def current_ref(self, elapsed_s: float) -> np.ndarray:
         """Current references (10,) (A) at ``elapsed_s`` after the landing started."""
