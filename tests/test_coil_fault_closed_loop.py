@@ -29,7 +29,7 @@ def _run(model, seed, faults=(), duration_s=0.6, **kwargs):
     return loop, loop.record()
 
 
-@pytest.mark.parametrize("seed", range(6))
+@pytest.mark.parametrize("seed", range(10))
 def test_an_open_supporting_pair_under_the_heaviest_workpiece_keeps_it_ready(heaviest, seed):
     """M5 carries the largest share of the 1000 kg: open from 0.3 s (after ready), found within
     the 4 samples of the residual, the other nine hold it, still ready at the end; the

@@ -128,13 +128,15 @@ def test_the_residual_finds_the_pair_and_nothing_else(model, kind):
         plant.reset(landed=True)     # resting on the bearings: the cheap step
         monitor = CoilMonitor(model, CoilFaultSettings())
         limit = np.array(model.current_limit_a)
+        pair_7 = np.zeros(10)            # M8 asked for 15 % of its limit, noise of 15 % on it
         found = None
         for k in range(200):
             failed = monitor.measured(k, plant.coil_current)
             if failed:
                 assert failed == [7] and found is None
                 found = k
-            ref = 0.3 * limit * rng.standard_normal(10)
+            pair_7[7] = 0.15 + 0.15 * rng.standard_normal()
+            ref = limit * (0.05 * rng.standard_normal(10) + pair_7)
             monitor.sent(k, ref)
             plant.step(ref)
         assert found is not None and 100 < found <= 100 + 40, (seed, found)   # 20 ms
