@@ -5,8 +5,10 @@ No rclpy.
 Residual: the amplifiers' measured currents against a parallel model of the current loop driven
 by the references the actuators sent, ``r_j = i_meas,j - i_model,j``. The model is the loop of
 the config, (9) (second order, T_f per pair) by default, discretised exactly once, with the
-plant's command delay d; it runs for d - 1, d and d + 1 samples of delay at once and the
-residual is the smallest of the three, so one sample of timing jitter (realtime) is no fault.
+plant's command delay d; the residual is taken against the model's output for whichever of
+d - s .. d + s samples of delay fits best (s = ``delay_spread``: 1 in lockstep, where the
+timing is exact; wider in realtime, where the graph's latency is the delay and varies), so
+timing jitter within the spread is no fault.
 A pair whose |r| exceeds ``residual_fraction`` of its current limit for ``samples`` samples in a
 row has failed (latched): an open winding if its measured current stayed within
 ``open_fraction`` of the limit, else a stuck current. Each pair has its own measurement, so the
@@ -52,6 +54,7 @@ class CoilFaultSettings:
         failure (the rest is the controller's reserve).
     current_loop : the amplifiers' current loop the model follows ((9), (10) or ideal).
     delay_samples : command delay of the model (None: the table model's).
+    delay_spread : samples of delay either side of it that the residual allows (module docstring).
     """
 
     residual_fraction: float = 0.03
@@ -60,6 +63,7 @@ class CoilFaultSettings:
     hold_share: float = 0.8
     current_loop: str = "second_order"
     delay_samples: int | None = None
+    delay_spread: int = 1
 
     def __post_init__(self) -> None:
         for name in ("residual_fraction", "open_fraction", "hold_share"):
@@ -73,6 +77,9 @@ class CoilFaultSettings:
         if self.current_loop not in CURRENT_LOOP_MODELS:
             raise ValueError(f"CoilFaultSettings.current_loop: expected one of "
                              f"{CURRENT_LOOP_MODELS}, got {self.current_loop!r}")
+        if not (isinstance(self.delay_spread, int) and 0 <= self.delay_spread <= 200):
+            raise ValueError(f"CoilFaultSettings.delay_spread: expected an int in [0, 200], "
+                             f"got {self.delay_spread!r}")
         if self.delay_samples is not None and not (
                 isinstance(self.delay_samples, int) and self.delay_samples >= 0):
             raise ValueError(f"CoilFaultSettings.delay_samples: expected None or an int >= 0, "
@@ -135,7 +142,7 @@ class CoilMonitor:
 
     The model runs once, without delay: y_k is the current at t_k after the reference of
     sample k - 1 acted over [t_(k-1), t_k]; with a delay of d samples the model current is
-    y_(k-d), so the three delays are three entries of y's history.
+    y_(k-d), so the delays allowed are entries of y's history.
     """
 
     def __init__(self, model: TableModel, settings: CoilFaultSettings | None = None):
@@ -144,7 +151,7 @@ class CoilMonitor:
         self._threshold = s.residual_fraction * self._limit
         self._open = s.open_fraction * self._limit
         delay = model.command_delay_samples if s.delay_samples is None else s.delay_samples
-        self.delays = tuple(d for d in (delay - 1, delay, delay + 1) if d >= 0)
+        self.delays = tuple(range(max(delay - s.delay_spread, 0), delay + s.delay_spread + 1))
         self._loops = _discrete_loops(model, s.current_loop)
         self._x = None if self._loops is None else np.zeros(self._loops[0].shape[0])
         self._history = collections.deque([np.zeros(10)] * (max(self.delays) + 1),
@@ -156,14 +163,9 @@ class CoilMonitor:
         self._all_open = np.ones(10, bool)
         self.failed: dict[int, str] = {}          # pair -> kind, latched
         self.detected_seq: dict[int, int] = {}
-        self._residuals = np.zeros((len(self.delays), 10))
+        self.residual_a = np.zeros(10)            # of the last measured sample (A)
+        self._pairs = np.arange(10)
         self.current_a = np.zeros(10)             # measured, last sample
-
-    @property
-    def residual_a(self) -> np.ndarray:
-        """(10,) residual of the last measured sample (A): of the delay that fits best."""
-        pick = np.abs(self._residuals).argmin(axis=0)
-        return self._residuals[pick, np.arange(10)]
 
     def sent(self, seq: int, i_ref) -> None:
         """The reference answered for sample `seq` (only the first counts, as in the plant)."""
@@ -202,8 +204,11 @@ class CoilMonitor:
                 del self._sent[old]
         self.current_a = i_meas
         history = self._history
-        self._residuals = residual = np.array([i_meas - history[-1 - d] for d in self.delays])
-        over = np.abs(residual).min(axis=0) > self._threshold
+        # against the model's current of the delay allowed that fits best
+        residuals = np.array([i_meas - history[-1 - d] for d in self.delays])
+        best = np.abs(residuals).argmin(axis=0)
+        self.residual_a = residual = residuals[best, self._pairs]
+        over = np.abs(residual) > self._threshold
         if not over.any() and not self._count.any():   # the usual case
             return []
         self._count = np.where(over, self._count + 1, 0)

@@ -66,6 +66,11 @@ NODE_PARAMETERS = (
     ParamSpec("coil_fault_samples", "integer", "samples", "... for this many samples in a row "
               "has failed: it is left out of the allocation (latched until restart)",
               default=4, min=1, max=1000),
+    ParamSpec("coil_fault_realtime_spread_samples", "integer", "samples", "realtime only: "
+              "the graph's latency is the command delay and varies, so the measured current is "
+              "compared with the current-loop model's range over this many samples of delay "
+              "either side of the nominal one (lockstep: 1, the timing is exact)",
+              default=20, min=1, max=200),
 )
 
 
@@ -75,8 +80,11 @@ class ActuatorsNode(params.RefusalsLogged, Node):
         super().__init__("actuators", **kwargs)
         self._table = params.declare_table(self)
         values = params.declare(self, NODE_PARAMETERS)
-        coil = CoilFaultSettings(residual_fraction=float(values["coil_fault_residual_fraction"]),
-                                 samples=int(values["coil_fault_samples"]))
+        realtime = not self.get_parameter("use_sim_time").value
+        coil = CoilFaultSettings(
+            residual_fraction=float(values["coil_fault_residual_fraction"]),
+            samples=int(values["coil_fault_samples"]),
+            delay_spread=int(values["coil_fault_realtime_spread_samples"]) if realtime else 1)
         self._side = ActuatorSide(self._table, int(values["command_timeout_samples"]),
                                   coil_fault_settings=coil)
         self._stats = LoopStatistics()
