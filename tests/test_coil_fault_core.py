@@ -86,7 +86,7 @@ def test_currents_with_a_failed_pair_make_the_command_at_the_gap(model, linear):
 def test_the_allocation_respects_the_current_limits(model):
     alloc = ActuatorAllocator(model)
     alloc.set_failed(model, [0])
-    lo, hi = force_increment_range(model.d_op_m, model.current_limit_a, model.a, model.h0,
+    _, hi = force_increment_range(model.d_op_m, model.current_limit_a, model.a, model.h0,
                                    model.k1, model.k2)
     f_q = np.array([0.0, 0.0, 6.0 * hi[1], 0.0, 0.0])           # more than six pairs' worth
     current, saturated = alloc.currents_with_failed(f_q, np.zeros(5), np.zeros(10))
@@ -141,3 +141,32 @@ def test_the_residual_finds_the_pair_and_nothing_else(model, kind):
             plant.step(ref)
         assert found is not None and 100 < found <= 100 + 40, (seed, found)   # 20 ms
         assert monitor.failed == {7: kind}
+
+
+def test_realtime_latency_is_no_fault_when_the_plant_says_which_reference_it_followed(model):
+    """Realtime: a reference reaches the coils 1-8 samples after it was sent, varying, and the
+    coils hold the newest that came. With the seq of the reference applied (what the plant node
+    publishes in `plant_sim/currents`) nothing is flagged over 3 seeds, and an open pair still
+    is; from the delay model alone (a board that does not say) the jitter is taken for faults."""
+    plant = Plant(model, PlantOptions(noise_std_m=0.0, command_delay_samples=0))
+    limit = np.array(model.current_limit_a)
+    for seed in range(3):
+        rng = np.random.default_rng(seed)
+        plant.reset(landed=True)
+        plant.inject_coil_fault(CoilFault(2, "open", start_s=100 * model.sample_time_s))
+        exact, guessed = CoilMonitor(model), CoilMonitor(model)
+        sent, applied, flagged = [], -1, []
+        for k in range(150):
+            i_meas = plant.coil_current
+            flagged += exact.measured(k, i_meas, applied)
+            guessed.measured(k, i_meas)
+            ref = limit * (0.1 * rng.standard_normal(10) + 0.1)
+            exact.sent(k, ref)
+            guessed.sent(k, ref)
+            sent.append(ref)
+            # the graph takes 1-8 samples; the coils hold the newest reference that came
+            applied = max(applied, k + 1 - int(rng.integers(1, 9)))
+            plant.step(sent[applied] if applied >= 0 else np.zeros(10))
+        assert flagged == [2], (seed, flagged)
+        assert exact.detected_seq[2] <= 100 + 40                # 20 ms
+        assert set(guessed.failed) - {2}, seed          # false ones without the seq

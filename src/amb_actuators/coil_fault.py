@@ -157,7 +157,7 @@ class CoilMonitor:
         self._history = collections.deque([np.zeros(10)] * (max(self.delays) + 1),
                                           maxlen=max(self.delays) + 1)
         self._sent: dict[int, np.ndarray] = {}
-        self._last_input = np.zeros(10)
+        self._last_input = self._zero = np.zeros(10)
         self._seq: int | None = None
         self._count = np.zeros(10, int)
         self._all_open = np.ones(10, bool)
@@ -173,10 +173,16 @@ class CoilMonitor:
         if seq not in self._sent:
             self._sent[seq] = np.minimum(np.maximum(i_ref, -self._limit), self._limit)
 
-    def _advance(self, seq: int) -> None:
-        """y from t_(seq-1) to t_seq: the reference of sample seq - 1 acted (the last one
-        before it where none came: the plant holds it)."""
-        u = self._sent.pop(seq - 1, None)
+    def _advance(self, seq: int, ref_seq: int | None) -> None:
+        """y from t_(seq-1) to t_seq. Delay mode (`ref_seq` None): the reference of sample
+        seq - 1 acted; exact (the plant says which): that of `ref_seq`, none (zero) for -1.
+        A reference never sent: the last one before it (the coils hold it)."""
+        if ref_seq is None:
+            u = self._sent.get(seq - 1)
+        elif ref_seq < 0:
+            u = self._zero
+        else:
+            u = self._sent.get(ref_seq)
         if u is not None:
             self._last_input = u
         if self._loops is None:
@@ -186,8 +192,13 @@ class CoilMonitor:
         self._x = phi.dot(self._x) + gamma.dot(self._last_input)
         self._history.append(self._x[:10])
 
-    def measured(self, seq: int, i_meas) -> list[int]:
-        """Currents measured at sample `seq` (A, (10,)). Returns the pairs failed just now."""
+    def measured(self, seq: int, i_meas, ref_seq: int | None = None) -> list[int]:
+        """Currents measured at sample `seq` (A, (10,)). Returns the pairs failed just now.
+
+        ref_seq : the seq of the reference the coils followed over the period before (what a
+            plant or board reports: exact, whatever the graph's latency; -1 none yet, zero
+            current); None or < -1: not known, the delay model (module docstring).
+        """
         seq = int(seq)
         i_meas = np.asarray(i_meas, dtype=float)
         if i_meas.shape != (10,) or not math.isfinite(sum(i_meas.tolist())):
@@ -195,17 +206,20 @@ class CoilMonitor:
                              f"got {i_meas!r}")
         if self._seq is not None and seq <= self._seq:
             return []                                # repeated or stale: nothing new
+        if ref_seq is not None and int(ref_seq) < -1:
+            ref_seq = None
         start = 1 if self._seq is None else self._seq + 1
         for k in range(max(start, seq - 64), seq + 1):   # a long gap: the last 64 samples
-            self._advance(k)
+            self._advance(k, None if ref_seq is None or k < seq else int(ref_seq))
         self._seq = seq
-        if len(self._sent) > 64:                     # references of samples never measured
-            for old in [k for k in self._sent if k < seq]:
+        if len(self._sent) > 128:                    # references no longer needed
+            for old in [k for k in self._sent if k < seq - 64]:
                 del self._sent[old]
         self.current_a = i_meas
         history = self._history
-        # against the model's current of the delay allowed that fits best
-        residuals = np.array([i_meas - history[-1 - d] for d in self.delays])
+        # against the model's current of the delay allowed that fits best (exact: the one)
+        delays = self.delays if ref_seq is None else (0,)
+        residuals = np.array([i_meas - history[-1 - d] for d in delays])
         best = np.abs(residuals).argmin(axis=0)
         self.residual_a = residual = residuals[best, self._pairs]
         over = np.abs(residual) > self._threshold

@@ -224,10 +224,11 @@ class ActuatorSide:
         return currents, note
 
     # -- a failed coil pair (module docstring) -----------------------------------------------------
-    def on_currents(self, seq: int, i_meas) -> CoilHealth | None:
-        """Currents M1..M10 (A) the amplifiers measured at sample `seq`. Returns the new
-        `coil_health` when a pair was found failed at this sample, else None."""
-        new = self.coil_monitor.measured(seq, i_meas)
+    def on_currents(self, seq: int, i_meas, ref_seq: int | None = None) -> CoilHealth | None:
+        """Currents M1..M10 (A) the amplifiers measured at sample `seq` (and the seq of the
+        reference they followed before it, where the plant says; `CoilMonitor.measured`).
+        Returns the new `coil_health` when a pair was found failed at this sample, else None."""
+        new = self.coil_monitor.measured(seq, i_meas, ref_seq)
         if not new:
             return None
         monitor = self.coil_monitor

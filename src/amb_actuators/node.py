@@ -66,10 +66,11 @@ NODE_PARAMETERS = (
     ParamSpec("coil_fault_samples", "integer", "samples", "... for this many samples in a row "
               "has failed: it is left out of the allocation (latched until restart)",
               default=4, min=1, max=1000),
-    ParamSpec("coil_fault_realtime_spread_samples", "integer", "samples", "realtime only: "
-              "the graph's latency is the command delay and varies, so the measured current is "
-              "compared with the current-loop model's range over this many samples of delay "
-              "either side of the nominal one (lockstep: 1, the timing is exact)",
+    ParamSpec("coil_fault_realtime_spread_samples", "integer", "samples", "realtime only, "
+              "for a board that does not say which reference its coils followed (ref_seq -2 "
+              "in plant_sim/currents): the graph's latency is the command delay and varies, so "
+              "the measured current is compared with the current-loop model over this many "
+              "samples of delay either side of the nominal one (lockstep: 1)",
               default=20, min=1, max=200),
 )
 
@@ -206,7 +207,8 @@ class ActuatorsNode(params.RefusalsLogged, Node):
         except LayoutError as err:
             self._drop("currents", err)
             return
-        health = self._side.on_currents(sample.seq, sample.values)
+        values = sample.values
+        health = self._side.on_currents(sample.seq, values[:10], int(values[10]))
         if health is not None:
             log = (self.get_logger().warning if health.levitation_possible
                    else self.get_logger().error)

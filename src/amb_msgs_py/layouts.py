@@ -236,8 +236,10 @@ CURRENT_REF = TopicLayout("current_ref", _per(ACTUATORS, "A", "i_"))
 SENSOR_HEALTH = TopicLayout("sensor_health", _per(SENSORS, "1=excluded", "excluded_") + (
     ("observable", "1=pose observable from the sensors in use"),
     ("inconsistent", "1=residual fault not isolated"), ("degraded", "1=excluded or inconsistent")))
-# Plant simulator (amplifiers) -> actuators: the coil currents M1..M10 measured at the sample.
-CURRENTS = TopicLayout("currents", _per(ACTUATORS, "A", "i_"))
+# Plant simulator (amplifiers) -> actuators: the coil currents M1..M10 measured at the sample,
+# and the seq of the reference the coils followed over the period before it.
+CURRENTS = TopicLayout("currents", _per(ACTUATORS, "A", "i_") + (
+    ("ref_seq", "seq of the current_ref applied over the last period,-1=none yet,-2=unknown"),))
 # Actuators -> controller, CNC: which coil pairs no longer follow their current reference (left
 # out of the allocation), and whether the others still hold the table; the controller lands
 # (controlled) when they cannot.

@@ -90,6 +90,7 @@ class PlantSimNode(params.RefusalsLogged, TableTopics, Node):
         self._answered = 0                # realtime start-up: samples answered one by one
         self._held_since = None           # ... when the held sample was last sent
         self._f_dist = np.zeros(5)
+        self._ref_seq = -1                # the current_ref applied over the last period
         # realtime: how late each sample instant came after its deadline (s), the last ones
         self._lateness = np.zeros(_LATENESS_KEPT)
         self._ticks = 0
@@ -218,6 +219,11 @@ class PlantSimNode(params.RefusalsLogged, TableTopics, Node):
     # -- common ---------------------------------------------------------------------------------
     def _advance(self, current_ref: np.ndarray) -> None:
         t0 = time.perf_counter()
+        # the reference over [t_k, t_k+1]: given d = command delay samples ago in lockstep (the
+        # answer of sample k - d), the newest one received in realtime (no delay in the plant)
+        plant = self._plant
+        self._ref_seq = (max(plant.k - plant.command_delay_samples, -1) if self.lockstep
+                         else self._command_seq)
         self._plant.step(current_ref, self._f_dist)
         self._stats.record_compute(time.perf_counter() - t0)
         self._last_progress = time.monotonic()
@@ -225,7 +231,8 @@ class PlantSimNode(params.RefusalsLogged, TableTopics, Node):
 
     def _publish_sample(self) -> None:
         plant = self._plant
-        self._publish_table_sample(plant.sample(), plant.k, plant.t, plant)
+        self._publish_table_sample(plant.sample(), plant.k, plant.t, plant,
+                                   ref_seq=self._ref_seq)
 
     def _on_disturbance(self, msg: bytes) -> None:
         force = self._disturbance_force(msg)

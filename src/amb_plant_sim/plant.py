@@ -618,6 +618,11 @@ class Plant:
         return self.k * self._h
 
     @property
+    def command_delay_samples(self) -> int:
+        """Samples between ``step(i_ref)`` and the period over which i_ref acts."""
+        return self._delay
+
+    @property
     def x(self) -> np.ndarray:
         return self._z[:self._n].copy()
 

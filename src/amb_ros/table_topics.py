@@ -134,10 +134,11 @@ class TableTopics:
 
     # -- per sample -----------------------------------------------------------------------------
     def _publish_table_sample(self, gaps_m: np.ndarray, k: int, t: float, plant,
-                              currents_a: np.ndarray | None = None) -> None:
+                              currents_a: np.ndarray | None = None, ref_seq: int = -2) -> None:
         """Sample k, taken at t (s): ``plant_sim/currents`` (`currents_a`, a board's measured
-        coil currents, or those of a simulator's ``plant``; none if neither; before the gaps,
-        so the actuators have them before the command of sample k),
+        coil currents, or those of a simulator's ``plant``; none if neither; with `ref_seq`, the
+        seq of the reference applied over the period before t (-1: none yet, -2: not known); before the
+        gaps, so the actuators have them before the command of sample k),
         ``plant_sim/gaps``; the ground truth of ``plant`` (None: a board, no truth) every
         truth_decimation samples while ``plant_sim/truth`` has subscribers; ``/clock`` every
         clock_period_s in lockstep."""
@@ -145,7 +146,8 @@ class TableTopics:
         if currents_a is None and plant is not None:
             currents_a = plant.coil_current
         if currents_a is not None:
-            self._currents_pub.publish(CURRENTS.serialize(currents_a, k, t, wall))
+            values = np.append(currents_a, float(ref_seq))
+            self._currents_pub.publish(CURRENTS.serialize(values, k, t, wall))
         self._gaps_pub.publish(GAPS.serialize(gaps_m, k, t, wall))
         if plant is not None:
             if k and k % _SUBSCRIBER_CHECK == 0:  # ground truth is for analysis: none unless wanted
