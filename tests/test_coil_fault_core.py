@@ -87,7 +87,7 @@ def test_the_allocation_respects_the_current_limits(model):
     alloc = ActuatorAllocator(model)
     alloc.set_failed(model, [0])
     _, hi = force_increment_range(model.d_op_m, model.current_limit_a, model.a, model.h0,
-                                   model.k1, model.k2)
+                                  model.k1, model.k2)
     f_q = np.array([0.0, 0.0, 6.0 * hi[1], 0.0, 0.0])           # more than six pairs' worth
     current, saturated = alloc.currents_with_failed(f_q, np.zeros(5), np.zeros(10))
     assert np.all(np.abs(current) <= np.array(model.current_limit_a) + 1e-9)
