@@ -262,8 +262,11 @@ class HardwareNode(params.RefusalsLogged, TableTopics, LifecycleNode):
 
     # -- per sample -----------------------------------------------------------------------------
     def _publish(self, reading: Reading) -> None:
+        # the measured currents for the actuators' coil-fault residual in lockstep only: in
+        # realtime the board's own watchdog and latency put currents on the coils that the
+        # residual cannot tell from a fault without the seq the board applied (not in Reading)
         self._publish_table_sample(reading.gaps_m, reading.seq, reading.t_sample_s, self.plant,
-                                   reading.currents_a)
+                                   reading.currents_a if self.lockstep else None)
         self._last_progress = time.monotonic()
 
     def _on_current_ref(self, msg: bytes, info: dict) -> None:

@@ -232,7 +232,7 @@ class PlantSimNode(params.RefusalsLogged, TableTopics, Node):
     def _publish_sample(self) -> None:
         plant = self._plant
         self._publish_table_sample(plant.sample(), plant.k, plant.t, plant,
-                                   ref_seq=self._ref_seq)
+                                   plant.coil_current, self._ref_seq)
 
     def _on_disturbance(self, msg: bytes) -> None:
         force = self._disturbance_force(msg)

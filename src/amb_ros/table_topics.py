@@ -135,16 +135,14 @@ class TableTopics:
     # -- per sample -----------------------------------------------------------------------------
     def _publish_table_sample(self, gaps_m: np.ndarray, k: int, t: float, plant,
                               currents_a: np.ndarray | None = None, ref_seq: int = -2) -> None:
-        """Sample k, taken at t (s): ``plant_sim/currents`` (`currents_a`, a board's measured
-        coil currents, or those of a simulator's ``plant``; none if neither; with `ref_seq`, the
+        """Sample k, taken at t (s): ``plant_sim/currents`` (`currents_a`, the measured coil
+        currents, if given; with `ref_seq`, the
         seq of the reference applied over the period before t (-1: none yet, -2: not known); before the
         gaps, so the actuators have them before the command of sample k),
         ``plant_sim/gaps``; the ground truth of ``plant`` (None: a board, no truth) every
         truth_decimation samples while ``plant_sim/truth`` has subscribers; ``/clock`` every
         clock_period_s in lockstep."""
         wall = time.time()
-        if currents_a is None and plant is not None:
-            currents_a = plant.coil_current
         if currents_a is not None:
             values = np.append(currents_a, float(ref_seq))
             self._currents_pub.publish(CURRENTS.serialize(values, k, t, wall))
