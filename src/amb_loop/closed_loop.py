@@ -216,8 +216,12 @@ class ClosedLoop:
             self.plant = _LinearTable(model, self.plant_model, sample_time_s)
             self.sensors = self.actuators = _Identity()
         else:
-            options = ideal_plant_options(
-                (plant_options or PlantOptions()).seed) if plant == "ideal" else plant_options
+            options = plant_options
+            if plant == "ideal":   # the ideal plant, with the faults asked for
+                given = plant_options or PlantOptions()
+                options = dataclasses.replace(ideal_plant_options(given.seed),
+                                              sensor_faults=given.sensor_faults,
+                                              coil_faults=given.coil_faults)
             self.plant = Plant(self.plant_model, options)
             self.sensors = SensorTransform(model)
             # the coil-fault residual models the plant's own current loop and delay
