@@ -54,8 +54,9 @@ TOPICS = (
     ("sensors/health", SENSOR_HEALTH, "sensors", "controller, CNC", (
         "on change (latched): a faulty sensor left out, the pose unobservable (the controller "
         "lands)")),
-    ("plant_sim/currents", CURRENTS, "plant_sim", "actuators", "every sample, before the "
-     "gaps: the amplifiers' measured coil currents (the coil-fault residual)"),
+    ("plant_sim/currents", CURRENTS, "plant_sim", "actuators", (
+        "every sample, before the gaps: the amplifiers' measured coil currents and the "
+        "current_ref they followed (the coil-fault residual)")),
     ("actuators/health", COIL_HEALTH, "actuators", "controller, CNC", (
         "on change (latched): a failed coil pair left out of the allocation, whether the "
         "others still hold the table (the controller lands if not)")),
