@@ -26,6 +26,7 @@ from amb_loop.sim import (
     EXIT_CODES,
     PLANTS,
     Scenario,
+    parse_coil_fault,
     parse_sensor_fault,
     run_scenario,
 )
@@ -96,6 +97,12 @@ def add_sim_parser(subparsers) -> None:
                         "m/s), burst (noise, m), dropout (reads MAGNITUDE m), e.g. "
                         "dropout:S2:0.1:-5e-4; the summary adds the detection delay and the "
                         "excursion against the same run without the fault")
+    p.add_argument("--coil-fault", action="append", default=[],
+                   metavar="KIND:PAIR:AT[:MAGNITUDE[:DURATION]]",
+                   help="a plant-side coil-pair fault (repeatable): open (no current), stuck "
+                        "(holds its current, or MAGNITUDE A), e.g. open:M3:0.1; the summary "
+                        "adds the detection delay, the final state and the excursion against "
+                        "the same run without the fault")
     p.add_argument("--csv", default=None, metavar="FILE", help="write the time series")
     p.add_argument("--machining", choices=sorted(MACHINING_CASES), default=None,
                    help="periodic cutting forces with the CNC's spindle messages (drilling: Fig. "
@@ -143,7 +150,8 @@ def _run_sim(args) -> int:
         stiffness_compensation=args.stiffness_compensation,
         sensor_faults=tuple(parse_sensor_fault(f) for f in args.sensor_fault),
         added_mass_cog_m=tuple(args.added_mass_cog), announced_mass_kg=args.announced_mass,
-        workpiece_estimation=args.workpiece_estimation)
+        workpiece_estimation=args.workpiece_estimation,
+        coil_faults=tuple(parse_coil_fault(f) for f in args.coil_fault))
     summary = run_scenario(scenario, csv_path=args.csv)
     json.dump(summary, sys.stdout, indent=2)
     sys.stdout.write("\n")

@@ -18,8 +18,10 @@ from amb_controller.parameters import CONTROLLER_PARAMETERS
 from amb_controller.supervisor import SUPERVISOR_PARAMETERS
 from amb_model.schema import TABLE_PARAMETERS
 from amb_msgs_py import (
+    COIL_HEALTH,
     COMMAND,
     CURRENT_REF,
+    CURRENTS,
     DISTURBANCE,
     GAPS,
     HEADER_SIZE,
@@ -61,6 +63,12 @@ TOPICS = (
     ("controller/workpiece_estimate", WORKPIECE, "controller", "CNC", (
         "on change (latched): the workpiece the controller estimated from the holding force "
         "and took as its model (`workpiece_estimation`; cog_z and the inertia as announced)")),
+    ("plant_sim/currents", CURRENTS, "plant_sim", "actuators", (
+        "every sample, before the gaps: the amplifiers' measured coil currents and the "
+        "current_ref they followed (the coil-fault residual)")),
+    ("actuators/health", COIL_HEALTH, "actuators", "controller, CNC", (
+        "on change (latched): a failed coil pair left out of the allocation, whether the "
+        "others still hold the table (the controller lands if not)")),
     ("controller/vibration", VIBRATION, "controller", "CNC", "every `vibration_decimation` "
      "samples"),
     ("plant_sim/disturbance", DISTURBANCE, "user / CNC demo", "plant_sim", "on change (held): "
@@ -97,10 +105,11 @@ SERVICES = (
 _QOS = {"controller/workpiece": LATCHED_QOS, "plant_sim/workpiece": LATCHED_QOS,
         "controller/machine_state": LATCHED_QOS, "sensors/health": LATCHED_QOS,
         "controller/workpiece_estimate": LATCHED_QOS,
+        "actuators/health": LATCHED_QOS,
         "controller/vibration": MONITOR_QOS,
         "controller/state": MONITOR_QOS, "plant_sim/truth": MONITOR_QOS,
         **dict.fromkeys(("plant_sim/gaps", "sensors/position", "controller/command",
-                         "actuators/current_ref"), CONTROL_PUBLISHER_QOS)}
+                         "actuators/current_ref", "plant_sim/currents"), CONTROL_PUBLISHER_QOS)}
 
 
 def _qos(topic: str) -> str:

@@ -13,7 +13,7 @@ loop (`amb_loop`) runs per sample, so the two cannot drift apart. Per sample k (
           + harmonic.update(q - q_ref)          (levitating / ready, the spindle turning)
     vibration.push(q)
 
-A degraded table (`set_degraded`: a sensor left out, ...) stays or becomes ready only while the
+A degraded table (`set_degraded`: a sensor or a coil pair left out) stays or becomes ready only while the
 vibration monitor's worst zone is within `degraded_ready_zone`; otherwise the supervisor holds
 it at levitating (`Supervisor.ready_blocked`) with the reason.
 
@@ -37,6 +37,7 @@ from typing import NamedTuple
 import numpy as np
 
 from amb_model import TableModel, holding_force_q
+from amb_model.allocation import reduced_allocation
 from amb_model.force_law import force_increment_range
 from amb_msgs_py.sequence import Arrival, SequenceMonitor
 
@@ -164,6 +165,7 @@ class ControllerSide:
         self._saturated = np.zeros(5, bool)
         self._pending_settings: ControllerSettings | None = None
         self._pending_model: TableModel | None = None
+        self.failed_pairs: tuple[int, ...] = ()   # coil pairs the actuators left out
         self._coil_limits(model)
         # a levitating start is checked against the first sample (`_check_levitating_start`)
         self._levitating_start = initial_state == "levitating"
@@ -325,6 +327,8 @@ class ControllerSide:
             self.apply_harmonic(value)
         elif kind == "harmonic_tuning":
             self.install_harmonic(value)
+        elif kind == "coil_failures":
+            self.set_coil_failures(value)
         else:
             raise ValueError(f"replay: unknown input kind {kind!r}")
 
@@ -469,8 +473,24 @@ class ControllerSide:
                 f"model (was {model.payload_mass_kg:.1f} kg)")
 
     # -- coil saturation -----------------------------------------------------------------------------
+    def set_coil_failures(self, failed, reason: str | None = None) -> None:
+        """The actuators left the coil pairs `failed` (0-based) out of the allocation
+        (`actuators/health`): the saturation check allocates as they do from the next sample;
+        with `reason` (the other pairs cannot hold the table) a fault with a controlled landing
+        (the estimate is still good)."""
+        failed = tuple(sorted(int(j) for j in failed))
+        if failed != self.failed_pairs:
+            self.failed_pairs = failed
+            self._log("coil_failures", failed)
+            self._coil_limits(self.model)
+            self.set_degraded("coils", ", ".join(f"M{j + 1}" for j in failed) + " left out"
+                              if failed else None)
+        if reason is not None and self.supervisor.state is not MachineState.FAULT:
+            self.report_fault(reason, estimate_valid=True)
+
     def _coil_limits(self, model: TableModel) -> None:
-        self._j_baf = np.array(model.J_BAF, dtype=float)
+        self._j_baf = (np.array(model.J_BAF, dtype=float) if not self.failed_pairs
+                       else reduced_allocation(model.A_actuators, self.failed_pairs))
         share = np.abs(self._j_baf)
         # coil p counts for DOF j if it carries a substantial share of j's force (J_BAF also
         # couples, e.g., the supporting coils into d_x through the centering pairs' tilt arm)

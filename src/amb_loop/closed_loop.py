@@ -13,6 +13,8 @@ reference acts from t_k+1 on (the plant holds the one sample of computation dela
 `command_delay_samples`), exactly as in the graph, where the plant's ``gaps`` and ``truth``
 messages of seq k carry the same instant. Per sample::
 
+    actuators.on_currents(k, plant.coil_current)      (a failed coil pair found and left
+                                                       out; cannot hold: controller lands)
     x_s = plant.sample()                              (+ sensor fault hook)
     q, dq = sensors.update(x_s)                       (a faulty sensor found and left out;
                                                        pose unobservable: controller distrusts)
@@ -27,7 +29,8 @@ the first message of each sample).
 Hooks: a disturbance force per step; q_inject / f_inject at the controller's input and output
 (the loop broken for sensitivity measurements); fault injection (`sensor_silent`,
 `controller_silent`, `stale_sample`, `sensor_fault(k, x_s) -> x_s`, `coil_fault(k, i_ref) ->
-i_ref`; the plant's own sensor faults are `PlantOptions.sensor_faults`); inputs of the controller side scheduled at a sample (`schedule`, e.g. a graph's
+i_ref`, which the actuators' current residual sees as a coil fault; the plant's own sensor and
+coil faults are `PlantOptions.sensor_faults`, `PlantOptions.coil_faults`); inputs of the controller side scheduled at a sample (`schedule`, e.g. a graph's
 `input_log` replayed).
 """
 
@@ -39,6 +42,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from amb_actuators.coil_fault import CoilFaultSettings
 from amb_actuators.composition import ActuatorSide
 from amb_controller.composition import ControllerSide
 from amb_controller.harmonic import HarmonicSettings
@@ -216,12 +220,20 @@ class ClosedLoop:
             self.plant = _LinearTable(model, self.plant_model, sample_time_s)
             self.sensors = self.actuators = _Identity()
         else:
-            options = ideal_plant_options(
-                (plant_options or PlantOptions()).seed) if plant == "ideal" else plant_options
+            options = plant_options
+            if plant == "ideal":   # the ideal plant, with the faults asked for
+                given = plant_options or PlantOptions()
+                options = dataclasses.replace(ideal_plant_options(given.seed),
+                                              sensor_faults=given.sensor_faults,
+                                              coil_faults=given.coil_faults)
             self.plant = Plant(self.plant_model, options)
             self.sensors = SensorTransform(model)
+            # the coil-fault residual models the plant's own current loop and delay
+            opts = self.plant.options
+            coil = CoilFaultSettings(current_loop=opts.current_loop,
+                                     delay_samples=opts.command_delay_samples)
             self.actuators = ActuatorSide(model, command_timeout_samples,
-                                          linear=plant == "ideal")
+                                          linear=plant == "ideal", coil_fault_settings=coil)
         self.plant.reset(landed=initial_state == "landed")
         self.side = ControllerSide(model, controller_settings, supervisor_settings,
                                    initial_state=initial_state,
@@ -299,6 +311,8 @@ class ClosedLoop:
         q_c = _NANS
         f_q = _ZEROS
         self._answered = False
+        if self.n_act:   # the amplifiers' measured currents: the coil-fault residual
+            self._check_coil_health(self.actuators.on_currents(k, coil))
         if self.sensor_silent:
             # nothing arrives; the nodes' own sample clocks notice (realtime watchdogs)
             if not self.controller_silent and side.check_silence(k):
@@ -353,6 +367,17 @@ class ClosedLoop:
         self._note(f"sensors: {health.reason}")
         self.side.sensor_health([f"S{i + 1}" for i in sorted(health.excluded)],
                                 health.observable, health.inconsistent)
+
+    def _check_coil_health(self, health) -> None:
+        """A coil pair found failed: an event; the controller side allocates as the actuators
+        do, and lands the table (controlled) if the others cannot hold it, as the controller
+        node does on `actuators/health`."""
+        if health is None:
+            return
+        self._note(f"actuators: {health.reason}")
+        self.side.set_coil_failures(
+            health.failed_pairs,
+            None if health.levitation_possible else f"actuators: {health.reason}")
 
     def _take(self, currents, note) -> None:
         if currents is not None and not self._answered:  # the first answer to a sample acts

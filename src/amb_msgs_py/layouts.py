@@ -236,6 +236,17 @@ CURRENT_REF = TopicLayout("current_ref", _per(ACTUATORS, "A", "i_"))
 SENSOR_HEALTH = TopicLayout("sensor_health", _per(SENSORS, "1=excluded", "excluded_") + (
     ("observable", "1=pose observable from the sensors in use"),
     ("inconsistent", "1=residual fault not isolated"), ("degraded", "1=excluded or inconsistent")))
+# Plant simulator (amplifiers) -> actuators: the coil currents M1..M10 measured at the sample,
+# and the seq of the reference the coils followed over the period before it.
+CURRENTS = TopicLayout("currents", _per(ACTUATORS, "A", "i_") + (
+    ("ref_seq", "seq of the current_ref applied over the last period,-1=none yet,-2=unknown"),))
+# Actuators -> controller, CNC: which coil pairs no longer follow their current reference (left
+# out of the allocation), and whether the others still hold the table; the controller lands
+# (controlled) when they cannot.
+COIL_FAULT_CODES = ("follows", "open", "stuck")
+COIL_HEALTH = TopicLayout("coil_health", _per(ACTUATORS, "0=follows,1=open,2=stuck", "failed_") + (
+    ("levitation_possible", "1=the other pairs control every DOF and hold the table"),
+    ("degraded", "1=a pair left out")))
 # Controller -> user: per DOF reference, feedback (estimate), error, output; mode; T_sigma per DOF.
 MODES = ("cascade", "sliding_mode", "decoupled")
 STATE = TopicLayout(
@@ -250,7 +261,7 @@ MACHINE_STATE = TopicLayout("machine_state", (
     ("state", "0=landed,1=lifting,2=levitating,3=ready,4=landing,5=fault"),
     ("ready", "1=ready for machining"), ("landing_currents", "1=actuators drive landing currents"),
     ("fault", "1=fault latched"),
-    ("degraded", "1=running on less than the table has (a sensor left out: sensors/health)")))
+    ("degraded", "1=a sensor or coil pair left out (sensors/health, actuators/health)")))
 # Controller -> CNC: vibration per DOF over a sliding window, zone 0..3 = A..D (ISO 14839-2 manner).
 VIBRATION = TopicLayout("vibration", _per(DOF, DOF_UNITS, "rms_") + _per(DOF, DOF_UNITS, "peak_")
                         + _per(DOF, "0=A,1=B,2=C,3=D", "zone_"))
@@ -265,4 +276,5 @@ WORKPIECE = TopicLayout("workpiece", (
 SPINDLE = TopicLayout("spindle", (("speed", "rpm"), ("teeth", "1=cutting edges per revolution")))
 
 ALL_LAYOUTS = (GAPS, TRUTH, DISTURBANCE, POSITION, REFERENCE, COMMAND, CURRENT_REF, STATE,
-               MACHINE_STATE, VIBRATION, WORKPIECE, SENSOR_HEALTH, SPINDLE)
+               MACHINE_STATE, VIBRATION, WORKPIECE, SENSOR_HEALTH, SPINDLE, CURRENTS,
+               COIL_HEALTH)
