@@ -9,9 +9,11 @@ import pytest
 from amb_controller.core import Controller
 from amb_controller.parameters import (
     CONTROLLER_PARAMETERS,
+    DEFAULT_T_SIGMA_S,
     T_SIGMA_MAX_S,
     ControllerParameterError,
     ControllerSettings,
+    t_sigma_min_q_s,
     t_sigma_min_s,
 )
 from amb_model import load_table
@@ -30,6 +32,30 @@ def test_t_sigma_bound_is_sum_of_small_time_constants(model):
                 + model.sample_time_s)
     assert t_sigma_min_s(model) == pytest.approx(expected)
     assert 1.9e-3 < t_sigma_min_s(model) < 2.5e-3  # "about 2 ms", section 3.1
+
+
+def test_t_sigma_bound_is_per_dof(model):
+    """Section 3.1 per axis: T_i + T_F + T_S with the DOF's own T_i (supporting pairs 0.44 ms:
+    1.94 ms; centering 0.6 ms: 2.1 ms); each DOF is checked against its own bound."""
+    bound = t_sigma_min_q_s(model)
+    np.testing.assert_allclose(bound, np.asarray(model.current_time_constant_q_s)
+                               + model.sensor_filter_s + model.sample_time_s)
+    np.testing.assert_allclose(bound, [2.1e-3, 2.1e-3, 1.94e-3, 1.94e-3, 1.94e-3])
+    assert t_sigma_min_s(model) == pytest.approx(bound.max())
+    ControllerSettings(t_sigma_s=bound.tolist()).validated(model)
+    for j, dof in enumerate(("dx", "dy", "dz", "phi_x", "phi_y")):
+        below = bound.copy()
+        below[j] *= 0.99
+        with pytest.raises(ControllerParameterError, match=rf"t_sigma\[{dof}\]"):
+            ControllerSettings(t_sigma_s=below.tolist()).validated(model)
+
+
+def test_default_t_sigma_is_per_dof_and_valid(model):
+    """The default: the paper's 5 ms on the radial axes, shorter on dz and the tilts."""
+    t = ControllerSettings().validated(model).t_sigma
+    np.testing.assert_allclose(t, DEFAULT_T_SIGMA_S)
+    assert t[0] == t[1] == 5e-3 and np.all(t[2:] < 3e-3)
+    assert np.all(t >= t_sigma_min_q_s(model))
 
 
 def test_t_sigma_below_bound_refused_with_reason(model):

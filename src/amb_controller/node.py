@@ -27,7 +27,7 @@ from amb_controller.parameters import (
     MODES,
     T_SIGMA,
     ControllerSettings,
-    t_sigma_min_s,
+    t_sigma_min_q_s,
 )
 from amb_controller.records import FaultRecorder
 from amb_controller.supervisor import (
@@ -116,10 +116,12 @@ class ControllerNode(params.RefusalsLogged, Node):
         kwargs.setdefault("namespace", DEFAULT_NAMESPACE)
         super().__init__("controller", **kwargs)
         self._table = params.declare_table(self)
-        # the descriptor shows the real lower bound of T_sigma on this table
-        t_min = t_sigma_min_s(self._table)
-        specs = tuple(dataclasses.replace(spec, min=t_min, description=spec.description + (
-            f" (this table: {t_min * 1e3:.2f} ms)")) if spec.name == T_SIGMA else spec
+        # the descriptor shows the real lower bounds of T_sigma on this table (per DOF; the
+        # range is the smallest, ControllerSettings.validated checks each DOF's own)
+        t_min = t_sigma_min_q_s(self._table)
+        bounds = ", ".join(f"{t * 1e3:.2f}" for t in t_min)
+        specs = tuple(dataclasses.replace(spec, min=float(t_min.min()), description=(
+            spec.description + f" (this table: {bounds} ms)")) if spec.name == T_SIGMA else spec
             for spec in CONTROLLER_PARAMETERS + NODE_PARAMETERS)
         values = params.declare(self, specs)
         supervision = params.declare(self, SUPERVISOR_PARAMETERS)

@@ -24,10 +24,12 @@ __all__ = [
     "N_DOF",
     "SLIDING_LAWS",
     "STIFFNESS_COMPENSATIONS",
+    "DEFAULT_T_SIGMA_S",
     "T_SIGMA",
     "T_SIGMA_MAX_S",
     "ControllerParameterError",
     "ControllerSettings",
+    "t_sigma_min_q_s",
     "t_sigma_min_s",
 ]
 
@@ -44,6 +46,15 @@ T_SIGMA_MAX_S = 20e-3
 
 _DOF_NAMES = ("dx", "dy", "dz", "phi_x", "phi_y")
 
+#: Default T_sigma per DOF (s): dx, dy, dz, phi_x, phi_y. The symmetrical optimum (20) puts the
+#: crossover near 1/(2 T_sigma); on the supporting axes the open-loop unstable pole sqrt(k_s/m)
+#: (about 243 rad/s in z, 267 rad/s in the tilts on both tables) lies above it at the paper's
+#: 5 ms, which leaves the sensitivity peak in ISO 14839-3 zone C/D (13.9-16.2 dB). A shorter
+#: T_sigma on z and the tilts moves the crossover above the pole; below about 2.4 ms the lag of
+#: the chain (delay, filter, current loop) raises the peak again at 110-200 Hz. The radial axes,
+#: whose pole is 116 rad/s, keep the paper's 5 ms. Measured: README "Stability margins".
+DEFAULT_T_SIGMA_S = (5e-3, 5e-3, 2.8e-3, 2.6e-3, 2.6e-3)
+
 #: ROS parameter of T_sigma: a plain double for all five DOF (the usual case, so that
 #: `ros2 param set /amb/controller t_sigma 0.006` works) or five values, one per DOF.
 T_SIGMA = "t_sigma"
@@ -53,10 +64,18 @@ class ControllerParameterError(ValueError):
     """A controller setting the controller refuses; the message says what and why."""
 
 
-def t_sigma_min_s(model) -> float:
-    """Smallest admissible T_sigma (s): T_i + T_F + T_S (section 3.1), the slowest DOF's T_i."""
-    t_i = float(np.max(np.asarray(model.current_time_constant_q_s, dtype=float)))
+def t_sigma_min_q_s(model) -> np.ndarray:
+    """Smallest admissible T_sigma per DOF (5,), s: T_i + T_F + T_S (section 3.1) with that DOF's
+    current-loop time constant T_i (supporting pairs 0.44 ms: 1.94 ms; centering 0.6 ms: 2.1 ms
+    on the shipped tables)."""
+    t_i = np.asarray(model.current_time_constant_q_s, dtype=float)
     return t_i + float(model.sensor_filter_s) + float(model.sample_time_s)
+
+
+def t_sigma_min_s(model) -> float:
+    """Smallest T_sigma (s) admissible on every DOF, the bound of one value for all five: the
+    largest of `t_sigma_min_q_s` (the slowest DOF's T_i)."""
+    return float(np.max(t_sigma_min_q_s(model)))
 
 
 def _per_dof(value, name: str) -> tuple[float, ...]:
@@ -84,7 +103,9 @@ class ControllerSettings:
         Control law: cascade with symmetrical optimum (19)-(20), sliding mode (23)-(30) or the
         cascade with the full mass matrix (32) in the velocity loop (section 3.3).
     t_sigma_s : float or sequence of 5 floats
-        T_sigma per DOF (s); a scalar is used for all five.
+        T_sigma per DOF (s); a scalar is used for all five, with the paper's meaning (symmetrical
+        optimum (20), closed loop (21)) on each. Default `DEFAULT_T_SIGMA_S`: the paper's 5 ms
+        on dx, dy, shorter on dz and the tilts (ISO 14839-3 zone A on every axis).
     estimator : {"observer", "direct"}
         "observer": steady-state Kalman filter of the whole signal chain with prediction to the
         instant the command acts; "direct": measured q and a backward-difference velocity (only
@@ -119,7 +140,7 @@ class ControllerSettings:
     """
 
     mode: str = "cascade"
-    t_sigma_s: tuple[float, ...] = (5e-3,) * N_DOF
+    t_sigma_s: tuple[float, ...] = DEFAULT_T_SIGMA_S
     estimator: str = "observer"
     reference_prefilter: bool = True
     stiffness_compensation: str = "nonlinear"
@@ -163,8 +184,7 @@ class ControllerSettings:
         _check_choice("sliding_law", self.sliding_law, SLIDING_LAWS)
         _check_choice("stiffness_compensation", self.stiffness_compensation,
                       STIFFNESS_COMPENSATIONS)
-        t_min = t_sigma_min_s(model)
-        for dof, t in zip(_DOF_NAMES, self.t_sigma_s):
+        for dof, t, t_min in zip(_DOF_NAMES, self.t_sigma_s, t_sigma_min_q_s(model).tolist()):
             if not math.isfinite(t) or t < t_min:
                 raise ControllerParameterError(
                     f"t_sigma[{dof}] = {t * 1e3:.3g} ms is below T_i + T_F + T_S = "
@@ -243,7 +263,8 @@ CONTROLLER_PARAMETERS: tuple[ParamSpec, ...] = (
               read_only=False, source="paper section 3", choices=MODES),
     ParamSpec(T_SIGMA, "double_or_double_array", "s", "T_sigma: one value for all five DOF, or "
               "five (dx, dy, dz, phi_x, phi_y); sets the dynamic stiffness; at least "
-              "T_i + T_F + T_S", default=_DEFAULT.t_sigma_s[2], min=0.0, max=T_SIGMA_MAX_S,
+              "T_i + T_F + T_S of each DOF; default shorter on dz and the tilts (zone A)",
+              default=list(_DEFAULT.t_sigma_s), min=0.0, max=T_SIGMA_MAX_S,
               read_only=False, source="paper (19)-(20), section 3.1"),
     ParamSpec("estimator", "string", "", "state estimate for the laws: observer (Kalman filter of "
               "the signal chain, predicted to the instant the command acts) or direct (measured "
