@@ -136,6 +136,8 @@ class Controller:
         self._prefilter_alpha = (1.0 - np.exp(-self.sample_time_s / (4.0 * t))
                                  if settings.reference_prefilter else np.ones(N_DOF))
         self._sliding = isinstance(self._law, SlidingModeLaw)
+        self._bias_correction = (isinstance(self._estimator, KalmanObserver)
+                                 and bool(np.any(stiffness.bias_stiffness_q)))
         # running means m_k = (1 - a) m_(k-1) + a x_k of the handover (HANDOVER_AVERAGE_S)
         self._average_alpha = float(1.0 - np.exp(-self.sample_time_s / HANDOVER_AVERAGE_S))
         self._average_keep = 1.0 - self._average_alpha
@@ -223,6 +225,9 @@ class Controller:
                  else f_ref)
         v_h = v_hat.tolist()
         force, hold = law.forces(e, z, v_h, v_ref, f_law, f_s)
+        if self._bias_correction:  # bias-current stiffness at q_hat, not at the lagged q_meas
+            force = [f + b for f, b in zip(force, law.stiffness.bias_correction(
+                q_hat, q_meas).tolist())]
         # output limit; anti-windup: no integration into a saturated output or velocity setpoint
         t_s = self.sample_time_s
         out, z_next, saturated = [], [], []

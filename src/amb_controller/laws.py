@@ -24,16 +24,35 @@ import math
 
 import numpy as np
 
-from amb_model.force_law import hybrid_force
+from amb_model.force_law import current_for_force_increment, force_gradients, hybrid_force
+from amb_model.holding import holding_force_q
 
 from .observer import GapForce
 from .parameters import STIFFNESS_COMPENSATIONS
 
-__all__ = ["CascadeLaw", "MagnetStiffness", "SlidingModeLaw"]
+__all__ = ["CascadeLaw", "MagnetStiffness", "SlidingModeLaw", "bias_stiffness_q"]
 
 
 def _is_diagonal(matrix: np.ndarray) -> bool:
     return not np.any(matrix - np.diag(np.diag(matrix)))
+
+
+def bias_stiffness_q(model) -> np.ndarray:
+    """Stiffness (5, 5) that the operating-point currents add to K_s: A^T diag(dk_s) A, with
+    dk_s,j = k_s(i_op,j, d_op,j) - k_s(0, d_op,j) (14) of each pair at the current that holds the
+    rotor at rest at q = 0 (`holding_force_q` through J_BAF (3) and the inverse of (8)).
+
+    On the shipped tables the holding currents carry the moment of gravity at the off-centre
+    cog (up to +-7.6 A on RTP1), which changes each supporting pair's k_s by up to +-5.7 %:
+    about 1.4 MN/rad between d_z and the tilts (docs/figures.md, Fig. 18)."""
+    d_op = np.asarray(model.d_op_m, dtype=float)
+    law = (np.asarray(model.a, dtype=float), np.asarray(model.h0, dtype=float),
+           np.asarray(model.k1, dtype=float), np.asarray(model.k2, dtype=float))
+    f_pair = np.asarray(model.J_BAF, dtype=float) @ holding_force_q(model)     # (3)
+    i_op = current_for_force_increment(f_pair, d_op, *law)[0]               # inverse of (8)
+    dk_s = force_gradients(i_op, d_op, *law)[1] - force_gradients(0.0, d_op, *law)[1]  # (14)
+    a_act = np.asarray(model.A_actuators, dtype=float)
+    return a_act.T @ (dk_s[:, None] * a_act)
 
 
 class MagnetStiffness:
@@ -43,6 +62,14 @@ class MagnetStiffness:
     F_hyb(0, d_op)] with d = d_op + A q clamped to the safety-bearing range, (8) at i = 0; it
     equals K_s q to first order and stays exact where K_s changes with the gap (about 25 % over
     50 um on the configured tables).
+
+    The nonlinear kind also compensates the stiffness of the operating-point currents (K_s plus
+    the bias-current term, `bias_stiffness_q`) at the predicted pose: the allocator inverts (8)
+    at the measured gap, which already holds the bias-current stiffness, but at a pose that
+    lags the true one by the sensor filter, the sampling and the delay (about 3 ms); the rest,
+    dK_b (q - q_meas), is a residual coupling of the form dK (1 - e^(-s tau)) between d_z and
+    the tilts. `bias_correction(q_hat, q_meas)` = -dK_b (q_hat - q_meas) moves that term to the
+    observer's predicted pose, so the whole stiffness is compensated once, at q_hat.
 
     The nonlinear form is evaluated on the 20 magnetic gaps at once (`gap_force`): upper
     k1 - d = (k1 - d_op) - A q and lower k2 + d = (k2 + d_op) + A q, clamped to the gaps of the
@@ -61,6 +88,10 @@ class MagnetStiffness:
                              f"{', '.join(STIFFNESS_COMPENSATIONS)}, got {kind!r}")
         self.kind = kind
         self.stiffness_q = np.asarray(model.stiffness_q, dtype=float)
+        #: dK_b (5, 5) of the operating-point currents, zero for the linear kind (whose
+        #: allocation, i = F_A / k_i, has no gap-dependent current gain)
+        self.bias_stiffness_q = (bias_stiffness_q(model) if kind == "nonlinear"
+                                 else np.zeros((5, 5)))
         if kind == "nonlinear":
             a_act = np.asarray(model.A_actuators, dtype=float)
             d_op = np.asarray(model.d_op_m, dtype=float)
@@ -104,6 +135,11 @@ class MagnetStiffness:
         w = self._gap_matrix.dot(q)
         w += self._gap_offset
         return self.from_gaps(w)
+
+    def bias_correction(self, q_hat, q_meas) -> np.ndarray:
+        """-dK_b (q_hat - q_meas) (5,): added to the command, the bias-current stiffness that the
+        allocator compensates at the measured pose acts at the predicted pose instead."""
+        return self.bias_stiffness_q.dot(np.subtract(q_meas, q_hat))
 
     def from_gaps(self, gaps) -> np.ndarray:
         """f_s from the 20 unclipped gaps (gap_matrix q + gap_offset), e.g. computed by the
