@@ -51,10 +51,10 @@ def test_t_sigma_bound_is_per_dof(model):
 
 
 def test_default_t_sigma_is_per_dof_and_valid(model):
-    """The default: the paper's 5 ms on the radial axes, shorter on dz and the tilts."""
+    """The default: the paper's 5 ms on the radial axes, 3 ms on dz and the tilts."""
     t = ControllerSettings().validated(model).t_sigma
     np.testing.assert_allclose(t, DEFAULT_T_SIGMA_S)
-    assert t[0] == t[1] == 5e-3 and np.all(t[2:] < 3e-3)
+    assert t[0] == t[1] == 5e-3 and np.all(t[2:] <= 3e-3)
     assert np.all(t >= t_sigma_min_q_s(model))
 
 

@@ -103,6 +103,8 @@ def _run_figures(args) -> int:
         progress.close()
     for r in results:
         print(f"{r.path}  {r.title}")
+        if "table" in r.summary:  # fig_margins: sensitivity zones and decoupling per table
+            print(r.summary["table"])
     print(f"{Path(args.outdir) / 'summary.json'}  ({time.monotonic() - t0:.0f} s)")
     return 0
 

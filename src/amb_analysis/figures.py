@@ -16,6 +16,9 @@ fig15      5x5 matrix frequency response, cascade on the coupled plant (Table 2)
 fig17      the same, linear coupled model (32) vs the full plant
 fig18      decoupled control (full mass matrix (32) in the velocity loop) vs cascade
 fig_sens   sensitivity |S| per axis (ISO 14839-3 zone limits), cascade and decoupled
+fig_margins  per table (RTP1, RTP2) and mode: sensitivity peak and zone per axis at the paper's
+           5 ms (before) and the default T_sigma (after); off-diagonal peaks with and without
+           decoupling (Table 2 offsets, RTP2's assumed ones)
 =========  ====================================================================================
 """
 
@@ -31,6 +34,7 @@ from pathlib import Path
 import numpy as np
 import scipy.signal
 
+from amb_controller.parameters import DEFAULT_T_SIGMA_S, MODES
 from amb_loop import sim
 from amb_model.configs import DEFAULT_CONFIG
 from amb_plant_sim.drilling import DrillingProcess, drilling_force_q
@@ -539,9 +543,113 @@ def fig_sens(outdir=None, quick=False, cache=None, progress=None) -> FigureResul
                         summary)
 
 
+#: T_sigma cases of `fig_margins`: the paper's one value, and the default per DOF
+MARGIN_TUNINGS = {"paper 5 ms": 5e-3, "default": DEFAULT_T_SIGMA_S}
+DOF_NAMES = tuple(offline.AXES)
+
+
+def _sensitivity_excitation(model, quick: bool) -> tuple[Multisine, int]:
+    """The multisine of the sensitivity (peak 2 % of the clearance, 2-200 Hz)."""
+    if quick:
+        return offline.default_multisine(model, 0.02 * np.asarray(model.clearance_q_m),
+                                         period_s=0.5, f_min_hz=2.0, f_max_hz=200.0,
+                                         n_lines=20), 2
+    return offline.default_multisine(model, 0.02 * np.asarray(model.clearance_q_m),
+                                     period_s=1.0, f_min_hz=2.0, f_max_hz=200.0, n_lines=40), 3
+
+
+def margins_table(summary: dict) -> str:
+    """The text table of `fig_margins`' summary (what `amb figures` prints)."""
+    lines = ["table  T_sigma     mode          " + "  ".join(f"{n:>11}" for n in DOF_NAMES)]
+    for table, cases in summary["sensitivity"].items():
+        for tuning, modes in cases.items():
+            for mode, peaks in modes.items():
+                cells = "  ".join(f"{peaks[n]['peak_db']:6.1f} dB {peaks[n]['zone']}"
+                                  for n in DOF_NAMES)
+                lines.append(f"{table:6} {tuning:11} {mode:13} {cells}")
+    lines.append("off-diagonal peaks (dB), default T_sigma: largest cascade / decoupled, and the "
+                 "smallest reduction by decoupling over the pairs above the noise floor")
+    for table, c in summary["off_diagonal"].items():
+        lines.append(f"{table:6} largest {c['max_cascade_db']:.1f} / {c['max_decoupled_db']:.1f}"
+                     f"; smallest reduction {c['min_reduction_db']:.1f} dB "
+                     f"({c['min_reduction_pair']})")
+    return "\n".join(lines)
+
+
+def fig_margins(outdir=None, quick=False, cache=None, progress=None) -> FigureResult:
+    """Sensitivity per axis before (paper's 5 ms) and after (default T_sigma), both tables, every
+    mode; and the 5x5 off-diagonal peaks with and without decoupling at the default T_sigma."""
+    fig = _figure(10.0, 6.4)
+    axes = fig.subplots(2, 2, sharex=True, sharey=True)
+    sens, off = {}, {}
+    data = {}
+    for row, config in zip(axes, (RTP1, RTP2)):
+        model = sim.load_model(config)
+        table = model.name or config.stem
+        excitation, n_periods = _sensitivity_excitation(model, quick)
+        sens[table] = {}
+        for ax, (tuning, t_sigma) in zip(row, MARGIN_TUNINGS.items()):
+            sens[table][tuning] = {}
+            for mode in MODES:
+                if progress:
+                    progress(f"margins: {table} sensitivity, {tuning}, {mode}")
+                frf = offline.sensitivity_frf(excitation, n_periods=n_periods, config=config,
+                                              model=model, mode=mode, t_sigma_s=t_sigma)
+                peaks = offline.sensitivity_peaks(frf)
+                sens[table][tuning][mode] = {n: p.to_dict() for n, p in peaks.items()}
+                data[(table, tuning, mode)] = frf
+                if mode != "cascade":
+                    continue
+                freqs, diag = frf.diagonal()
+                for color, (j, axis) in zip(COLORS, enumerate(frf.input_names)):
+                    p = peaks[axis]
+                    ax.semilogx(freqs[j], db(diag[j]), color=color, label=(
+                        f"{axis}: {p.peak_db:.1f} dB at {p.frequency_hz:.0f} Hz ({p.zone})"))
+            for zone, limit in ISO_14839_3_ZONE_LIMITS:
+                ax.axhline(db(limit), color="0.5", lw=0.6, ls=":")
+                ax.text(2.1, db(limit) + 0.3, f"{zone}/{chr(ord(zone) + 1)}", fontsize=7,
+                        color="0.4")
+            ms = ", ".join(f"{t * 1e3:g}" for t in np.broadcast_to(t_sigma, (5,)))
+            ax.set(title=f"{table}, cascade, T_sigma = ({ms}) ms", ylim=(-30, 20))
+            ax.grid(alpha=0.3, which="both", lw=0.4)
+            ax.legend(fontsize=7, loc="lower right")
+        # off-diagonal peaks with and without decoupling, default T_sigma, no sensor noise
+        m_exc, m_periods = _matrix_excitation(model, quick)
+        matrices = {}
+        for mode in ("cascade", "decoupled"):
+            if progress:
+                progress(f"margins: {table} matrix frequency response, {mode}")
+            matrices[mode] = offline.closed_loop_frf(
+                m_exc, n_periods=m_periods, config=config, model=model, mode=mode,
+                t_sigma_s=DEFAULT_T_SIGMA_S, noise=False).off_diagonal_peaks_db(snr_db=SNR_DB)
+        cascade, decoupled = matrices["cascade"], matrices["decoupled"]
+        both = np.isfinite(cascade) & np.isfinite(decoupled)
+        reduction = np.where(both, cascade - decoupled, np.inf)
+        i, j = np.unravel_index(int(np.argmin(reduction)), reduction.shape)
+        off[table] = {"cascade_db": _peaks_list(cascade), "decoupled_db": _peaks_list(decoupled),
+                      "max_cascade_db": _finite_max(cascade),
+                      "max_decoupled_db": _finite_max(decoupled),
+                      "min_reduction_db": round(float(reduction[i, j]), 1),
+                      "min_reduction_pair": f"{DOF_NAMES[i]} / {DOF_NAMES[j]}"}
+    axes[0, 0].set_ylabel("|S_jj| (dB)")
+    axes[1, 0].set_ylabel("|S_jj| (dB)")
+    for ax in axes[1]:
+        ax.set_xlabel("f (Hz)")
+    fig.suptitle("Sensitivity per axis (injection at the controller input), full plant with "
+                 "noise; left: the paper's T_sigma = 5 ms, right: the default per DOF; "
+                 "dotted: ISO 14839-3 zone limits", fontsize=9)
+    summary = {"sensitivity": sens, "off_diagonal": off,
+               "t_sigma_s": {k: list(np.broadcast_to(v, (5,))) for k, v in MARGIN_TUNINGS.items()},
+               "peaks_above_noise_floor_db": SNR_DB}
+    summary["table"] = margins_table(summary)
+    return FigureResult("fig_margins", "stability margins and decoupling per table",
+                        _save(fig, outdir, "fig_margins"), data, summary)
+
+
 FIGURES: dict[str, Callable[..., FigureResult]] = {
     "fig08": fig08, "fig09": fig09, "fig10": fig10, "fig11": fig11, "fig12": fig12,
     "fig14": fig14, "fig15": fig15, "fig17": fig17, "fig18": fig18, "fig_sens": fig_sens,
+    "fig_margins": fig_margins,
 }
 
 
@@ -580,7 +688,8 @@ def make_figures(outdir, names=None, quick: bool = False,
         if progress:
             progress(f"[{k + 1}/{len(names)}] {name} ({time.monotonic() - t0:.0f} s)")
         fn = FIGURES[name]
-        kwargs = {"progress": progress} if name in ("fig15", "fig17", "fig18", "fig_sens") else {}
+        kwargs = ({"progress": progress} if name in ("fig15", "fig17", "fig18", "fig_sens",
+                                                     "fig_margins") else {})
         results.append(fn(outdir, quick=quick, cache=cache, **kwargs))
     outdir.mkdir(parents=True, exist_ok=True)
     path = outdir / "summary.json"

@@ -141,13 +141,8 @@ class ObserverTuning:
 
     Attributes
     ----------
-    disturbance_accel : float or tuple of 5 floats
-        Random walk of the disturbance force divided by the mass, (m/s^2)/sqrt(s), one value
-        or one per DOF (dx, dy, dz, phi_x, phi_y; rad/s^2/sqrt(s) for the tilts). Default 20 on
-        dx, dy and faster on the supporting axes (100 on dz, 150 on the tilts): the estimate
-        follows a model error sooner, which lowers the sensitivity peak of dz and the tilts by
-        about 1.5 dB at their default T_sigma (README "Stability margins"); 20 there left the
-        tilts at the zone A/B limit, 200 or more excites the radial axes through M^-1 (32).
+    disturbance_accel : float
+        Random walk of the disturbance force divided by the mass, (m/s^2)/sqrt(s).
     force_accel : float
         White force noise on the rigid body divided by the mass, (m/s^2) sqrt(s).
     min_noise_std_m : float
@@ -158,7 +153,7 @@ class ObserverTuning:
         estimate at the sample instant).
     """
 
-    disturbance_accel: float | tuple = (20.0, 20.0, 100.0, 250.0, 250.0)
+    disturbance_accel: float = 20.0
     force_accel: float = 0.0
     min_noise_std_m: float = 0.05e-6
     horizon: str = "force"
@@ -249,8 +244,7 @@ class KalmanObserver:
         # process noise: force noise on the body, random walk of the disturbance (per DOF ~ mass)
         q_c = np.zeros((n, n))
         w_f = (self.tuning.force_accel * scale_mass) ** 2
-        w_d = (np.broadcast_to(np.asarray(self.tuning.disturbance_accel, dtype=float), (N_DOF,))
-               * scale_mass) ** 2
+        w_d = (self.tuning.disturbance_accel * scale_mass) ** 2
         d = idx["d"]
         q_c[d, d] = np.diag(w_d)
         # force noise enters like the disturbance (through M^-1), as white noise

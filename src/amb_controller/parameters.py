@@ -49,11 +49,11 @@ _DOF_NAMES = ("dx", "dy", "dz", "phi_x", "phi_y")
 #: Default T_sigma per DOF (s): dx, dy, dz, phi_x, phi_y. The symmetrical optimum (20) puts the
 #: crossover near 1/(2 T_sigma); on the supporting axes the open-loop unstable pole sqrt(k_s/m)
 #: (about 243 rad/s in z, 267 rad/s in the tilts on both tables) lies above it at the paper's
-#: 5 ms, which leaves the sensitivity peak in ISO 14839-3 zone C/D (13.9-16.2 dB). A shorter
-#: T_sigma on z and the tilts moves the crossover above the pole; below about 2.4 ms the lag of
-#: the chain (delay, filter, current loop) raises the peak again at 110-200 Hz. The radial axes,
-#: whose pole is 116 rad/s, keep the paper's 5 ms. Measured: README "Stability margins".
-DEFAULT_T_SIGMA_S = (5e-3, 5e-3, 2.8e-3, 2.6e-3, 2.6e-3)
+#: 5 ms, which leaves the sensitivity peak in ISO 14839-3 zone C/D (13.9-16.6 dB). 3 ms moves
+#: the crossover towards the pole; shorter, the lag of the chain (delay, filter, current loop)
+#: raises the peak again at 110-200 Hz. The radial axes (pole 116 rad/s) keep the paper's 5 ms.
+#: Measured: README "Stability margins per axis".
+DEFAULT_T_SIGMA_S = (5e-3, 5e-3, 3e-3, 3e-3, 3e-3)
 
 #: ROS parameter of T_sigma: a plain double for all five DOF (the usual case, so that
 #: `ros2 param set /amb/controller t_sigma 0.006` works) or five values, one per DOF.
@@ -105,7 +105,7 @@ class ControllerSettings:
     t_sigma_s : float or sequence of 5 floats
         T_sigma per DOF (s); a scalar is used for all five, with the paper's meaning (symmetrical
         optimum (20), closed loop (21)) on each. Default `DEFAULT_T_SIGMA_S`: the paper's 5 ms
-        on dx, dy, shorter on dz and the tilts (ISO 14839-3 zone A on every axis).
+        on dx, dy, 3 ms on dz and the tilts (lower sensitivity peaks, README).
     estimator : {"observer", "direct"}
         "observer": steady-state Kalman filter of the whole signal chain with prediction to the
         instant the command acts; "direct": measured q and a backward-difference velocity (only
@@ -263,7 +263,7 @@ CONTROLLER_PARAMETERS: tuple[ParamSpec, ...] = (
               read_only=False, source="paper section 3", choices=MODES),
     ParamSpec(T_SIGMA, "double_or_double_array", "s", "T_sigma: one value for all five DOF, or "
               "five (dx, dy, dz, phi_x, phi_y); sets the dynamic stiffness; at least "
-              "T_i + T_F + T_S of each DOF; default shorter on dz and the tilts (zone A)",
+              "T_i + T_F + T_S of each DOF; default 3 ms on dz and the tilts (stability margin)",
               default=list(_DEFAULT.t_sigma_s), min=0.0, max=T_SIGMA_MAX_S,
               read_only=False, source="paper (19)-(20), section 3.1"),
     ParamSpec("estimator", "string", "", "state estimate for the laws: observer (Kalman filter of "
