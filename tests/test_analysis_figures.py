@@ -131,3 +131,24 @@ def test_fig_sens_peaks_and_zones(figures):
             assert peak["zone"] in "ABCD"
         # the supporting DOF peak near the crossover 1/(2 T_sigma) = 16 Hz
         assert 5.0 < s[mode]["dz"]["frequency_hz"] < 40.0
+
+
+def test_fig_margins_before_after_and_decoupling(figures):
+    """Issue 12: the paper's 5 ms leaves dz and the tilts in zone C/D; the default T_sigma puts
+    dz in zone A and lowers every supporting axis; with the bias-current stiffness compensated at
+    the predicted pose, decoupling lowers every coupling above the floor by several dB."""
+    r = figures[1]["fig_margins"]
+    s = r.summary
+    for mode in ("cascade", "decoupled"):
+        paper = s["sensitivity"]["RTP1"]["paper 5 ms"][mode]
+        default = s["sensitivity"]["RTP1"]["default"][mode]
+        for axis in ("dz", "phi_x", "phi_y"):
+            assert paper[axis]["zone"] in "CD", (mode, axis, paper[axis])
+            assert default[axis]["peak_db"] < paper[axis]["peak_db"] - 3.0, (mode, axis)
+        assert default["dz"]["zone"] == "A"
+        for axis in ("dx", "dy"):  # the radial axes keep the paper's 5 ms
+            assert default[axis]["zone"] == "A"
+    off = s["off_diagonal"]["RTP1"]
+    assert off["min_reduction_db"] > 6.0, off
+    assert off["max_decoupled_db"] < off["max_cascade_db"] - 10.0
+    assert all(f"RTP1   default     {mode}" in s["table"] for mode in ("cascade", "decoupled"))

@@ -579,18 +579,20 @@ def margins_table(summary: dict) -> str:
 def fig_margins(outdir=None, quick=False, cache=None, progress=None) -> FigureResult:
     """Sensitivity per axis before (paper's 5 ms) and after (default T_sigma), both tables, every
     mode; and the 5x5 off-diagonal peaks with and without decoupling at the default T_sigma."""
-    fig = _figure(10.0, 6.4)
-    axes = fig.subplots(2, 2, sharex=True, sharey=True)
+    configs = (RTP1,) if quick else (RTP1, RTP2)  # quick (tests): RTP1, two modes
+    modes = ("cascade", "decoupled") if quick else MODES
+    fig = _figure(10.0, 3.4 * len(configs))
+    axes = np.atleast_2d(fig.subplots(len(configs), 2, sharex=True, sharey=True))
     sens, off = {}, {}
     data = {}
-    for row, config in zip(axes, (RTP1, RTP2)):
+    for row, config in zip(axes, configs):
         model = sim.load_model(config)
         table = model.name or config.stem
         excitation, n_periods = _sensitivity_excitation(model, quick)
         sens[table] = {}
         for ax, (tuning, t_sigma) in zip(row, MARGIN_TUNINGS.items()):
             sens[table][tuning] = {}
-            for mode in MODES:
+            for mode in modes:
                 if progress:
                     progress(f"margins: {table} sensitivity, {tuning}, {mode}")
                 frf = offline.sensitivity_frf(excitation, n_periods=n_periods, config=config,
@@ -631,9 +633,9 @@ def fig_margins(outdir=None, quick=False, cache=None, progress=None) -> FigureRe
                       "max_decoupled_db": _finite_max(decoupled),
                       "min_reduction_db": round(float(reduction[i, j]), 1),
                       "min_reduction_pair": f"{DOF_NAMES[i]} / {DOF_NAMES[j]}"}
-    axes[0, 0].set_ylabel("|S_jj| (dB)")
-    axes[1, 0].set_ylabel("|S_jj| (dB)")
-    for ax in axes[1]:
+    for ax in axes[:, 0]:
+        ax.set_ylabel("|S_jj| (dB)")
+    for ax in axes[-1]:
         ax.set_xlabel("f (Hz)")
     fig.suptitle("Sensitivity per axis (injection at the controller input), full plant with "
                  "noise; left: the paper's T_sigma = 5 ms, right: the default per DOF; "

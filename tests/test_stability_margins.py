@@ -1,0 +1,82 @@
+"""Issue 12: stiffness at the operating currents, per-axis T_sigma, sensitivity per axis.
+
+Closed form: the bias-current stiffness of `bias_stiffness_q` against a finite difference of the
+force law (8) at the holding currents. Distributions: the sensitivity peaks of the supporting
+axes over noise seeds, at the paper's 5 ms and at the default T_sigma.
+"""
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from amb_analysis.frf import Multisine
+from amb_analysis.offline import sensitivity_frf, sensitivity_peaks
+from amb_controller.laws import MagnetStiffness, bias_stiffness_q
+from amb_controller.parameters import DEFAULT_T_SIGMA_S, ControllerSettings
+from amb_model import load_table
+from amb_model.force_law import current_for_force_increment, hybrid_force
+from amb_model.holding import holding_force_q
+
+CONFIG = Path(__file__).resolve().parents[1] / "config"
+SEEDS = range(4)
+
+
+@pytest.fixture(scope="module", params=["rtp1", "rtp2"])
+def model(request):
+    return load_table(CONFIG / f"{request.param}.yaml")
+
+
+def test_bias_stiffness_is_the_force_law_gradient_at_the_holding_currents(model):
+    """dK_b = d/dq A^T [F_hyb(i_op, d(q)) - F_hyb(0, d(q))] at q = 0, central differences."""
+    law = (model.a, model.h0, model.k1, model.k2)
+    i_op = current_for_force_increment(model.J_BAF @ holding_force_q(model), model.d_op_m,
+                                       *law)[0]
+
+    def current_part(q):
+        d = model.actuator_gap(q)
+        return model.A_actuators.T @ (hybrid_force(i_op, d, *law) - hybrid_force(0.0, d, *law))
+
+    step = 1e-8
+    numeric = np.column_stack([(current_part(step * e) - current_part(-step * e)) / (2 * step)
+                               for e in np.eye(5)])
+    expected = bias_stiffness_q(model)
+    np.testing.assert_allclose(expected, numeric, rtol=1e-5, atol=1e-6 * np.abs(numeric).max())
+    # the cog moment's bias currents couple dz and the tilts by about a MN/rad (Fig. 18)
+    assert 0.5e6 < np.abs(expected[2, 3:]).max() < 3e6
+    # K_s at the operating currents differs from K_s at zero current by a few percent only
+    assert np.abs(expected).max() < 0.1 * np.abs(model.stiffness_q).max()
+
+
+def test_bias_correction_moves_the_term_to_the_predicted_pose(model):
+    stiffness = MagnetStiffness(model, "nonlinear")
+    q_hat = np.array([1e-6, -2e-6, 3e-6, 4e-6, -5e-6])
+    q_meas = np.array([0.5e-6, -1e-6, 2e-6, 1e-6, -2e-6])
+    np.testing.assert_allclose(stiffness.bias_correction(q_hat, q_meas),
+                               -bias_stiffness_q(model) @ (q_hat - q_meas))
+    # the linear kind goes with the linear allocation, which has no gap-dependent gain
+    assert not np.any(MagnetStiffness(model, "linear").bias_correction(q_hat, q_meas))
+
+
+def _supporting_peaks_db(model, t_sigma_s, seed):
+    """Sensitivity peaks (dB) of dz, phi_x, phi_y: one run, all five DOF excited at once."""
+    excitation = Multisine.log_spaced(model.sample_time_s, 0.5, 2.0, 200.0, n_lines=12,
+                                      amplitude=0.02 * np.asarray(model.clearance_q_m),
+                                      n_inputs=5, simultaneous=True)
+    frf = sensitivity_frf(excitation, model=model, seed=seed,
+                          settings=ControllerSettings(t_sigma_s=t_sigma_s))
+    peaks = sensitivity_peaks(frf)
+    return np.array([peaks[n].peak_db for n in ("dz", "phi_x", "phi_y")])
+
+
+def test_default_t_sigma_lowers_the_supporting_axes_sensitivity(model):
+    """Full plant with noise, every seed: at the paper's 5 ms dz and the tilts are in zone C/D
+    (above 12 dB); the default T_sigma puts dz in zone A (< 9.5 dB) and lowers the tilts by more
+    than 3 dB, into zone B at worst (< 12 dB)."""
+    for seed in SEEDS:
+        paper = _supporting_peaks_db(model, 5e-3, seed)
+        default = _supporting_peaks_db(model, DEFAULT_T_SIGMA_S, seed)
+        assert np.all(paper > 12.0), (seed, paper)
+        assert default[0] < 9.5, (seed, default)
+        assert np.all(default < 12.0), (seed, default)
+        assert np.all(paper - default > 3.0), (seed, paper, default)
