@@ -24,7 +24,11 @@ import math
 
 import numpy as np
 
-from amb_model.force_law import current_for_force_increment, force_gradients, hybrid_force
+from amb_model.force_law import (
+    current_for_force_increment,
+    force_gradients,
+    hybrid_force,
+)
 from amb_model.holding import holding_force_q
 
 from .observer import GapForce

@@ -19,12 +19,12 @@ from amb_model.schema import ParamSpec
 
 __all__ = [
     "CONTROLLER_PARAMETERS",
+    "DEFAULT_T_SIGMA_S",
     "ESTIMATORS",
     "MODES",
     "N_DOF",
     "SLIDING_LAWS",
     "STIFFNESS_COMPENSATIONS",
-    "DEFAULT_T_SIGMA_S",
     "T_SIGMA",
     "T_SIGMA_MAX_S",
     "ControllerParameterError",
