@@ -9,7 +9,7 @@ import pytest
 from amb_controller.core import Controller
 from amb_controller.parameters import (
     CONTROLLER_PARAMETERS,
-    DEFAULT_T_SIGMA_S,
+    MARGIN_T_SIGMA_S,
     T_SIGMA_MAX_S,
     ControllerParameterError,
     ControllerSettings,
@@ -50,11 +50,12 @@ def test_t_sigma_bound_is_per_dof(model):
             ControllerSettings(t_sigma_s=below.tolist()).validated(model)
 
 
-def test_default_t_sigma_is_per_dof_and_valid(model):
-    """The default: the paper's 5 ms on the radial axes, 3 ms on dz and the tilts."""
-    t = ControllerSettings().validated(model).t_sigma
-    np.testing.assert_allclose(t, DEFAULT_T_SIGMA_S)
-    assert t[0] == t[1] == 5e-3 and np.all(t[2:] <= 3e-3)
+def test_default_is_the_papers_t_sigma_and_the_margin_tuning_is_valid(model):
+    """The default stays the paper's 5 ms on every DOF; MARGIN_T_SIGMA_S (3 ms on dz and the
+    tilts) is admissible on both tables."""
+    assert ControllerSettings().validated(model).t_sigma_s == (5e-3,) * 5
+    t = ControllerSettings(t_sigma_s=MARGIN_T_SIGMA_S).validated(model).t_sigma
+    assert t[0] == t[1] == 5e-3 and np.all(t[2:] == 3e-3)
     assert np.all(t >= t_sigma_min_q_s(model))
 
 

@@ -110,7 +110,9 @@ def test_parameters_tell_the_truth(graph):
     described = graph.call(client, DescribeParameters.Request(
         names=["t_sigma", "mode", "workpiece.cog_m"])).descriptors
     t_sigma, mode, cog = described
-    assert t_sigma.floating_point_range[0].from_value == pytest.approx(2.1e-3, rel=0.02)
+    # the smallest per-DOF bound T_i + T_F + T_S (dz and the tilts: 1.94 ms); each DOF is
+    # checked against its own (2.1 ms for dx, dy) when it is set
+    assert t_sigma.floating_point_range[0].from_value == pytest.approx(1.94e-3, rel=0.02)
     assert "one per DOF" in t_sigma.additional_constraints
     assert all(m in mode.additional_constraints for m in ("cascade", "sliding_mode", "decoupled"))
     assert "each element" in cog.additional_constraints

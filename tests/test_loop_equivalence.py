@@ -57,13 +57,7 @@ def graph_run(rtp1_config, tmp_path):
         g.publish_disturbance([0.0] * 5)
         g.publish_reference([0.0] * 5)
         g.run_samples(400)
-        # a crash: displacement trip, 1.2 times the trip displacement by (22) (peak 1.62 F
-        # T_sigma^2 / m) at the controller's dz T_sigma (4 kN at the paper's 5 ms)
-        t_sigma = float(side.settings.t_sigma[2])
-        trip = side.supervisor.settings.trip_clearance_fraction * float(
-            side.model.clearance_q_m[2])
-        crash_n = max(4000.0, 1.2 * trip * side.model.mass_kg / (1.62 * t_sigma**2))
-        g.publish_disturbance([0.0, 0.0, -crash_n, 0.0, 0.0])
+        g.publish_disturbance([0.0, 0.0, -4000.0, 0.0, 0.0])  # a crash: displacement trip
         g.run_until(lambda: side.supervisor.fault_landed, 60)
         g.publish_disturbance([0.0] * 5)
         g.run_samples(100)

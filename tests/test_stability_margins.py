@@ -2,7 +2,7 @@
 
 Closed form: the bias-current stiffness of `bias_stiffness_q` against a finite difference of the
 force law (8) at the holding currents. Distributions: the sensitivity peaks of the supporting
-axes over noise seeds, at the paper's 5 ms and at the default T_sigma.
+axes over noise seeds, at the paper's 5 ms and at MARGIN_T_SIGMA_S (3 ms on dz and the tilts).
 """
 
 from pathlib import Path
@@ -13,7 +13,7 @@ import pytest
 from amb_analysis.frf import Multisine
 from amb_analysis.offline import sensitivity_frf, sensitivity_peaks
 from amb_controller.laws import MagnetStiffness, bias_stiffness_q
-from amb_controller.parameters import DEFAULT_T_SIGMA_S, ControllerSettings
+from amb_controller.parameters import MARGIN_T_SIGMA_S, ControllerSettings
 from amb_model import load_table
 from amb_model.force_law import current_for_force_increment, hybrid_force
 from amb_model.holding import holding_force_q
@@ -69,14 +69,14 @@ def _supporting_peaks_db(model, t_sigma_s, seed):
     return np.array([peaks[n].peak_db for n in ("dz", "phi_x", "phi_y")])
 
 
-def test_default_t_sigma_lowers_the_supporting_axes_sensitivity(model):
+def test_margin_t_sigma_lowers_the_supporting_axes_sensitivity(model):
     """Full plant with noise, every seed: at the paper's 5 ms dz and the tilts are in zone C/D
-    (above 12 dB); the default T_sigma puts dz in zone A (< 9.5 dB) and lowers the tilts by more
+    (above 12 dB); MARGIN_T_SIGMA_S puts dz in zone A (< 9.5 dB) and lowers the tilts by more
     than 3 dB, into zone B at worst (< 12 dB)."""
     for seed in SEEDS:
         paper = _supporting_peaks_db(model, 5e-3, seed)
-        default = _supporting_peaks_db(model, DEFAULT_T_SIGMA_S, seed)
+        margin = _supporting_peaks_db(model, MARGIN_T_SIGMA_S, seed)
         assert np.all(paper > 12.0), (seed, paper)
-        assert default[0] < 9.5, (seed, default)
-        assert np.all(default < 12.0), (seed, default)
-        assert np.all(paper - default > 3.0), (seed, paper, default)
+        assert margin[0] < 9.5, (seed, margin)
+        assert np.all(margin < 12.0), (seed, margin)
+        assert np.all(paper - margin > 3.0), (seed, paper, margin)

@@ -17,8 +17,8 @@ fig17      the same, linear coupled model (32) vs the full plant
 fig18      decoupled control (full mass matrix (32) in the velocity loop) vs cascade
 fig_sens   sensitivity |S| per axis (ISO 14839-3 zone limits), cascade and decoupled
 fig_margins  per table (RTP1, RTP2) and mode: sensitivity peak and zone per axis at the paper's
-           5 ms (before) and the default T_sigma (after); off-diagonal peaks with and without
-           decoupling (Table 2 offsets, RTP2's assumed ones)
+           5 ms and at MARGIN_T_SIGMA_S (3 ms on dz and the tilts); off-diagonal peaks with and
+           without decoupling at the latter (Table 2 offsets, RTP2's assumed ones)
 =========  ====================================================================================
 """
 
@@ -34,7 +34,7 @@ from pathlib import Path
 import numpy as np
 import scipy.signal
 
-from amb_controller.parameters import DEFAULT_T_SIGMA_S, MODES
+from amb_controller.parameters import MARGIN_T_SIGMA_S, MODES
 from amb_loop import sim
 from amb_model.configs import DEFAULT_CONFIG
 from amb_plant_sim.drilling import DrillingProcess, drilling_force_q
@@ -543,8 +543,8 @@ def fig_sens(outdir=None, quick=False, cache=None, progress=None) -> FigureResul
                         summary)
 
 
-#: T_sigma cases of `fig_margins`: the paper's one value, and the default per DOF
-MARGIN_TUNINGS = {"paper 5 ms": 5e-3, "default": DEFAULT_T_SIGMA_S}
+#: T_sigma cases of `fig_margins`: the paper's one value (the default), and 3 ms on dz, tilts
+MARGIN_TUNINGS = {"paper 5 ms": 5e-3, "margin": MARGIN_T_SIGMA_S}
 DOF_NAMES = tuple(offline.AXES)
 
 
@@ -567,7 +567,7 @@ def margins_table(summary: dict) -> str:
                 cells = "  ".join(f"{peaks[n]['peak_db']:6.1f} dB {peaks[n]['zone']}"
                                   for n in DOF_NAMES)
                 lines.append(f"{table:6} {tuning:11} {mode:13} {cells}")
-    lines.append("off-diagonal peaks (dB), default T_sigma: largest cascade / decoupled, and the "
+    lines.append("off-diagonal peaks (dB), margin T_sigma: largest cascade / decoupled, and the "
                  "smallest reduction by decoupling over the pairs above the noise floor")
     for table, c in summary["off_diagonal"].items():
         lines.append(f"{table:6} largest {c['max_cascade_db']:.1f} / {c['max_decoupled_db']:.1f}"
@@ -577,8 +577,8 @@ def margins_table(summary: dict) -> str:
 
 
 def fig_margins(outdir=None, quick=False, cache=None, progress=None) -> FigureResult:
-    """Sensitivity per axis before (paper's 5 ms) and after (default T_sigma), both tables, every
-    mode; and the 5x5 off-diagonal peaks with and without decoupling at the default T_sigma."""
+    """Sensitivity per axis at the paper's 5 ms and at `MARGIN_T_SIGMA_S`, both tables, every
+    mode; and the 5x5 off-diagonal peaks with and without decoupling at the latter."""
     configs = (RTP1,) if quick else (RTP1, RTP2)  # quick (tests): RTP1, two modes
     modes = ("cascade", "decoupled") if quick else MODES
     fig = _figure(10.0, 3.4 * len(configs))
@@ -615,7 +615,7 @@ def fig_margins(outdir=None, quick=False, cache=None, progress=None) -> FigureRe
             ax.set(title=f"{table}, cascade, T_sigma = ({ms}) ms", ylim=(-30, 20))
             ax.grid(alpha=0.3, which="both", lw=0.4)
             ax.legend(fontsize=7, loc="lower right")
-        # off-diagonal peaks with and without decoupling, default T_sigma, no sensor noise
+        # off-diagonal peaks with and without decoupling, MARGIN_T_SIGMA_S, no sensor noise
         m_exc, m_periods = _matrix_excitation(model, quick)
         matrices = {}
         for mode in ("cascade", "decoupled"):
@@ -623,7 +623,7 @@ def fig_margins(outdir=None, quick=False, cache=None, progress=None) -> FigureRe
                 progress(f"margins: {table} matrix frequency response, {mode}")
             matrices[mode] = offline.closed_loop_frf(
                 m_exc, n_periods=m_periods, config=config, model=model, mode=mode,
-                t_sigma_s=DEFAULT_T_SIGMA_S, noise=False).off_diagonal_peaks_db(snr_db=SNR_DB)
+                t_sigma_s=MARGIN_T_SIGMA_S, noise=False).off_diagonal_peaks_db(snr_db=SNR_DB)
         cascade, decoupled = matrices["cascade"], matrices["decoupled"]
         both = np.isfinite(cascade) & np.isfinite(decoupled)
         reduction = np.where(both, cascade - decoupled, np.inf)
@@ -638,7 +638,7 @@ def fig_margins(outdir=None, quick=False, cache=None, progress=None) -> FigureRe
     for ax in axes[-1]:
         ax.set_xlabel("f (Hz)")
     fig.suptitle("Sensitivity per axis (injection at the controller input), full plant with "
-                 "noise; left: the paper's T_sigma = 5 ms, right: the default per DOF; "
+                 "noise; left: the paper's T_sigma = 5 ms, right: 3 ms on dz and the tilts; "
                  "dotted: ISO 14839-3 zone limits", fontsize=9)
     summary = {"sensitivity": sens, "off_diagonal": off,
                "t_sigma_s": {k: list(np.broadcast_to(v, (5,))) for k, v in MARGIN_TUNINGS.items()},
