@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from amb_analysis.frf import Multisine
-from amb_analysis.offline import sensitivity_frf, sensitivity_peaks
+from amb_analysis.offline import closed_loop_frf, sensitivity_frf, sensitivity_peaks
 from amb_controller.laws import MagnetStiffness, bias_stiffness_q
 from amb_controller.parameters import MARGIN_T_SIGMA_S, ControllerSettings
 from amb_model import load_table
@@ -80,3 +80,19 @@ def test_margin_t_sigma_lowers_the_supporting_axes_sensitivity(model):
         assert margin[0] < 9.5, (seed, margin)
         assert np.all(margin < 12.0), (seed, margin)
         assert np.all(paper - margin > 3.0), (seed, paper, margin)
+
+
+def test_decoupling_lowers_every_coupling(model):
+    """Table offsets (RTP1: Table 2), T_sigma = 5 ms, no sensor noise (deterministic): with the
+    bias-current stiffness compensated at the predicted pose, decoupling lowers every one of the
+    20 off-diagonal peaks by more than 7 dB (RTP1: 10 dB). With the term left at the measured
+    pose the smallest reductions were 2.9 dB (RTP1) and 4.6 dB (RTP2) on this excitation."""
+    excitation = Multisine.log_spaced(model.sample_time_s, 0.5, 2.0, 200.0, n_lines=12,
+                                      amplitude=(2e-6,) * 5, n_inputs=5, simultaneous=True)
+    peaks = {mode: closed_loop_frf(excitation, model=model, mode=mode, t_sigma_s=5e-3,
+                                   noise=False).off_diagonal_peaks_db()
+             for mode in ("cascade", "decoupled")}
+    off = ~np.eye(5, dtype=bool)
+    reduction = peaks["cascade"][off] - peaks["decoupled"][off]
+    assert np.all(np.isfinite(reduction))
+    assert reduction.min() > (10.0 if model.name == "RTP1" else 7.0), np.round(reduction, 1)
