@@ -20,6 +20,7 @@ from amb_model.schema import ParamSpec
 __all__ = [
     "CONTROLLER_PARAMETERS",
     "ESTIMATORS",
+    "MARGIN_T_SIGMA_S",
     "MODES",
     "N_DOF",
     "SLIDING_LAWS",
@@ -28,6 +29,7 @@ __all__ = [
     "T_SIGMA_MAX_S",
     "ControllerParameterError",
     "ControllerSettings",
+    "t_sigma_min_q_s",
     "t_sigma_min_s",
 ]
 
@@ -35,7 +37,7 @@ N_DOF = 5
 MODES = ("cascade", "sliding_mode", "decoupled")
 ESTIMATORS = ("observer", "direct")
 SLIDING_LAWS = ("boundary_layer", "sign")
-STIFFNESS_COMPENSATIONS = ("nonlinear", "linear")
+STIFFNESS_COMPENSATIONS = ("nonlinear", "linear", "predicted")
 
 #: Largest T_sigma accepted (s). Above it the bearing is soft (dynamic stiffness ~ m / (8 T^3)
 #: falls with T^3) and the margin to the measured stability limit of the full chain shrinks;
@@ -43,6 +45,16 @@ STIFFNESS_COMPENSATIONS = ("nonlinear", "linear")
 T_SIGMA_MAX_S = 20e-3
 
 _DOF_NAMES = ("dx", "dy", "dz", "phi_x", "phi_y")
+
+#: T_sigma per DOF (s) for stability margin: dx, dy, dz, phi_x, phi_y. The symmetrical optimum
+#: (20) puts the crossover near 1/(2 T_sigma); on the supporting axes the open-loop unstable pole
+#: sqrt(k_s/m) (about 243 rad/s in z, 267 rad/s in the tilts on both tables) lies above it at
+#: the paper's 5 ms, which leaves the sensitivity peak in ISO 14839-3 zone C/D (13.8-16.5 dB).
+#: 3 ms moves the crossover towards the pole (dz 8.7-8.8 dB, zone A; tilts 10.2-10.6 dB, B);
+#: shorter, the lag of the chain (delay, filter, current loop) raises the peak again at 110-200
+#: Hz. The radial axes (pole 116 rad/s) keep the paper's 5 ms. Not (yet) the default, which
+#: stays the paper's 5 ms on every DOF: README "Stability margins per axis and decoupling".
+MARGIN_T_SIGMA_S = (5e-3, 5e-3, 3e-3, 3e-3, 3e-3)
 
 #: ROS parameter of T_sigma: a plain double for all five DOF (the usual case, so that
 #: `ros2 param set /amb/controller t_sigma 0.006` works) or five values, one per DOF.
@@ -53,10 +65,18 @@ class ControllerParameterError(ValueError):
     """A controller setting the controller refuses; the message says what and why."""
 
 
-def t_sigma_min_s(model) -> float:
-    """Smallest admissible T_sigma (s): T_i + T_F + T_S (section 3.1), the slowest DOF's T_i."""
-    t_i = float(np.max(np.asarray(model.current_time_constant_q_s, dtype=float)))
+def t_sigma_min_q_s(model) -> np.ndarray:
+    """Smallest admissible T_sigma per DOF (5,), s: T_i + T_F + T_S (section 3.1) with that DOF's
+    current-loop time constant T_i (supporting pairs 0.44 ms: 1.94 ms; centering 0.6 ms: 2.1 ms
+    on the shipped tables)."""
+    t_i = np.asarray(model.current_time_constant_q_s, dtype=float)
     return t_i + float(model.sensor_filter_s) + float(model.sample_time_s)
+
+
+def t_sigma_min_s(model) -> float:
+    """Smallest T_sigma (s) admissible on every DOF, the bound of one value for all five: the
+    largest of `t_sigma_min_q_s` (the slowest DOF's T_i)."""
+    return float(np.max(t_sigma_min_q_s(model)))
 
 
 def _per_dof(value, name: str) -> tuple[float, ...]:
@@ -84,7 +104,9 @@ class ControllerSettings:
         Control law: cascade with symmetrical optimum (19)-(20), sliding mode (23)-(30) or the
         cascade with the full mass matrix (32) in the velocity loop (section 3.3).
     t_sigma_s : float or sequence of 5 floats
-        T_sigma per DOF (s); a scalar is used for all five.
+        T_sigma per DOF (s); a scalar is used for all five, with the paper's meaning (symmetrical
+        optimum (20), closed loop (21)) on each. Default the paper's 5 ms; `MARGIN_T_SIGMA_S`
+        (3 ms on dz and the tilts) lowers their sensitivity peaks (README).
     estimator : {"observer", "direct"}
         "observer": steady-state Kalman filter of the whole signal chain with prediction to the
         instant the command acts; "direct": measured q and a backward-difference velocity (only
@@ -92,9 +114,13 @@ class ControllerSettings:
     reference_prefilter : bool
         Filter the position reference with 1/(1 + 4 T_sigma s), which turns the symmetrical
         optimum's closed loop into (21) (about 8 % overshoot instead of 43 %).
-    stiffness_compensation : {"nonlinear", "linear"}
+    stiffness_compensation : {"nonlinear", "linear", "predicted"}
         Feed-forward of the displacement estimate against the permanent magnets' negative
-        stiffness: the force law (8) at zero current at the estimated gaps, or K_s q_hat.
+        stiffness: the force law (8) at zero current at the estimated gaps, or K_s q_hat;
+        "predicted": the nonlinear one, and the stiffness that the operating-point currents add
+        compensated at the observer's predicted pose instead of the lagged measured one
+        (`laws.bias_stiffness_q`; README "Stability margins per axis and decoupling"). Not the
+        default yet: the harmonic feed-forward's loop model does not include it.
     sliding_law : {"boundary_layer", "sign"}
         Switching term of (28): sat(s/phi) (chattering-reduced) or the paper's sgn(s).
     sliding_u_max_fraction : float
@@ -163,8 +189,7 @@ class ControllerSettings:
         _check_choice("sliding_law", self.sliding_law, SLIDING_LAWS)
         _check_choice("stiffness_compensation", self.stiffness_compensation,
                       STIFFNESS_COMPENSATIONS)
-        t_min = t_sigma_min_s(model)
-        for dof, t in zip(_DOF_NAMES, self.t_sigma_s):
+        for dof, t, t_min in zip(_DOF_NAMES, self.t_sigma_s, t_sigma_min_q_s(model).tolist()):
             if not math.isfinite(t) or t < t_min:
                 raise ControllerParameterError(
                     f"t_sigma[{dof}] = {t * 1e3:.3g} ms is below T_i + T_F + T_S = "
@@ -243,7 +268,8 @@ CONTROLLER_PARAMETERS: tuple[ParamSpec, ...] = (
               read_only=False, source="paper section 3", choices=MODES),
     ParamSpec(T_SIGMA, "double_or_double_array", "s", "T_sigma: one value for all five DOF, or "
               "five (dx, dy, dz, phi_x, phi_y); sets the dynamic stiffness; at least "
-              "T_i + T_F + T_S", default=_DEFAULT.t_sigma_s[2], min=0.0, max=T_SIGMA_MAX_S,
+              "T_i + T_F + T_S of each DOF", default=_DEFAULT.t_sigma_s[2], min=0.0,
+              max=T_SIGMA_MAX_S,
               read_only=False, source="paper (19)-(20), section 3.1"),
     ParamSpec("estimator", "string", "", "state estimate for the laws: observer (Kalman filter of "
               "the signal chain, predicted to the instant the command acts) or direct (measured "
@@ -254,7 +280,8 @@ CONTROLLER_PARAMETERS: tuple[ParamSpec, ...] = (
               default=_DEFAULT.reference_prefilter, read_only=False, source="paper (21)"),
     ParamSpec("stiffness_compensation", "string", "", "feed-forward against the permanent "
               "magnets' negative stiffness: nonlinear (force law (8) at zero current at the "
-              "estimated gaps) or linear (K_s q)", default=_DEFAULT.stiffness_compensation,
+              "estimated gaps), linear (K_s q) or predicted (nonlinear, and the operating-point currents' "
+              "stiffness at the observer's predicted pose)", default=_DEFAULT.stiffness_compensation,
               read_only=False, source="paper section 3.1, Fig. 6, (14)",
               choices=STIFFNESS_COMPENSATIONS),
     ParamSpec("sliding_law", "string", "", "switching term of the sliding mode (28): "

@@ -1,0 +1,101 @@
+"""Issue 12: stiffness at the operating currents, per-axis T_sigma, sensitivity per axis.
+
+Closed form: the bias-current stiffness of `bias_stiffness_q` against a finite difference of the
+force law (8) at the holding currents. Distributions: the sensitivity peaks of the supporting
+axes over noise seeds, at the paper's 5 ms and at MARGIN_T_SIGMA_S (3 ms on dz and the tilts).
+"""
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from amb_analysis.frf import Multisine
+from amb_analysis.offline import closed_loop_frf, sensitivity_frf, sensitivity_peaks
+from amb_controller.laws import MagnetStiffness, bias_stiffness_q
+from amb_controller.parameters import MARGIN_T_SIGMA_S, ControllerSettings
+from amb_model import load_table
+from amb_model.force_law import current_for_force_increment, hybrid_force
+from amb_model.holding import holding_force_q
+
+CONFIG = Path(__file__).resolve().parents[1] / "config"
+SEEDS = range(4)
+
+
+@pytest.fixture(scope="module", params=["rtp1", "rtp2"])
+def model(request):
+    return load_table(CONFIG / f"{request.param}.yaml")
+
+
+def test_bias_stiffness_is_the_force_law_gradient_at_the_holding_currents(model):
+    """dK_b = d/dq A^T [F_hyb(i_op, d(q)) - F_hyb(0, d(q))] at q = 0, central differences."""
+    law = (model.a, model.h0, model.k1, model.k2)
+    i_op = current_for_force_increment(model.J_BAF @ holding_force_q(model), model.d_op_m,
+                                       *law)[0]
+
+    def current_part(q):
+        d = model.actuator_gap(q)
+        return model.A_actuators.T @ (hybrid_force(i_op, d, *law) - hybrid_force(0.0, d, *law))
+
+    step = 1e-8
+    numeric = np.column_stack([(current_part(step * e) - current_part(-step * e)) / (2 * step)
+                               for e in np.eye(5)])
+    expected = bias_stiffness_q(model)
+    np.testing.assert_allclose(expected, numeric, rtol=1e-5, atol=1e-6 * np.abs(numeric).max())
+    # the cog moment's bias currents couple dz and the tilts by about a MN/rad (Fig. 18)
+    assert 0.5e6 < np.abs(expected[2, 3:]).max() < 3e6
+    # K_s at the operating currents differs from K_s at zero current by a few percent only
+    assert np.abs(expected).max() < 0.1 * np.abs(model.stiffness_q).max()
+
+
+def test_bias_correction_moves_the_term_to_the_predicted_pose(model):
+    stiffness = MagnetStiffness(model, "predicted")
+    q_hat = np.array([1e-6, -2e-6, 3e-6, 4e-6, -5e-6])
+    q_meas = np.array([0.5e-6, -1e-6, 2e-6, 1e-6, -2e-6])
+    np.testing.assert_allclose(stiffness.bias_correction(q_hat, q_meas),
+                               -bias_stiffness_q(model) @ (q_hat - q_meas))
+    # the linear kind goes with the linear allocation, which has no gap-dependent gain; the
+    # default nonlinear kind leaves the term at the measured pose (the allocator's)
+    for kind in ("linear", "nonlinear"):
+        assert not np.any(MagnetStiffness(model, kind).bias_correction(q_hat, q_meas)), kind
+
+
+def _supporting_peaks_db(model, t_sigma_s, seed):
+    """Sensitivity peaks (dB) of dz, phi_x, phi_y: one run, all five DOF excited at once."""
+    excitation = Multisine.log_spaced(model.sample_time_s, 0.5, 2.0, 200.0, n_lines=12,
+                                      amplitude=0.02 * np.asarray(model.clearance_q_m),
+                                      n_inputs=5, simultaneous=True)
+    frf = sensitivity_frf(excitation, model=model, seed=seed,
+                          settings=ControllerSettings(t_sigma_s=t_sigma_s))
+    peaks = sensitivity_peaks(frf)
+    return np.array([peaks[n].peak_db for n in ("dz", "phi_x", "phi_y")])
+
+
+def test_margin_t_sigma_lowers_the_supporting_axes_sensitivity(model):
+    """Full plant with noise, every seed: at the paper's 5 ms dz and the tilts are in zone C/D
+    (above 12 dB); MARGIN_T_SIGMA_S puts dz in zone A (< 9.5 dB) and lowers the tilts by more
+    than 3 dB, into zone B at worst (< 12 dB)."""
+    for seed in SEEDS:
+        paper = _supporting_peaks_db(model, 5e-3, seed)
+        margin = _supporting_peaks_db(model, MARGIN_T_SIGMA_S, seed)
+        assert np.all(paper > 12.0), (seed, paper)
+        assert margin[0] < 9.5, (seed, margin)
+        assert np.all(margin < 12.0), (seed, margin)
+        assert np.all(paper - margin > 3.0), (seed, paper, margin)
+
+
+def test_decoupling_lowers_every_coupling(model):
+    """Table offsets (RTP1: Table 2), T_sigma = 5 ms, no sensor noise (deterministic): with the
+    bias-current stiffness compensated at the predicted pose, decoupling lowers every one of the
+    20 off-diagonal peaks by more than 7 dB (RTP1: 10 dB). With the term left at the measured
+    pose the smallest reductions were 2.9 dB (RTP1) and 4.6 dB (RTP2) on this excitation."""
+    excitation = Multisine.log_spaced(model.sample_time_s, 0.5, 2.0, 200.0, n_lines=12,
+                                      amplitude=(2e-6,) * 5, n_inputs=5, simultaneous=True)
+    peaks = {mode: closed_loop_frf(excitation, model=model, noise=False, settings=ControllerSettings(
+                 mode=mode, t_sigma_s=5e-3, stiffness_compensation="predicted")
+             ).off_diagonal_peaks_db()
+             for mode in ("cascade", "decoupled")}
+    off = ~np.eye(5, dtype=bool)
+    reduction = peaks["cascade"][off] - peaks["decoupled"][off]
+    assert np.all(np.isfinite(reduction))
+    assert reduction.min() > (10.0 if model.name == "RTP1" else 7.0), np.round(reduction, 1)
