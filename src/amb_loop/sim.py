@@ -384,19 +384,26 @@ def simulate(scenario: Scenario | None = None, *, model=None, **options) -> SimR
     return result
 
 
+def _parse_fault(text: str, what: str, kinds, prefix: str, count: int):
+    """``KIND:<prefix>N:AT[:MAGNITUDE[:DURATION]]`` -> (kind, 0-based index, [AT, ...])."""
+    parts = text.split(":")
+    where = "SENSOR" if prefix == "S" else "PAIR"
+    if not 3 <= len(parts) <= 5 or parts[0] not in kinds:
+        raise ValueError(f"{what}: expected KIND:{where}:AT[:MAGNITUDE[:DURATION]] with "
+                         f"KIND one of {', '.join(kinds)}, got {text!r}")
+    name = parts[1].upper()
+    if name not in tuple(f"{prefix}{k}" for k in range(1, count + 1)):
+        raise ValueError(f"{what}: expected {'a sensor' if prefix == 'S' else 'a pair'} "
+                         f"{prefix}1..{prefix}{count}, got {parts[1]!r}")
+    return parts[0], int(name[1:]) - 1, [float(v) for v in parts[2:]]
+
+
 def parse_sensor_fault(text: str) -> SensorFault:
     """``KIND:SENSOR:AT[:MAGNITUDE[:DURATION]]`` -> `SensorFault`, e.g. ``stuck:S1:0.1``,
     ``dropout:S2:0.1:-5e-4`` (reads -0.5 mm), ``burst:S3:0.1:5e-6`` (5 um noise),
     ``drift:S4:0.1:1e-3`` (1 mm/s); AT and DURATION in s from the measured part's t = 0."""
-    parts = text.split(":")
-    if not 3 <= len(parts) <= 5 or parts[0] not in SENSOR_FAULT_KINDS:
-        raise ValueError(f"sensor fault: expected KIND:SENSOR:AT[:MAGNITUDE[:DURATION]] with "
-                         f"KIND one of {', '.join(SENSOR_FAULT_KINDS)}, got {text!r}")
-    name = parts[1].upper()
-    if name not in tuple(f"S{k}" for k in range(1, 7)):
-        raise ValueError(f"sensor fault: expected a sensor S1..S6, got {parts[1]!r}")
-    values = [float(v) for v in parts[2:]]
-    return SensorFault(sensor=int(name[1:]) - 1, kind=parts[0], start_s=values[0],
+    kind, sensor, values = _parse_fault(text, "sensor fault", SENSOR_FAULT_KINDS, "S", 6)
+    return SensorFault(sensor=sensor, kind=kind, start_s=values[0],
                        magnitude=values[1] if len(values) > 1 else 0.0,
                        duration_s=values[2] if len(values) > 2 else math.inf)
 
@@ -405,15 +412,8 @@ def parse_coil_fault(text: str) -> CoilFault:
     """``KIND:PAIR:AT[:MAGNITUDE[:DURATION]]`` -> `CoilFault`, e.g. ``open:M3:0.1``,
     ``stuck:M5:0.1`` (holds its current), ``stuck:M5:0.1:70`` (stuck at 70 A); AT and
     DURATION in s from the measured part's t = 0."""
-    parts = text.split(":")
-    if not 3 <= len(parts) <= 5 or parts[0] not in COIL_FAULT_KINDS:
-        raise ValueError(f"coil fault: expected KIND:PAIR:AT[:MAGNITUDE[:DURATION]] with "
-                         f"KIND one of {', '.join(COIL_FAULT_KINDS)}, got {text!r}")
-    name = parts[1].upper()
-    if name not in tuple(f"M{k}" for k in range(1, 11)):
-        raise ValueError(f"coil fault: expected a pair M1..M10, got {parts[1]!r}")
-    values = [float(v) for v in parts[2:]]
-    return CoilFault(pair=int(name[1:]) - 1, kind=parts[0], start_s=values[0],
+    kind, pair, values = _parse_fault(text, "coil fault", COIL_FAULT_KINDS, "M", 10)
+    return CoilFault(pair=pair, kind=kind, start_s=values[0],
                      magnitude=values[1] if len(values) > 1 else math.nan,
                      duration_s=values[2] if len(values) > 2 else math.inf)
 
