@@ -30,3 +30,20 @@ def context():
         yield ctx
     finally:
         rclpy.shutdown(context=ctx)
+
+
+@pytest.fixture
+def ready_graph(rtp1_config, tmp_path):
+    """The four nodes in this process (tests/graph_harness.py, lockstep), RTP1 started
+    levitating, `ready` and 100 samples on."""
+    from graph_harness import Graph
+
+    from amb_controller.supervisor import MachineState
+
+    g = Graph(rtp1_config, initial_state="levitating", record_dir=tmp_path)
+    try:
+        g.run_until(lambda: g.controller.side.state is MachineState.READY, 60)
+        g.run_samples(100)
+        yield g
+    finally:
+        g.close()

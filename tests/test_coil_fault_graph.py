@@ -6,9 +6,7 @@ ready where the other nine hold it, and lands (controlled) where they cannot."""
 from __future__ import annotations
 
 import numpy as np
-import pytest
 from diagnostic_msgs.msg import DiagnosticArray
-from graph_harness import Graph
 from std_msgs.msg import Float64MultiArray
 
 from amb_controller.supervisor import MachineState
@@ -17,19 +15,8 @@ from amb_plant_sim.plant import CoilFault
 from amb_ros.common import LATCHED_QOS
 
 
-@pytest.fixture
-def levitating(rtp1_config, tmp_path):
-    g = Graph(rtp1_config, initial_state="levitating", record_dir=tmp_path)
-    try:
-        g.run_until(lambda: g.controller.side.state is MachineState.READY, 60)
-        g.run_samples(100)
-        yield g
-    finally:
-        g.close()
-
-
-def test_an_open_supporting_pair_is_left_out_and_the_table_stays_ready(levitating):
-    g = levitating
+def test_an_open_supporting_pair_is_left_out_and_the_table_stays_ready(ready_graph):
+    g = ready_graph
     statuses, health, machine = [], [], []
     g.probe.create_subscription(DiagnosticArray, "/diagnostics",
                                 lambda m: statuses.extend(m.status), 10)
@@ -68,10 +55,10 @@ def test_an_open_supporting_pair_is_left_out_and_the_table_stays_ready(levitatin
     assert values["coils_failed"] == "M5:open" and values["levitation_possible"] == "true"
 
 
-def test_the_only_centering_pair_of_an_axis_lost_lands_the_table_controlled(levitating):
+def test_the_only_centering_pair_of_an_axis_lost_lands_the_table_controlled(ready_graph):
     """M9 is the only pair along x: with it open, d_x cannot be controlled; the actuators say
     so, the controller faults with a controlled landing (its estimate is good)."""
-    g = levitating
+    g = ready_graph
     t_s = g.plant_node.model.sample_time_s
     k_fault = g.k + 20
     g.plant_node.plant.inject_coil_fault(CoilFault(8, "open", start_s=k_fault * t_s))

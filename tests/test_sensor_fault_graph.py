@@ -6,9 +6,7 @@ the machine state, and the controller stays ready; a repaired sensor is taken ba
 from __future__ import annotations
 
 import numpy as np
-import pytest
 from diagnostic_msgs.msg import DiagnosticArray
-from graph_harness import Graph
 from std_msgs.msg import Float64MultiArray
 from std_srvs.srv import Trigger
 
@@ -16,17 +14,6 @@ from amb_controller.supervisor import MachineState
 from amb_msgs_py import MACHINE_STATE
 from amb_plant_sim.plant import SensorFault
 from amb_ros.common import LATCHED_QOS
-
-
-@pytest.fixture
-def levitating(rtp1_config, tmp_path):
-    g = Graph(rtp1_config, initial_state="levitating", record_dir=tmp_path)
-    try:
-        g.run_until(lambda: g.controller.side.state is MachineState.READY, 60)
-        g.run_samples(100)
-        yield g
-    finally:
-        g.close()
 
 
 def _machine_states(g) -> list:
@@ -44,8 +31,8 @@ def _reset_sensors(g) -> Trigger.Response:
     return g.call(client, Trigger.Request())
 
 
-def test_a_dropout_is_isolated_and_reported_while_the_table_levitates(levitating):
-    g = levitating
+def test_a_dropout_is_isolated_and_reported_while_the_table_levitates(ready_graph):
+    g = ready_graph
     statuses = []
     g.probe.create_subscription(DiagnosticArray, "/diagnostics",
                                 lambda m: statuses.extend(m.status), 10)
@@ -82,11 +69,11 @@ def test_a_dropout_is_isolated_and_reported_while_the_table_levitates(levitating
     assert g.sensors.health.excluded == (1,)
 
 
-def test_a_lost_radial_sensor_lands_the_table_through_the_controllers_fault(levitating):
+def test_a_lost_radial_sensor_lands_the_table_through_the_controllers_fault(ready_graph):
     """S5 is the only sensor of d_x: its dropout leaves the pose unobservable; the sensors node
     says so on sensors/health, the controller distrusts its samples (the existing fault path)
     and the actuators drive their landing currents."""
-    g = levitating
+    g = ready_graph
     t_s = g.plant_node.model.sample_time_s
     k_fault = g.k + 20
     g.plant_node.plant.inject_sensor_fault(SensorFault(4, "dropout", start_s=k_fault * t_s,
@@ -109,13 +96,13 @@ def test_a_lost_radial_sensor_lands_the_table_through_the_controllers_fault(levi
     assert np.abs(truth[-50:, 5:10] @ model.A_actuators.T).max() < 1e-4   # and still
 
 
-def test_a_repaired_sensor_is_taken_back_with_the_table_down(levitating):
+def test_a_repaired_sensor_is_taken_back_with_the_table_down(ready_graph):
     """S5 drops out for 0.3 s (then the sensor is repaired): the pose is lost, the table lands
     on the landing currents and a lift-off is refused while the pose is unobservable; with the
     sensor back, the reset of the sensor faults (table in fault, down) puts all six in use
     again, the machine state is no longer degraded, and reset_fault and a lift-off bring the
     table back to ready."""
-    g = levitating
+    g = ready_graph
     states = _machine_states(g)
     t_s = g.plant_node.model.sample_time_s
     k_fault = g.k + 20
