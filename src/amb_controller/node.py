@@ -600,8 +600,9 @@ class _Retunes:
             self._future, self._asked = self._pool.submit(plan_tuning, *pending), pending
 
     def close(self) -> None:
+        """Stop the worker process and wait for it (at most the retune it is computing)."""
         if self._pool is not None:
-            self._pool.shutdown(wait=False, cancel_futures=True)
+            self._pool.shutdown(wait=True, cancel_futures=True)
             self._pool = None
         self._future = self._asked = None
 
