@@ -10,9 +10,12 @@ the start of the next sample, so every sample works from one consistent set of p
 
 from __future__ import annotations
 
+import contextlib
+import ctypes
 import dataclasses
 import multiprocessing
 import os
+import signal
 import time
 from concurrent.futures import ProcessPoolExecutor
 
@@ -560,6 +563,9 @@ _RETUNE_POLL_S = 0.01
 
 def _lowest_priority() -> None:  # runs in the worker process before its first task
     os.nice(19)
+    # and it ends with the node's process, however that ends (PR_SET_PDEATHSIG = 1)
+    with contextlib.suppress(OSError, AttributeError):
+        ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGTERM)
 
 
 class _Retunes:
