@@ -353,23 +353,16 @@ def simulate(scenario: Scenario | None = None, *, model=None, **options) -> SimR
     result.summary = summarise(result, k_ref=k_ref, k_force=k_force, k_switch=k_switch,
                                simulated_s=(n + round(settle_s / t_s)) * t_s)
     if scenario.sensor_faults:
-        first = min(f.start_s for f in scenario.sensor_faults)
-        found = [(t, text[len("sensors: "):]) for t, text in events
-                 if text.startswith("sensors: ")]
-        result.summary["sensor_faults"] = [dataclasses.asdict(f) for f in scenario.sensor_faults]
-        result.summary["sensor_events"] = [{"t_s": t, "health": text} for t, text in found]
-        result.summary["detection_delay_s"] = (found[0][0] - first) if found else None
+        result.summary.update(zip(("sensor_faults", "sensor_events", "detection_delay_s"),
+                                  _fault_summary(scenario.sensor_faults, events, "sensors: ")))
     if scenario.workpiece_estimation or scenario.announced_mass_kg:
         result.summary["announced_mass_kg"] = scenario.announced_mass_kg or 0.0
         result.summary["added_mass_cog_m"] = list(scenario.added_mass_cog_m)
         result.summary["workpiece_estimates"] = [dict(t_s=t, **e.to_dict()) for t, e in estimates]
     if scenario.coil_faults:
-        first = min(f.start_s for f in scenario.coil_faults)
-        found = [(t, text[len("actuators: "):]) for t, text in events
-                 if text.startswith("actuators: M")]
-        result.summary["coil_faults"] = [dataclasses.asdict(f) for f in scenario.coil_faults]
-        result.summary["coil_events"] = [{"t_s": t, "health": text} for t, text in found]
-        result.summary["coil_detection_delay_s"] = (found[0][0] - first) if found else None
+        result.summary.update(zip(("coil_faults", "coil_events", "coil_detection_delay_s"),
+                                  _fault_summary(scenario.coil_faults, events, "actuators: ",
+                                                 "actuators: M")))
     if (scenario.sensor_faults or scenario.coil_faults or scenario.workpiece_estimation
             or scenario.announced_mass_kg):
         result.summary["final_state"] = record.states_named()[-1] if n else None
@@ -382,6 +375,17 @@ def simulate(scenario: Scenario | None = None, *, model=None, **options) -> SimR
         if not excited or simulate(quiet, model=model).summary["outcome"] != "stable":
             result.summary["outcome"] = "unstable"
     return result
+
+
+def _fault_summary(faults, events, prefix: str, starts: str | None = None) -> tuple:
+    """The faults as dicts, the events that report them (those starting with `starts`,
+    default `prefix`; the text after `prefix`) and the delay from the first fault to the first
+    of them (None if none came)."""
+    first = min(f.start_s for f in faults)
+    found = [(t, text[len(prefix):]) for t, text in events if text.startswith(starts or prefix)]
+    return ([dataclasses.asdict(f) for f in faults],
+            [{"t_s": t, "health": text} for t, text in found],
+            (found[0][0] - first) if found else None)
 
 
 def _parse_fault(text: str, what: str, kinds, prefix: str, count: int):
