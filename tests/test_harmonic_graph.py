@@ -8,6 +8,9 @@ from __future__ import annotations
 
 import contextlib
 import os
+import signal
+import subprocess
+import sys
 import time
 
 import numpy as np
@@ -135,3 +138,45 @@ def test_in_realtime_a_retune_is_computed_in_a_worker_and_installed_between_samp
         g.close()
         with contextlib.suppress(OSError):
             os.setpriority(os.PRIO_PROCESS, 0, niceness)
+
+
+_ORPHAN_SCRIPT = """
+import multiprocessing, os, signal, sys
+from concurrent.futures import ProcessPoolExecutor
+from amb_controller.node import _lowest_priority
+pool = ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn"),
+                           initializer=_lowest_priority, initargs=(os.getpid(),))
+pool.submit(os.getpid)
+print(*pool._processes, flush=True)
+os.kill(os.getpid(), signal.SIGKILL)   # before the worker has started: no death signal set yet
+"""
+
+
+def test_the_retune_worker_ends_when_its_node_process_dies_while_it_starts(tmp_path):
+    """The worker's death signal only covers a parent that dies after the worker set it; a
+    node process killed while its worker still imports is caught by the worker itself."""
+    out = tmp_path / "out"          # a file, not a pipe: an orphaned worker would hold a pipe
+    with out.open("w") as stdout:
+        code = subprocess.run([sys.executable, "-c", _ORPHAN_SCRIPT], stdout=stdout,
+                              stderr=subprocess.STDOUT, timeout=60, check=False).returncode
+    assert code == -signal.SIGKILL, out.read_text()
+    (worker,) = (int(pid) for pid in out.read_text().split())
+    try:
+        for _ in range(600):                # the worker's start-up: imports, then the check
+            with contextlib.suppress(ChildProcessError):
+                os.waitpid(worker, os.WNOHANG)
+            if not _alive(worker):
+                break
+            time.sleep(0.05)
+        assert not _alive(worker), f"orphaned retune worker {worker} still runs"
+    finally:
+        with contextlib.suppress(ProcessLookupError):
+            os.kill(worker, signal.SIGKILL)
+
+
+def _alive(pid: int) -> bool:
+    try:
+        with open(f"/proc/{pid}/stat") as stat:
+            return stat.read().split(")")[-1].split()[0] != "Z"
+    except FileNotFoundError:
+        return False

@@ -561,11 +561,13 @@ class ControllerNode(params.RefusalsLogged, Node):
 _RETUNE_POLL_S = 0.01
 
 
-def _lowest_priority() -> None:  # runs in the worker process before its first task
+def _lowest_priority(parent_pid: int) -> None:  # in the worker process before its first task
     os.nice(19)
-    # and it ends with the node's process, however that ends (PR_SET_PDEATHSIG = 1)
+    # and it ends with the node's process, however that ends (PR_SET_PDEATHSIG = 1) ...
     with contextlib.suppress(OSError, AttributeError):
         ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGTERM)
+    if os.getppid() != parent_pid:   # ... also when that ended while this one started
+        os._exit(0)
 
 
 class _Retunes:
@@ -602,7 +604,7 @@ class _Retunes:
             if self._pool is None:
                 self._pool = ProcessPoolExecutor(
                     1, mp_context=multiprocessing.get_context("spawn"),
-                    initializer=_lowest_priority)
+                    initializer=_lowest_priority, initargs=(os.getpid(),))
             self._future, self._asked = self._pool.submit(plan_tuning, *pending), pending
 
     def close(self) -> None:
