@@ -1,36 +1,22 @@
 """Measurements against a composed node graph in this process (real rclpy nodes, lockstep):
 step summary with `amb sim`'s keys, compliance FRF against the offline loop, recording + plot."""
 
-import os
-
 import numpy as np
 import pytest
-import rclpy
 
 from amb_analysis.frf import db
 from amb_analysis.graph import graph_frf, graph_step, run_probe
-from amb_analysis.offline import compliance_frf, default_multisine
+from amb_analysis.offline import closed_loop_frf, compliance_frf, default_multisine
 from amb_analysis.plot import plot_recording
 from amb_analysis.recording import read_recording
-from amb_bringup.run import RunOptions, make_nodes
+from amb_bringup.graph_figures import composed_graph, graph_couplings
 from amb_loop import sim
 
 
 @pytest.fixture(scope="module")
-def graph(rtp1_config, tmp_path_factory):
-    namespace = f"amb_analysis{os.getpid()}"
-    context = rclpy.Context()
-    rclpy.init(context=context, domain_id=int(os.environ["ROS_DOMAIN_ID"]),
-               args=["--ros-args", "--params-file", str(rtp1_config)])
-    nodes = make_nodes(RunOptions(config=rtp1_config, namespace=namespace, timing="lockstep",
-                                  record_dir=tmp_path_factory.mktemp("records")), context)
-    try:
-        run_probe(context, namespace, np.zeros((200, 5)), "disturbance", nodes=nodes)  # settle
+def graph(rtp1_config):
+    with composed_graph(rtp1_config) as (context, namespace, nodes):
         yield context, namespace, nodes
-    finally:
-        for node in nodes:
-            node.destroy_node()
-        rclpy.shutdown(context=context)
 
 
 def test_graph_step_summary_matches_amb_sim(graph, rtp1_config):
@@ -90,3 +76,27 @@ def test_recorder_on_the_running_graph_and_plot(graph, tmp_path):
     # the 20 um step is in the plotted displacement
     assert figures["displacements"].summary["max_abs"]["dz"] == pytest.approx(20e-6, rel=0.5)
     assert figures["controller_error"].summary["modes"] == ["cascade"]
+
+
+def test_decoupling_in_the_graph_is_the_offline_loops_and_lowers_dz_couplings_by_10_db(
+        rtp1_config):
+    """Issue 12, decoupling in the graph: the d_z column of the 5x5 reference response (d_z
+    couples most into the tilts) of composed graphs (cascade, decoupled; the plant simulator
+    without sensor noise and quantisation, as the offline matrix figures) is the offline
+    loop's, line by line; with decoupling every coupling of d_z is 10 dB lower or more."""
+    model = sim.load_model(rtp1_config)
+    ms = default_multisine(model, 0.1 * np.asarray(model.clearance_q_m), period_s=0.5,
+                           f_min_hz=2.0, f_max_hz=200.0, n_lines=14)
+    on_graph = graph_couplings(rtp1_config, ms, inputs=[2])
+    peaks = {}
+    for mode, frf in on_graph.items():
+        offline = closed_loop_frf(ms, config=rtp1_config, model=model, mode=mode, noise=False)
+        for i in (0, 1, 3, 4):
+            _, h_graph = frf.element(i, 0)
+            _, h_off = offline.element(i, 2)
+            np.testing.assert_allclose(db(h_graph), db(h_off), atol=0.05, err_msg=f"{mode} {i}")
+        peaks[mode] = frf.peaks_db(snr_db=6.0)[[0, 1, 3, 4], 0]
+    assert np.all(np.isfinite(peaks["cascade"])), peaks
+    reduction = peaks["cascade"] - np.where(np.isfinite(peaks["decoupled"]), peaks["decoupled"],
+                                            -np.inf)
+    assert np.all(reduction >= 10.0), (peaks, reduction)

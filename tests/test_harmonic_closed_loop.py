@@ -14,8 +14,10 @@ from amb_bringup import cli
 from amb_loop.machining import attenuation_db, harmonic_amplitudes, run_machining
 
 #: (case, run length, start of the measured window): the slowest harmonic's adaptation time
-#: (set by the sensitivity-rise bound) is about 2 s for the drill, 0.9 s for the mill's 60 Hz
-CASES = {"drilling": (7.0, 5.0), "milling": (4.0, 2.5)}
+#: (set by the sensitivity-rise bound) is about 2 s for the drill, 0.9 s for the mill's 60 Hz;
+#: the drill's 8 Hz tilt lines need 7 s to be 20 dB down with the operating-point currents'
+#: stiffness compensated at the predicted pose (the default; 5 s with the lagged measured one)
+CASES = {"drilling": (9.0, 7.0), "milling": (4.0, 2.5)}
 
 
 @pytest.fixture(scope="module")

@@ -45,8 +45,9 @@ class _Progress:
             sys.stderr.flush()
 
 
-def add_parsers(subparsers) -> None:
-    """Add `figures`, `plot`, `probe` and `commission` to an argparse subparsers object."""
+def add_parsers(subparsers, extra_figures: dict | None = None) -> None:
+    """Add `figures`, `plot`, `probe` and `commission` to an argparse subparsers object;
+    `extra_figures` join `amb figures` (`make_figures`'s `figures`)."""
     from .figures import FIGURES
 
     p = subparsers.add_parser(
@@ -56,9 +57,10 @@ def add_parsers(subparsers) -> None:
                     "each plus summary.json into OUTDIR.")
     p.add_argument("outdir", metavar="OUTDIR")
     p.add_argument("--only", default=None, metavar="NAMES",
-                   help=f"comma-separated subset of: {', '.join(FIGURES)}")
+                   help=f"comma-separated subset of: "
+                        f"{', '.join([*FIGURES, *(extra_figures or ())])}")
     p.add_argument("--quick", action="store_true", help="short runs, coarse frequency grids")
-    p.set_defaults(func=_run_figures)
+    p.set_defaults(func=_run_figures, figures=extra_figures)
 
     p = subparsers.add_parser(
         "plot", help="draw displacements, currents and controller error of a recording",
@@ -101,7 +103,8 @@ def _run_figures(args) -> int:
     names = None if args.only is None else [n.strip() for n in args.only.split(",") if n.strip()]
     t0 = time.monotonic()
     try:
-        results = make_figures(args.outdir, names=names, quick=args.quick, progress=progress)
+        results = make_figures(args.outdir, names=names, quick=args.quick, progress=progress,
+                               figures=args.figures)
     finally:
         progress.close()
     for r in results:

@@ -42,7 +42,7 @@ from amb_plant_sim.drilling import DrillingProcess, drilling_force_q
 from . import offline
 from .frf import ISO_14839_3_ZONE_LIMITS, FrequencyResponse, Multisine, db
 
-__all__ = ["FIGURES", "FigureResult", "make_figures"]
+__all__ = ["FIGURES", "FigureResult", "coupling_summary", "make_figures", "matrix_plot"]
 
 CONFIG_DIR = DEFAULT_CONFIG.parent
 RTP1 = CONFIG_DIR / "rtp1.yaml"
@@ -371,7 +371,7 @@ def _matrices(quick: bool, cache: dict | None, progress=None) -> dict[str, Frequ
     model = sim.load_model(RTP1)
     excitation, n_periods = _matrix_excitation(model, quick)
     out = {}
-    # Sensor noise off (quantisation stays): with the 0.5 um RMS noise the couplings, 15-40 dB
+    # Sensor noise and quantisation off: with the 0.5 um RMS noise the couplings, 15-40 dB
     # below the diagonal, drown in the noise at a few averaged periods.
     for plant in ("full", "linear"):
         for mode in ("cascade", "decoupled"):
@@ -407,7 +407,7 @@ def _peaks_list(peaks) -> list:
     return [[None if not np.isfinite(v) else round(float(v), 1) for v in row] for row in peaks]
 
 
-def _matrix_plot(name, title, solid: FrequencyResponse | None, dashed: FrequencyResponse,
+def matrix_plot(name, title, solid: FrequencyResponse | None, dashed: FrequencyResponse,
                  solid_label, dashed_label, outdir, ideal_diagonal=False) -> FigureResult:
     fig = _figure(11.0, 9.0)
     axes = fig.subplots(5, 5, sharex=True, sharey=True)
@@ -456,7 +456,7 @@ def _matrix_plot(name, title, solid: FrequencyResponse | None, dashed: Frequency
 
 def fig15(outdir=None, quick=False, cache=None, progress=None):
     m = _matrices(quick, cache, progress)
-    return _matrix_plot("fig15", "Fig. 15 (simulated): matrix frequency response q_i / q_ref,j, "
+    return matrix_plot("fig15", "Fig. 15 (simulated): matrix frequency response q_i / q_ref,j, "
                         "cascade, coupled plant (Table 2), T_sigma = 5 ms, RTP1", None,
                         m["full_cascade"], "desired decoupled behaviour (21) (diagonal)",
                         "full plant, cascade", outdir, ideal_diagonal=True)
@@ -464,14 +464,14 @@ def fig15(outdir=None, quick=False, cache=None, progress=None):
 
 def fig17(outdir=None, quick=False, cache=None, progress=None):
     m = _matrices(quick, cache, progress)
-    return _matrix_plot("fig17", "Fig. 17 (simulated): coupled model vs full plant, cascade, "
+    return matrix_plot("fig17", "Fig. 17 (simulated): coupled model vs full plant, cascade, "
                         "T_sigma = 5 ms, RTP1", m["linear_cascade"], m["full_cascade"],
                         "linear coupled model (17), (32)", "full plant", outdir)
 
 
 def fig18(outdir=None, quick=False, cache=None, progress=None):
     m = _matrices(quick, cache, progress)
-    result = _matrix_plot("fig18", "Fig. 18 (simulated): decoupled control (M^-1 of (32) in the "
+    result = matrix_plot("fig18", "Fig. 18 (simulated): decoupled control (M^-1 of (32) in the "
                           "velocity loop) vs cascade, full plant, T_sigma = 5 ms, RTP1",
                           m["full_decoupled"], m["full_cascade"], "decoupled",
                           "cascade (Fig. 15)", outdir)
@@ -488,6 +488,28 @@ def fig18(outdir=None, quick=False, cache=None, progress=None):
             "cascade": _finite_max(cascade), "decoupled": _finite_max(decoupled)}
         result.summary[f"{plant}_largest_reduction_db"] = _finite_max(reduction)
     return result
+
+
+def coupling_summary(cascade: FrequencyResponse, decoupled: FrequencyResponse) -> dict:
+    """Off-diagonal peaks (dB, counted `SNR_DB` above the noise floor) of both matrices, their
+    largest, and the smallest reduction by decoupling with its pair (output / input); a
+    coupling the decoupled loop has below its floor counts at the floor's largest line."""
+    c = cascade.off_diagonal_peaks_db(snr_db=SNR_DB)
+    d = decoupled.off_diagonal_peaks_db(snr_db=SNR_DB)
+    floor = (np.full(c.shape, -np.inf) if decoupled.noise is None
+             else 20.0 * np.log10(np.maximum(decoupled.noise.max(axis=2), 1e-300)))
+    reduction = np.where(np.isfinite(c), c - np.where(np.isfinite(d), d, floor), np.nan)
+    i, j = np.unravel_index(int(np.nanargmin(reduction)), reduction.shape)
+    names = cascade.output_names
+
+    def listed(m):
+        return [[None if not np.isfinite(v) else round(float(v), 1) for v in row] for row in m]
+
+    return {"cascade_db": listed(c), "decoupled_db": listed(d), "reduction_db": listed(reduction),
+            "max_cascade_db": round(float(np.nanmax(np.where(np.isfinite(c), c, np.nan))), 1),
+            "max_decoupled_db": round(float(np.nanmax(np.where(np.isfinite(d), d, np.nan))), 1),
+            "min_reduction_db": round(float(reduction[i, j]), 1),
+            "min_reduction_pair": f"{names[i]} / {cascade.input_names[j]}"}
 
 
 def _finite_max(values):
@@ -681,26 +703,30 @@ def _jsonable(obj):
 
 
 def make_figures(outdir, names=None, quick: bool = False,
-                 progress: Callable[[str], None] | None = None) -> list[FigureResult]:
+                 progress: Callable[[str], None] | None = None,
+                 figures: dict | None = None) -> list[FigureResult]:
     """Write the PNGs (and summary.json) into outdir; returns the results in order.
 
-    names : subset of FIGURES (default all); quick : shorter runs and coarser grids (tests).
+    names : subset of FIGURES (default all); quick : shorter runs and coarser grids (tests);
+    figures : more figures (name: function taking outdir, quick, cache, progress), e.g. the
+    bringup's measured on a composed node graph (`amb_bringup.graph_figures`).
     """
     outdir = Path(outdir)
-    names = list(FIGURES) if names is None else list(names)
-    unknown = [n for n in names if n not in FIGURES]
+    available = {**FIGURES, **(figures or {})}
+    names = list(available) if names is None else list(names)
+    unknown = [n for n in names if n not in available]
     if unknown:
         raise ValueError(f"unknown figure(s) {', '.join(unknown)}; expected some of "
-                         f"{', '.join(FIGURES)}")
+                         f"{', '.join(available)}")
     cache: dict = {}
     results = []
     t0 = time.monotonic()
     for k, name in enumerate(names):
         if progress:
             progress(f"[{k + 1}/{len(names)}] {name} ({time.monotonic() - t0:.0f} s)")
-        fn = FIGURES[name]
+        fn = available[name]
         kwargs = ({"progress": progress} if name in ("fig15", "fig17", "fig18", "fig_sens",
-                                                     "fig_margins") else {})
+                                                     "fig_margins", *(figures or ())) else {})
         results.append(fn(outdir, quick=quick, cache=cache, **kwargs))
     outdir.mkdir(parents=True, exist_ok=True)
     path = outdir / "summary.json"

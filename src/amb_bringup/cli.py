@@ -84,7 +84,7 @@ def add_sim_parser(subparsers) -> None:
                    help="sliding-mode u_max as a fraction of the force limit (default: the "
                         "settings' default)")
     p.add_argument("--stiffness-compensation", choices=STIFFNESS_COMPENSATIONS, default=None,
-                   help="default: nonlinear on the full plant, linear otherwise")
+                   help="default: predicted on the full plant, linear otherwise")
     p.add_argument("--switch-mode", choices=MODES, default=None, help="mode after --switch-at")
     p.add_argument("--t-sigma-change", type=float, default=None, metavar="S",
                    help="T_sigma after --switch-at")
@@ -173,8 +173,13 @@ def add_landings_parser(subparsers) -> None:
     p.set_defaults(func=run_landings)
 
 
+def _add_analysis_parsers(subparsers) -> None:
+    from .graph_figures import GRAPH_FIGURES
+    add_analysis_parsers(subparsers, extra_figures=GRAPH_FIGURES)
+
+
 SUBCOMMANDS = (add_sim_parser, add_run_parser, add_bench_parser, add_tool_parsers,
-               add_analysis_parsers, add_cnc_demo_parser, add_landings_parser)
+               _add_analysis_parsers, add_cnc_demo_parser, add_landings_parser)
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -87,6 +87,9 @@ class RunOptions:
     # path), the table (plant simulator or hardware node) in its own: two process hops per
     # sample instead of four
     control_path_process: bool = False
+    # the plant simulator's sensor noise (its `sensor_noise` parameter); off for measurements of
+    # couplings far below the noise (`amb_analysis.graph.graph_couplings`)
+    sensor_noise: bool = True
 
 
 def node_overrides(name: str, options: RunOptions) -> dict[str, object]:
@@ -98,6 +101,8 @@ def node_overrides(name: str, options: RunOptions) -> dict[str, object]:
             overrides["hardware"] = options.hardware
         elif options.record is not None and options.timing == "lockstep":
             overrides["wait_for_recorder"] = True   # the recording starts at sample 0
+        if not options.sensor_noise:
+            overrides["sensor_noise"] = False
     if name in ("plant_sim", "controller"):
         overrides["initial_state"] = options.initial_state
     if name == "controller":

@@ -119,8 +119,8 @@ class ControllerSettings:
         stiffness: the force law (8) at zero current at the estimated gaps, or K_s q_hat;
         "predicted": the nonlinear one, and the stiffness that the operating-point currents add
         compensated at the observer's predicted pose instead of the lagged measured one
-        (`laws.bias_stiffness_q`; README "Stability margins per axis and decoupling"). Not the
-        default yet: the harmonic feed-forward's loop model does not include it.
+        (`laws.bias_stiffness_q`; README "Stability margins per axis and decoupling"): the
+        default, so that the whole stiffness is compensated once, at the predicted pose.
     sliding_law : {"boundary_layer", "sign"}
         Switching term of (28): sat(s/phi) (chattering-reduced) or the paper's sgn(s).
     sliding_u_max_fraction : float
@@ -148,7 +148,7 @@ class ControllerSettings:
     t_sigma_s: tuple[float, ...] = (5e-3,) * N_DOF
     estimator: str = "observer"
     reference_prefilter: bool = True
-    stiffness_compensation: str = "nonlinear"
+    stiffness_compensation: str = "predicted"
     sliding_law: str = "boundary_layer"
     sliding_u_max_fraction: float = 0.2
     sliding_layer_gain: float = 2.0

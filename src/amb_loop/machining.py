@@ -37,7 +37,7 @@ __all__ = ["MACHINING_CASES", "MachiningCase", "MachiningRun", "attenuation_db",
 
 #: default run length and start of the measured window per case (s): the slowest harmonic
 #: adapts in about 2 s on the drill, 0.9 s on the mill's tooth passing
-DEFAULT_RUNS = {"drilling": (8.0, 5.0), "milling": (5.0, 3.0)}
+DEFAULT_RUNS = {"drilling": (10.0, 7.0), "milling": (5.0, 3.0)}
 
 
 @dataclass(frozen=True)

@@ -80,7 +80,7 @@ class Scenario:
     reference_prefilter: bool = True
     sliding_law: str = "boundary_layer"
     sliding_u_max_fraction: float | None = None  # None: the settings' default
-    stiffness_compensation: str | None = None  # None: nonlinear for "full", linear otherwise
+    stiffness_compensation: str | None = None  # None: predicted for "full", linear otherwise
     switch_mode: str | None = None
     switch_at_s: float | None = None
     t_sigma_change: float | None = None
@@ -114,7 +114,7 @@ class Scenario:
                                   reference_prefilter=self.reference_prefilter,
                                   sliding_law=self.sliding_law,
                                   stiffness_compensation=self.stiffness_compensation or (
-                                      "nonlinear" if full else "linear"), **extra)
+                                      "predicted" if full else "linear"), **extra)
 
     def switched_settings(self, base: ControllerSettings) -> ControllerSettings | None:
         if self.switch_at_s is None or (self.switch_mode is None and self.t_sigma_change is None):

@@ -62,6 +62,9 @@ NODE_PARAMETERS = (
               "second step of the start-up handshake)", default=20, min=1, max=100000),
     shared.START_RESEND,
     shared.MAX_DISTURBANCE_FRACTION,
+    ParamSpec("sensor_noise", "bool", "", "the table config's sensor noise and quantisation "
+              "on S1..S6; false: neither, for frequency responses of couplings far below the "
+              "noise (as `amb sim` without noise and the offline matrix figures)", default=True),
 )
 
 
@@ -78,6 +81,8 @@ class PlantSimNode(params.RefusalsLogged, TableTopics, Node):
         lockstep = self._timing == "lockstep"
         # In realtime the graph's latency is the computation delay; in lockstep the model holds it.
         options = PlantOptions(seed=int(values["seed"]),
+                               **({} if values["sensor_noise"] else
+                                  {"noise_std_m": 0.0, "quantisation_m": 0.0}),
                                command_delay_samples=None if lockstep else 0)
         self._plant = Plant(self._model, options)
         self._plant.reset(landed=values["initial_state"] == "landed")
