@@ -5,7 +5,8 @@ import json
 import numpy as np
 import pytest
 
-from amb_analysis.figures import FIGURES, make_figures
+from amb_analysis.figures import FIGURES, coupling_summary, make_figures
+from amb_analysis.frf import FrequencyResponse
 
 STEP = 40e-6
 
@@ -152,3 +153,23 @@ def test_fig_margins_before_after_and_decoupling(figures):
     assert off["min_reduction_db"] > 6.0, off
     assert off["max_decoupled_db"] < off["max_cascade_db"] - 10.0
     assert all(f"RTP1   margin      {mode}" in s["table"] for mode in ("cascade", "decoupled"))
+
+
+def test_coupling_summary_reads_the_reduction_off_two_matrices():
+    """Off-diagonal elements a tenth of the cascade's: 20 dB lower; one below the decoupled
+    matrix's noise floor counts at the floor."""
+    rng = np.random.default_rng(3)
+    f = np.tile(np.geomspace(2.0, 200.0, 6), (5, 1))
+    cascade = 0.1 * rng.uniform(0.5, 1.0, (5, 5, 6)) + np.eye(5)[:, :, None]
+    decoupled = 0.1 * cascade + 0.9 * np.eye(5)[:, :, None]
+    noise = np.full((5, 5, 6), 1e-5)
+    decoupled[3, 1] = 1e-7                       # below the floor (1e-5 = -100 dB)
+    names = tuple("abcde")
+    summary = coupling_summary(FrequencyResponse(f, cascade, names, names, noise),
+                               FrequencyResponse(f, decoupled, names, names, noise))
+    reduction = np.array(summary["reduction_db"], dtype=float)
+    off = ~np.eye(5, dtype=bool)
+    expected = np.full((5, 5), 20.0)
+    expected[3, 1] = 20 * np.log10(cascade[3, 1].max()) + 100.0
+    np.testing.assert_allclose(reduction[off], expected[off], atol=0.05)
+    assert summary["min_reduction_db"] == 20.0 and summary["decoupled_db"][3][1] is None

@@ -493,23 +493,16 @@ def fig18(outdir=None, quick=False, cache=None, progress=None):
 def coupling_summary(cascade: FrequencyResponse, decoupled: FrequencyResponse) -> dict:
     """Off-diagonal peaks (dB, counted `SNR_DB` above the noise floor) of both matrices, their
     largest, and the smallest reduction by decoupling with its pair (output / input); a
-    coupling the decoupled loop has below its floor counts at the floor's largest line."""
+    coupling the decoupled loop has below its floor counts at the floor (as in fig18)."""
     c = cascade.off_diagonal_peaks_db(snr_db=SNR_DB)
     d = decoupled.off_diagonal_peaks_db(snr_db=SNR_DB)
-    floor = (np.full(c.shape, -np.inf) if decoupled.noise is None
-             else 20.0 * np.log10(np.maximum(decoupled.noise.max(axis=2), 1e-300)))
-    reduction = np.where(np.isfinite(c), c - np.where(np.isfinite(d), d, floor), np.nan)
+    reduction = np.where(np.isfinite(c), c - np.where(np.isfinite(d), d, _floor_peaks(decoupled)),
+                         np.nan)
     i, j = np.unravel_index(int(np.nanargmin(reduction)), reduction.shape)
-    names = cascade.output_names
-
-    def listed(m):
-        return [[None if not np.isfinite(v) else round(float(v), 1) for v in row] for row in m]
-
-    return {"cascade_db": listed(c), "decoupled_db": listed(d), "reduction_db": listed(reduction),
-            "max_cascade_db": round(float(np.nanmax(np.where(np.isfinite(c), c, np.nan))), 1),
-            "max_decoupled_db": round(float(np.nanmax(np.where(np.isfinite(d), d, np.nan))), 1),
-            "min_reduction_db": round(float(reduction[i, j]), 1),
-            "min_reduction_pair": f"{names[i]} / {cascade.input_names[j]}"}
+    return {"cascade_db": _peaks_list(c), "decoupled_db": _peaks_list(d),
+            "reduction_db": _peaks_list(reduction), "max_cascade_db": _finite_max(c),
+            "max_decoupled_db": _finite_max(d), "min_reduction_db": round(float(reduction[i, j]), 1),
+            "min_reduction_pair": f"{cascade.output_names[i]} / {cascade.input_names[j]}"}
 
 
 def _finite_max(values):
