@@ -88,10 +88,15 @@ class Controller:
         self.reset()
 
     # -- construction ---------------------------------------------------------------------------
+    def _tuning_for(self, settings) -> ObserverTuning:
+        """The observer's tuning for the loop of `settings` (the disturbance random walk per DOF
+        follows T_sigma in the cascade modes, `ObserverTuning.for_loop`)."""
+        return self.observer_tuning.for_loop(settings.t_sigma, settings.mode)
+
     def _make_estimator(self, model, settings):
         if settings.estimator == "observer":
             return KalmanObserver(model, sample_time_s=self.sample_time_s,
-                                  tuning=self.observer_tuning)
+                                  tuning=self._tuning_for(settings))
         return DirectEstimator(model, sample_time_s=self.sample_time_s)
 
     def _configure(self, model, settings) -> None:
@@ -286,7 +291,10 @@ class Controller:
             if isinstance(estimator, DirectEstimator):
                 estimator._q_prev = self.last.feedback.copy()
             self._estimator = estimator
-        elif model is not self.model:
+        elif isinstance(self._estimator, KalmanObserver) and (
+                model is not self.model or self._estimator.tuning != self._tuning_for(settings)):
+            # a new model or loop (T_sigma, mode): redesigned, state and commands kept (bumpless)
+            self._estimator.tuning = self._tuning_for(settings)
             self._estimator.design(model)
         self.model = model
         self.settings = settings

@@ -14,6 +14,14 @@ difference velocity only work on an ideal plant.
     y' = (q - y) / T_F                       sensor filter, y sampled (+ noise)
     d' = w                                   constant disturbance force (gravity, cutting force)
 
+The random walk w of d sets how fast the disturbance estimate follows (and how much sensor noise
+it passes). In the cascade and decoupled modes it follows the loop: per DOF it grows as
+(5 ms / T_sigma)^4 below the paper's 5 ms (`ObserverTuning.for_loop`), so that a short T_sigma
+does not wait for a disturbance estimate tuned for 5 ms; at T_sigma >= 5 ms and in the sliding
+mode (whose equivalent control takes the estimate in, and wants it quiet) it is the fixed
+`disturbance_accel`. This is what puts the supporting axes in ISO 14839-3 zone A at the default
+tuning (README "Stability margins per axis and decoupling").
+
 discretised exactly (ZOH) at T_S with the command delay of the model: the command computed at
 sample k acts over [t_{k+D}, t_{k+D+1}]. A steady-state Kalman gain comes from
 `scipy.linalg.solve_discrete_are` once per design (model or T_sigma change), never per tick.
@@ -27,6 +35,7 @@ cutting force).
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 from typing import NamedTuple
 
@@ -141,8 +150,9 @@ class ObserverTuning:
 
     Attributes
     ----------
-    disturbance_accel : float
-        Random walk of the disturbance force divided by the mass, (m/s^2)/sqrt(s).
+    disturbance_accel : float or sequence of 5 floats
+        Random walk of the disturbance force divided by the mass, (m/s^2)/sqrt(s), one for all
+        DOF or per DOF (dx, dy, dz, phi_x, phi_y).
     force_accel : float
         White force noise on the rigid body divided by the mass, (m/s^2) sqrt(s).
     min_noise_std_m : float
@@ -157,6 +167,23 @@ class ObserverTuning:
     force_accel: float = 0.0
     min_noise_std_m: float = 0.05e-6
     horizon: str = "force"
+    #: `for_loop`: the random walk grows as (reference / T_sigma)^exponent below the reference
+    disturbance_t_sigma_exponent: float = 4.0
+    disturbance_t_sigma_ref_s: float = 5e-3
+
+    def for_loop(self, t_sigma_s, mode: str) -> ObserverTuning:
+        """This tuning with the disturbance random walk per DOF for the loop it serves:
+        disturbance_accel x max(1, T_ref / T_sigma)^n in the cascade and decoupled modes (n =
+        `disturbance_t_sigma_exponent`, T_ref 5 ms: unchanged at the paper's 5 ms), the plain
+        disturbance_accel in the sliding mode. Measured (README, issue 12): at T_sigma (5, 5, 3,
+        2.7, 2.7) ms the random walk (20, 20, 154, 235, 235) takes the tilts' sensitivity peak
+        from 10.1-10.9 dB (fixed 20) to 8.0-8.3 dB."""
+        base = np.broadcast_to(np.asarray(self.disturbance_accel, dtype=float), (N_DOF,))
+        if mode != "sliding_mode" and self.disturbance_t_sigma_exponent:
+            t = np.broadcast_to(np.asarray(t_sigma_s, dtype=float), (N_DOF,))
+            ratio = np.maximum(1.0, self.disturbance_t_sigma_ref_s / t)
+            base = base * ratio**self.disturbance_t_sigma_exponent
+        return dataclasses.replace(self, disturbance_accel=tuple(base.tolist()))
 
 
 class GapForce(NamedTuple):
@@ -244,7 +271,7 @@ class KalmanObserver:
         # process noise: force noise on the body, random walk of the disturbance (per DOF ~ mass)
         q_c = np.zeros((n, n))
         w_f = (self.tuning.force_accel * scale_mass) ** 2
-        w_d = (self.tuning.disturbance_accel * scale_mass) ** 2
+        w_d = (np.asarray(self.tuning.disturbance_accel, dtype=float) * scale_mass) ** 2
         d = idx["d"]
         q_c[d, d] = np.diag(w_d)
         # force noise enters like the disturbance (through M^-1), as white noise
