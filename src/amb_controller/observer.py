@@ -167,21 +167,26 @@ class ObserverTuning:
     force_accel: float = 0.0
     min_noise_std_m: float = 0.05e-6
     horizon: str = "force"
-    #: `for_loop`: the random walk grows as (reference / T_sigma)^exponent below the reference
+    #: `for_loop`: the random walk grows as (reference / T_sigma)^exponent below the reference,
+    #: down to the floor (shorter T_sigma: no further growth; the full chain's stable range
+    #: down to T_i + T_F + T_S needs that)
     disturbance_t_sigma_exponent: float = 4.0
     disturbance_t_sigma_ref_s: float = 5e-3
+    disturbance_t_sigma_floor_s: float = 2.7e-3
 
     def for_loop(self, t_sigma_s, mode: str) -> ObserverTuning:
         """This tuning with the disturbance random walk per DOF for the loop it serves:
-        disturbance_accel x max(1, T_ref / T_sigma)^n in the cascade and decoupled modes (n =
-        `disturbance_t_sigma_exponent`, T_ref 5 ms: unchanged at the paper's 5 ms), the plain
+        disturbance_accel x max(1, T_ref / max(T_sigma, T_floor))^n in the cascade and decoupled
+        modes (n = `disturbance_t_sigma_exponent`, T_ref 5 ms: unchanged at the paper's 5 ms and
+        above; T_floor 2.7 ms: at most x 11.8), the plain
         disturbance_accel in the sliding mode. Measured (README, issue 12): at T_sigma (5, 5, 3,
         2.7, 2.7) ms the random walk (20, 20, 154, 235, 235) takes the tilts' sensitivity peak
         from 10.1-10.9 dB (fixed 20) to 8.0-8.3 dB."""
         base = np.broadcast_to(np.asarray(self.disturbance_accel, dtype=float), (N_DOF,))
         if mode != "sliding_mode" and self.disturbance_t_sigma_exponent:
             t = np.broadcast_to(np.asarray(t_sigma_s, dtype=float), (N_DOF,))
-            ratio = np.maximum(1.0, self.disturbance_t_sigma_ref_s / t)
+            ratio = np.maximum(1.0, self.disturbance_t_sigma_ref_s
+                               / np.maximum(t, self.disturbance_t_sigma_floor_s))
             base = base * ratio**self.disturbance_t_sigma_exponent
         return dataclasses.replace(self, disturbance_accel=tuple(base.tolist()))
 
