@@ -2,7 +2,8 @@
 
 Closed form: the bias-current stiffness of `bias_stiffness_q` against a finite difference of the
 force law (8) at the holding currents. Distributions: the sensitivity peaks of the supporting
-axes over noise seeds, at the paper's 5 ms and at MARGIN_T_SIGMA_S (3 ms on dz and the tilts).
+axes over noise seeds, at the paper's 5 ms and at the default MARGIN_T_SIGMA_S (3 ms on dz, 2.7 ms
+on the tilts, the observer's disturbance state following T_sigma).
 """
 
 from pathlib import Path
@@ -60,28 +61,45 @@ def test_bias_correction_moves_the_term_to_the_predicted_pose(model):
         assert not np.any(MagnetStiffness(model, kind).bias_correction(q_hat, q_meas)), kind
 
 
-def _supporting_peaks_db(model, t_sigma_s, seed):
-    """Sensitivity peaks (dB) of dz, phi_x, phi_y: one run, all five DOF excited at once."""
-    excitation = Multisine.log_spaced(model.sample_time_s, 0.5, 2.0, 200.0, n_lines=12,
+def _peaks_db(model, t_sigma_s, seed, mode="cascade"):
+    """Sensitivity peaks (dB) of the five axes: one run, all five DOF excited at once, 2-400 Hz
+    (above the 110-200 Hz where a short T_sigma's peak sits)."""
+    excitation = Multisine.log_spaced(model.sample_time_s, 0.5, 2.0, 400.0, n_lines=16,
                                       amplitude=0.02 * np.asarray(model.clearance_q_m),
                                       n_inputs=5, simultaneous=True)
     frf = sensitivity_frf(excitation, model=model, seed=seed,
-                          settings=ControllerSettings(t_sigma_s=t_sigma_s))
+                          settings=ControllerSettings(mode=mode, t_sigma_s=t_sigma_s))
     peaks = sensitivity_peaks(frf)
-    return np.array([peaks[n].peak_db for n in ("dz", "phi_x", "phi_y")])
+    return np.array([peaks[n].peak_db for n in ("dx", "dy", "dz", "phi_x", "phi_y")])
 
 
-def test_margin_t_sigma_lowers_the_supporting_axes_sensitivity(model):
-    """Full plant with noise, every seed: at the paper's 5 ms dz and the tilts are in zone C/D
-    (above 12 dB); MARGIN_T_SIGMA_S puts dz in zone A (< 9.5 dB) and lowers the tilts by more
-    than 3 dB, into zone B at worst (< 12 dB)."""
+@pytest.mark.parametrize("mode", ["cascade", "decoupled"])
+def test_default_tuning_puts_every_axis_in_zone_a(model, mode):
+    """Issue 12 part 2, full plant with noise, every seed: at the paper's 5 ms dz and the tilts
+    are in zone C/D (above 12 dB); the default tuning (MARGIN_T_SIGMA_S with the observer's
+    disturbance state following T_sigma) puts every axis in zone A (< 9.5 dB) with a dB to
+    spare (measured worst 8.3 dB over four seeds, both tables) and lowers the supporting axes by
+    more than 4 dB."""
+    assert ControllerSettings().t_sigma_s == MARGIN_T_SIGMA_S
     for seed in SEEDS:
-        paper = _supporting_peaks_db(model, 5e-3, seed)
-        margin = _supporting_peaks_db(model, MARGIN_T_SIGMA_S, seed)
-        assert np.all(paper > 12.0), (seed, paper)
-        assert margin[0] < 9.5, (seed, margin)
-        assert np.all(margin < 12.0), (seed, margin)
-        assert np.all(paper - margin > 3.0), (seed, paper, margin)
+        paper = _peaks_db(model, 5e-3, seed, mode)
+        default = _peaks_db(model, ControllerSettings().t_sigma_s, seed, mode)
+        assert np.all(paper[2:] > 12.0), (seed, paper)
+        assert np.all(default < 8.8), (seed, default)
+        assert np.all(paper[2:] - default[2:] > 4.0), (seed, paper, default)
+
+
+def test_for_loop_scales_the_disturbance_random_walk():
+    """Closed form of ObserverTuning.for_loop: x (5 ms / T)^4 below 5 ms down to 2.7 ms, nothing
+    at 5 ms and above or in the sliding mode."""
+    from amb_controller.observer import ObserverTuning
+    base = ObserverTuning()
+    t = (5e-3, 8e-3, 3e-3, 2.7e-3, 2.1e-3)
+    got = np.array(base.for_loop(t, "cascade").disturbance_accel)
+    expected = 20.0 * np.array([1.0, 1.0, (5 / 3) ** 4, (5 / 2.7) ** 4, (5 / 2.7) ** 4])
+    np.testing.assert_allclose(got, expected, rtol=1e-12)
+    assert base.for_loop(t, "decoupled") == base.for_loop(t, "cascade")
+    assert base.for_loop(t, "sliding_mode").disturbance_accel == (20.0,) * 5
 
 
 def test_decoupling_lowers_every_coupling(model):
