@@ -134,20 +134,20 @@ def test_fig_sens_peaks_and_zones(figures):
 
 
 def test_fig_margins_before_after_and_decoupling(figures):
-    """Issue 12: the paper's 5 ms leaves dz and the tilts in zone C/D; MARGIN_T_SIGMA_S puts
-    dz in zone A and lowers every supporting axis; with the bias-current stiffness compensated at
-    the predicted pose, decoupling lowers every coupling above the floor by several dB."""
+    """Issue 12: the paper's 5 ms leaves dz and the tilts in zone C/D; MARGIN_T_SIGMA_S (with
+    the observer's disturbance state following T_sigma) puts every axis in zone A and lowers every supporting axis by more than
+    3 dB; with the bias-current stiffness compensated at the predicted pose, decoupling lowers
+    every coupling above the floor by several dB."""
     r = figures[1]["fig_margins"]
     s = r.summary
     for mode in ("cascade", "decoupled"):
         paper = s["sensitivity"]["RTP1"]["paper 5 ms"][mode]
-        margin = s["sensitivity"]["RTP1"]["margin"][mode]
+        default = s["sensitivity"]["RTP1"]["margin"][mode]
         for axis in ("dz", "phi_x", "phi_y"):
             assert paper[axis]["zone"] in "CD", (mode, axis, paper[axis])
-            assert margin[axis]["peak_db"] < paper[axis]["peak_db"] - 3.0, (mode, axis)
-        assert margin["dz"]["zone"] == "A"
-        for axis in ("dx", "dy"):  # the radial axes keep the paper's 5 ms
-            assert margin[axis]["zone"] == "A"
+            assert default[axis]["peak_db"] < paper[axis]["peak_db"] - 3.0, (mode, axis)
+        for axis in ("dx", "dy", "dz", "phi_x", "phi_y"):
+            assert default[axis]["zone"] == "A", (mode, axis, default[axis])
     off = s["off_diagonal"]["RTP1"]
     assert off["min_reduction_db"] > 6.0, off
     assert off["max_decoupled_db"] < off["max_cascade_db"] - 10.0

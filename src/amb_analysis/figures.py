@@ -17,7 +17,7 @@ fig17      the same, linear coupled model (32) vs the full plant
 fig18      decoupled control (full mass matrix (32) in the velocity loop) vs cascade
 fig_sens   sensitivity |S| per axis (ISO 14839-3 zone limits), cascade and decoupled
 fig_margins  per table (RTP1, RTP2) and mode: sensitivity peak and zone per axis at the paper's
-           5 ms and at MARGIN_T_SIGMA_S (3 ms on dz and the tilts); off-diagonal peaks with and
+           5 ms and at MARGIN_T_SIGMA_S (3 ms on dz, 2.7 ms on the tilts); off-diagonal peaks with and
            without decoupling at the latter (Table 2 offsets, RTP2's assumed ones)
 =========  ====================================================================================
 """
@@ -551,19 +551,21 @@ def fig_sens(outdir=None, quick=False, cache=None, progress=None) -> FigureResul
                         summary)
 
 
-#: T_sigma cases of `fig_margins`: the paper's one value (the default), and 3 ms on dz, tilts
+#: T_sigma cases of `fig_margins`: the paper's one value (the default), and MARGIN_T_SIGMA_S
+#: (3 ms on dz, 2.7 ms on the tilts, the observer's disturbance state following T_sigma)
 MARGIN_TUNINGS = {"paper 5 ms": 5e-3, "margin": MARGIN_T_SIGMA_S}
 DOF_NAMES = tuple(offline.AXES)
 
 
 def _sensitivity_excitation(model, quick: bool) -> tuple[Multisine, int]:
-    """The multisine of the sensitivity (peak 2 % of the clearance, 2-200 Hz)."""
+    """The multisine of the sensitivity (peak 2 % of the clearance, 2-400 Hz: a short
+    T_sigma's peak sits at 150-200 Hz)."""
     if quick:
         return offline.default_multisine(model, 0.02 * np.asarray(model.clearance_q_m),
-                                         period_s=0.5, f_min_hz=2.0, f_max_hz=200.0,
+                                         period_s=0.5, f_min_hz=2.0, f_max_hz=400.0,
                                          n_lines=20), 2
     return offline.default_multisine(model, 0.02 * np.asarray(model.clearance_q_m),
-                                     period_s=1.0, f_min_hz=2.0, f_max_hz=200.0, n_lines=40), 3
+                                     period_s=1.0, f_min_hz=2.0, f_max_hz=400.0, n_lines=40), 3
 
 
 def margins_table(summary: dict) -> str:
@@ -585,8 +587,10 @@ def margins_table(summary: dict) -> str:
 
 
 def fig_margins(outdir=None, quick=False, cache=None, progress=None) -> FigureResult:
-    """Sensitivity per axis at the paper's 5 ms and at `MARGIN_T_SIGMA_S`, both tables, every
-    mode; and the 5x5 off-diagonal peaks with and without decoupling at the latter."""
+    """Sensitivity per axis at the paper's 5 ms (the default; before) and at `MARGIN_T_SIGMA_S`
+    (after: 3 ms on dz, 2.7 ms on the tilts, the observer's disturbance state following
+    T_sigma), both tables, every mode; and the 5x5 off-diagonal peaks with and without
+    decoupling at the latter."""
     configs = (RTP1,) if quick else (RTP1, RTP2)  # quick (tests): RTP1, two modes
     modes = ("cascade", "decoupled") if quick else MODES
     fig = _figure(10.0, 3.4 * len(configs))
@@ -647,8 +651,8 @@ def fig_margins(outdir=None, quick=False, cache=None, progress=None) -> FigureRe
     for ax in axes[-1]:
         ax.set_xlabel("f (Hz)")
     fig.suptitle("Sensitivity per axis (injection at the controller input), full plant with "
-                 "noise; left: the paper's T_sigma = 5 ms, right: 3 ms on dz and the tilts; "
-                 "dotted: ISO 14839-3 zone limits", fontsize=9)
+                 "noise; left (before): the paper's T_sigma = 5 ms, right (after): MARGIN_T_SIGMA_S, "
+                 "3 ms on dz, 2.7 ms on the tilts; dotted: ISO 14839-3 zone limits", fontsize=9)
     summary = {"sensitivity": sens, "off_diagonal": off,
                "t_sigma_s": {k: list(np.broadcast_to(v, (5,))) for k, v in MARGIN_TUNINGS.items()},
                "peaks_above_noise_floor_db": SNR_DB}

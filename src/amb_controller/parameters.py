@@ -50,15 +50,16 @@ _DOF_NAMES = ("dx", "dy", "dz", "phi_x", "phi_y")
 #: The paper's T_sigma (s), one value for all five DOF (Fig. 7-18).
 PAPER_T_SIGMA_S = 5e-3
 
-#: T_sigma per DOF (s) for stability margin, the default: dx, dy, dz, phi_x, phi_y. The
+#: T_sigma per DOF (s) for stability margin: dx, dy, dz, phi_x, phi_y. The
 #: symmetrical optimum (20) puts the crossover near 1/(2 T_sigma); on the supporting axes the
 #: open-loop unstable pole sqrt(k_s/m) (about 243 rad/s in z, 267 rad/s in the tilts on both
 #: tables) lies above it at the paper's 5 ms, which leaves the sensitivity peak in ISO 14839-3
 #: zone C/D (13.8-16.5 dB). 3 ms on dz and 2.7 ms on the tilts move the crossover towards the
 #: pole; with the observer's disturbance state following T_sigma (`ObserverTuning.for_loop`) the
 #: peaks are 7.5-8.3 dB (zone A) on both tables in the cascade and decoupled modes. The radial
-#: axes (pole 116 rad/s) keep the paper's 5 ms. README "Stability margins per axis and
-#: decoupling".
+#: axes (pole 116 rad/s) keep the paper's 5 ms. Not the default (the paper's 5 ms): with it
+#: the landing Monte Carlo's touchdowns exceed 2 mm/s (README "Stability margins per axis and
+#: decoupling").
 MARGIN_T_SIGMA_S = (5e-3, 5e-3, 3e-3, 2.7e-3, 2.7e-3)
 
 #: ROS parameter of T_sigma: a plain double for all five DOF (the usual case, so that
@@ -110,9 +111,10 @@ class ControllerSettings:
         cascade with the full mass matrix (32) in the velocity loop (section 3.3).
     t_sigma_s : float or sequence of 5 floats
         T_sigma per DOF (s); a scalar is used for all five, with the paper's meaning (symmetrical
-        optimum (20), closed loop (21)) on each. Default `MARGIN_T_SIGMA_S`: the paper's 5 ms on
-        dx, dy, 3 ms on dz, 2.7 ms on the tilts (every axis in ISO 14839-3 zone A in the cascade
-        and decoupled modes, README); `PAPER_T_SIGMA_S` = 5 ms is the paper's one value.
+        optimum (20), closed loop (21)) on each. Default the paper's 5 ms (`PAPER_T_SIGMA_S`);
+        `MARGIN_T_SIGMA_S` (5 ms on dx, dy, 3 ms on dz, 2.7 ms on the tilts) puts every axis in
+        ISO 14839-3 zone A in the cascade and decoupled modes (README; not the default: the
+        landings get too hard with it).
     estimator : {"observer", "direct"}
         "observer": steady-state Kalman filter of the whole signal chain with prediction to the
         instant the command acts; "direct": measured q and a backward-difference velocity (only
@@ -151,7 +153,7 @@ class ControllerSettings:
     """
 
     mode: str = "cascade"
-    t_sigma_s: tuple[float, ...] = MARGIN_T_SIGMA_S
+    t_sigma_s: tuple[float, ...] = (PAPER_T_SIGMA_S,) * N_DOF
     estimator: str = "observer"
     reference_prefilter: bool = True
     stiffness_compensation: str = "nonlinear"
@@ -274,8 +276,7 @@ CONTROLLER_PARAMETERS: tuple[ParamSpec, ...] = (
               read_only=False, source="paper section 3", choices=MODES),
     ParamSpec(T_SIGMA, "double_or_double_array", "s", "T_sigma: one value for all five DOF, or "
               "five (dx, dy, dz, phi_x, phi_y); sets the dynamic stiffness; at least "
-              "T_i + T_F + T_S of each DOF; default 3 ms on dz and 2.7 ms on the tilts for "
-              "ISO 14839-3 zone A (the paper: 5 ms)", default=list(_DEFAULT.t_sigma_s), min=0.0,
+              "T_i + T_F + T_S of each DOF", default=_DEFAULT.t_sigma_s[2], min=0.0,
               max=T_SIGMA_MAX_S,
               read_only=False, source="paper (19)-(20), section 3.1"),
     ParamSpec("estimator", "string", "", "state estimate for the laws: observer (Kalman filter of "
