@@ -12,6 +12,7 @@ import os
 import numpy as np
 import pytest
 import rclpy
+from conftest import CONFIGS
 
 from amb_analysis.frf import sensitivity_peak
 from amb_analysis.graph import graph_frf, run_probe, sensitivity_from_compliance
@@ -19,7 +20,6 @@ from amb_analysis.offline import default_multisine
 from amb_bringup.run import RunOptions, make_nodes
 from amb_controller.parameters import MARGIN_T_SIGMA_S
 from amb_loop import sim
-from conftest import CONFIGS
 
 
 def _graph_sensitivity_peaks(config, t_sigma, tmp_path):
