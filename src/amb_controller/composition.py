@@ -8,6 +8,8 @@ loop (`amb_loop`) runs per sample, so the two cannot drift apart. Per sample k (
                                           missed: the sensors are not trusted -> fault)
     take the inputs accepted since k-1   (settings, workpiece model)
     out = supervisor.update(q, dq, saturated[k-1], cnc_target if new)
+    controller settings: the given ones levitating / ready, T_sigma >= 5 ms off the operating
+                         point (`landing_settings`: lift-off and landings), switched bumplessly
     F   = out.force_scale * controller.update(q, q_ref, v_ref, f_ref)   (if enabled)
           + out.f_feedforward                                           (while landing)
           + harmonic.update(q - q_ref)          (levitating / ready, the spindle turning)
@@ -43,7 +45,7 @@ from amb_msgs_py.sequence import Arrival, SequenceMonitor
 
 from .core import Controller
 from .harmonic import HarmonicFeedforward, HarmonicSettings, HarmonicTuning
-from .parameters import ControllerSettings
+from .parameters import PAPER_T_SIGMA_S, ControllerSettings
 from .supervisor import MachineState, Supervisor, SupervisorOutput, SupervisorSettings
 from .trajectory import SetpointError
 from .vibration import ZONES, VibrationMonitor
@@ -165,6 +167,7 @@ class ControllerSide:
         self._saturated = np.zeros(5, bool)
         self._pending_settings: ControllerSettings | None = None
         self._pending_model: TableModel | None = None
+        self._landing_cache: tuple | None = None
         self.failed_pairs: tuple[int, ...] = ()   # coil pairs the actuators left out
         self._coil_limits(model)
         # a levitating start is checked against the first sample (`_check_levitating_start`)
@@ -181,6 +184,25 @@ class ControllerSide:
                                   else np.asarray(f_hold_q, dtype=float))
 
     # -- state -----------------------------------------------------------------------------------
+    @property
+    def landing_settings(self) -> ControllerSettings:
+        """The settings off the operating point (lifting, landing, fault landing, landed): these
+        with T_sigma at least the paper's 5 ms on every DOF, taken bumplessly when the table
+        leaves levitating / ready and given back when it is there again; the same object as
+        `settings` when T_sigma is 5 ms or more everywhere (the default: nothing switches). A
+        short T_sigma (the margin tuning, `MARGIN_T_SIGMA_S`) is for the operating point; in
+        the contacts and bounces of a landing its stiffer loop and faster disturbance estimate
+        feed more energy into the bounces (`amb landings` with it throughout: touchdowns up to
+        5.6 mm/s, bound 2 mm/s; with this switch 0.7-1.0 mm/s; README "Stability margins per
+        axis and decoupling")."""
+        cached = self._landing_cache
+        if cached is None or cached[0] is not self.settings:
+            t = np.maximum(self.settings.t_sigma, PAPER_T_SIGMA_S)
+            landing = (self.settings if np.array_equal(t, self.settings.t_sigma) else
+                       self.settings.replace(t_sigma_s=tuple(t.tolist())).validated(self.model))
+            cached = self._landing_cache = (self.settings, landing)
+        return cached[1]
+
     @property
     def state(self) -> MachineState:
         return self.supervisor.state
@@ -385,6 +407,10 @@ class ControllerSide:
         if out.controller_reset is not None:
             f_hold, q0 = out.controller_reset
             self.controller.reset(f_hold_q=f_hold, q=q0)
+        # lift-off and landings at no shorter a T_sigma than the paper's (`landing_settings`)
+        wanted = self.settings if out.state in _AIRBORNE else self.landing_settings
+        if self.controller.settings is not wanted:
+            self.controller.apply(wanted)
         if out.controller_enabled and not out.use_landing_currents:
             q_ref, v_ref, f_ref = out.q_ref, out.v_ref, out.f_ref
             if not self.reference_shaping and out.state in _AIRBORNE:
@@ -530,8 +556,8 @@ class ControllerSide:
             self.controller.set_model(model)
             self.supervisor.set_model(model)
             self._coil_limits(model)
-        if self._pending_settings is not None:
-            self.controller.apply(self._pending_settings)
+        if self._pending_settings is not None:  # the controller takes them in `step`, as these
+            # or as their `landing_settings`, after the supervisor's update
             self.settings, self._pending_settings = self._pending_settings, None
             self.harmonic.set_loop(self.model, self.settings)
         elif model_changed:
