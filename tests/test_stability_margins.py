@@ -116,3 +116,26 @@ def test_decoupling_lowers_every_coupling(model):
     reduction = peaks["cascade"][off] - peaks["decoupled"][off]
     assert np.all(np.isfinite(reduction))
     assert reduction.min() > (10.0 if model.name == "RTP1" else 7.0), np.round(reduction, 1)
+
+
+def test_margin_tuning_lifts_off_and_lands_at_the_papers_t_sigma():
+    """ControllerSide.landing_settings: with MARGIN_T_SIGMA_S the controller runs T_sigma >= 5 ms
+    off the operating point (bumpless switch) and the margin tuning at it; the requested landing
+    touches down below the 2 mm/s bound (with the margin tuning throughout `amb landings` saw up
+    to 5.6 mm/s on RTP1, seeds 0-2)."""
+    from amb_controller.composition import ControllerSide
+    from amb_loop.operation import run_lift_and_land
+    from amb_plant_sim.plant import PlantOptions
+    model = load_table(CONFIG / "rtp1.yaml")
+    side = ControllerSide(model, ControllerSettings(t_sigma_s=MARGIN_T_SIGMA_S))
+    assert side.controller.settings.t_sigma_s == MARGIN_T_SIGMA_S   # not stepped yet
+    np.testing.assert_array_equal(side.landing_settings.t_sigma, 5e-3)
+    paper = ControllerSide(model, ControllerSettings(t_sigma_s=5e-3))
+    assert paper.landing_settings is paper.settings     # nothing switches at the paper's 5 ms
+    for seed in range(2):
+        result = run_lift_and_land(CONFIG / "rtp1.yaml",
+                                   controller_settings=ControllerSettings(
+                                       t_sigma_s=MARGIN_T_SIGMA_S),
+                                   plant_options=PlantOptions(seed=seed))
+        assert result.summary["final_state"] == "landed", result.summary
+        assert result.summary["touchdown_speed_m_s"] < 2e-3, (seed, result.summary)
