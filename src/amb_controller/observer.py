@@ -181,7 +181,7 @@ class ObserverTuning:
         above; T_floor 2.7 ms: at most x 11.8), the plain
         disturbance_accel in the sliding mode. Measured (README, issue 12): at T_sigma (5, 5, 3,
         2.7, 2.7) ms the random walk (20, 20, 154, 235, 235) takes the tilts' sensitivity peak
-        from 10.1-10.9 dB (fixed 20) to 8.0-8.3 dB."""
+        from 10.1-10.9 dB (fixed 20) to at most 8.3 dB (four seeds, both tables)."""
         base = np.broadcast_to(np.asarray(self.disturbance_accel, dtype=float), (N_DOF,))
         if mode != "sliding_mode" and self.disturbance_t_sigma_exponent:
             t = np.broadcast_to(np.asarray(t_sigma_s, dtype=float), (N_DOF,))
