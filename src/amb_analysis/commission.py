@@ -177,9 +177,15 @@ def _binary_force(model: TableModel, axes, shares, n_per_axis: int, rng) -> np.n
 
 
 def _play(loop: ClosedLoop, f_inject: np.ndarray):
+    """The excitation (n, 5) through the controller's own input (`ControllerSide.set_excitation`,
+    what controller/excitation does in the graph), one value per sample."""
     k0 = loop.k
+    side = loop.side
+    side.set_commissioning(True)
     for row in f_inject:
-        loop.step(f_inject=row)
+        side.set_excitation(row)
+        loop.step()
+    side.set_commissioning(False)
     return loop.record().since(k0)
 
 

@@ -23,6 +23,7 @@ from amb_msgs_py import (
     CURRENT_REF,
     CURRENTS,
     DISTURBANCE,
+    EXCITATION,
     GAPS,
     HEADER_SIZE,
     MACHINE_STATE,
@@ -55,6 +56,10 @@ TOPICS = (
      "every `harmonic.silence_s` (e.g. 20 Hz) and on a change: the harmonic feed-forward "
      "cancels the periodic cutting force at the spindle and tooth-passing harmonics; speed 0 "
      "or silence: it fades out over `harmonic.fade_s`"),
+    ("controller/excitation", EXCITATION, "`amb commission`", "controller", "every sample "
+     "while exciting, accepted only with `commissioning` on and the table levitating or ready, "
+     "each component within `max_excitation_fraction` of the force limit: added to the "
+     "controller's output for at most 4 samples (silence: no excitation)"),
     ("controller/machine_state", MACHINE_STATE, "controller", "CNC", "on change "
      "(latched)"),
     ("sensors/health", SENSOR_HEALTH, "sensors", "controller, CNC", (

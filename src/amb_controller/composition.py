@@ -11,11 +11,18 @@ loop (`amb_loop`) runs per sample, so the two cannot drift apart. Per sample k (
     F   = out.force_scale * controller.update(q, q_ref, v_ref, f_ref)   (if enabled)
           + out.f_feedforward                                           (while landing)
           + harmonic.update(q - q_ref)          (levitating / ready, the spindle turning)
+          + f_excitation                        (commissioning, levitating / ready)
     vibration.push(q)
 
 A degraded table (`set_degraded`: a sensor or a coil pair left out) stays or becomes ready only while the
 vibration monitor's worst zone is within `degraded_ready_zone`; otherwise the supervisor holds
 it at levitating (`Supervisor.ready_blocked`) with the reason.
+
+While commissioning is enabled (`set_commissioning`) and the table levitates, an excitation
+(`set_excitation`: a generalised force offset F_q, at most `max_excitation_fraction` of the force
+limit per DOF) is added to the output from the next sample for `EXCITATION_HOLD_SAMPLES` samples
+unless a newer one replaces it: a silent excitation topic is no excitation. It is what the coils
+then carry, so the published command includes it (`amb commission` fits on the command).
 
 Inputs that arrive between samples (operator requests, CNC targets, parameter changes) take
 effect at the next sample; each is written to `input_log` as ``(seq, kind, value)`` with the
@@ -49,12 +56,21 @@ from .trajectory import SetpointError
 from .vibration import ZONES, VibrationMonitor
 from .workpiece import WorkpieceEstimator, payload_cog_m, payload_inertia_kgm2
 
-__all__ = ["INITIAL_STATES", "ControllerSide", "SampleOutcome"]
+__all__ = ["EXCITATION_HOLD_SAMPLES", "INITIAL_STATES", "ControllerSide", "ExcitationError",
+           "SampleOutcome"]
 
 INITIAL_STATES = ("levitating", "landed")
 _DOF = ("dx", "dy", "dz", "phi_x", "phi_y")
 INPUT_LOG_LENGTH = 20_000
 _AIRBORNE = (MachineState.LEVITATING, MachineState.READY)
+#: samples an excitation acts for, from the one after it arrived, unless another replaces it
+#: (2 ms: in realtime a message a sample late does not drop the excitation for a sample; a
+#: commissioning tool that stops publishing stops the excitation within 2 ms)
+EXCITATION_HOLD_SAMPLES = 4
+
+
+class ExcitationError(ValueError):
+    """An excitation the controller does not take; the message says why."""
 
 
 class SampleOutcome(NamedTuple):
@@ -123,6 +139,10 @@ class ControllerSide:
     workpiece_estimation : bool
         Estimate the workpiece from the holding force while ready and take it as the model
         (`set_workpiece_estimation`, `amb_controller.workpiece`).
+    commissioning : bool
+        Excitations at the output are accepted (`set_excitation`, `set_commissioning`).
+    max_excitation_fraction : float
+        Largest excitation per DOF as a share of the table's force limit (0, 0.5].
     """
 
     def __init__(self, model: TableModel, settings: ControllerSettings | None = None,
@@ -132,13 +152,17 @@ class ControllerSide:
                  sample_time_s: float | None = None, f_hold_q=None, trips: bool = True,
                  degraded_ready_zone: str = "A",
                  harmonic_settings: HarmonicSettings | None = None,
-                 harmonic_deferred: bool = False, workpiece_estimation: bool = False):
+                 harmonic_deferred: bool = False, workpiece_estimation: bool = False,
+                 commissioning: bool = False, max_excitation_fraction: float = 0.2):
         if initial_state not in INITIAL_STATES:
             raise ValueError(f"initial_state: expected one of {', '.join(INITIAL_STATES)}, "
                              f"got {initial_state!r}")
         if degraded_ready_zone not in ZONES:
             raise ValueError(f"degraded_ready_zone: expected one of {', '.join(ZONES)}, got "
                              f"{degraded_ready_zone!r}")
+        if not 0.0 < float(max_excitation_fraction) <= 0.5:
+            raise ValueError(f"max_excitation_fraction: expected within (0, 0.5], got "
+                             f"{max_excitation_fraction!r}")
         if int(max_missed_samples) < 1:
             raise ValueError(f"max_missed_samples: expected >= 1, got {max_missed_samples!r}")
         self.model = model
@@ -173,6 +197,9 @@ class ControllerSide:
         #: the workpiece estimates taken as the model: (seq, PayloadEstimate)
         self.workpiece_updates: list = []
         self.set_workpiece_estimation(workpiece_estimation)
+        self.commissioning = bool(commissioning)
+        self.max_excitation_fraction = float(max_excitation_fraction)
+        self._excitation: tuple[int, np.ndarray] | None = None   # (first seq past it, F_q)
         if initial_state == "levitating":
             # In equilibrium at the operating point: the coils hold what the permanent magnets
             # do not (the rotor's cog moment), so the first samples do not let it tilt.
@@ -266,6 +293,39 @@ class ControllerSide:
         self.estimator = WorkpieceEstimator(self.model) if enabled else None
         self._log("workpiece_estimation", bool(enabled))
 
+    def set_commissioning(self, enabled: bool) -> None:
+        """Excitations accepted (True) or not; either way a running one ends."""
+        self._excitation = None
+        if bool(enabled) != self.commissioning:
+            self.commissioning = bool(enabled)
+            self._log("commissioning", self.commissioning)
+
+    def set_excitation(self, force_q) -> None:
+        """A generalised force offset F_q (5,) (N, N m) added to the output from the next sample
+        for `EXCITATION_HOLD_SAMPLES` samples (or until the next one); raises `ExcitationError`
+        with the reason if commissioning is off, the table does not levitate, or a component
+        exceeds `max_excitation_fraction` of the force limit (nothing changes then)."""
+        force = np.array(force_q, dtype=float).reshape(-1)
+        if force.shape != (5,) or not np.all(np.isfinite(force)):
+            raise ExcitationError(f"excitation: expected 5 finite values, got {force_q!r}")
+        if not self.commissioning:
+            raise ExcitationError("excitation refused: commissioning is off (set the "
+                                  "controller parameter commissioning to true first)")
+        state = self.supervisor.state
+        if state not in _AIRBORNE:
+            raise ExcitationError(f"excitation refused: the table is {state.value}, not "
+                                  "levitating or ready")
+        limit = self.max_excitation_fraction * np.asarray(self.model.force_limit_q, dtype=float)
+        over = np.abs(force) > limit
+        if np.any(over):
+            j = int(np.argmax(np.abs(force) / limit))
+            raise ExcitationError(
+                f"excitation refused: {_DOF[j]} {force[j]:.4g} beyond max_excitation_fraction "
+                f"{self.max_excitation_fraction:g} of the force limit ({limit[j]:.4g} "
+                f"{'N' if j < 3 else 'N m'})")
+        self._excitation = (self.next_seq + EXCITATION_HOLD_SAMPLES, force)
+        self._log("excitation", force.copy())
+
     def set_reference_shaping(self, enabled: bool) -> None:
         if bool(enabled) != self.reference_shaping:
             self.reference_shaping = bool(enabled)
@@ -329,6 +389,10 @@ class ControllerSide:
             self.install_harmonic(value)
         elif kind == "coil_failures":
             self.set_coil_failures(value)
+        elif kind == "commissioning":
+            self.set_commissioning(value)
+        elif kind == "excitation":
+            self.set_excitation(value)
         else:
             raise ValueError(f"replay: unknown input kind {kind!r}")
 
@@ -398,11 +462,14 @@ class ControllerSide:
             if out.f_feedforward is not None:  # landing: the static force outside the controller
                 command = command + out.f_feedforward
             command = self._add_harmonic(out.state, q, command)
+            if self._excitation is not None:
+                command = self._add_excitation(int(seq), out, command)
             saturated = self.controller.saturated
             coil = self._coil_saturated(command, q)
             self._saturated = saturated if coil is None else saturated | coil
         else:
             command = np.zeros(5)
+            self._excitation = None
             self._saturated = np.zeros(5, bool)
             self.q_ref = out.q_ref
             self.harmonic.stop()
@@ -447,6 +514,15 @@ class ControllerSide:
             return command
         f_ff = self.harmonic.update(np.subtract(q, self.q_ref))
         return command if f_ff is None else command + f_ff
+    def _add_excitation(self, seq: int, out: SupervisorOutput, command) -> np.ndarray:
+        """The commissioning excitation while it lasts and the table levitates (not while the
+        supervisor lands it: the landing feed-forward)."""
+        until, force = self._excitation
+        if seq >= until or out.state not in _AIRBORNE or out.f_feedforward is not None:
+            self._excitation = None
+            return command
+        return command + force
+
     # -- workpiece estimation -----------------------------------------------------------------------
     def _estimate_workpiece(self, seq: int, command, q, out: SupervisorOutput) -> str:
         """Samples at rest (ready, no landing feed-forward) into the holding-force mean; an estimate

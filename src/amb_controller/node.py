@@ -27,7 +27,7 @@ from rclpy.parameter import Parameter
 from std_msgs.msg import Float64MultiArray
 from std_srvs.srv import Trigger
 
-from amb_controller.composition import INITIAL_STATES, ControllerSide
+from amb_controller.composition import INITIAL_STATES, ControllerSide, ExcitationError
 from amb_controller.harmonic import (
     HARMONIC_PARAMETERS,
     HarmonicSettings,
@@ -58,6 +58,7 @@ from amb_msgs_py import (
     COIL_HEALTH,
     COMMAND,
     DOF,
+    EXCITATION,
     FORCE,
     MACHINE_STATE,
     MACHINE_STATES,
@@ -103,6 +104,12 @@ NODE_PARAMETERS = (
               "(mass scaling, decoupling mass matrix (32)) when it differs from the announced one "
               "by more than 1 % of the rated payload or 2 mm; published on "
               "controller/workpiece_estimate", default=False, read_only=False),
+    ParamSpec("commissioning", "bool", "", "accept controller/excitation: generalised force "
+              "offsets added to the output while the table levitates (`amb commission`); "
+              "false: every excitation is refused", default=False, read_only=False),
+    ParamSpec("max_excitation_fraction", "double", "1", "controller/excitation is refused "
+              "where a component exceeds this share of the table's force limit in that DOF",
+              default=0.2, min=0.001, max=0.5),
     ParamSpec("vibration_window_s", "double", "s", "sliding window of the vibration RMS and peak",
               default=0.2, min=0.001, max=60.0),
     ParamSpec("initial_state", "string", "", "levitating: start levitating at the operating "
@@ -168,7 +175,9 @@ class ControllerNode(params.RefusalsLogged, Node):
             harmonic_settings=HarmonicSettings.from_parameters(harmonic),
             # realtime: no sample may wait for a retune (tens to hundreds of ms)
             harmonic_deferred=not self.get_parameter("use_sim_time").value,
-            workpiece_estimation=bool(values["workpiece_estimation"]))
+            workpiece_estimation=bool(values["workpiece_estimation"]),
+            commissioning=bool(values["commissioning"]),
+            max_excitation_fraction=float(values["max_excitation_fraction"]))
         self._state_decimation = int(values["state_decimation"])
         self._vibration_decimation = int(values["vibration_decimation"])
         self._recorder = FaultRecorder(values["record_dir"], model.sample_time_s,
@@ -198,6 +207,9 @@ class ControllerNode(params.RefusalsLogged, Node):
         self.create_subscription(Float64MultiArray, "sensors/health", self._on_sensor_health,
                                  LATCHED_QOS, callback_group=group, raw=True)
         self.create_subscription(Float64MultiArray, "controller/spindle", self._on_spindle,
+                                 CONTROL_QOS, callback_group=group, raw=True)
+        # commissioning: on the fast path, taken at the sample after it arrived
+        self.create_subscription(Float64MultiArray, "controller/excitation", self._on_excitation,
                                  CONTROL_QOS, callback_group=group, raw=True)
         # the actuators' coil-fault detection: allocate as they do; land (controlled) when the
         # other pairs cannot hold the table
@@ -425,6 +437,12 @@ class ControllerNode(params.RefusalsLogged, Node):
         except (LayoutError, SpindleError) as err:
             self._refuse("spindle", err)
 
+    def _on_excitation(self, msg: bytes) -> None:
+        try:
+            self._side.set_excitation(EXCITATION.unpack_serialized(msg).values)
+        except (LayoutError, ExcitationError) as err:
+            self._refuse("excitation", err)
+
     def _on_workpiece(self, msg: bytes) -> None:
         try:
             w = WORKPIECE.unpack_serialized(msg).values
@@ -505,6 +523,8 @@ class ControllerNode(params.RefusalsLogged, Node):
                 self._side.set_reference_shaping(bool(p.value))
             elif p.name == "workpiece_estimation":
                 self._side.set_workpiece_estimation(bool(p.value))
+            elif p.name == "commissioning":
+                self._side.set_commissioning(bool(p.value))
         if names & set(_WORKPIECE_NAMES):
             self._side.set_model(self._candidate_model(parameters))
         if names & _CONTROLLER_NAMES:

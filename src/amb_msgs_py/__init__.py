@@ -10,6 +10,7 @@ from amb_msgs_py.layouts import (  # noqa: F401
     CURRENTS,
     DISTURBANCE,
     DOF,
+    EXCITATION,
     FORCE,
     GAPS,
     HEADER_SIZE,

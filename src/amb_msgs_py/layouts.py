@@ -219,6 +219,9 @@ TRUTH = TopicLayout("truth", _per(DOF, DOF_UNITS) + _per(DOF, VELOCITY_UNITS, "v
                     + _per(ACTUATORS, "A", "i_"))
 # User / CNC -> plant simulator: external generalised disturbance force (machining).
 DISTURBANCE = TopicLayout("disturbance", _per(FORCE, FORCE_UNITS))
+# Commissioning -> controller: generalised force offsets added to the controller's output (the
+# current steps and multisines of `amb commission`), only while commissioning is enabled.
+EXCITATION = TopicLayout("excitation", _per(FORCE, FORCE_UNITS, "exc_"))
 # Sensors -> controller, actuators: q = J_SB x_s (2) and its backward-difference velocity.
 POSITION = TopicLayout("position", _per(DOF, DOF_UNITS) + _per(DOF, VELOCITY_UNITS, "v_"))
 # User / CNC -> controller: position and tilt setpoints.
@@ -275,6 +278,6 @@ WORKPIECE = TopicLayout("workpiece", (
 # teeth), published while the spindle turns (the harmonic feed-forward fades out without it).
 SPINDLE = TopicLayout("spindle", (("speed", "rpm"), ("teeth", "1=cutting edges per revolution")))
 
-ALL_LAYOUTS = (GAPS, TRUTH, DISTURBANCE, POSITION, REFERENCE, COMMAND, CURRENT_REF, STATE,
-               MACHINE_STATE, VIBRATION, WORKPIECE, SENSOR_HEALTH, SPINDLE, CURRENTS,
+ALL_LAYOUTS = (GAPS, TRUTH, DISTURBANCE, EXCITATION, POSITION, REFERENCE, COMMAND, CURRENT_REF,
+               STATE, MACHINE_STATE, VIBRATION, WORKPIECE, SENSOR_HEALTH, SPINDLE, CURRENTS,
                COIL_HEALTH)
