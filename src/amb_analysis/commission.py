@@ -48,9 +48,20 @@ from amb_plant_sim.plant import PlantOptions
 from .frf import ISO_14839_3_ZONE_LIMITS, Multisine, SensitivityPeak, iso14839_zone
 from .offline import AXES, sensitivity_frf, sensitivity_peaks
 
-__all__ = ["ZONES", "CommissionReport", "Identification", "commission", "identify", "pair_force_law_a",
-           "real_table",
-           "write_outputs"]
+__all__ = [
+    "ZONES",
+    "CommissionReport",
+    "Identification",
+    "LoopTable",
+    "commission",
+    "identified_model",
+    "identify",
+    "identify_on",
+    "pair_force_law_a",
+    "real_table",
+    "tune",
+    "write_outputs",
+]
 
 ZONES = tuple(zone for zone, _ in ISO_14839_3_ZONE_LIMITS) + ("D",)
 #: T_sigma scan (s) of step 3 (from the admissible bound up)
@@ -197,7 +208,7 @@ def _rest(loop: ClosedLoop, duration_s: float):
     return record.f_q.mean(axis=0), record.q_meas.mean(axis=0)
 
 
-def _lift(loop: ClosedLoop, timeout_s: float = 3.0) -> None:
+def _lift(loop: ClosedLoop, settle_s: float, timeout_s: float = 3.0) -> None:
     ok, message = loop.request("levitate")
     if not ok:
         raise RuntimeError(f"commission: lift-off refused: {message}")
@@ -206,7 +217,28 @@ def _lift(loop: ClosedLoop, timeout_s: float = 3.0) -> None:
         raise RuntimeError(f"commission: the table did not reach ready within {timeout_s} s "
                            f"(state {loop.state.value})")
     loop.side.set_reference_shaping(False)
-    loop.run(SETTLE_S)     # the integrators settle on the holding force
+    loop.run(settle_s)     # the integrators settle on the holding force
+
+
+class LoopTable:
+    """The table the procedure works on, offline: a `ClosedLoop` from landed with `plant_model`
+    as the real table. `lift`, `rest` (mean command and pose) and `play` (an excitation through
+    the controller's input; returns what the controller side saw: q_meas, f_q (n, 5)) are what
+    the procedure needs of a table (`amb_analysis.commission_graph.GraphTable` in the graph)."""
+
+    def __init__(self, base: TableModel, plant_model: TableModel, seed: int):
+        self.loop = ClosedLoop(base, plant_model=plant_model,
+                               plant_options=PlantOptions(seed=seed), initial_state="landed")
+
+    def lift(self, settle_s: float) -> None:
+        _lift(self.loop, settle_s)
+
+    def rest(self, duration_s: float):
+        return _rest(self.loop, duration_s)
+
+    def play(self, f_inject: np.ndarray):
+        record = _play(self.loop, f_inject)
+        return record.q_meas, record.f_q
 
 
 class Identification(NamedTuple):
@@ -227,41 +259,51 @@ class Identification(NamedTuple):
 
 def identify(model: TableModel, real: TableModel, *, real_empty: TableModel | None = None,
              seed: int = 0, progress=None) -> Identification:
-    """Steps 1 and 2 of the module docstring (parameters as `commission`)."""
-    say = progress or (lambda text: None)
-    rng = np.random.default_rng(1000 + seed)
+    """Steps 1 and 2 of the module docstring on the offline loop (parameters as `commission`)."""
     base = TableModel(model.config)
     empty = real_empty or TableModel(real.config)
+    return identify_on(base, LoopTable(base, empty, seed),
+                       lambda: LoopTable(base, real, seed + 1), seed=seed, progress=progress)
+
+
+def identify_on(base: TableModel, empty, loaded, *, seed: int = 0,
+                progress=None) -> Identification:
+    """Steps 1 and 2 on tables that offer `lift`, `rest` and `play` (`LoopTable`): `empty` the
+    table without the workpiece, `loaded` a callable that returns it with the workpiece on
+    (called after step 1), or None (no workpiece step)."""
+    say = progress or (lambda text: None)
+    rng = np.random.default_rng(1000 + seed)
     notes = []
     # 1. the empty table: current gain and stiffness per axis, its holding force
     say("table: levitating empty, force steps per axis")
-    loop = ClosedLoop(base, plant_model=empty, plant_options=PlantOptions(seed=seed),
-                      initial_state="landed")
-    _lift(loop)
-    f_empty, q_empty = _rest(loop, 0.25)
-    record = _play(loop, _binary_force(base, range(5), TABLE_EXCITATION, EXCITATION_SAMPLES, rng))
-    fit = fit_gain_and_stiffness(base, record.q_meas, record.f_q)
+    empty.lift(SETTLE_S)
+    f_empty, q_empty = empty.rest(0.25)
+    q_meas, f_q = empty.play(_binary_force(base, range(5), TABLE_EXCITATION, EXCITATION_SAMPLES,
+                                           rng))
+    fit = fit_gain_and_stiffness(base, q_meas, f_q)
     k_i = fit.gain_ratio * np.asarray(base.k_i_q)
     k_s = np.diag(fit.stiffness_q).copy()
+    inertia = np.asarray(base.inertia_kgm2, dtype=float)
+    if loaded is None:
+        notes.append("no workpiece step: the table as it is was identified")
+        return Identification(base, fit, k_i, k_s, 0.0, np.zeros(3), np.zeros(3), inertia,
+                              tuple(notes))
 
     # 2. the workpiece: mass and cog from the holding force, the height from an excitation
     say("workpiece: lift-off, holding force, lateral and tilt excitation")
-    loop = ClosedLoop(base, plant_model=real, plant_options=PlantOptions(seed=seed + 1),
-                      initial_state="landed")
-    _lift(loop)
-    f_hold, q_hold = _rest(loop, 0.5)
+    table = loaded()
+    table.lift(SETTLE_S)
+    f_hold, q_hold = table.rest(0.5)
     # relative to the empty table's holding force: the magnets' own force cancels
     payload = payload_from_holding_force(base, f_hold, q_hold, gain_ratio=fit.gain_ratio,
                                          empty=(f_empty, q_empty))
     mass, cog = payload.mass_kg, payload.cog_m.copy()
-    inertia = np.asarray(base.inertia_kgm2, dtype=float)
     if mass > 0.01 * base.max_payload_kg:
         total = base.mass_kg + mass
         r_xy = (base.mass_kg * np.asarray(base.r_bc_m[:2]) + mass * cog[:2]) / total
-        record = _play(loop, _binary_force(base, (0, 1, 3, 4), BODY_EXCITATION, BODY_SAMPLES,
-                                           rng))
-        body = fit_cog_height(base, record.q_meas, record.f_q, fit, total, r_xy,
-                              tau_s=BODY_TAU_S)
+        q_meas, f_q = table.play(_binary_force(base, (0, 1, 3, 4), BODY_EXCITATION,
+                                               BODY_SAMPLES, rng))
+        body = fit_cog_height(base, q_meas, f_q, fit, total, r_xy, tau_s=BODY_TAU_S)
         cog[2] = (total * body.r_z_m - base.mass_kg * float(base.r_bc_m[2])) / mass
         inertia = body.inertia_kgm2
         # the workpiece's own (J_x, J_y, J_xy) about its cog: the body's less the rotor's and
@@ -294,21 +336,36 @@ def commission(model: TableModel, real: TableModel, *, real_empty: TableModel | 
     """
     if target_zone not in ZONES:
         raise ValueError(f"target_zone: expected one of {', '.join(ZONES)}, got {target_zone!r}")
-    say = progress or (lambda text: None)
     found = identify(model, real, real_empty=real_empty, seed=seed, progress=progress)
-    base, fit, notes = found.base, found.fit, list(found.notes)
-    k_i, k_s, mass, cog, inertia = found.k_i_q, found.k_s_q, found.mass_kg, found.cog_m, \
-        found.inertia_about_b_kgm2
-    # the model the written file gives the nodes: the identified force law, the workpiece
-    identified = TableModel(base.config.replace(
-        {"table.actuators.force_law_a": pair_force_law_a(base, fit.gain_ratio).tolist()}))
-    known = (identified.with_payload(mass, cog, found.inertia_kgm2) if mass > 0.0
-             else identified)
-
-    # 3. sensitivity per axis over a T_sigma scan, then the chosen per-axis tuning
-    excitation = Multisine.log_spaced(base.sample_time_s, sensitivity_period_s, 4.0, 150.0, 24,
-                                      amplitude=0.02 * np.asarray(base.clearance_q_m),
+    known = identified_model(found)
+    excitation = Multisine.log_spaced(found.base.sample_time_s, sensitivity_period_s, 4.0, 150.0,
+                                      24, amplitude=0.02 * np.asarray(found.base.clearance_q_m),
                                       n_inputs=5, simultaneous=True)
+    return tune(found, lambda t_sigma, i: _sensitivity(known, real, mode, t_sigma, excitation,
+                                                       seed + i),
+                mode=mode, target_zone=target_zone, t_sigma_scan_s=t_sigma_scan_s,
+                progress=progress)
+
+
+def identified_model(found: Identification) -> TableModel:
+    """The model the written file gives the nodes: the identified force law, the workpiece."""
+    base = found.base
+    identified = TableModel(base.config.replace(
+        {"table.actuators.force_law_a": pair_force_law_a(base, found.fit.gain_ratio).tolist()}))
+    return (identified.with_payload(found.mass_kg, found.cog_m, found.inertia_kgm2)
+            if found.mass_kg > 0.0 else identified)
+
+
+def tune(found: Identification, measure, *, mode: str, target_zone: str = "A",
+         t_sigma_scan_s=T_SIGMA_SCAN_S, progress=None, notes=()) -> CommissionReport:
+    """Step 3: `measure(t_sigma, i)` -> ({axis: SensitivityPeak}, (freq, |S|)) the sensitivity
+    with T_sigma (one value or five) and noise run i; the scan, the choice per axis, the chosen
+    tuning measured `VERIFY_SEEDS` times; the report of steps 1-3."""
+    if target_zone not in ZONES:
+        raise ValueError(f"target_zone: expected one of {', '.join(ZONES)}, got {target_zone!r}")
+    say = progress or (lambda text: None)
+    base, fit = found.base, found.fit
+    notes = list(found.notes) + list(notes)
     bound = t_sigma_min_s(base)
     scan, freqs, curves = {}, {}, {}
     for t_sigma in t_sigma_scan_s:
@@ -317,7 +374,7 @@ def commission(model: TableModel, real: TableModel, *, real_empty: TableModel | 
                          "not scanned")
             continue
         say(f"sensitivity at T_sigma = {t_sigma * 1e3:g} ms")
-        peaks, curve = _sensitivity(known, real, mode, t_sigma, excitation, seed)
+        peaks, curve = measure(t_sigma, 0)
         scan[t_sigma] = {a: p.peak_db for a, p in peaks.items()}
         freqs[t_sigma] = {a: p.frequency_hz for a, p in peaks.items()}
         curves[f"{t_sigma * 1e3:g} ms"] = curve
@@ -325,8 +382,7 @@ def commission(model: TableModel, real: TableModel, *, real_empty: TableModel | 
         raise ValueError("t_sigma_scan_s: no value at or above the bound")
     chosen = np.array([_choose(scan, axis, target_zone) for axis in AXES])
     say(f"sensitivity with the chosen per-axis T_sigma ({VERIFY_SEEDS} noise seeds)")
-    runs = [_sensitivity(known, real, mode, tuple(chosen.tolist()), excitation, seed + i)
-            for i in range(VERIFY_SEEDS)]
+    runs = [measure(tuple(chosen.tolist()), i) for i in range(VERIFY_SEEDS)]
     curves["chosen"] = runs[0][1]
     # per axis the worst of the seeds, its zone with the allowance for the measurement's spread
     chosen_peaks = {}
@@ -335,10 +391,10 @@ def commission(model: TableModel, real: TableModel, *, real_empty: TableModel | 
         chosen_peaks[axis] = SensitivityPeak(worst.peak, worst.peak_db, worst.frequency_hz,
                                              iso14839_zone(worst.peak * ZONE_ALLOWANCE))
     report = CommissionReport(
-        table=base.name, gain_ratio=fit.gain_ratio, k_i_q=k_i, k_s_q=k_s,
-        fit_residual=fit.residual, mass_kg=float(mass), cog_m=cog,
+        table=base.name, gain_ratio=fit.gain_ratio, k_i_q=found.k_i_q, k_s_q=found.k_s_q,
+        fit_residual=fit.residual, mass_kg=float(found.mass_kg), cog_m=found.cog_m,
         inertia_kgm2=found.inertia_kgm2,
-        inertia_about_b_kgm2=np.asarray(inertia, dtype=float), scan=scan,
+        inertia_about_b_kgm2=np.asarray(found.inertia_about_b_kgm2, dtype=float), scan=scan,
         scan_frequency_hz=freqs, chosen_t_sigma_s=chosen, chosen_peaks=chosen_peaks,
         target_zone=target_zone, mode=mode, model_a=np.asarray(base.a, dtype=float),
         notes=notes, curves=curves)
