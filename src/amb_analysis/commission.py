@@ -516,6 +516,19 @@ def add_commission_parser(subparsers) -> None:
                    metavar=("KG", "X", "Y", "Z"),
                    help="the simulated real table carries this workpiece (hidden from the "
                         "procedure): mass and cog relative to B")
+    p.add_argument("--graph", action="store_true",
+                   help="against the running graph (amb run) in --namespace instead of the "
+                        "offline loop: excitation through controller/excitation, q and F_q from "
+                        "sensors/position and controller/command; --config is the table config "
+                        "the graph runs")
+    p.add_argument("--namespace", default="amb", help="--graph: the graph's namespace")
+    p.add_argument("--sim-workpiece", type=float, nargs=4, default=None,
+                   metavar=("KG", "X", "Y", "Z"),
+                   help="--graph on the simulator: after step 1 the table lands, this workpiece "
+                        "is put on it (plant_sim/workpiece) and it lifts off again; without it "
+                        "only the table as it is is identified (no workpiece step)")
+    p.add_argument("--timeout", type=float, default=120.0, metavar="S",
+                   help="--graph: wall time any one step may take")
     p.set_defaults(func=_run_commission)
 
 
@@ -525,19 +538,55 @@ def _run_commission(args) -> int:
     from amb_loop.sim import load_model
 
     model = load_model(args.config)
-    workpiece = None
-    if args.real_workpiece:
-        mass, *cog = args.real_workpiece
-        workpiece = (mass, tuple(cog), (0.0, 0.0, 0.0))
-    real = real_table(args.config, args.real_force_law_gain, workpiece)
     scan = T_SIGMA_SCAN_S if args.t_sigma_scan is None else tuple(
         t * 1e-3 for t in args.t_sigma_scan)
-    report = commission(model, real, mode=args.mode, target_zone=args.target_zone,
-                        seed=args.seed, t_sigma_scan_s=scan,
-                        progress=lambda text: print(f"[commission] {text}", file=sys.stderr))
+    progress = lambda text: print(f"[commission] {text}", file=sys.stderr)
+    if args.graph:
+        if args.real_workpiece or args.real_force_law_gain != 1.0:
+            print("amb commission: --real-* simulate a table offline; with --graph the table is "
+                  "the graph's", file=sys.stderr)
+            return 2
+        report = _commission_graph(args, model, scan, progress)
+    else:
+        if args.sim_workpiece:
+            print("amb commission: --sim-workpiece needs --graph", file=sys.stderr)
+            return 2
+        report = _commission_offline(args, model, scan, progress)
     files = write_outputs(report, args.outdir, str(config_path(args.config)))
     data = report.to_dict()
     data["files"] = files
     json.dump(data, sys.stdout, indent=2)
     sys.stdout.write("\n")
     return 0 if report.target_met else 1
+
+
+def _commission_graph(args, model, scan, progress) -> CommissionReport:
+    import rclpy
+
+    from .commission_graph import CommissionSession, commission_graph
+
+    context = rclpy.Context()
+    rclpy.init(context=context)
+    session = CommissionSession(context, args.namespace, timeout_s=args.timeout,
+                                sample_time_s=model.sample_time_s)
+    try:
+        load = None
+        if args.sim_workpiece:
+            mass, *cog = args.sim_workpiece
+            load = lambda: session.put_workpiece(mass, cog)
+        return commission_graph(session, model, load_workpiece=load, mode=args.mode,
+                                target_zone=args.target_zone, seed=args.seed,
+                                t_sigma_scan_s=scan, progress=progress)
+    finally:
+        session.close()
+        rclpy.try_shutdown(context=context)
+
+
+def _commission_offline(args, model, scan, progress) -> CommissionReport:
+    workpiece = None
+    if args.real_workpiece:
+        mass, *cog = args.real_workpiece
+        workpiece = (mass, tuple(cog), (0.0, 0.0, 0.0))
+    real = real_table(args.config, args.real_force_law_gain, workpiece)
+    return commission(model, real, mode=args.mode, target_zone=args.target_zone,
+                      seed=args.seed, t_sigma_scan_s=scan, progress=progress)
