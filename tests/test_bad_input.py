@@ -26,6 +26,7 @@ SUBSCRIBED = {  # topic -> (QoS, layout label it expects)
     "plant_sim/gaps": CONTROL_QOS, "sensors/position": CONTROL_QOS,
     "controller/command": CONTROL_QOS, "actuators/current_ref": CONTROL_QOS,
     "controller/reference": CONTROL_QOS, "plant_sim/disturbance": CONTROL_QOS,
+    "controller/excitation": CONTROL_QOS,
     "controller/workpiece": LATCHED_QOS, "plant_sim/workpiece": LATCHED_QOS,
     "controller/machine_state": LATCHED_QOS,
 }

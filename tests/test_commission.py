@@ -34,8 +34,8 @@ POINT = real_table("rtp1", GAIN, (*WORKPIECE[:2], (0.0, 0.0, 0.0)))   # what the
 @pytest.mark.parametrize("seed", range(3))
 def test_the_real_table_and_its_workpiece_are_identified(seed):
     """k_i and k_s per axis within 2 % of the real table's (the model's are 3 % off), the mass
-    within 2 %, the centre of gravity within 5 mm in x and y (measured: < 1 mm) and 8 mm in
-    height (measured over seeds 0-7: up to 5.7 mm; the issue's 5 mm is not met on every seed)."""
+    within 2 %, the centre of gravity within 5 mm (measured over seeds 0-7: x, y < 1 mm, the
+    height up to 3.8 mm)."""
     report = identify(MODEL, REAL, seed=seed)
     np.testing.assert_allclose(report.k_i_q, EMPTY.k_i_q, rtol=0.02)
     np.testing.assert_allclose(report.k_s_q, np.diag(EMPTY.stiffness_q), rtol=0.02)
@@ -43,7 +43,7 @@ def test_the_real_table_and_its_workpiece_are_identified(seed):
     assert np.any(np.abs(MODEL.k_i_q / EMPTY.k_i_q - 1.0) > 0.025)
     assert abs(report.mass_kg - WORKPIECE[0]) < 0.02 * WORKPIECE[0]
     error = np.abs(report.cog_m - WORKPIECE[1])
-    assert np.all(error[:2] < 5e-3) and error[2] < 8e-3, report.cog_m
+    assert np.all(error < 5e-3), report.cog_m
     # the workpiece's own inertia (60, 70, 0) kg m^2 about its cog, from the tilt rows
     np.testing.assert_allclose(report.inertia_kgm2, WORKPIECE[2], atol=25.0)
 

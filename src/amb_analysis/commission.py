@@ -72,7 +72,7 @@ TABLE_EXCITATION = (0.1, 0.1, 0.02, 0.02, 0.02)
 #: ... of step 2 (lateral and tilt)
 BODY_EXCITATION = (0.1, 0.1, 0.0, 0.02, 0.02)
 EXCITATION_SAMPLES = 1500   # per DOF (0.75 s)
-BODY_SAMPLES = 6000         # per DOF of step 2 (3 s)
+BODY_SAMPLES = 12000        # per DOF of step 2 (6 s: the cog height within 3.8 mm over seeds 0-7; 3 s: 5.7)
 SWITCH_SAMPLES = 8          # the random binary level holds 4 ms
 BODY_TAU_S = 8e-3          # state-variable filter of the cog height fit (against the noise in x'')
 #: the chosen tuning is measured with this many noise seeds; the zone reported is that of the
