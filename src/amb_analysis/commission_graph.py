@@ -52,7 +52,7 @@ __all__ = ["CommissionSession", "GraphError", "GraphTable", "commission_graph", 
 
 #: peak of the sensitivity multisine per DOF as a share of the force limit (x, y: one radial
 #: sensor each, the noise in their command is the largest)
-SENSITIVITY_AMPLITUDE = (0.06, 0.06, 0.02, 0.02, 0.02)
+SENSITIVITY_AMPLITUDE = (0.1, 0.1, 0.04, 0.04, 0.04)
 #: periods of the sensitivity multisine averaged (after one discarded)
 SENSITIVITY_PERIODS = 4
 #: lines whose |S| is not this far above its noise estimate do not count for the peak
