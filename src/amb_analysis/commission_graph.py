@@ -28,6 +28,7 @@ import numpy as np
 from rcl_interfaces.srv import SetParameters
 from rclpy.node import Node
 from rclpy.parameter import Parameter
+from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
 from std_msgs.msg import Float64MultiArray
 from std_srvs.srv import Trigger
 
@@ -50,6 +51,10 @@ from .offline import AXES
 __all__ = ["CommissionSession", "GraphError", "GraphTable", "commission_graph", "graph_sensitivity",
            "sensitivity_excitation"]
 
+#: the recorded topics: reliable like their publishers, a deep queue (a graph in other processes
+#: runs on while this process takes a burst)
+_RECORD_QOS = QoSProfile(depth=2000, history=HistoryPolicy.KEEP_LAST,
+                         reliability=ReliabilityPolicy.RELIABLE)
 #: peak of the sensitivity multisine per DOF as a share of the force limit (x, y: one radial
 #: sensor each, the noise in their command is the largest)
 SENSITIVITY_AMPLITUDE = (0.1, 0.1, 0.04, 0.04, 0.04)
@@ -107,9 +112,9 @@ class CommissionSession(Node):
         self._workpiece = self.create_publisher(Float64MultiArray, "plant_sim/workpiece",
                                                 LATCHED_QOS)
         self.create_subscription(Float64MultiArray, "sensors/position", self._on_position,
-                                 CONTROL_QOS, callback_group=group, raw=True)
+                                 _RECORD_QOS, callback_group=group, raw=True)
         self.create_subscription(Float64MultiArray, "controller/command", self._on_command,
-                                 CONTROL_QOS, callback_group=group, raw=True)
+                                 _RECORD_QOS, callback_group=group, raw=True)
         self.create_subscription(Float64MultiArray, "controller/machine_state",
                                  self._on_machine_state, LATCHED_QOS, raw=True)
         self._set_parameters = self.create_client(SetParameters, "controller/set_parameters")
