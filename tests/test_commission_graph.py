@@ -26,6 +26,7 @@ from amb_analysis.commission_graph import (
 from amb_analysis.offline import AXES
 from amb_bringup.run import NODE_MODULES, RunOptions, node_class, node_overrides
 from amb_controller.composition import (
+    EXCITATION_AHEAD_SAMPLES,
     EXCITATION_HOLD_SAMPLES,
     ControllerSide,
     ExcitationError,
@@ -103,6 +104,26 @@ def test_an_excitation_adds_to_the_output_for_the_hold_and_no_longer(seed):
     q = np.zeros(5)
     np.testing.assert_allclose(side.step(n + 1, q, q).command,
                                reference.step(n + 1, q, q).command, rtol=0, atol=1e-6)
+
+
+def test_an_excitation_named_for_a_later_sample_acts_then_and_is_logged_there():
+    """Sent ahead (what a tool in another process does), it waits for its sample; one for a
+    sample already passed acts at the next; more than EXCITATION_AHEAD_SAMPLES ahead is refused."""
+    side, reference = _levitating_side(commissioning=True), _levitating_side()
+    force = 0.05 * np.asarray(MODEL.force_limit_q)
+    side.set_excitation(force, seq=3)
+    side.set_excitation(2 * force, seq=0)            # passed: the next sample (1)
+    with pytest.raises(ExcitationError, match="more than 100 samples"):
+        side.set_excitation(force, seq=1 + EXCITATION_AHEAD_SAMPLES + 1)
+    diffs = []
+    for k in range(1, 9):
+        q = np.zeros(5)
+        diffs.append(side.step(k, q, q).command - reference.step(k, q, q).command)
+    atol = 1e-9 * force.max()
+    for k, diff in enumerate(diffs, start=1):
+        expected = 2 * force if k < 3 else force if k < 3 + EXCITATION_HOLD_SAMPLES else 0 * force
+        np.testing.assert_allclose(diff, expected, rtol=1e-9, atol=atol, err_msg=str(k))
+    assert [(k, kind) for k, kind, _ in side.input_log] == [(1, "excitation"), (3, "excitation")]
 
 
 # -- the node: topic, refusals, replay -----------------------------------------------------------

@@ -8,10 +8,9 @@ excitation), the excitation through the controller's own input ``controller/exci
 :class:`CommissionSession` is the procedure's node: it asks the controller to lift off and land
 (its Trigger services), sets its parameters (``commissioning``, ``t_sigma``, ``workpiece.*``),
 plays an excitation sample by sample (on ``controller/command`` of sample k the value for
-sample k + 1, so it is in place when sample k + 1 reaches the controller, as the offline loop
-has it) and records q and F_q per sample. In lockstep the graph's samples line up with the
-offline loop's; in realtime a value may act a sample late, which the fit does not mind (it fits
-on the command the coils got).
+sample k + `EXCITATION_LEAD_SAMPLES`, its header's seq naming that sample: the controller keeps
+it until then, so a message from another process that comes a few samples late still acts at
+its sample, as the offline loop has it) and records q and F_q per sample.
 
 The sensitivity per axis in the graph: a multisine force at the controller output, S_jj =
 F_q,j / F_exc,j (the input sensitivity (I + C P)^-1; ISO 14839-3 injects at the controller
@@ -55,6 +54,9 @@ __all__ = ["CommissionSession", "GraphError", "GraphTable", "commission_graph", 
 #: runs on while this process takes a burst)
 _RECORD_QOS = QoSProfile(depth=2000, history=HistoryPolicy.KEEP_LAST,
                          reliability=ReliabilityPolicy.RELIABLE)
+#: on the command of sample k the excitation for sample k + this goes out (the controller keeps
+#: it until its sample): a message late by up to this less one sample still acts on time
+EXCITATION_LEAD_SAMPLES = 4
 #: peak of the sensitivity multisine per DOF as a share of the force limit (x, y: one radial
 #: sensor each, the noise in their command is the largest)
 SENSITIVITY_AMPLITUDE = (0.1, 0.1, 0.04, 0.04, 0.04)
@@ -137,7 +139,7 @@ class CommissionSession(Node):
         play = self._play
         if play is None:
             return
-        k = sample.seq + 1                      # the value for the next sample
+        k = sample.seq + EXCITATION_LEAD_SAMPLES   # the value for a sample ahead
         if self._k0 is None:
             if self._excitation.get_subscription_count() == 0:
                 return                          # the controller has not matched us yet

@@ -59,7 +59,8 @@ TOPICS = (
     ("controller/excitation", EXCITATION, "`amb commission`", "controller", "every sample "
      "while exciting, accepted only with `commissioning` on and the table levitating or ready, "
      "each component within `max_excitation_fraction` of the force limit: added to the "
-     "controller's output for at most 4 samples (silence: no excitation)"),
+     "controller's output from the sample the header's seq names (or the next, if passed; at "
+     "most 100 ahead) for at most 4 samples (silence: no excitation)"),
     ("controller/machine_state", MACHINE_STATE, "controller", "CNC", "on change "
      "(latched)"),
     ("sensors/health", SENSOR_HEALTH, "sensors", "controller, CNC", (

@@ -20,9 +20,12 @@ it at levitating (`Supervisor.ready_blocked`) with the reason.
 
 While commissioning is enabled (`set_commissioning`) and the table levitates, an excitation
 (`set_excitation`: a generalised force offset F_q, at most `max_excitation_fraction` of the force
-limit per DOF) is added to the output from the next sample for `EXCITATION_HOLD_SAMPLES` samples
-unless a newer one replaces it: a silent excitation topic is no excitation. It is what the coils
-then carry, so the published command includes it (`amb commission` fits on the command).
+limit per DOF) is added to the output from the sample it names (or the next one, if that one
+has passed) for `EXCITATION_HOLD_SAMPLES` samples unless a newer one replaces it: a silent
+excitation topic is no excitation. A tool that sends each value a few samples ahead has it act
+at exactly its sample although its messages come with a jitter (another process, realtime). It
+is what the coils then carry, so the published command includes it (`amb commission` fits on
+the command); the input log has it at the sample it acted at.
 
 Inputs that arrive between samples (operator requests, CNC targets, parameter changes) take
 effect at the next sample; each is written to `input_log` as ``(seq, kind, value)`` with the
@@ -56,14 +59,16 @@ from .trajectory import SetpointError
 from .vibration import ZONES, VibrationMonitor
 from .workpiece import WorkpieceEstimator, payload_cog_m, payload_inertia_kgm2
 
-__all__ = ["EXCITATION_HOLD_SAMPLES", "INITIAL_STATES", "ControllerSide", "ExcitationError",
+__all__ = ["EXCITATION_AHEAD_SAMPLES", "EXCITATION_HOLD_SAMPLES", "INITIAL_STATES", "ControllerSide", "ExcitationError",
            "SampleOutcome"]
 
 INITIAL_STATES = ("levitating", "landed")
 _DOF = ("dx", "dy", "dz", "phi_x", "phi_y")
 INPUT_LOG_LENGTH = 20_000
 _AIRBORNE = (MachineState.LEVITATING, MachineState.READY)
-#: samples an excitation acts for, from the one after it arrived, unless another replaces it
+#: an excitation for a sample further ahead than this is refused
+EXCITATION_AHEAD_SAMPLES = 100
+#: samples an excitation acts for, from the one it names, unless another replaces it
 #: (2 ms: in realtime a message a sample late does not drop the excitation for a sample; a
 #: commissioning tool that stops publishing stops the excitation within 2 ms)
 EXCITATION_HOLD_SAMPLES = 4
@@ -200,6 +205,7 @@ class ControllerSide:
         self.commissioning = bool(commissioning)
         self.max_excitation_fraction = float(max_excitation_fraction)
         self._excitation: tuple[int, np.ndarray] | None = None   # (first seq past it, F_q)
+        self._excitation_ahead: dict[int, np.ndarray] = {}         # seq -> F_q, not yet due
         if initial_state == "levitating":
             # In equilibrium at the operating point: the coils hold what the permanent magnets
             # do not (the rotor's cog moment), so the first samples do not let it tilt.
@@ -296,15 +302,18 @@ class ControllerSide:
     def set_commissioning(self, enabled: bool) -> None:
         """Excitations accepted (True) or not; either way a running one ends."""
         self._excitation = None
+        self._excitation_ahead.clear()
         if bool(enabled) != self.commissioning:
             self.commissioning = bool(enabled)
             self._log("commissioning", self.commissioning)
 
-    def set_excitation(self, force_q) -> None:
-        """A generalised force offset F_q (5,) (N, N m) added to the output from the next sample
-        for `EXCITATION_HOLD_SAMPLES` samples (or until the next one); raises `ExcitationError`
-        with the reason if commissioning is off, the table does not levitate, or a component
-        exceeds `max_excitation_fraction` of the force limit (nothing changes then)."""
+    def set_excitation(self, force_q, seq: int | None = None) -> None:
+        """A generalised force offset F_q (5,) (N, N m) added to the output from sample `seq`
+        (None, or a sample already passed: the next one) for `EXCITATION_HOLD_SAMPLES` samples
+        (or until a later one takes over); raises `ExcitationError` with the reason if
+        commissioning is off, the table does not levitate, a component exceeds
+        `max_excitation_fraction` of the force limit, or `seq` is more than
+        `EXCITATION_AHEAD_SAMPLES` ahead (nothing changes then)."""
         force = np.array(force_q, dtype=float).reshape(-1)
         if force.shape != (5,) or not np.all(np.isfinite(force)):
             raise ExcitationError(f"excitation: expected 5 finite values, got {force_q!r}")
@@ -323,8 +332,25 @@ class ControllerSide:
                 f"excitation refused: {_DOF[j]} {force[j]:.4g} beyond max_excitation_fraction "
                 f"{self.max_excitation_fraction:g} of the force limit ({limit[j]:.4g} "
                 f"{'N' if j < 3 else 'N m'})")
-        self._excitation = (self.next_seq + EXCITATION_HOLD_SAMPLES, force)
-        self._log("excitation", force.copy())
+        start = self.next_seq if seq is None else max(int(seq), self.next_seq)
+        if start > self.next_seq + EXCITATION_AHEAD_SAMPLES:
+            raise ExcitationError(f"excitation refused: for sample {start}, more than "
+                                  f"{EXCITATION_AHEAD_SAMPLES} samples after the next "
+                                  f"({self.next_seq})")
+        self._excitation_ahead[start] = force
+
+    def _take_excitation(self, seq: int) -> None:
+        """The excitation due at sample `seq` becomes the one that acts (logged at `seq`, the
+        sample it acts at: the replay gives it then)."""
+        ahead = self._excitation_ahead
+        due = [k for k in ahead if k <= seq]
+        if not due:
+            return
+        force = ahead[max(due)]
+        for k in due:
+            del ahead[k]
+        self._excitation = (seq + EXCITATION_HOLD_SAMPLES, force)
+        self.input_log.append((seq, "excitation", force.copy()))
 
     def set_reference_shaping(self, enabled: bool) -> None:
         if bool(enabled) != self.reference_shaping:
@@ -432,6 +458,8 @@ class ControllerSide:
             self.distrust(f"sensor watchdog: {seq - previous - 1} position samples missed "
                            f"before seq {seq}")
         self._take_pending()
+        if self._excitation_ahead:
+            self._take_excitation(int(seq))
         sup = self.supervisor
         if self._levitating_start:
             self._check_levitating_start(q)
@@ -470,6 +498,7 @@ class ControllerSide:
         else:
             command = np.zeros(5)
             self._excitation = None
+            self._excitation_ahead.clear()
             self._saturated = np.zeros(5, bool)
             self.q_ref = out.q_ref
             self.harmonic.stop()

@@ -439,7 +439,8 @@ class ControllerNode(params.RefusalsLogged, Node):
 
     def _on_excitation(self, msg: bytes) -> None:
         try:
-            self._side.set_excitation(EXCITATION.unpack_serialized(msg).values)
+            sample = EXCITATION.unpack_serialized(msg)
+            self._side.set_excitation(sample.values, seq=sample.seq)
         except (LayoutError, ExcitationError) as err:
             self._refuse("excitation", err)
 
