@@ -1,5 +1,8 @@
 """`amb commission`: what an engineer does with a new table or workpiece, as one procedure on the
-one closed loop (`amb_loop.ClosedLoop`, offline; README "amb commission").
+one closed loop (`amb_loop.ClosedLoop`, offline; README "amb commission"), or against the running
+graph (`amb_analysis.commission_graph`: the same `identify_on` and `tune` on a graph's data).
+The excitation goes in through the controller's own input (`ControllerSide.set_excitation`, in
+the graph the topic controller/excitation).
 
 The controller knows only the table's config (the nominal model, no workpiece); the plant is
 the table as it really is (`real_table`: another force-law gain, a workpiece nobody announced).
