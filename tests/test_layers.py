@@ -1,6 +1,6 @@
 """The layers of docs/DESIGN.md, checked on the imports of every module (ast, nothing imported):
 
-    1 messages and model   amb_msgs_py, amb_model
+    1 messages and model   amb_msgs_py, amb_model, amb_kernel (the compiled per-sample kernel)
     2 numerical cores      amb_plant_sim, amb_sensors, amb_actuators, amb_controller (not node.py),
                            amb_hardware (the driver contract, calibration, safety, UDP transport)
     3 the pure closed loop amb_loop        |  ROS glue  amb_ros     (neither imports the other)
@@ -27,7 +27,7 @@ ROS = {"rclpy", "std_msgs", "std_srvs", "rcl_interfaces", "diagnostic_msgs", "ro
 CORES = {"amb_plant_sim", "amb_sensors", "amb_actuators", "amb_controller", "amb_hardware"}
 #: amb_hardware modules over the plant and other cores: pure, above the cores they compose
 HARDWARE_ON_PLANT = {"amb_hardware.sim", "amb_hardware.emulator", "amb_hardware.probe"}
-LAYER = {"amb_msgs_py": 1, "amb_model": 1, "amb_loop": 3, "amb_ros": 3, "amb_analysis": 5,
+LAYER = {"amb_msgs_py": 1, "amb_model": 1, "amb_kernel": 1, "amb_loop": 3, "amb_ros": 3, "amb_analysis": 5,
          "amb_bringup": 6}
 
 

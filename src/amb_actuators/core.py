@@ -12,6 +12,7 @@ import math
 
 import numpy as np
 
+import amb_kernel
 from amb_model import TableModel
 from amb_model.allocation import bounded_minimum_norm, reduced_allocation
 from amb_model.force_law import (
@@ -46,6 +47,7 @@ class ActuatorAllocator:
 
     def __init__(self, model: TableModel, *, linear: bool = False) -> None:
         self.linear = bool(linear)
+        self._kernel = amb_kernel.library()  # C or numpy for `currents` (amb_kernel)
         self.set_model(model)
         self.force_pair_n = np.zeros(10)
 
@@ -86,6 +88,22 @@ class ActuatorAllocator:
         self._n = n
         self._reachable = np.ones(n, dtype=bool)
         self._all_reachable = self._reachable.tobytes()
+        self._kernel_currents = None
+        if self._kernel is not None:
+            mt, abt = amb_kernel.column_major(m), amb_kernel.column_major(self._ab)
+            self._h = np.zeros(4 * n)
+            self._ab_out = np.zeros(2 * n)
+            self._disc = np.zeros(n)
+            self._out = np.zeros(2 * n)               # [F_A, clipped currents]
+            self._saturated = np.zeros(n, dtype=bool)
+            arrays = (mt, abt, self._u, self._h, self._ab_out, self._disc, self._out,
+                      self._saturated, self._gap_lo, self._gap_hi, self._limit)
+            ptr = amb_kernel.pointer
+            self._kernel_currents = self._kernel.bind(
+                "amb_allocator_currents", keep=arrays, mt=ptr(mt), abt=ptr(abt),
+                u=ptr(self._u), h=ptr(self._h), ab=ptr(self._ab_out), disc=ptr(self._disc),
+                out=ptr(self._out), saturated=ptr(self._saturated), gap_lo=ptr(self._gap_lo),
+                gap_hi=ptr(self._gap_hi), limit=ptr(self._limit), n=n, cols=m.shape[1])
 
     def currents(self, f_q, q):
         """Coil current references and which coils saturate.
@@ -120,17 +138,25 @@ class ActuatorAllocator:
         u = self._u
         u[:5] = f_q
         u[5:10] = q
-        h = self._m.dot(u)                         # F_A = J_BAF F_q (3), 2 F_A, the gaps of (8)
         n = self._n
-        force, force2, gaps = h[:n], h[n:2 * n], h[2 * n:]
-        np.maximum(gaps, self._gap_lo, out=gaps)
-        np.minimum(gaps, self._gap_hi, out=gaps)
-        np.power(gaps, -2.0, out=gaps)
-        ab = self._ab.dot(gaps)
+        if self._kernel_currents is not None:   # the lines below in C (amb_kernel)
+            if self._kernel_currents():         # every pair reaches its force
+                out = self._out.copy()
+                self.force_pair_n = out[:n]
+                return out[n:], self._saturated.copy()
+            h, ab, disc = self._h.copy(), self._ab_out.copy(), self._disc.copy()
+            force, force2 = h[:n], h[n:2 * n]
+        else:
+            h = self._m.dot(u)                     # F_A = J_BAF F_q (3), 2 F_A, the gaps of (8)
+            force, force2, gaps = h[:n], h[n:2 * n], h[2 * n:]
+            np.maximum(gaps, self._gap_lo, out=gaps)
+            np.minimum(gaps, self._gap_hi, out=gaps)
+            np.power(gaps, -2.0, out=gaps)
+            ab = self._ab.dot(gaps)
+            # F_hyb(i, d) - F_hyb(0, d) = alpha i^2 + beta i = F_A: the root through i(0) = 0
+            disc = ab[n:] * ab[n:]
+            disc += ab[:n] * force
         alpha4, beta = ab[:n], ab[n:]
-        # F_hyb(i, d) - F_hyb(0, d) = alpha i^2 + beta i = F_A: the root through i(0) = 0
-        disc = beta * beta
-        disc += alpha4 * force
         limit = self._limit
         # every pair reaches its force (the usual case): disc >= 0 everywhere (the bytes of the
         # bool array against all-true: a numpy reduction costs three times as much)

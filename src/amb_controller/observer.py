@@ -33,6 +33,8 @@ from typing import NamedTuple
 import numpy as np
 import scipy.linalg
 
+import amb_kernel
+
 __all__ = ["ChainModel", "DirectEstimator", "GapForce", "KalmanObserver", "ObserverTuning",
            "chain_model", "discretise"]
 
@@ -222,6 +224,8 @@ class KalmanObserver:
         self._known_force = None
         self._output_map = None
         self._buffer = None
+        self._kernel = amb_kernel.library()  # C or numpy for the folded step (amb_kernel)
+        self._kernel_step = None
         #: `set_output_map`'s rows at the last `estimate` (None without a map)
         self.extra = None
         self.design(model)
@@ -304,6 +308,7 @@ class KalmanObserver:
         i_g = i_1 + 1
         size = i_g + n_g
         old = self._buffer
+        self._kernel_step = None
         x = np.zeros(size)
         if old is not None and old.size >= i_g:
             x[:i_g] = old[:i_g]
@@ -341,6 +346,27 @@ class KalmanObserver:
         self._n_g = n_g
         self._g_view = x[i_g:]
         self._gap_limits = None if known is None else (known.gap_min, known.gap_max)
+        self._kernel_step = None if self._kernel is None else self._bind_kernel(n_g, i_g)
+
+    def _bind_kernel(self, n_g: int, i_g: int):
+        """The C kernel's `estimate` on this design's M1, M2 and X (amb_kernel); the same
+        products, clip and power as the numpy lines of `estimate`."""
+        m1t, m2t = amb_kernel.column_major(self._m1), amb_kernel.column_major(self._m2)
+        self._h1 = np.zeros(self._m1.shape[0])
+        self._h2 = np.zeros(self._m2.shape[0])
+        if n_g:
+            gap_min = np.ascontiguousarray(np.broadcast_to(self._gap_limits[0], (n_g,)), float)
+            gap_max = np.ascontiguousarray(np.broadcast_to(self._gap_limits[1], (n_g,)), float)
+        else:
+            gap_min = gap_max = np.zeros(1)
+        arrays = (m1t, m2t, self._buffer, self._h1, self._h2, gap_min, gap_max)
+        ptr = amb_kernel.pointer
+        return self._kernel.bind(
+            "amb_observer_estimate", keep=arrays,
+            m1t=ptr(m1t), m2t=ptr(m2t), x=ptr(self._buffer), h1=ptr(self._h1),
+            h2=ptr(self._h2), gap_min=ptr(gap_min), gap_max=ptr(gap_max),
+            size=self._buffer.size, rows1=self._m1.shape[0], rows2=self._m2.shape[0],
+            n_g=n_g, i_g=i_g, n=self.n)
 
     @property
     def x_pred(self) -> np.ndarray:
@@ -393,16 +419,19 @@ class KalmanObserver:
             return self._estimate_stepwise(np.asarray(q_meas, dtype=float))
         x = self._buffer
         self._y_view[:] = q_meas
-        h1 = self._m1.dot(x)            # fresh arrays: the views handed out stay valid
-        n_g = self._n_g
-        if n_g:  # the known force's gaps at the filtered pose, clipped, as g^-2 into X
-            gaps = h1[:n_g]
-            np.maximum(gaps, self._gap_limits[0], out=gaps)
-            np.minimum(gaps, self._gap_limits[1], out=gaps)
-            np.power(gaps, -2.0, out=self._g_view)
-        h2 = self._m2.dot(x)
-        n = self.n
-        self._x_pred[:] = h2[:n]
+        n_g, n = self._n_g, self.n
+        if self._kernel_step is not None:   # the lines below in C (amb_kernel)
+            self._kernel_step()
+            h1, h2 = self._h1.copy(), self._h2.copy()   # fresh: the views handed out stay valid
+        else:
+            h1 = self._m1.dot(x)            # fresh arrays: the views handed out stay valid
+            if n_g:  # the known force's gaps at the filtered pose, clipped, as g^-2 into X
+                gaps = h1[:n_g]
+                np.maximum(gaps, self._gap_limits[0], out=gaps)
+                np.minimum(gaps, self._gap_limits[1], out=gaps)
+                np.power(gaps, -2.0, out=self._g_view)
+            h2 = self._m2.dot(x)
+            self._x_pred[:] = h2[:n]
         self.disturbance = h1[n_g:]
         self.extra = h2[n + 2 * N_DOF:] if self._output_map is not None else None
         return h2[n:n + N_DOF], h2[n + N_DOF:n + 2 * N_DOF]

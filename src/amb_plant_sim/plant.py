@@ -39,6 +39,7 @@ from typing import NamedTuple
 import numpy as np
 from scipy.linalg import expm
 
+import amb_kernel
 from amb_model import TableModel
 from amb_model import force_law as fl
 
@@ -337,6 +338,7 @@ class Plant:
 
     def __init__(self, model: TableModel, options: PlantOptions | None = None) -> None:
         self.options = options if options is not None else PlantOptions()
+        self._kernel = amb_kernel.library()  # C or numpy for the contact-free step (amb_kernel)
         self._model = None
         self._z = None
         self.set_model(model)
@@ -473,6 +475,15 @@ class Plant:
         self._below = np.zeros(20, dtype=bool)
         self._no_contact_bytes = self._below.tobytes()
         self._f_held = False
+        self._kernel_free = None
+        if self._kernel is not None and self._nonlinear:
+            kt, pt, qt = (amb_kernel.column_major(m) for m in (self._K, self._p_free, q))
+            gap_limit = np.ascontiguousarray(self._gap_limit, dtype=float)
+            ptr = amb_kernel.pointer
+            self._kernel_free = self._kernel.bind(
+                "amb_plant_free_step", keep=(kt, pt, qt, u, self._v, self._x_next, gap_limit),
+                kt=ptr(kt), pt=ptr(pt), qt=ptr(qt), u=ptr(u), v=ptr(self._v),
+                x_next=ptr(self._x_next), gap_limit=ptr(gap_limit), n=n, nz=nz, size=size)
 
     def _continuous(self, contact: np.ndarray):
         """Linear part: ``xdot = Ac x + B_i i_applied + S_F F`` with the generalised force
@@ -771,6 +782,8 @@ class Plant:
         # "any gap at its bearing": the bytes of the bool array against zeros (a numpy
         # reduction such as .any() costs three times as much for 20 values)
         none = self._no_contact_bytes
+        if self._kernel_free is not None:     # the nonlinear branch below in C (amb_kernel)
+            return self._kernel_free() == 1
         if self._nonlinear:
             v, ratio, gap = self._v, self._v_ratio, self._v_gap
             self._K.dot(z, out=v)                 # [H0 + i, H0 - i, k1 - d, k2 + d] of (8)

@@ -1,0 +1,207 @@
+"""A compiled per-sample kernel (kernel.c) for three numerical cores, loaded with ctypes.
+
+Why it is here (README "The 2 kHz control path: measured", docs/performance.md, fourth round):
+after three rounds of trimming numpy calls, the plant's contact-free step, the observer's two
+folded products with the clip and power of (8) and the allocator were still a few dozen numpy
+calls each, and each numpy call costs 0.5-1 us whatever its size: call overhead, not
+arithmetic. One C call per stage (about 1 us through ctypes, one address passed) does the same
+operations. The numpy code of each core stays: it is the reference, and the fallback.
+
+Which is used, decided per core instance when it is built (`library`):
+
+- ``AMB_KERNEL=numpy``: the numpy code;
+- ``AMB_KERNEL=c``: the C kernel, an error (`KernelUnavailable`) if it cannot be built;
+- unset or ``auto``: the C kernel if a C compiler builds it, else the numpy code.
+
+The kernel is compiled at first use (not at install: an editable install, a wheel and the
+scripts all get it the same way, and a changed kernel.c is picked up at once) with ``$CC``
+(default ``gcc``) into ``$XDG_CACHE_HOME/amb_kernel`` (default ``~/.cache/amb_kernel``), one
+file per hash of the source, the compiler's version line and the flags. It is written to a
+temporary file in that folder and renamed into place (atomic on one file system), so node
+processes that start together each compile at most once and never load a half-written file.
+`status` says which is used and why; the nodes log it once at start.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import functools
+import hashlib
+import os
+import shutil
+import subprocess
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+__all__ = ["KernelUnavailable", "Library", "bind", "column_major", "library", "pointer",
+           "status"]
+
+SOURCE = Path(__file__).with_name("kernel.c")
+#: -ffp-contract=off: no fused multiply-add, so the order written in kernel.c is the order
+#: computed; -O3 vectorises the column loops without reordering any sum.
+FLAGS = ("-O3", "-fPIC", "-shared", "-ffp-contract=off", "-fno-fast-math", "-std=c99")
+CHOICES = ("auto", "c", "numpy")
+
+
+class KernelUnavailable(RuntimeError):
+    """AMB_KERNEL=c, but the kernel could not be built or loaded (the message says why)."""
+
+
+class _Observer(ctypes.Structure):
+    _fields_ = [(name, ctypes.c_void_p) for name in
+                ("m1t", "m2t", "x", "h1", "h2", "gap_min", "gap_max")] + [
+               (name, ctypes.c_long) for name in ("size", "rows1", "rows2", "n_g", "i_g", "n")]
+
+
+class _Allocator(ctypes.Structure):
+    _fields_ = [(name, ctypes.c_void_p) for name in
+                ("mt", "abt", "u", "h", "ab", "disc", "out", "saturated", "gap_lo", "gap_hi",
+                 "limit")] + [(name, ctypes.c_long) for name in ("n", "cols")]
+
+
+class _PlantFree(ctypes.Structure):
+    _fields_ = [(name, ctypes.c_void_p) for name in
+                ("kt", "pt", "qt", "u", "v", "x_next", "gap_limit")] + [
+               (name, ctypes.c_long) for name in ("n", "nz", "size")]
+
+
+class Library:
+    """The loaded kernel: ``bind(name, **fields)`` gives a call of one function on one struct."""
+
+    STRUCTS = {"amb_observer_estimate": (_Observer, None),
+               "amb_allocator_currents": (_Allocator, ctypes.c_int),
+               "amb_plant_free_step": (_PlantFree, ctypes.c_int)}
+
+    def __init__(self, path: Path) -> None:
+        self.path = path
+        self._dll = ctypes.CDLL(str(path))
+        self._functions = {}
+        for name, (struct, restype) in self.STRUCTS.items():
+            fn = getattr(self._dll, name)
+            fn.argtypes = [ctypes.c_void_p]
+            fn.restype = restype
+            self._functions[name] = fn
+
+    def bind(self, name: str, keep=(), **fields):
+        """``call()`` of kernel function `name` on a struct of `fields` (addresses from
+        `pointer`, sizes as ints). `keep`: the arrays the addresses point into, held by the
+        call so that they live as long as it does."""
+        struct_type, _ = self.STRUCTS[name]
+        struct = struct_type(**fields)
+        call = functools.partial(self._functions[name], ctypes.addressof(struct))
+        call.keep = (struct, tuple(keep))
+        return call
+
+
+def pointer(array: np.ndarray) -> int:
+    """Address of a C-contiguous float64 (or bool) array's data, checked."""
+    if not array.flags.c_contiguous or array.dtype not in (np.float64, np.bool_):
+        raise ValueError(f"amb_kernel.pointer: expected a C-contiguous float64 or bool array, "
+                         f"got {array.dtype} with flags {array.flags}")
+    return array.ctypes.data
+
+
+def column_major(matrix) -> np.ndarray:
+    """A matrix's column-major copy as the kernel reads it (a C-contiguous array of M^T)."""
+    return np.ascontiguousarray(np.asarray(matrix, dtype=float).T)
+
+
+def bind(name: str, keep=(), **fields):
+    """`Library.bind` on the process's kernel (only after `library` returned it)."""
+    return _load().bind(name, keep, **fields)
+
+
+def _cache_dir() -> Path:
+    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    return Path(base) / "amb_kernel"
+
+
+def _compile() -> Path:
+    """Path of the compiled kernel in the cache, compiling it if it is not there."""
+    cc = os.environ.get("CC", "gcc")
+    compiler = shutil.which(cc)
+    if compiler is None:
+        raise KernelUnavailable(f"no C compiler found ({cc!r} is not on PATH)")
+    try:
+        version = subprocess.run([compiler, "--version"], capture_output=True, text=True,
+                                 timeout=30, check=True).stdout.splitlines()[0]
+    except (OSError, subprocess.SubprocessError, IndexError) as err:
+        raise KernelUnavailable(f"{compiler} --version failed: {err}") from err
+    source = SOURCE.read_bytes()
+    key = hashlib.sha256(source + version.encode() + " ".join(FLAGS).encode()).hexdigest()[:20]
+    folder = _cache_dir()
+    target = folder / f"kernel-{key}.so"
+    if target.exists():
+        return target
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(prefix=f".kernel-{key}-", suffix=".so", dir=folder)
+        os.close(fd)
+    except OSError as err:
+        raise KernelUnavailable(f"cannot write to the kernel cache {folder}: {err}") from err
+    try:
+        proc = subprocess.run([compiler, *FLAGS, "-o", tmp, str(SOURCE), "-lm"],
+                              capture_output=True, text=True, timeout=120)
+        if proc.returncode != 0:
+            raise KernelUnavailable(f"{compiler} failed on {SOURCE}: {proc.stderr.strip()}")
+        os.replace(tmp, target)         # atomic: a loader sees no file or the whole file
+    except (OSError, subprocess.SubprocessError) as err:
+        raise KernelUnavailable(f"compiling {SOURCE} failed: {err}") from err
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+    return target
+
+
+@functools.lru_cache(maxsize=1)
+def _load_or_reason():
+    try:
+        return _build_library(), ""
+    except KernelUnavailable as err:
+        return None, str(err)
+
+
+def _build_library() -> Library:
+    path = _compile()
+    try:
+        return Library(path)
+    except OSError as err:
+        raise KernelUnavailable(f"cannot load {path}: {err}") from err
+
+
+def _load() -> Library:
+    lib, reason = _load_or_reason()
+    if lib is None:
+        raise KernelUnavailable(reason)
+    return lib
+
+
+def _choice() -> str:
+    choice = os.environ.get("AMB_KERNEL", "auto").strip().lower() or "auto"
+    if choice not in CHOICES:
+        raise ValueError(f"AMB_KERNEL: expected one of {CHOICES}, got {choice!r}")
+    return choice
+
+
+def library() -> Library | None:
+    """The C kernel for a core being built now, or None for its numpy code (module notes)."""
+    choice = _choice()
+    if choice == "numpy":
+        return None
+    lib, reason = _load_or_reason()
+    if lib is None and choice == "c":
+        raise KernelUnavailable(f"AMB_KERNEL=c: {reason}")
+    return lib
+
+
+def status() -> str:
+    """One line: which per-sample code the cores built now use, and why."""
+    choice = _choice()
+    if choice == "numpy":
+        return "per-sample kernel: numpy (AMB_KERNEL=numpy)"
+    lib, reason = _load_or_reason()
+    if lib is None:
+        return f"per-sample kernel: numpy ({reason})"
+    return f"per-sample kernel: C ({lib.path.name}; AMB_KERNEL=numpy for the numpy code)"
