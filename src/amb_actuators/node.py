@@ -23,6 +23,7 @@ from diagnostic_msgs.msg import DiagnosticStatus, KeyValue
 from rclpy.node import Node
 from std_msgs.msg import Float64MultiArray
 
+import amb_kernel
 from amb_actuators.coil_fault import CoilFaultSettings
 from amb_actuators.composition import BACK, ActuatorSide
 from amb_actuators.landing import LandingCurrents
@@ -88,6 +89,7 @@ class ActuatorsNode(params.RefusalsLogged, Node):
             delay_spread=int(values["coil_fault_realtime_spread_samples"]) if realtime else 1)
         self._side = ActuatorSide(self._table, int(values["command_timeout_samples"]),
                                   coil_fault_settings=coil)
+        self.get_logger().info(amb_kernel.status())   # C kernel or numpy for the allocator
         self._stats = LoopStatistics()
         self._counted: dict[str, int] = {}
         group = FastPathGroup() if fast_path else None

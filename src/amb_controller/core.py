@@ -100,21 +100,19 @@ class Controller:
         stiffness = MagnetStiffness(model, settings.stiffness_compensation)
         # f_s(q) - K_s q: None for the linear kind, else folded into the observer's matrices
         self._estimator.set_known_force(stiffness.known_force())
-        # the law's f_s(q_hat) from rows of the observer's output: the gaps at q_hat (then
-        # only the clip, the power and one product are left) or K_s q_hat itself
-        self._f_s_source = None
-        if isinstance(self._estimator, KalmanObserver):
+        # the law's f_s(q_hat) from the observer's output: from the gaps at q_hat (the clip,
+        # the power and one product in the observer's step) or K_s q_hat itself
+        self._f_s_from_observer = isinstance(self._estimator, KalmanObserver)
+        if self._f_s_from_observer:
             rest = np.zeros((N_DOF, N_DOF))
             if stiffness.gap_force is not None:
                 g = stiffness.gap_force
                 self._estimator.set_output_map(
                     np.hstack([g.gap_matrix, np.zeros((len(g.gap_offset), N_DOF))]),
-                    g.gap_offset)
-                self._f_s_source = "gaps"
+                    g.gap_offset, force=stiffness.gap_map)
             else:
                 self._estimator.set_output_map(np.hstack([stiffness.stiffness_q, rest]),
                                                np.zeros(N_DOF))
-                self._f_s_source = "linear"
         # sliding mode: the disturbance estimate joins the equivalent control (28)
         self._disturbance_feedforward = (settings.mode == "sliding_mode"
                                          and settings.sliding_disturbance_feedforward)
@@ -204,10 +202,7 @@ class Controller:
         estimator = self._estimator
         q_hat, v_hat = estimator.estimate(q_meas)
         law = self._law
-        source = self._f_s_source
-        if source == "gaps":
-            f_s = law.stiffness.from_gaps(estimator.extra).tolist()
-        elif source == "linear":
+        if self._f_s_from_observer:
             f_s = estimator.extra.tolist()
         else:
             f_s = law.stiffness(q_hat).tolist()

@@ -31,7 +31,7 @@ from amb_model.force_law import (
 )
 from amb_model.holding import holding_force_q
 
-from .observer import GapForce
+from .observer import GapForce, GapForceMap
 from .parameters import STIFFNESS_COMPENSATIONS
 
 __all__ = ["CascadeLaw", "MagnetStiffness", "SlidingModeLaw", "bias_stiffness_q"]
@@ -119,14 +119,12 @@ class MagnetStiffness:
                 linear=np.zeros((5, 5)))
             g = self.gap_force
             self._gap_matrix = np.ascontiguousarray(g.gap_matrix)
-            self._gap_offset, self._gap_min, self._gap_max = g.gap_offset, g.gap_min, g.gap_max
-            # [F-matrix | offset] on [g^-2 (20); 1]: the offset inside the one product
-            self._force_ext = np.ascontiguousarray(
-                np.hstack([g.force_matrix, g.force_offset[:, None]]))
-            self._r_ext = np.ones(g.gap_matrix.shape[0] + 1)
-            self._r = self._r_ext[:-1]
+            self._gap_offset = g.gap_offset
+            #: f_s from the 20 unclipped gaps (gap_matrix q + gap_offset), e.g. computed by the
+            #: observer with its estimate (`KalmanObserver.set_output_map`)
+            self.gap_map = GapForceMap(g)
         else:
-            self.gap_force = None
+            self.gap_force = self.gap_map = None
 
     def known_force(self) -> GapForce | None:
         """f_s(q) - K_s q, the part of the magnet force the linear chain model lacks (for the
@@ -140,20 +138,12 @@ class MagnetStiffness:
             return self.stiffness_q.dot(q)
         w = self._gap_matrix.dot(q)
         w += self._gap_offset
-        return self.from_gaps(w)
+        return self.gap_map(w)
 
     def bias_correction(self, q_hat, q_meas) -> np.ndarray:
         """-dK_b (q_hat - q_meas) (5,): added to the command, the bias-current stiffness that the
         allocator compensates at the measured pose acts at the predicted pose instead."""
         return self.bias_stiffness_q.dot(np.subtract(q_meas, q_hat))
-
-    def from_gaps(self, gaps) -> np.ndarray:
-        """f_s from the 20 unclipped gaps (gap_matrix q + gap_offset), e.g. computed by the
-        observer with its estimate (`KalmanObserver.set_output_map`); clips them in place."""
-        np.maximum(gaps, self._gap_min, out=gaps)
-        np.minimum(gaps, self._gap_max, out=gaps)
-        np.power(gaps, -2.0, out=self._r)
-        return self._force_ext.dot(self._r_ext)
 
 
 class CascadeLaw:

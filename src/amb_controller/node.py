@@ -27,6 +27,7 @@ from rclpy.parameter import Parameter
 from std_msgs.msg import Float64MultiArray
 from std_srvs.srv import Trigger
 
+import amb_kernel
 from amb_controller.composition import INITIAL_STATES, ControllerSide
 from amb_controller.harmonic import (
     HARMONIC_PARAMETERS,
@@ -232,7 +233,7 @@ class ControllerNode(params.RefusalsLogged, Node):
                              mode=settings.mode, table=model.name)
         self.get_logger().info(
             f"{model.name}: {self._side.state.value}, mode {settings.mode}, "
-            f"T_sigma {settings.t_sigma_s[2] * 1e3:.2f} ms")
+            f"T_sigma {settings.t_sigma_s[2] * 1e3:.2f} ms; {amb_kernel.status()}")
 
     def destroy_node(self) -> None:
         self._recorder.flush()  # pre-fault buffers still being written

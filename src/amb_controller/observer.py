@@ -35,8 +35,8 @@ import scipy.linalg
 
 import amb_kernel
 
-__all__ = ["ChainModel", "DirectEstimator", "GapForce", "KalmanObserver", "ObserverTuning",
-           "chain_model", "discretise"]
+__all__ = ["ChainModel", "DirectEstimator", "GapForce", "GapForceMap", "KalmanObserver",
+           "ObserverTuning", "chain_model", "discretise"]
 
 N_DOF = 5
 
@@ -187,6 +187,34 @@ class GapForce(NamedTuple):
         return self.force_matrix @ gaps**-2 + self.force_offset + self.linear @ q
 
 
+class GapForceMap:
+    """A `GapForce` without its linear part, from the unclipped gaps themselves:
+    ``force_matrix @ clip(gaps, gap_min, gap_max) ** -2 + force_offset`` ((8) at zero current
+    from the 20 gaps), one clip, one power and one product (the offset inside it).
+
+    ``__call__(gaps)`` clips `gaps` in place; the arrays are the kernel's as well
+    (`KalmanObserver.set_output_map`).
+    """
+
+    def __init__(self, force: GapForce) -> None:
+        if np.any(force.linear):
+            raise ValueError("GapForceMap: expected a GapForce without a linear part")
+        n_g = len(force.gap_offset)
+        self.gap_min = np.ascontiguousarray(np.broadcast_to(force.gap_min, (n_g,)), float)
+        self.gap_max = np.ascontiguousarray(np.broadcast_to(force.gap_max, (n_g,)), float)
+        # [force_matrix | force_offset] on [g^-2; 1]
+        self.force_ext = np.ascontiguousarray(
+            np.hstack([force.force_matrix, np.asarray(force.force_offset, float)[:, None]]))
+        self.r_ext = np.ones(n_g + 1)
+        self._r = self.r_ext[:-1]
+
+    def __call__(self, gaps) -> np.ndarray:
+        np.maximum(gaps, self.gap_min, out=gaps)
+        np.minimum(gaps, self.gap_max, out=gaps)
+        np.power(gaps, -2.0, out=self._r)
+        return self.force_ext.dot(self.r_ext)
+
+
 class KalmanObserver:
     """Steady-state Kalman filter of the chain with prediction; 5 DOF at once.
 
@@ -223,6 +251,7 @@ class KalmanObserver:
         self._noise_std_m = noise_std_m
         self._known_force = None
         self._output_map = None
+        self._output_force = None
         self._buffer = None
         self._kernel = amb_kernel.library()  # C or numpy for the folded step (amb_kernel)
         self._kernel_step = None
@@ -359,14 +388,25 @@ class KalmanObserver:
             gap_max = np.ascontiguousarray(np.broadcast_to(self._gap_limits[1], (n_g,)), float)
         else:
             gap_min = gap_max = np.zeros(1)
-        arrays = (m1t, m2t, self._buffer, self._h1, self._h2, gap_min, gap_max)
+        force = self._output_force
+        if force is not None:    # the force of the output map's gaps (`set_output_map`)
+            f_t, r_ext = amb_kernel.column_major(force.force_ext), force.r_ext.copy()
+            o_min, o_max = force.gap_min, force.gap_max
+            n_o, rows_f = len(o_min), force.force_ext.shape[0]
+        else:
+            f_t = r_ext = o_min = o_max = np.zeros(1)
+            n_o = rows_f = 0
+        self._extra = np.zeros(rows_f)
+        arrays = (m1t, m2t, self._buffer, self._h1, self._h2, gap_min, gap_max, f_t, r_ext,
+                  o_min, o_max, self._extra)
         ptr = amb_kernel.pointer
         return self._kernel.bind(
             "amb_observer_estimate", keep=arrays,
             m1t=ptr(m1t), m2t=ptr(m2t), x=ptr(self._buffer), h1=ptr(self._h1),
-            h2=ptr(self._h2), gap_min=ptr(gap_min), gap_max=ptr(gap_max),
+            h2=ptr(self._h2), gap_min=ptr(gap_min), gap_max=ptr(gap_max), ft=ptr(f_t),
+            r_ext=ptr(r_ext), out_min=ptr(o_min), out_max=ptr(o_max), extra=ptr(self._extra),
             size=self._buffer.size, rows1=self._m1.shape[0], rows2=self._m2.shape[0],
-            n_g=n_g, i_g=i_g, n=self.n)
+            n_g=n_g, i_g=i_g, n=self.n, n_o=n_o, i_o=self.n + 2 * N_DOF, rows_f=rows_f)
 
     @property
     def x_pred(self) -> np.ndarray:
@@ -397,12 +437,15 @@ class KalmanObserver:
         self._x_filt, self._kf = x.copy(), 0.0
         self.disturbance = d_hold.copy()
 
-    def set_output_map(self, matrix, offset) -> None:
+    def set_output_map(self, matrix, offset, force: GapForceMap | None = None) -> None:
         """Also give ``matrix @ [q_hat, v_hat] + offset`` at every `estimate` (as `extra`),
         folded into the per-sample matrices: e.g. the magnetic gaps at q_hat for the law's
-        stiffness feed-forward, at no extra numpy call. None: no extra rows."""
+        stiffness feed-forward, at no extra numpy call. None: no extra rows. With `force`,
+        `extra` is ``force(gaps)`` of those rows (the law's f_s(q_hat) from the gaps at q_hat,
+        `laws.MagnetStiffness.gap_map`), in the same step (and the same C call)."""
         self._output_map = (None if matrix is None else
                             (np.asarray(matrix, dtype=float), np.asarray(offset, dtype=float)))
+        self._output_force = None if matrix is None else force
         self._build_per_sample()
 
     def set_known_force(self, known_force) -> None:
@@ -423,6 +466,10 @@ class KalmanObserver:
         if self._kernel_step is not None:   # the lines below in C (amb_kernel)
             self._kernel_step()
             h1, h2 = self._h1.copy(), self._h2.copy()   # fresh: the views handed out stay valid
+            self.disturbance = h1[n_g:]
+            self.extra = (None if self._output_map is None else self._extra.copy()
+                          if self._output_force is not None else h2[n + 2 * N_DOF:])
+            return h2[n:n + N_DOF], h2[n + N_DOF:n + 2 * N_DOF]
         else:
             h1 = self._m1.dot(x)            # fresh arrays: the views handed out stay valid
             if n_g:  # the known force's gaps at the filtered pose, clipped, as g^-2 into X
@@ -433,7 +480,12 @@ class KalmanObserver:
             h2 = self._m2.dot(x)
             self._x_pred[:] = h2[:n]
         self.disturbance = h1[n_g:]
-        self.extra = h2[n + 2 * N_DOF:] if self._output_map is not None else None
+        extra = None
+        if self._output_map is not None:
+            extra = h2[n + 2 * N_DOF:]
+            if self._output_force is not None:
+                extra = self._output_force(extra)
+        self.extra = extra
         return h2[n:n + N_DOF], h2[n + N_DOF:n + 2 * N_DOF]
 
     def _estimate_stepwise(self, q_meas) -> tuple[np.ndarray, np.ndarray]:

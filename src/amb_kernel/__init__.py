@@ -32,6 +32,7 @@ import shutil
 import subprocess
 import tempfile
 from pathlib import Path
+from typing import ClassVar
 
 import numpy as np
 
@@ -51,8 +52,10 @@ class KernelUnavailable(RuntimeError):
 
 class _Observer(ctypes.Structure):
     _fields_ = [(name, ctypes.c_void_p) for name in
-                ("m1t", "m2t", "x", "h1", "h2", "gap_min", "gap_max")] + [
-               (name, ctypes.c_long) for name in ("size", "rows1", "rows2", "n_g", "i_g", "n")]
+                ("m1t", "m2t", "x", "h1", "h2", "gap_min", "gap_max", "ft", "r_ext", "out_min",
+                 "out_max", "extra")] + [
+               (name, ctypes.c_long) for name in ("size", "rows1", "rows2", "n_g", "i_g", "n",
+                                                  "n_o", "i_o", "rows_f")]
 
 
 class _Allocator(ctypes.Structure):
@@ -70,7 +73,8 @@ class _PlantFree(ctypes.Structure):
 class Library:
     """The loaded kernel: ``bind(name, **fields)`` gives a call of one function on one struct."""
 
-    STRUCTS = {"amb_observer_estimate": (_Observer, None),
+    #: kernel function -> (its struct, its return type)
+    STRUCTS: ClassVar[dict] = {"amb_observer_estimate": (_Observer, None),
                "amb_allocator_currents": (_Allocator, ctypes.c_int),
                "amb_plant_free_step": (_PlantFree, ctypes.c_int)}
 
@@ -143,7 +147,7 @@ def _compile() -> Path:
         raise KernelUnavailable(f"cannot write to the kernel cache {folder}: {err}") from err
     try:
         proc = subprocess.run([compiler, *FLAGS, "-o", tmp, str(SOURCE), "-lm"],
-                              capture_output=True, text=True, timeout=120)
+                              capture_output=True, text=True, timeout=120, check=False)
         if proc.returncode != 0:
             raise KernelUnavailable(f"{compiler} failed on {SOURCE}: {proc.stderr.strip()}")
         os.replace(tmp, target)         # atomic: a loader sees no file or the whole file

@@ -40,29 +40,45 @@ static void matvec(const double *restrict mt, const double *restrict x, double *
 
 /* ---- KalmanObserver.estimate (amb_controller/observer.py), the folded form ----------------
  * h1 = M1 X; the known force's gaps h1[:n_g] clipped to [gap_min, gap_max], g^-2 into
- * X[i_g:] ((8) at zero current); h2 = M2 X; the next prediction h2[:n] into X[:n]. */
+ * X[i_g:] ((8) at zero current); h2 = M2 X; the next prediction h2[:n] into X[:n]; with an
+ * output force (n_o > 0, `GapForceMap`): the output map's gaps h2[i_o:i_o + n_o] clipped to
+ * [out_min, out_max], g^-2 into r_ext[:n_o] (r_ext[n_o] = 1), extra = F r_ext. */
 typedef struct {
     const double *m1t, *m2t;
     double *x, *h1, *h2;
     const double *gap_min, *gap_max;
-    long size, rows1, rows2, n_g, i_g, n;
+    const double *ft;
+    double *r_ext;
+    const double *out_min, *out_max;
+    double *extra;
+    long size, rows1, rows2, n_g, i_g, n, n_o, i_o, rows_f;
 } amb_observer;
+
+static void clip_power(double *restrict g, const double *restrict lo, const double *restrict hi,
+                       double *restrict r, long n)
+{
+    for (long j = 0; j < n; j++) {
+        double v = g[j];
+        if (v < lo[j])                 /* np.maximum, then np.minimum: NaN stays NaN */
+            v = lo[j];
+        if (v > hi[j])
+            v = hi[j];
+        g[j] = v;
+        r[j] = pow(v, -2.0);
+    }
+}
 
 void amb_observer_estimate(const amb_observer *s)
 {
     double *x = s->x, *h1 = s->h1;
     matvec(s->m1t, x, h1, s->rows1, s->size);
-    for (long j = 0; j < s->n_g; j++) {
-        double g = h1[j];
-        if (g < s->gap_min[j])         /* np.maximum, then np.minimum: NaN stays NaN */
-            g = s->gap_min[j];
-        if (g > s->gap_max[j])
-            g = s->gap_max[j];
-        h1[j] = g;
-        x[s->i_g + j] = pow(g, -2.0);
-    }
+    clip_power(h1, s->gap_min, s->gap_max, x + s->i_g, s->n_g);
     matvec(s->m2t, x, s->h2, s->rows2, s->size);
     memcpy(x, s->h2, (size_t)s->n * sizeof(double));
+    if (s->n_o > 0) {
+        clip_power(s->h2 + s->i_o, s->out_min, s->out_max, s->r_ext, s->n_o);
+        matvec(s->ft, s->r_ext, s->extra, s->rows_f, s->n_o + 1);
+    }
 }
 
 /* ---- ActuatorAllocator.currents (amb_actuators/core.py), the nonlinear law ----------------

@@ -36,6 +36,7 @@ import time
 import numpy as np
 from rclpy.node import Node
 
+import amb_kernel
 from amb_model import holding_currents
 from amb_model.schema import ParamSpec
 from amb_plant_sim import parameters as shared
@@ -80,6 +81,7 @@ class PlantSimNode(params.RefusalsLogged, TableTopics, Node):
         options = PlantOptions(seed=int(values["seed"]),
                                command_delay_samples=None if lockstep else 0)
         self._plant = Plant(self._model, options)
+        self.get_logger().info(amb_kernel.status())   # C kernel or numpy for the plant's step
         self._plant.reset(landed=values["initial_state"] == "landed")
         self._init_table_topics(values)
         levitating = values["initial_state"] == "levitating"
