@@ -105,6 +105,11 @@ class ActuatorAllocator:
                 out=ptr(self._out), saturated=ptr(self._saturated), gap_lo=ptr(self._gap_lo),
                 gap_hi=ptr(self._gap_hi), limit=ptr(self._limit), n=n, cols=m.shape[1])
 
+    @property
+    def kernel(self) -> str:
+        """"c" where `currents` runs in the C kernel (amb_kernel), else "numpy"."""
+        return "numpy" if self._kernel_currents is None or self.linear else "c"
+
     def currents(self, f_q, q):
         """Coil current references and which coils saturate.
 

@@ -409,6 +409,11 @@ class KalmanObserver:
             n_g=n_g, i_g=i_g, n=self.n, n_o=n_o, i_o=self.n + 2 * N_DOF, rows_f=rows_f)
 
     @property
+    def kernel(self) -> str:
+        """"c" where `estimate` runs in the C kernel (amb_kernel), else "numpy"."""
+        return "numpy" if self._kernel_step is None or not self._fast else "c"
+
+    @property
     def x_pred(self) -> np.ndarray:
         """The predicted state at the next sample (copy)."""
         return self._x_pred.copy()

@@ -629,6 +629,11 @@ class Plant:
         return self.k * self._h
 
     @property
+    def kernel(self) -> str:
+        """"c" where the contact-free step runs in the C kernel (amb_kernel), else "numpy"."""
+        return "numpy" if self._kernel_free is None else "c"
+
+    @property
     def command_delay_samples(self) -> int:
         """Samples between ``step(i_ref)`` and the period over which i_ref acts."""
         return self._delay

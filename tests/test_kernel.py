@@ -1,0 +1,251 @@
+"""The compiled per-sample kernel (amb_kernel): the C and numpy paths agree, and the loader.
+
+Each core picks the C kernel or its numpy code when it is built (``AMB_KERNEL``), so two
+instances built under either setting run side by side on the same inputs. Bounds: a
+matrix-vector product in C sums its terms in column order, BLAS in blocks, so the two differ by
+a few units of the last place of the larger terms (about 1e-15 of the row's scale); 1e-12 of
+each output block's scale leaves a margin of 100 or more. Over a closed-loop run these
+differences are fed back through the open-loop-unstable rotor (243 rad/s) for thousands of
+samples: measured up to 4e-13 of each signal's largest value (bench/equivalence.py's clean
+scenarios), bounded here at 1e-11.
+"""
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import amb_kernel
+from amb_actuators.core import ActuatorAllocator
+from amb_controller.laws import MagnetStiffness
+from amb_controller.observer import KalmanObserver
+from amb_controller.parameters import ControllerSettings
+from amb_loop.closed_loop import ClosedLoop
+from amb_model import holding_currents, load_table
+from amb_model.configs import config_path
+from amb_model.force_law import MIN_GAP_M
+from amb_plant_sim.plant import Plant, PlantOptions
+
+SRC = Path(__file__).resolve().parents[1] / "src"
+SEEDS = range(12)
+TOL = 1e-12
+
+pytestmark = pytest.mark.skipif(amb_kernel.library() is None,
+                                reason=f"no C kernel here: {amb_kernel.status()}")
+
+
+@pytest.fixture(scope="module")
+def model():
+    return load_table(config_path("rtp1"))
+
+
+def both(monkeypatch, build):
+    """(numpy instance, C instance) of `build()`."""
+    monkeypatch.setenv("AMB_KERNEL", "numpy")
+    reference = build()
+    monkeypatch.setenv("AMB_KERNEL", "c")
+    compiled = build()
+    monkeypatch.delenv("AMB_KERNEL")
+    return reference, compiled
+
+
+def assert_close(compiled, reference, scale, what):
+    compiled, reference = np.asarray(compiled, float), np.asarray(reference, float)
+    bound = TOL * max(float(np.max(np.abs(scale))), 1e-300)
+    worst = float(np.max(np.abs(compiled - reference)))
+    assert worst <= bound, f"{what}: C and numpy differ by {worst:.3e} (bound {bound:.3e})"
+
+
+def observer(model):
+    """The controller's observer as `Controller` builds it: the magnets' known force and the
+    law's f_s(q_hat) from the output map's gaps."""
+    stiffness = MagnetStiffness(model, "nonlinear")
+    obs = KalmanObserver(model)
+    obs.set_known_force(stiffness.known_force())
+    g = stiffness.gap_force
+    obs.set_output_map(np.hstack([g.gap_matrix, np.zeros((len(g.gap_offset), 5))]),
+                       g.gap_offset, force=stiffness.gap_map)
+    obs.reset(f_hold_q=-(model.gravity_q + model.magnet_force_q0))
+    return obs, g
+
+
+@pytest.mark.parametrize("seed", SEEDS)
+def test_observer_step_agrees_on_random_inputs_over_both_clip_branches(model, monkeypatch,
+                                                                       seed):
+    rng = np.random.default_rng(seed)
+    (ref, g), (comp, _) = both(monkeypatch, lambda: observer(model))
+    assert (ref.kernel, comp.kernel) == ("numpy", "c")
+    clearance = float(np.max(g.gap_max - g.gap_min))
+    low = high = 0
+    for _ in range(60):
+        # poses up to twice the bearing clearance: gaps below gap_min and above gap_max
+        q = rng.normal(size=5) * clearance * np.array([1.0, 1.0, 1.0, 5e3, 5e3])
+        comp.x_pred = ref.x_pred          # the same state before each step
+        q_ref, v_ref = ref.estimate(q)
+        q_c, v_c = comp.estimate(q)
+        gaps = g.gap_matrix @ q_ref + g.gap_offset
+        low += int(np.sum(gaps < g.gap_min))
+        high += int(np.sum(gaps > g.gap_max))
+        assert_close(q_c, q_ref, q_ref, "q_hat")
+        assert_close(v_c, v_ref, v_ref, "v_hat")
+        assert_close(comp.disturbance, ref.disturbance, ref.disturbance, "disturbance")
+        assert_close(comp.extra, ref.extra, ref.extra, "f_s(q_hat)")
+        assert_close(comp.x_pred, ref.x_pred, ref.x_pred, "next prediction")
+        f_cmd = rng.normal(size=5) * 2e3
+        ref.commit(f_cmd)
+        comp.commit(f_cmd)
+    assert low > 0 and high > 0, (low, high)   # both clip branches were taken
+
+
+@pytest.mark.parametrize("seed", SEEDS)
+def test_allocator_agrees_on_random_inputs_reachable_saturated_and_unreachable(model,
+                                                                               monkeypatch,
+                                                                               seed):
+    rng = np.random.default_rng(seed)
+    ref, comp = both(monkeypatch, lambda: ActuatorAllocator(model))
+    assert (ref.kernel, comp.kernel) == ("numpy", "c")
+    limit = np.asarray(model.current_limit_a, dtype=float)
+    clearance = float(np.max(np.asarray(model.d_upper_m) - np.asarray(model.d_lower_m)))
+    seen = {"clipped": 0, "unreachable": 0, "free": 0}
+    for _ in range(200):
+        f_q = rng.normal(size=5) * 10.0 ** rng.uniform(2.0, 5.5)
+        q = rng.normal(size=5) * clearance * np.array([0.5, 0.5, 0.5, 2e3, 2e3])
+        i_ref, sat_ref = ref.currents(f_q, q)
+        i_c, sat_c = comp.currents(f_q, q)
+        assert_close(i_c, i_ref, limit, "currents")
+        assert_close(comp.force_pair_n, ref.force_pair_n, ref.force_pair_n, "pair forces")
+        # the flags agree except for a current within rounding of its limit
+        near = np.abs(np.abs(i_ref) - limit) <= 1e-9 * limit
+        assert np.array_equal(sat_c[~near], sat_ref[~near])
+        seen["clipped"] += int(np.sum(np.abs(i_ref) >= limit))
+        seen["free"] += int(np.sum(~sat_ref))
+        # the unreachable branch: alpha i^2 + beta i = F_A has no root ((8) at the gap)
+        d = np.clip(model.d_op_m + model.A_actuators @ q, model.d_lower_m, model.d_upper_m)
+        inv_u, inv_l = (np.maximum(model.k1 - d, MIN_GAP_M) ** -2.0,
+                        np.maximum(model.k2 + d, MIN_GAP_M) ** -2.0)
+        alpha, beta = model.a * (inv_u - inv_l), 2.0 * model.a * model.h0 * (inv_u + inv_l)
+        seen["unreachable"] += int(np.sum(beta**2 + 4.0 * alpha * ref.force_pair_n < 0.0))
+    assert all(seen.values()), seen
+
+
+@pytest.mark.parametrize("seed", SEEDS)
+@pytest.mark.parametrize("contact", [False, True])
+def test_plant_step_agrees_from_random_states_with_and_without_contact(model, monkeypatch,
+                                                                       seed, contact):
+    """Contact-free: the holding currents with small random changes, near the centre (the C
+    step every period). With contact: random currents up to the limits push the rotor onto
+    the bearings, where periods are marched in blocks down to T_S / 1024 with the event times
+    found by interpolation (a ratio of small differences), which amplifies the rounding of the
+    contact-free steps before: measured up to 5e-12 of the state's scale, bounded at 1e-10."""
+    rng = np.random.default_rng(seed)
+    options = PlantOptions(noise_std_m=0.0, quantisation_m=0.0)
+    ref, comp = both(monkeypatch, lambda: Plant(model, options))
+    assert (ref.kernel, comp.kernel) == ("numpy", "c")
+    clearance = float(np.min(np.asarray(model.d_upper_m) - np.asarray(model.d_lower_m)))
+    limit = np.asarray(model.current_limit_a, dtype=float)
+    hold = holding_currents(model)
+    contacts = 0
+    for _ in range(3):
+        # rotations (rad) of about the same gap change over a lever of 0.5 m
+        q = rng.normal(size=5) * clearance * (0.3 if contact else 0.05) * np.array(
+            [1.0, 1.0, 1.0, 2.0, 2.0])
+        dq = rng.normal(size=5) * (1e-4 if contact else 1e-5)
+        for plant in (ref, comp):
+            plant.reset(q=q, dq=dq)
+        states = []
+        for _ in range(30 if contact else 8):   # (the rotor falls onto the bearings in ~15)
+            i_ref = (rng.uniform(-1.0, 1.0, size=10) * limit if contact
+                     else hold + rng.normal(size=10) * 0.02 * limit)
+            f = rng.normal(size=5) * 500.0
+            ref.step(i_ref, f)
+            comp.step(i_ref, f)
+            contacts += int(np.any(ref.contact_force_q))
+            states.append((ref.x, comp.x))
+        x_ref = np.array([s[0] for s in states])
+        x_c = np.array([s[1] for s in states])
+        scale = np.max(np.abs(x_ref), axis=0)
+        for j in range(x_ref.shape[1]):
+            assert_close(x_c[:, j], x_ref[:, j], scale[j] * (100.0 if contact else 1.0),
+                         f"state[{j}]")
+    assert (contacts > 0) == contact, contacts
+
+
+@pytest.mark.parametrize("mode", ["cascade", "sliding_mode", "decoupled"])
+def test_closed_loop_agrees_over_a_run(model, monkeypatch, mode):
+    """Levitating, a 20 um step and a 1 kN force step, each signal against its largest
+    value: the C kernel changes rounding only (module docstring)."""
+    def run():
+        loop = ClosedLoop(model, initial_state="levitating", reference_shaping=True,
+                          controller_settings=ControllerSettings(mode=mode),
+                          plant_options=PlantOptions(noise_std_m=0.0, quantisation_m=0.0))
+        out, force = [], np.zeros(5)
+        for k in range(2400):
+            if k == 400:
+                loop.side.set_target([0.0, 0.0, 20e-6, 0.0, 0.0])
+            if k == 1200:
+                force = np.array([0.0, 0.0, 1000.0, 0.0, 0.0])
+            loop.step(force)
+            out.append(np.concatenate([loop.plant.x, loop.plant.i_applied]))
+        return np.array(out)
+    reference, compiled = both(monkeypatch, run)
+    diff = np.max(np.abs(compiled - reference), axis=0)
+    scale = np.maximum(np.max(np.abs(reference), axis=0), 1e-300)
+    assert np.all(diff <= 1e-11 * scale), float(np.max(diff / scale))
+    assert np.max(np.abs(reference[-1, 2] - reference[1100, 2])) > 0.0   # the run moved
+
+
+# -- the loader -----------------------------------------------------------------------------------
+def _python(code, cache, **env):
+    environ = {**os.environ, "XDG_CACHE_HOME": str(cache), "PYTHONPATH": str(SRC), **env}
+    return subprocess.Popen([sys.executable, "-c", code], env=environ, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
+
+
+def test_four_processes_starting_at_once_compile_one_kernel(tmp_path):
+    """A fresh cache: four processes build it together (each compiles to a temporary file and
+    renames it into place), all load the C kernel, one file is left and no temporary."""
+    code = ("import amb_kernel; lib = amb_kernel.library(); "
+            "print(lib.path.name if lib else amb_kernel.status())")
+    procs = [_python(code, tmp_path) for _ in range(4)]
+    names = set()
+    for proc in procs:
+        out, err = proc.communicate(timeout=120)
+        assert proc.returncode == 0, err
+        names.add(out.strip())
+    files = sorted(p.name for p in (tmp_path / "amb_kernel").iterdir())
+    assert len(names) == 1 and files == sorted(names), (names, files)
+    assert files[0].startswith("kernel-") and files[0].endswith(".so")
+
+
+def test_no_compiler_falls_back_to_numpy_and_says_why(tmp_path):
+    code = ("import amb_kernel; from amb_model import load_table; "
+            "from amb_model.configs import config_path; from amb_plant_sim.plant import Plant; "
+            "p = Plant(load_table(config_path('rtp1'))); p.step([0.0] * 10); "
+            "print(amb_kernel.status()); print(amb_kernel.library())")
+    proc = _python(code, tmp_path, CC="no-such-compiler-here")
+    out, err = proc.communicate(timeout=120)
+    assert proc.returncode == 0, err
+    status, lib = out.strip().splitlines()
+    assert status == "per-sample kernel: numpy (no C compiler found ('no-such-compiler-here' " \
+                     "is not on PATH))"
+    assert lib == "None"
+    # required but not there: a clear error, not a silent fallback
+    proc = _python(code, tmp_path, CC="no-such-compiler-here", AMB_KERNEL="c")
+    out, err = proc.communicate(timeout=120)
+    assert proc.returncode != 0
+    assert "KernelUnavailable: AMB_KERNEL=c: no C compiler found" in err
+
+
+def test_amb_kernel_numpy_switches_it_off(monkeypatch):
+    monkeypatch.setenv("AMB_KERNEL", "numpy")
+    assert amb_kernel.library() is None
+    assert amb_kernel.status() == "per-sample kernel: numpy (AMB_KERNEL=numpy)"
+    monkeypatch.setenv("AMB_KERNEL", "C")
+    assert amb_kernel.library() is not None
+    assert amb_kernel.status().startswith("per-sample kernel: C (kernel-")
+    monkeypatch.setenv("AMB_KERNEL", "fast")
+    with pytest.raises(ValueError, match="AMB_KERNEL: expected one of"):
+        amb_kernel.library()
