@@ -151,6 +151,7 @@ class ActuatorAllocator:
                 return out[n:], self._saturated.copy()
             h, ab, disc = self._h.copy(), self._ab_out.copy(), self._disc.copy()
             force, force2 = h[:n], h[n:2 * n]
+            alpha4, beta = ab[:n], ab[n:]
         else:
             h = self._m.dot(u)                     # F_A = J_BAF F_q (3), 2 F_A, the gaps of (8)
             force, force2, gaps = h[:n], h[n:2 * n], h[2 * n:]
@@ -158,10 +159,10 @@ class ActuatorAllocator:
             np.minimum(gaps, self._gap_hi, out=gaps)
             np.power(gaps, -2.0, out=gaps)
             ab = self._ab.dot(gaps)
+            alpha4, beta = ab[:n], ab[n:]
             # F_hyb(i, d) - F_hyb(0, d) = alpha i^2 + beta i = F_A: the root through i(0) = 0
-            disc = ab[n:] * ab[n:]
-            disc += ab[:n] * force
-        alpha4, beta = ab[:n], ab[n:]
+            disc = beta * beta
+            disc += alpha4 * force
         limit = self._limit
         # every pair reaches its force (the usual case): disc >= 0 everywhere (the bytes of the
         # bool array against all-true: a numpy reduction costs three times as much)
