@@ -25,7 +25,9 @@ over the same scenario in cascade.
 
 Also: the serialize + unpack round trip of every control-path layout, alone; with
 ``--primitives`` what single numpy and Python operations on 5-vectors cost here (the reasoning
-behind docs/performance.md).
+behind docs/performance.md); with ``--cores`` the cores that the C kernel serves
+(`amb_kernel`: `Controller.update`, `ActuatorAllocator.currents`, `Plant.step`) in tight loops,
+best of 7 (us; ``AMB_KERNEL=numpy`` for their numpy code).
 """
 
 from __future__ import annotations
@@ -131,6 +133,38 @@ PRIMITIVES = (
 )
 
 
+def cores(model) -> dict:
+    """Best of 7 tight loops per core (us per call), levitating at the operating point."""
+    from amb_actuators.core import ActuatorAllocator
+    from amb_controller.core import Controller
+    from amb_controller.parameters import ControllerSettings
+    from amb_model import holding_currents
+    from amb_plant_sim.plant import Plant
+
+    controller = Controller(model, ControllerSettings())
+    controller.reset(f_hold_q=-(model.gravity_q + model.magnet_force_q0))
+    q = np.zeros(5)
+    allocator = ActuatorAllocator(model)
+    f_q = np.array([10.0, -20.0, 300.0, 1.0, -2.0])
+    plant, hold = Plant(model), holding_currents(model)
+
+    def plant_steps():      # 5 periods from rest (it drifts off later: open-loop unstable)
+        total = 0.0
+        for _ in range(40):
+            plant.reset()
+            total += timeit.timeit(lambda: plant.step(hold), number=5)
+        return total / 200
+
+    out = {"Controller.update": min(timeit.repeat(lambda: controller.update(q, q),
+                                                  number=2000, repeat=7)) / 2000,
+           "ActuatorAllocator.currents": min(timeit.repeat(lambda: allocator.currents(f_q, q),
+                                                           number=4000, repeat=7)) / 4000,
+           "Plant.step": min(plant_steps() for _ in range(7))}
+    # which code ran ("numpy" for a version before amb_kernel)
+    ran = {type(core).__name__: getattr(core, "kernel", "numpy") for core in (allocator, plant)}
+    return {name: round(t * 1e6, 2) for name, t in out.items()} | {"kernel": ran}
+
+
 def primitives() -> dict:
     import math
     import struct
@@ -178,7 +212,12 @@ def main(argv=None) -> int:
     parser.add_argument("--table", action="store_true", help="also a markdown table on stderr")
     parser.add_argument("--primitives", action="store_true",
                         help="only the cost of single operations (ns, best of 7)")
+    parser.add_argument("--cores", action="store_true",
+                        help="only the kernel's cores in tight loops (us, best of 7)")
     args = parser.parse_args(argv)
+    if args.cores:
+        print(json.dumps({"cores_us": cores(load_table(config_path(args.config)))}))
+        return 0
     if args.primitives:
         print(json.dumps({"cpu_count": os.cpu_count(), "numpy": np.__version__,
                           "primitives_ns": primitives()}, indent=1))
