@@ -3,7 +3,9 @@ at the measured gap, clipped to the current limits.  No rclpy.
 
 Per sample the linear parts are two matrix-vector products (pair forces and the 20 magnetic gaps
 from [F_q, q, 1]; alpha and beta of the quadratic from the gaps' inverse squares), the rest a
-few whole-vector operations: 17 numpy calls instead of about 35 (docs/performance.md).
+few whole-vector operations: 17 numpy calls instead of about 35 (docs/performance.md), or, where
+`amb_kernel` provides the C kernel, one call of it for the usual case (every pair reaches its
+force); the numpy code is the reference and the fallback.
 """
 
 from __future__ import annotations

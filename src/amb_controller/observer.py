@@ -238,7 +238,8 @@ class KalmanObserver:
     disturbance estimate, ``M2 X`` (after the clip and the power) the next prediction and
     (q_hat, v_hat). Two matrix-vector products instead of about 15 small numpy calls; the same
     filter, rounding aside. Other cases (D = 0, a known force given as a plain function) run
-    the step by step form.
+    the step by step form. The folded step, with the output map's force if one is set, is one
+    call of the C kernel where `amb_kernel` provides it (`kernel` says which runs).
     """
 
     def __init__(self, model, *, sample_time_s=None, delay_samples=None,

@@ -25,7 +25,9 @@ See docs/model.md.
 Speed (docs/performance.md): the contact-free step, the usual one, works on one state buffer
 ``U = [z, r2, f, z*, r2*]`` (state with the held inputs, squared field ratios, disturbance, and
 the same of the predicted state): the predictor and the corrector are one matrix-vector product
-each on U, the force law (8) two on z and z*; 13 numpy calls per step, no allocation.
+each on U, the force law (8) two on z and z*; 13 numpy calls per step, no allocation; with the
+nonlinear force law one call of the C kernel where `amb_kernel` provides it (the numpy code is
+the reference and the fallback; `Plant.kernel` says which runs).
 """
 
 from __future__ import annotations
