@@ -469,13 +469,11 @@ class KalmanObserver:
         x = self._buffer
         self._y_view[:] = q_meas
         n_g, n = self._n_g, self.n
-        if self._kernel_step is not None:   # the lines below in C (amb_kernel)
+        force = self._output_force
+        if self._kernel_step is not None:   # the numpy lines below in C (amb_kernel)
             self._kernel_step()
             h1, h2 = self._h1.copy(), self._h2.copy()   # fresh: the views handed out stay valid
-            self.disturbance = h1[n_g:]
-            self.extra = (None if self._output_map is None else self._extra.copy()
-                          if self._output_force is not None else h2[n + 2 * N_DOF:])
-            return h2[n:n + N_DOF], h2[n + N_DOF:n + 2 * N_DOF]
+            extra = None if force is None else self._extra.copy()
         else:
             h1 = self._m1.dot(x)            # fresh arrays: the views handed out stay valid
             if n_g:  # the known force's gaps at the filtered pose, clipped, as g^-2 into X
@@ -485,13 +483,11 @@ class KalmanObserver:
                 np.power(gaps, -2.0, out=self._g_view)
             h2 = self._m2.dot(x)
             self._x_pred[:] = h2[:n]
+            # the output map's gaps to their force (the law's f_s(q_hat))
+            extra = None if force is None else force(h2[n + 2 * N_DOF:])
         self.disturbance = h1[n_g:]
-        extra = None
-        if self._output_map is not None:
-            extra = h2[n + 2 * N_DOF:]
-            if self._output_force is not None:
-                extra = self._output_force(extra)
-        self.extra = extra
+        self.extra = (None if self._output_map is None else
+                      h2[n + 2 * N_DOF:] if force is None else extra)
         return h2[n:n + N_DOF], h2[n + N_DOF:n + 2 * N_DOF]
 
     def _estimate_stepwise(self, q_meas) -> tuple[np.ndarray, np.ndarray]:
