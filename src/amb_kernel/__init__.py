@@ -80,7 +80,9 @@ class Library:
 
     def __init__(self, path: Path) -> None:
         self.path = path
-        self._dll = ctypes.CDLL(str(path))
+        # PyDLL: the calls keep the GIL (about 1 us each); CDLL would release and take it back
+        # on every call, and another Python thread of the process could take it in between
+        self._dll = ctypes.PyDLL(str(path))
         self._functions = {}
         for name, (struct, restype) in self.STRUCTS.items():
             fn = getattr(self._dll, name)
