@@ -42,8 +42,10 @@ from typing import NamedTuple
 import numpy as np
 import scipy.linalg
 
-__all__ = ["ChainModel", "DirectEstimator", "GapForce", "KalmanObserver", "ObserverTuning",
-           "chain_model", "discretise"]
+import amb_kernel
+
+__all__ = ["ChainModel", "DirectEstimator", "GapForce", "GapForceMap", "KalmanObserver",
+           "ObserverTuning", "chain_model", "discretise"]
 
 N_DOF = 5
 
@@ -217,6 +219,34 @@ class GapForce(NamedTuple):
         return self.force_matrix @ gaps**-2 + self.force_offset + self.linear @ q
 
 
+class GapForceMap:
+    """A `GapForce` without its linear part, from the unclipped gaps themselves:
+    ``force_matrix @ clip(gaps, gap_min, gap_max) ** -2 + force_offset`` ((8) at zero current
+    from the 20 gaps), one clip, one power and one product (the offset inside it).
+
+    ``__call__(gaps)`` clips `gaps` in place; the arrays are the kernel's as well
+    (`KalmanObserver.set_output_map`).
+    """
+
+    def __init__(self, force: GapForce) -> None:
+        if np.any(force.linear):
+            raise ValueError("GapForceMap: expected a GapForce without a linear part")
+        n_g = len(force.gap_offset)
+        self.gap_min = np.ascontiguousarray(np.broadcast_to(force.gap_min, (n_g,)), float)
+        self.gap_max = np.ascontiguousarray(np.broadcast_to(force.gap_max, (n_g,)), float)
+        # [force_matrix | force_offset] on [g^-2; 1]
+        self.force_ext = np.ascontiguousarray(
+            np.hstack([force.force_matrix, np.asarray(force.force_offset, float)[:, None]]))
+        self.r_ext = np.ones(n_g + 1)
+        self._r = self.r_ext[:-1]
+
+    def __call__(self, gaps) -> np.ndarray:
+        np.maximum(gaps, self.gap_min, out=gaps)
+        np.minimum(gaps, self.gap_max, out=gaps)
+        np.power(gaps, -2.0, out=self._r)
+        return self.force_ext.dot(self.r_ext)
+
+
 class KalmanObserver:
     """Steady-state Kalman filter of the chain with prediction; 5 DOF at once.
 
@@ -240,7 +270,8 @@ class KalmanObserver:
     disturbance estimate, ``M2 X`` (after the clip and the power) the next prediction and
     (q_hat, v_hat). Two matrix-vector products instead of about 15 small numpy calls; the same
     filter, rounding aside. Other cases (D = 0, a known force given as a plain function) run
-    the step by step form.
+    the step by step form. The folded step, with the output map's force if one is set, is one
+    call of the C kernel where `amb_kernel` provides it (`kernel` says which runs).
     """
 
     def __init__(self, model, *, sample_time_s=None, delay_samples=None,
@@ -253,7 +284,10 @@ class KalmanObserver:
         self._noise_std_m = noise_std_m
         self._known_force = None
         self._output_map = None
+        self._output_force = None
         self._buffer = None
+        self._kernel = amb_kernel.library()  # C or numpy for the folded step (amb_kernel)
+        self._kernel_step = None
         #: `set_output_map`'s rows at the last `estimate` (None without a map)
         self.extra = None
         self.design(model)
@@ -336,6 +370,7 @@ class KalmanObserver:
         i_g = i_1 + 1
         size = i_g + n_g
         old = self._buffer
+        self._kernel_step = None
         x = np.zeros(size)
         if old is not None and old.size >= i_g:
             x[:i_g] = old[:i_g]
@@ -373,6 +408,43 @@ class KalmanObserver:
         self._n_g = n_g
         self._g_view = x[i_g:]
         self._gap_limits = None if known is None else (known.gap_min, known.gap_max)
+        self._kernel_step = None if self._kernel is None else self._bind_kernel(n_g, i_g)
+
+    def _bind_kernel(self, n_g: int, i_g: int):
+        """The C kernel's `estimate` on this design's M1, M2 and X (amb_kernel); the same
+        products, clip and power as the numpy lines of `estimate`."""
+        m1t, m2t = amb_kernel.column_major(self._m1), amb_kernel.column_major(self._m2)
+        self._h1 = np.zeros(self._m1.shape[0])
+        self._h2 = np.zeros(self._m2.shape[0])
+        if n_g:
+            gap_min = np.ascontiguousarray(np.broadcast_to(self._gap_limits[0], (n_g,)), float)
+            gap_max = np.ascontiguousarray(np.broadcast_to(self._gap_limits[1], (n_g,)), float)
+        else:
+            gap_min = gap_max = np.zeros(1)
+        force = self._output_force
+        if force is not None:    # the force of the output map's gaps (`set_output_map`)
+            f_t, r_ext = amb_kernel.column_major(force.force_ext), force.r_ext.copy()
+            o_min, o_max = force.gap_min, force.gap_max
+            n_o, rows_f = len(o_min), force.force_ext.shape[0]
+        else:
+            f_t = r_ext = o_min = o_max = np.zeros(1)
+            n_o = rows_f = 0
+        self._extra = np.zeros(rows_f)
+        arrays = (m1t, m2t, self._buffer, self._h1, self._h2, gap_min, gap_max, f_t, r_ext,
+                  o_min, o_max, self._extra)
+        ptr = amb_kernel.pointer
+        return self._kernel.bind(
+            "amb_observer_estimate", keep=arrays,
+            m1t=ptr(m1t), m2t=ptr(m2t), x=ptr(self._buffer), h1=ptr(self._h1),
+            h2=ptr(self._h2), gap_min=ptr(gap_min), gap_max=ptr(gap_max), ft=ptr(f_t),
+            r_ext=ptr(r_ext), out_min=ptr(o_min), out_max=ptr(o_max), extra=ptr(self._extra),
+            size=self._buffer.size, rows1=self._m1.shape[0], rows2=self._m2.shape[0],
+            n_g=n_g, i_g=i_g, n=self.n, n_o=n_o, i_o=self.n + 2 * N_DOF, rows_f=rows_f)
+
+    @property
+    def kernel(self) -> str:
+        """"c" where `estimate` runs in the C kernel (amb_kernel), else "numpy"."""
+        return "numpy" if self._kernel_step is None or not self._fast else "c"
 
     @property
     def x_pred(self) -> np.ndarray:
@@ -403,12 +475,15 @@ class KalmanObserver:
         self._x_filt, self._kf = x.copy(), 0.0
         self.disturbance = d_hold.copy()
 
-    def set_output_map(self, matrix, offset) -> None:
+    def set_output_map(self, matrix, offset, force: GapForceMap | None = None) -> None:
         """Also give ``matrix @ [q_hat, v_hat] + offset`` at every `estimate` (as `extra`),
         folded into the per-sample matrices: e.g. the magnetic gaps at q_hat for the law's
-        stiffness feed-forward, at no extra numpy call. None: no extra rows."""
+        stiffness feed-forward, at no extra numpy call. None: no extra rows. With `force`,
+        `extra` is ``force(gaps)`` of those rows (the law's f_s(q_hat) from the gaps at q_hat,
+        `laws.MagnetStiffness.gap_map`), in the same step (and the same C call)."""
         self._output_map = (None if matrix is None else
                             (np.asarray(matrix, dtype=float), np.asarray(offset, dtype=float)))
+        self._output_force = None if matrix is None else force
         self._build_per_sample()
 
     def set_known_force(self, known_force) -> None:
@@ -425,18 +500,26 @@ class KalmanObserver:
             return self._estimate_stepwise(np.asarray(q_meas, dtype=float))
         x = self._buffer
         self._y_view[:] = q_meas
-        h1 = self._m1.dot(x)            # fresh arrays: the views handed out stay valid
-        n_g = self._n_g
-        if n_g:  # the known force's gaps at the filtered pose, clipped, as g^-2 into X
-            gaps = h1[:n_g]
-            np.maximum(gaps, self._gap_limits[0], out=gaps)
-            np.minimum(gaps, self._gap_limits[1], out=gaps)
-            np.power(gaps, -2.0, out=self._g_view)
-        h2 = self._m2.dot(x)
-        n = self.n
-        self._x_pred[:] = h2[:n]
+        n_g, n = self._n_g, self.n
+        force = self._output_force
+        if self._kernel_step is not None:   # the numpy lines below in C (amb_kernel)
+            self._kernel_step()
+            h1, h2 = self._h1.copy(), self._h2.copy()   # fresh: the views handed out stay valid
+            extra = None if force is None else self._extra.copy()
+        else:
+            h1 = self._m1.dot(x)            # fresh arrays: the views handed out stay valid
+            if n_g:  # the known force's gaps at the filtered pose, clipped, as g^-2 into X
+                gaps = h1[:n_g]
+                np.maximum(gaps, self._gap_limits[0], out=gaps)
+                np.minimum(gaps, self._gap_limits[1], out=gaps)
+                np.power(gaps, -2.0, out=self._g_view)
+            h2 = self._m2.dot(x)
+            self._x_pred[:] = h2[:n]
+            # the output map's gaps to their force (the law's f_s(q_hat))
+            extra = None if force is None else force(h2[n + 2 * N_DOF:])
         self.disturbance = h1[n_g:]
-        self.extra = h2[n + 2 * N_DOF:] if self._output_map is not None else None
+        self.extra = (None if self._output_map is None else
+                      h2[n + 2 * N_DOF:] if force is None else extra)
         return h2[n:n + N_DOF], h2[n + N_DOF:n + 2 * N_DOF]
 
     def _estimate_stepwise(self, q_meas) -> tuple[np.ndarray, np.ndarray]:
