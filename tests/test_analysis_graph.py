@@ -4,6 +4,7 @@ step summary with `amb sim`'s keys, compliance FRF against the offline loop, rec
 import numpy as np
 import pytest
 
+from amb_analysis.figures import matrix_excitation
 from amb_analysis.frf import db
 from amb_analysis.graph import graph_frf, graph_step, run_probe
 from amb_analysis.offline import closed_loop_frf, compliance_frf, default_multisine
@@ -85,12 +86,12 @@ def test_decoupling_in_the_graph_is_the_offline_loops_and_lowers_dz_couplings_by
     without sensor noise and quantisation, as the offline matrix figures) is the offline
     loop's, line by line; with decoupling every coupling of d_z is 10 dB lower or more."""
     model = sim.load_model(rtp1_config)
-    ms = default_multisine(model, 0.1 * np.asarray(model.clearance_q_m), period_s=0.5,
-                           f_min_hz=2.0, f_max_hz=200.0, n_lines=14)
-    on_graph = graph_couplings(rtp1_config, ms, inputs=[2])
+    ms, n_periods = matrix_excitation(model, quick=True)      # fig18's, quick
+    on_graph = graph_couplings(rtp1_config, ms, n_periods=n_periods, inputs=[2])
     peaks = {}
     for mode, frf in on_graph.items():
-        offline = closed_loop_frf(ms, config=rtp1_config, model=model, mode=mode, noise=False)
+        offline = closed_loop_frf(ms, n_periods=n_periods, config=rtp1_config, model=model,
+                                  mode=mode, noise=False)
         for i in (0, 1, 3, 4):
             _, h_graph = frf.element(i, 0)
             _, h_off = offline.element(i, 2)

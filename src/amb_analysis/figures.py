@@ -42,7 +42,8 @@ from amb_plant_sim.drilling import DrillingProcess, drilling_force_q
 from . import offline
 from .frf import ISO_14839_3_ZONE_LIMITS, FrequencyResponse, Multisine, db
 
-__all__ = ["FIGURES", "FigureResult", "coupling_summary", "make_figures", "matrix_plot"]
+__all__ = ["FIGURES", "FigureResult", "coupling_summary", "make_figures", "matrix_excitation",
+           "matrix_plot"]
 
 CONFIG_DIR = DEFAULT_CONFIG.parent
 RTP1 = CONFIG_DIR / "rtp1.yaml"
@@ -354,7 +355,8 @@ def fig14(outdir=None, quick=False, cache=None) -> FigureResult:
 
 
 # -- Fig. 15, 17, 18 and the sensitivity ----------------------------------------------------------
-def _matrix_excitation(model, quick: bool, amplitude_fraction=0.1) -> tuple[Multisine, int]:
+def matrix_excitation(model, quick: bool, amplitude_fraction=0.1) -> tuple[Multisine, int]:
+    """fig18's multisine for the 5x5 reference response and its number of averaged periods."""
     if quick:
         ms = offline.default_multisine(model, amplitude_fraction * np.asarray(model.clearance_q_m),
                                        period_s=0.5, f_min_hz=2.0, f_max_hz=200.0, n_lines=14)
@@ -369,7 +371,7 @@ def _matrices(quick: bool, cache: dict | None, progress=None) -> dict[str, Frequ
     if cache is not None and key in cache:
         return cache[key]
     model = sim.load_model(RTP1)
-    excitation, n_periods = _matrix_excitation(model, quick)
+    excitation, n_periods = matrix_excitation(model, quick)
     out = {}
     # Sensor noise and quantisation off: with the 0.5 um RMS noise the couplings, 15-40 dB
     # below the diagonal, drown in the noise at a few averaged periods.
@@ -643,7 +645,7 @@ def fig_margins(outdir=None, quick=False, cache=None, progress=None) -> FigureRe
             ax.grid(alpha=0.3, which="both", lw=0.4)
             ax.legend(fontsize=7, loc="lower right")
         # off-diagonal peaks with and without decoupling, MARGIN_T_SIGMA_S, no sensor noise
-        m_exc, m_periods = _matrix_excitation(model, quick)
+        m_exc, m_periods = matrix_excitation(model, quick)
         matrices = {}
         for mode in ("cascade", "decoupled"):
             if progress:

@@ -21,13 +21,13 @@ import numpy as np
 import rclpy
 from rclpy.parameter import Parameter
 
-from amb_analysis import offline
 from amb_analysis.figures import (
     RTP1,
     RTP2,
     SNR_DB,
     FigureResult,
     coupling_summary,
+    matrix_excitation,
     matrix_plot,
 )
 from amb_analysis.frf import FrequencyResponse, Multisine
@@ -99,13 +99,8 @@ def fig_graph_decoupling(outdir=None, quick=False, cache=None, progress=None) ->
     results, summary, plot = {}, {}, None
     for config in (RTP1,) if quick else (RTP1, RTP2):
         model = sim.load_model(config)
-        amplitude = 0.1 * np.asarray(model.clearance_q_m)   # fig18's excitation
-        excitation = (offline.default_multisine(model, amplitude, period_s=0.5, f_min_hz=2.0,
-                                                f_max_hz=200.0, n_lines=14) if quick else
-                      offline.default_multisine(model, amplitude, period_s=1.0, f_min_hz=1.0,
-                                                f_max_hz=300.0, n_lines=30))
-        matrices = graph_couplings(config, excitation, n_periods=2 if quick else 3,
-                                   progress=progress)
+        excitation, n_periods = matrix_excitation(model, quick)    # fig18's
+        matrices = graph_couplings(config, excitation, n_periods=n_periods, progress=progress)
         table = model.name or config.stem
         results[table] = matrices
         summary[table] = coupling_summary(matrices["cascade"], matrices["decoupled"])
