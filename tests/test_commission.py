@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 import rclpy
 
-from amb_analysis.commission import identify, real_table
+from amb_analysis.commission import REFINE_ROUNDS, REFINE_STEP_S, identify, real_table
 from amb_analysis.frf import Multisine
 from amb_analysis.offline import sensitivity_frf, sensitivity_peaks
 from amb_bringup.cli import main
@@ -76,7 +76,13 @@ def test_the_written_tuning_meets_the_zone_it_reports_and_the_nodes_load_it(tmp_
     assert json.loads((tmp_path / "commission.json").read_text())["tuning"] == report["tuning"]
     tuning = report["tuning"]
     t_sigma = tuple(tuning["t_sigma_s"][a] for a in ("dx", "dy", "dz", "phi_x", "phi_y"))
-    assert set(t_sigma) <= {3e-3, 4e-3, 6e-3}
+    # each axis at a scanned value, or moved from it by the refinement's steps
+    for t in t_sigma:
+        steps = min(abs(t - s) for s in (3e-3, 4e-3, 6e-3)) / REFINE_STEP_S
+        assert abs(steps - round(steps)) < 1e-6 and round(steps) <= REFINE_ROUNDS, t
+    assert len(report["refinement_db"]) <= REFINE_ROUNDS + 1
+    assert report["refinement_db"][-1]["t_sigma_s"] == tuning["t_sigma_s"] or not (
+        tuning["target_met"])
 
     # the params file, through the loaders and the node
     table = load_parameters(config_path("rtp1"))

@@ -238,6 +238,8 @@ def test_commissioning_the_running_graph(tmp_path):
     assert abs(report.mass_kg - WORKPIECE[0]) < 0.02 * WORKPIECE[0]
     assert np.all(np.abs(report.cog_m - WORKPIECE[1]) < 5e-3), report.cog_m
     assert set(report.zones.values()) <= set(ZONES)
+    print("tunings measured", [(t.tolist(), peaks) for t, peaks in report.refinement],
+          "zones", report.zones)
     files = write_outputs(report, tmp_path / "out", str(config_path("rtp1")))
     data = json.loads(Path(files["commission.json"]).read_text())
     assert data["tuning"]["t_sigma_s"] == dict(zip(AXES, report.chosen_t_sigma_s.tolist()))

@@ -19,7 +19,12 @@ The procedure uses only what the controller side measures (the sensors' q and it
    model the written file gives the nodes) for a scan of T_sigma, each axis' T_sigma chosen for
    the target zone (the largest that meets it, else the one with the lowest peak), and the
    chosen per-axis tuning measured again with `VERIFY_SEEDS` noise seeds: the zone reported is
-   that of the worst peak with a 1 dB allowance for the measurement's spread;
+   that of the worst peak with a 1 dB allowance for the measurement's spread. An axis still
+   outside the target zone moves by `REFINE_STEP_S` towards the lower peak of its scan (not
+   below its own bound T_i + T_F + T_S) with the other axes at their choice, and the whole
+   tuning is measured again, at most `REFINE_ROUNDS` times (the scan gives every axis the same
+   T_sigma, so an axis' peak there includes its neighbours' at that T_sigma: the tilts next to
+   radial axes at 2.5-3 ms);
 4. files: ``commission.yaml`` (ROS 2 parameters the nodes load with ``--params-file`` after the
    table config: the identified force-law gain per pair for every node, the controller's
    per-axis ``t_sigma`` and the workpiece), ``commission.json`` (the report) and
@@ -35,7 +40,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from amb_controller.parameters import ControllerSettings, t_sigma_min_s
+from amb_controller.parameters import ControllerSettings, t_sigma_min_q_s, t_sigma_min_s
 from amb_controller.supervisor import MachineState
 from amb_loop.closed_loop import ClosedLoop
 from amb_model import TableModel
@@ -82,6 +87,10 @@ BODY_TAU_S = 8e-3          # state-variable filter of the cog height fit (agains
 #: worst peak raised by ZONE_ALLOWANCE (1 dB: the peaks of one tuning spread by up to 0.8 dB
 #: over seeds 0, 7, 8 on RTP1 with a 900 kg workpiece)
 VERIFY_SEEDS = 3
+#: step 3's refinement: an axis outside the target zone moves by this much per round (s) ...
+REFINE_STEP_S = 0.25e-3
+#: ... for at most this many rounds, each measured with VERIFY_SEEDS seeds
+REFINE_ROUNDS = 3
 ZONE_ALLOWANCE = 10 ** (1.0 / 20)
 SETTLE_S = 0.5              # after ready, before the holding force is averaged
 
@@ -111,6 +120,7 @@ class CommissionReport:
     inertia_about_b_kgm2: np.ndarray
     scan: dict          # {t_sigma_s: {axis: peak_db}}
     scan_frequency_hz: dict
+    refinement: list    # [(t_sigma_s (5,), {axis: worst peak_db})]: the verified tunings, in order
     chosen_t_sigma_s: np.ndarray
     chosen_peaks: dict  # {axis: SensitivityPeak}
     target_zone: str
@@ -145,6 +155,8 @@ class CommissionReport:
                           "inertia_kgm2": self.inertia_kgm2.tolist(),
                           "inertia_about_b_kgm2_whole_body": self.inertia_about_b_kgm2.tolist()},
             "sensitivity_scan_db": {f"{t * 1e3:g} ms": peaks for t, peaks in self.scan.items()},
+            "refinement_db": [{"t_sigma_s": dict(zip(AXES, t.tolist())), "worst_peak_db": peaks}
+                              for t, peaks in self.refinement],
             "tuning": {"t_sigma_s": dict(zip(AXES, self.chosen_t_sigma_s.tolist())),
                        "sensitivity": {a: p.to_dict() for a, p in self.chosen_peaks.items()},
                        "target_zone": self.target_zone, "target_met": self.target_met,
@@ -384,28 +396,66 @@ def tune(found: Identification, measure, *, mode: str, target_zone: str = "A",
     if not scan:
         raise ValueError("t_sigma_scan_s: no value at or above the bound")
     chosen = np.array([_choose(scan, axis, target_zone) for axis in AXES])
-    say(f"sensitivity with the chosen per-axis T_sigma ({VERIFY_SEEDS} noise seeds)")
-    runs = [measure(tuple(chosen.tolist()), i) for i in range(VERIFY_SEEDS)]
-    curves["chosen"] = runs[0][1]
-    # per axis the worst of the seeds, its zone with the allowance for the measurement's spread
-    chosen_peaks = {}
-    for axis in AXES:
-        worst = max((peaks[axis] for peaks, _ in runs), key=lambda p: p.peak)
-        chosen_peaks[axis] = SensitivityPeak(worst.peak, worst.peak_db, worst.frequency_hz,
-                                             iso14839_zone(worst.peak * ZONE_ALLOWANCE))
+    chosen, chosen_peaks, curves["chosen"], refinement = _refine(
+        chosen, scan, measure, target_zone, t_sigma_min_q_s(base), say)
     report = CommissionReport(
         table=base.name, gain_ratio=fit.gain_ratio, k_i_q=found.k_i_q, k_s_q=found.k_s_q,
         fit_residual=fit.residual, mass_kg=float(found.mass_kg), cog_m=found.cog_m,
         inertia_kgm2=found.inertia_kgm2,
         inertia_about_b_kgm2=np.asarray(found.inertia_about_b_kgm2, dtype=float), scan=scan,
-        scan_frequency_hz=freqs, chosen_t_sigma_s=chosen, chosen_peaks=chosen_peaks,
+        scan_frequency_hz=freqs, refinement=refinement, chosen_t_sigma_s=chosen,
+        chosen_peaks=chosen_peaks,
         target_zone=target_zone, mode=mode, model_a=np.asarray(base.a, dtype=float),
         notes=notes, curves=curves)
     if not report.target_met:
         report.notes.append(f"zone {target_zone} not reached on every axis with the laws "
-                            f"offered (per-axis T_sigma); where it is missed the T_sigma with the "
-                            f"lowest peak of the scan is written")
+                            f"offered (per-axis T_sigma, refined {len(report.refinement) - 1} "
+                            f"times); the tuning written is the measured one with the fewest "
+                            f"axes outside it")
     return report
+
+
+def _verified(t_sigma, measure, say):
+    """The tuning measured with VERIFY_SEEDS noise runs: per axis the worst peak, its zone with
+    the allowance for the measurement's spread; the first run's curves."""
+    say(f"sensitivity with T_sigma ({', '.join(f'{t * 1e3:g}' for t in t_sigma)}) ms "
+        f"({VERIFY_SEEDS} noise seeds)")
+    runs = [measure(tuple(t_sigma.tolist()), i) for i in range(VERIFY_SEEDS)]
+    peaks = {}
+    for axis in AXES:
+        worst = max((p[axis] for p, _ in runs), key=lambda p: p.peak)
+        peaks[axis] = SensitivityPeak(worst.peak, worst.peak_db, worst.frequency_hz,
+                                      iso14839_zone(worst.peak * ZONE_ALLOWANCE))
+    return peaks, runs[0][1]
+
+
+def _refine(chosen, scan, measure, target_zone, bound_q, say):
+    """The scan's choice verified, and refined (module docstring, step 3): (t_sigma (5,),
+    {axis: SensitivityPeak}, curves, [(t_sigma, {axis: peak_db})]). Of the tunings measured,
+    the first with the fewest axes outside the target zone."""
+    times = sorted(scan)
+    limit = ZONES.index(target_zone)
+    t_sigma, tried, best = chosen.astype(float), [], None
+    # per axis the direction towards the lower peak of the scan's neighbours of its choice
+    step = np.zeros(len(AXES))
+    for j, axis in enumerate(AXES):
+        i = times.index(float(chosen[j]))
+        lower, upper = times[max(i - 1, 0)], times[min(i + 1, len(times) - 1)]
+        step[j] = -REFINE_STEP_S if scan[lower][axis] <= scan[upper][axis] else REFINE_STEP_S
+    for _ in range(REFINE_ROUNDS + 1):
+        peaks, curve = _verified(t_sigma, measure, say)
+        tried.append((t_sigma.copy(), {a: p.peak_db for a, p in peaks.items()}))
+        missed = [j for j, a in enumerate(AXES) if ZONES.index(peaks[a].zone) > limit]
+        if best is None or len(missed) < best[0]:
+            best = (len(missed), t_sigma.copy(), peaks, curve)
+        if not missed:
+            break
+        moved = t_sigma.copy()
+        moved[missed] = np.maximum(t_sigma[missed] + step[missed], bound_q[missed])
+        if np.array_equal(moved, t_sigma):
+            break
+        t_sigma = moved
+    return best[1], best[2], best[3], tried
 
 
 def _sensitivity(known, real, mode, t_sigma, excitation, seed):
