@@ -1,60 +1,50 @@
-"""Issue 12 part 2 in the running graph: the sensitivity per axis at MARGIN_T_SIGMA_S, measured
-through real nodes (composed, lockstep, full plant with sensor noise).
+"""Issue 12 part 2 in the running graph: the sensitivity per axis (ISO 14839-3) at the paper's
+5 ms and at MARGIN_T_SIGMA_S, measured through real nodes (composed, lockstep, full plant with
+sensor noise) at the controller's own input `controller/excitation`, as `amb commission
+--graph` measures it (`amb_bringup.graph_figures.graph_sensitivity_peaks`: the input
+sensitivity F_q / F_exc, 4-150 Hz, all five axes at once)."""
 
-The graph has no injection point at the controller input; the sensitivity comes from the 5x5
-compliance through ``plant_sim/disturbance`` (`graph_frf`) with the model's rigid body,
-S = G_qd (-w^2 M - K_s) (`sensitivity_from_compliance`), up to 100 Hz: above that the
-conversion of the noisy compliance counts the current loop and the delay as sensitivity too
-(README "Stability margins per axis and decoupling")."""
-
-import os
-
-import numpy as np
 import pytest
-import rclpy
 from conftest import CONFIGS
 
-from amb_analysis.frf import sensitivity_peak
-from amb_analysis.graph import graph_frf, run_probe, sensitivity_from_compliance
-from amb_analysis.offline import default_multisine
-from amb_bringup.run import RunOptions, make_nodes
-from amb_controller.parameters import MARGIN_T_SIGMA_S
-from amb_loop import sim
+from amb_analysis.figures import make_figures
+from amb_bringup.graph_figures import GRAPH_FIGURES, graph_sensitivity_peaks
+from amb_controller.parameters import MARGIN_T_SIGMA_S, PAPER_T_SIGMA_S
+
+SUPPORTING = ("dz", "phi_x", "phi_y")
 
 
-def _graph_sensitivity_peaks(config, t_sigma, tmp_path):
-    namespace = f"amb_margins{os.getpid()}"
-    context = rclpy.Context()
-    value = "[" + ", ".join(f"{t:g}" for t in t_sigma) + "]"
-    rclpy.init(context=context, domain_id=int(os.environ["ROS_DOMAIN_ID"]),
-               args=["--ros-args", "--params-file", str(config), "-p", f"t_sigma:={value}"])
-    nodes = make_nodes(RunOptions(config=config, namespace=namespace, timing="lockstep",
-                                  record_dir=tmp_path), context)
-    try:
-        run_probe(context, namespace, np.zeros((200, 5)), "disturbance", nodes=nodes)  # settle
-        model = sim.load_model(config)
-        ms = default_multisine(model, 0.02 * np.asarray(model.force_limit_q), period_s=0.5,
-                               f_min_hz=4.0, f_max_hz=100.0, n_lines=10)
-        compliance = graph_frf(context, namespace, ms, "disturbance", nodes=nodes)
-    finally:
-        for node in nodes:
-            node.destroy_node()
-        rclpy.shutdown(context=context)
-    s = sensitivity_from_compliance(compliance, model.mass_matrix, model.stiffness_q)
-    return {name: sensitivity_peak(*_diag(s, j)).peak_db for j, name in enumerate(sim.AXES)}
-
-
-def _diag(frf, j):
-    f, h = frf.element(j, j)
-    return f, h
+def _zones(peaks):
+    return {axis: (round(p.peak_db, 2), p.zone) for axis, p in peaks.items()}
 
 
 @pytest.mark.parametrize("table", ["rtp1", "rtp2"])
-def test_margin_tuning_in_zone_a_in_the_graph(table, tmp_path):
-    """Every axis below 9.5 dB (zone A) in the graph at MARGIN_T_SIGMA_S, 4-100 Hz; the
-    supporting axes' peaks at the paper's 5 ms sit at 10-30 Hz (13-16 dB offline), inside this
-    band, so the band sees the change."""
+def test_every_axis_in_zone_a_at_the_margin_tuning_in_the_graph(table):
+    """MARGIN_T_SIGMA_S: every axis in zone A (below 9.54 dB) in the cascade for two noise
+    seeds and in the decoupled mode; the paper's 5 ms on the same graph: the supporting axes
+    above 12 dB (zone C/D), where the margin tuning takes them from."""
     config = CONFIGS[table]
-    peaks = _graph_sensitivity_peaks(config, MARGIN_T_SIGMA_S, tmp_path)
-    print(table, {k: round(v, 1) for k, v in peaks.items()})
-    assert all(v < 9.5 for v in peaks.values()), peaks
+    cases = [("cascade", 0), ("cascade", 1), ("decoupled", 0)]
+    for mode, seed in cases:
+        peaks, _ = graph_sensitivity_peaks(config, MARGIN_T_SIGMA_S, mode, seed=seed)
+        print(table, "margin", mode, seed, _zones(peaks))
+        assert {p.zone for p in peaks.values()} == {"A"}, (mode, seed, _zones(peaks))
+    paper, _ = graph_sensitivity_peaks(config, PAPER_T_SIGMA_S, "cascade")
+    print(table, "5 ms cascade", _zones(paper))
+    assert all(paper[axis].peak_db > 12.0 for axis in SUPPORTING), _zones(paper)
+    assert paper["dx"].zone == paper["dy"].zone == "A", _zones(paper)
+
+
+def test_amb_figures_prints_the_graphs_zones_per_tuning(tmp_path):
+    """`amb figures --only fig_graph_margins --quick` (RTP1, the cascade): the plot, and the
+    summary's table with a row per tuning whose zones are the measured peaks'."""
+    (result,) = make_figures(tmp_path, ["fig_graph_margins"], quick=True, figures=GRAPH_FIGURES)
+    assert result.path.stat().st_size > 10_000
+    cases = result.summary["sensitivity"]["RTP1"]
+    assert set(cases) == {"paper 5 ms", "margin"}
+    lines = result.summary["table"].splitlines()
+    for tuning, modes in cases.items():
+        (row,) = [line for line in lines if tuning in line]
+        for axis, peak in modes["cascade"].items():
+            assert f"{peak['peak_db']:6.1f} dB {peak['zone']}" in row, (axis, row)
+    assert {p["zone"] for p in cases["margin"]["cascade"].values()} == {"A"}

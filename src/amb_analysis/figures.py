@@ -115,13 +115,13 @@ def closed_loop_21(f_hz, t_sigma):
 
 
 # -- plotting helpers -----------------------------------------------------------------------------
-def _figure(width_in, height_in):
+def new_figure(width_in, height_in):
     from matplotlib.figure import Figure
 
     return Figure(figsize=(width_in, height_in), dpi=DPI, layout="constrained")
 
 
-def _save(fig, outdir: Path | None, name: str, dpi: int = DPI) -> Path | None:
+def save_figure(fig, outdir: Path | None, name: str, dpi: int = DPI) -> Path | None:
     if outdir is None:
         return None
     outdir = Path(outdir)
@@ -163,7 +163,7 @@ def fig08(outdir=None, quick=False, cache=None) -> FigureResult:
     """Control and disturbance step responses for T_sigma = 4, 6, 8 ms (RTP1, d_z)."""
     model = sim.load_model(RTP1)
     m = model.mass_kg
-    fig = _figure(9.0, 3.6)
+    fig = new_figure(9.0, 3.6)
     ax_c, ax_d = fig.subplots(1, 2)
     data, summary = {}, {}
     for color, t_sigma in zip(COLORS, (4e-3, 6e-3, 8e-3)):
@@ -193,7 +193,7 @@ def fig08(outdir=None, quick=False, cache=None) -> FigureResult:
         ax.grid(alpha=0.3)
         ax.legend(fontsize=8)
     fig.suptitle("Fig. 8 (simulated): cascade control, RTP1, d_z", fontsize=10)
-    return FigureResult("fig08", "T_sigma = 4, 6, 8 ms step responses", _save(fig, outdir, "fig08"),
+    return FigureResult("fig08", "T_sigma = 4, 6, 8 ms step responses", save_figure(fig, outdir, "fig08"),
                         data, summary)
 
 
@@ -217,7 +217,7 @@ def _mass_cases(mode: str, kind: str, adapted: bool):
 
 def _mass_figure(name, title, mode, kind, adapted=False, outdir=None) -> FigureResult:
     model, heavy, cases = _mass_cases(mode, kind, adapted)
-    fig = _figure(6.4, 4.0)
+    fig = new_figure(6.4, 4.0)
     ax = fig.subplots()
     data, summary = {}, {}
     t_sigma = 5e-3
@@ -253,7 +253,7 @@ def _mass_figure(name, title, mode, kind, adapted=False, outdir=None) -> FigureR
         ax.plot([], [], color="k", ls="--", lw=0.8, label="linear model (16)-(20)")
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
-    return FigureResult(name, title, _save(fig, outdir, name), data, summary)
+    return FigureResult(name, title, save_figure(fig, outdir, name), data, summary)
 
 
 def fig09(outdir=None, quick=False, cache=None):
@@ -306,7 +306,7 @@ def fig14(outdir=None, quick=False, cache=None) -> FigureResult:
     i_y_mean = np.convolve(i_y, kernel, mode="same")
     d_y_mean[:window // 2] = d_y_mean[-(window // 2):] = np.nan  # incomplete windows
     i_y_mean[:window // 2] = i_y_mean[-(window // 2):] = np.nan
-    fig = _figure(9.0, 3.4)
+    fig = new_figure(9.0, 3.4)
     ax_d, ax_i = fig.subplots(1, 2)
     ax_d.plot(t, d_y * 1e6, lw=0.7, color="tab:blue")
     ax_d.plot(t, d_y_mean * 1e6, lw=1.2, color="navy", label="mean over one revolution")
@@ -350,7 +350,7 @@ def fig14(outdir=None, quick=False, cache=None) -> FigureResult:
     summary["d_y_revolution_mean_max_abs_drilling_m"] = float(np.max(np.abs(d_y_mean[valid])))
     data = {"t_s": t, "d_y_m": d_y, "i_y_a": i_y, "f_dist_q": f_dist, "d_y_mean_m": d_y_mean,
             "i_y_mean_a": i_y_mean}
-    return FigureResult("fig14", "drilling: d_y and i_y", _save(fig, outdir, "fig14"), data,
+    return FigureResult("fig14", "drilling: d_y and i_y", save_figure(fig, outdir, "fig14"), data,
                         summary)
 
 
@@ -411,7 +411,7 @@ def _peaks_list(peaks) -> list:
 
 def matrix_plot(name, title, solid: FrequencyResponse | None, dashed: FrequencyResponse,
                  solid_label, dashed_label, outdir, ideal_diagonal=False) -> FigureResult:
-    fig = _figure(11.0, 9.0)
+    fig = new_figure(11.0, 9.0)
     axes = fig.subplots(5, 5, sharex=True, sharey=True)
     names = dashed.input_names
     t_sigma = 5e-3
@@ -453,7 +453,7 @@ def matrix_plot(name, title, solid: FrequencyResponse | None, dashed: FrequencyR
     if solid_peaks is not None:
         summary["solid_off_diagonal_peaks_db"] = _peaks_list(solid_peaks)
     data = {"solid": solid, "dashed": dashed}
-    return FigureResult(name, title, _save(fig, outdir, name, dpi=MATRIX_DPI), data, summary)
+    return FigureResult(name, title, save_figure(fig, outdir, name, dpi=MATRIX_DPI), data, summary)
 
 
 def fig15(outdir=None, quick=False, cache=None, progress=None):
@@ -531,7 +531,7 @@ def fig_sens(outdir=None, quick=False, cache=None, progress=None) -> FigureResul
         ms = offline.default_multisine(model, 0.02 * np.asarray(model.clearance_q_m), period_s=1.0,
                                        f_min_hz=2.0, f_max_hz=200.0, n_lines=40)
         n_periods = 3
-    fig = _figure(9.0, 3.6)
+    fig = new_figure(9.0, 3.6)
     axes = fig.subplots(1, 2, sharey=True)
     data, summary = {}, {}
     for ax, mode in zip(axes, ("cascade", "decoupled")):
@@ -564,7 +564,7 @@ def fig_sens(outdir=None, quick=False, cache=None, progress=None) -> FigureResul
     fig.suptitle("Sensitivity per axis, injection at the controller input, T_sigma = 5 ms, RTP1;"
                  " dotted: ISO 14839-3 zone limits\ndashed: linear cascade with K_s "
                  "feed-forward and no small time constants (closed form)", fontsize=9)
-    return FigureResult("fig_sens", "sensitivity per axis", _save(fig, outdir, "fig_sens"), data,
+    return FigureResult("fig_sens", "sensitivity per axis", save_figure(fig, outdir, "fig_sens"), data,
                         summary)
 
 
@@ -586,7 +586,8 @@ def _sensitivity_excitation(model, quick: bool) -> tuple[Multisine, int]:
 
 
 def margins_table(summary: dict) -> str:
-    """The text table of `fig_margins`' summary (what `amb figures` prints)."""
+    """The text table of `fig_margins`' summary (what `amb figures` prints); without its
+    "off_diagonal" part, the sensitivity only."""
     lines = ["table  T_sigma     mode          " + "  ".join(f"{n:>11}" for n in DOF_NAMES)]
     for table, cases in summary["sensitivity"].items():
         for tuning, modes in cases.items():
@@ -594,6 +595,8 @@ def margins_table(summary: dict) -> str:
                 cells = "  ".join(f"{peaks[n]['peak_db']:6.1f} dB {peaks[n]['zone']}"
                                   for n in DOF_NAMES)
                 lines.append(f"{table:6} {tuning:11} {mode:13} {cells}")
+    if "off_diagonal" not in summary:     # the graph's (`fig_graph_margins`): sensitivity only
+        return "\n".join(lines)
     lines.append("off-diagonal peaks (dB), margin T_sigma: largest cascade / decoupled, and the "
                  "smallest reduction by decoupling over the pairs above the noise floor")
     for table, c in summary["off_diagonal"].items():
@@ -610,7 +613,7 @@ def fig_margins(outdir=None, quick=False, cache=None, progress=None) -> FigureRe
     decoupling at the latter."""
     configs = (RTP1,) if quick else (RTP1, RTP2)  # quick (tests): RTP1, two modes
     modes = ("cascade", "decoupled") if quick else MODES
-    fig = _figure(10.0, 3.4 * len(configs))
+    fig = new_figure(10.0, 3.4 * len(configs))
     axes = np.atleast_2d(fig.subplots(len(configs), 2, sharex=True, sharey=True))
     sens, off = {}, {}
     data = {}
@@ -675,7 +678,7 @@ def fig_margins(outdir=None, quick=False, cache=None, progress=None) -> FigureRe
                "peaks_above_noise_floor_db": SNR_DB}
     summary["table"] = margins_table(summary)
     return FigureResult("fig_margins", "stability margins and decoupling per table",
-                        _save(fig, outdir, "fig_margins"), data, summary)
+                        save_figure(fig, outdir, "fig_margins"), data, summary)
 
 
 FIGURES: dict[str, Callable[..., FigureResult]] = {

@@ -18,7 +18,7 @@ import numpy as np
 
 from amb_msgs_py import DOF, MODES
 
-from .figures import FigureResult, _figure, _save
+from .figures import FigureResult, new_figure, save_figure
 from .recording import Recording, read_recording
 
 __all__ = ["plot_recording"]
@@ -37,7 +37,7 @@ def _has(rec: Recording, topic: str) -> bool:
 def _displacements(rec: Recording, outdir) -> FigureResult:
     truth = rec.samples("plant_sim/truth")
     measured = rec.samples("sensors/position") if _has(rec, "sensors/position") else None
-    fig = _figure(8.0, 9.0)
+    fig = new_figure(8.0, 9.0)
     axes = fig.subplots(5, 1, sharex=True)
     data = {"t_s": truth.t_sample}
     for j, (ax, name) in enumerate(zip(axes, DOF)):
@@ -55,13 +55,13 @@ def _displacements(rec: Recording, outdir) -> FigureResult:
                "t_end_s": float(truth.t_sample[-1]),
                "max_abs": {n: float(np.max(np.abs(data[n]))) for n in DOF}}
     return FigureResult("displacements", "displacements per DOF",
-                        _save(fig, outdir, "displacements"), data, summary)
+                        save_figure(fig, outdir, "displacements"), data, summary)
 
 
 def _currents(rec: Recording, outdir) -> FigureResult:
     truth = rec.samples("plant_sim/truth")
     names = [n for n in truth.names if n.startswith("i_")]
-    fig = _figure(8.0, 5.0)
+    fig = new_figure(8.0, 5.0)
     ax_s, ax_c = fig.subplots(2, 1, sharex=True)
     data = {"t_s": truth.t_sample}
     for name in names:
@@ -75,13 +75,13 @@ def _currents(rec: Recording, outdir) -> FigureResult:
         ax.legend(fontsize=7, ncol=5, loc="upper right")
     fig.suptitle("coil currents", fontsize=10)
     summary = {"max_abs_a": {n: float(np.max(np.abs(data[n]))) for n in names}}
-    return FigureResult("currents", "coil currents", _save(fig, outdir, "currents"), data,
+    return FigureResult("currents", "coil currents", save_figure(fig, outdir, "currents"), data,
                         summary)
 
 
 def _controller_error(rec: Recording, outdir) -> FigureResult:
     state = rec.samples("controller/state")
-    fig = _figure(8.0, 9.0)
+    fig = new_figure(8.0, 9.0)
     axes = fig.subplots(5, 1, sharex=True)
     data = {"t_s": state.t_sample}
     for j, (ax, name) in enumerate(zip(axes, DOF)):
@@ -105,7 +105,7 @@ def _controller_error(rec: Recording, outdir) -> FigureResult:
     summary = {"rms": {n: float(np.sqrt(np.mean(data[f"err_{n}"] ** 2))) for n in DOF},
                "modes": sorted({MODES[m] for m in mode}), "changes": int(changes.size)}
     return FigureResult("controller_error", "controller error per DOF",
-                        _save(fig, outdir, "controller_error"), data, summary)
+                        save_figure(fig, outdir, "controller_error"), data, summary)
 
 
 def plot_recording(path, outdir, progress: Callable[[int, int], None] | None = None

@@ -6,6 +6,12 @@ cascade and decoupled, per table, and the off-diagonal peaks with and without de
 `amb figures --only fig18` measures them offline (the plant simulator without sensor noise and
 quantisation; the controller as configured). In lockstep the graph runs the same compositions
 as the offline loop, so both give the same lines (`tests/test_analysis_graph.py`).
+
+`fig_graph_margins` (issue 12, part 2): the sensitivity per axis (ISO 14839-3) of the graph,
+full plant with sensor noise, per table, tuning (the paper's 5 ms, `MARGIN_T_SIGMA_S`) and
+mode, through the controller's own input `controller/excitation` as `amb commission --graph`
+measures it (the input sensitivity S_jj = F_q,j / F_exc,j, 4-150 Hz,
+`amb_analysis.commission_graph.graph_sensitivity`).
 """
 
 from __future__ import annotations
@@ -21,34 +27,54 @@ import numpy as np
 import rclpy
 from rclpy.parameter import Parameter
 
+from amb_analysis.commission_graph import (
+    CommissionSession,
+    graph_sensitivity,
+    sensitivity_excitation,
+)
 from amb_analysis.figures import (
+    COLORS,
+    MARGIN_TUNINGS,
     RTP1,
     RTP2,
     SNR_DB,
     FigureResult,
     coupling_summary,
+    margins_table,
     matrix_excitation,
     matrix_plot,
+    new_figure,
+    save_figure,
 )
-from amb_analysis.frf import FrequencyResponse, Multisine
+from amb_analysis.frf import (
+    ISO_14839_3_ZONE_LIMITS,
+    FrequencyResponse,
+    Multisine,
+    SensitivityPeak,
+    db,
+)
 from amb_analysis.graph import ProbeError, graph_frf, run_probe
+from amb_controller.parameters import MODES
 from amb_loop import sim
 
 from .run import RunOptions, make_nodes
 
-__all__ = ["GRAPH_FIGURES", "composed_graph", "fig_graph_decoupling", "graph_couplings"]
+__all__ = ["GRAPH_FIGURES", "composed_graph", "fig_graph_decoupling", "fig_graph_margins",
+           "graph_couplings", "graph_sensitivity_peaks"]
 
 _GRAPHS = itertools.count()
 
 
 @contextlib.contextmanager
 def composed_graph(config, *, controller_parameters: dict | None = None,
-                   sensor_noise: bool = True, settle_samples: int = 200) -> Iterator[tuple]:
+                   sensor_noise: bool = True, seed: int | None = None,
+                   settle_samples: int = 200) -> Iterator[tuple]:
     """The four nodes in this process, lockstep (`amb run --composed`), the controller's
     `controller_parameters` set before the first sample (as `ros2 param set` sets them, through
     the node's own validation) and `settle_samples` run; yields (context, namespace, nodes) for
     `run_probe` / `graph_frf` and destroys the nodes afterwards. `sensor_noise` False: the
-    plant simulator without sensor noise and quantisation (its parameter)."""
+    plant simulator without sensor noise and quantisation (its parameter); `seed`: its noise
+    seed (None: the config's)."""
     namespace = f"amb_graph{os.getpid()}_{next(_GRAPHS)}"
     context = rclpy.Context()
     rclpy.init(context=context, args=["--ros-args", "--params-file", str(config)])
@@ -57,7 +83,7 @@ def composed_graph(config, *, controller_parameters: dict | None = None,
         with tempfile.TemporaryDirectory(prefix="amb_graph_records_") as records:
             nodes = make_nodes(RunOptions(config=Path(config), namespace=namespace,
                                           timing="lockstep", record_dir=Path(records),
-                                          sensor_noise=sensor_noise), context)
+                                          sensor_noise=sensor_noise, seed=seed), context)
             if controller_parameters:
                 controller = next(n for n in nodes if n.get_name() == "controller")
                 results = controller.set_parameters(
@@ -120,5 +146,72 @@ def fig_graph_decoupling(outdir=None, quick=False, cache=None, progress=None) ->
                         results, summary)
 
 
+def graph_sensitivity_peaks(config, t_sigma, mode: str = "cascade", *, seed: int = 0,
+                            excitation: Multisine | None = None
+                            ) -> tuple[dict[str, SensitivityPeak], tuple]:
+    """The sensitivity per axis of a composed graph of `config` with `t_sigma` (s, one value or
+    five) and `mode` set on the controller, noise seed `seed`: ({axis: SensitivityPeak},
+    (freq (5, n), |S_jj| (5, n))) through controller/excitation (`graph_sensitivity`;
+    `excitation` default `sensitivity_excitation`)."""
+    model = sim.load_model(config)
+    value = float(t_sigma) if np.ndim(t_sigma) == 0 else [float(t) for t in t_sigma]
+    with composed_graph(config, seed=seed, controller_parameters={
+            "mode": mode, "t_sigma": value, "commissioning": True}) as (context, namespace,
+                                                                        nodes):
+        session = CommissionSession(context, namespace, nodes=nodes,
+                                    sample_time_s=model.sample_time_s)
+        try:
+            return graph_sensitivity(session, excitation or sensitivity_excitation(model))
+        finally:
+            session.close()
+
+
+def fig_graph_margins(outdir=None, quick=False, cache=None, progress=None) -> FigureResult:
+    """The graph's sensitivity per axis per table, tuning and mode (quick: RTP1, the cascade);
+    the summary as `fig_margins`' sensitivity (`margins_table`); the plot: the cascade per table
+    at both tunings."""
+    configs = (RTP1,) if quick else (RTP1, RTP2)
+    modes = ("cascade",) if quick else MODES
+    fig = new_figure(10.0, 3.4 * len(configs))
+    axes = np.atleast_2d(fig.subplots(len(configs), 2, sharex=True, sharey=True))
+    sens, data = {}, {}
+    for row, config in zip(axes, configs):
+        table = sim.load_model(config).name or config.stem
+        sens[table] = {}
+        for ax, (tuning, t_sigma) in zip(row, MARGIN_TUNINGS.items()):
+            sens[table][tuning] = {}
+            for mode in modes:
+                if progress:
+                    progress(f"graph: {table} sensitivity, {tuning}, {mode}")
+                peaks, (freq, mag) = graph_sensitivity_peaks(config, t_sigma, mode)
+                sens[table][tuning][mode] = {n: p.to_dict() for n, p in peaks.items()}
+                data[(table, tuning, mode)] = (freq, mag)
+                if mode != "cascade":
+                    continue
+                for color, (j, (axis, p)) in zip(COLORS, enumerate(peaks.items())):
+                    ax.semilogx(freq[j], db(mag[j]), color=color, label=(
+                        f"{axis}: {p.peak_db:.1f} dB at {p.frequency_hz:.0f} Hz ({p.zone})"))
+            for zone, limit in ISO_14839_3_ZONE_LIMITS:
+                ax.axhline(db(limit), color="0.5", lw=0.6, ls=":")
+            ms = ", ".join(f"{t * 1e3:g}" for t in np.broadcast_to(t_sigma, (5,)))
+            ax.set(title=f"{table}, cascade, T_sigma = ({ms}) ms", ylim=(-30, 20))
+            ax.grid(alpha=0.3, which="both", lw=0.4)
+            ax.legend(fontsize=7, loc="lower right")
+    for ax in axes[:, 0]:
+        ax.set_ylabel("|S_jj| (dB)")
+    for ax in axes[-1]:
+        ax.set_xlabel("f (Hz)")
+    fig.suptitle("Sensitivity per axis measured on the node graph (composed, lockstep, full "
+                 "plant with noise; input sensitivity through controller/excitation)\nleft: the "
+                 "paper's T_sigma = 5 ms, right: MARGIN_T_SIGMA_S; dotted: ISO 14839-3 zone "
+                 "limits", fontsize=9)
+    summary = {"sensitivity": sens,
+               "t_sigma_s": {k: list(np.broadcast_to(v, (5,))) for k, v in MARGIN_TUNINGS.items()}}
+    summary["table"] = margins_table(summary)
+    return FigureResult("fig_graph_margins", "sensitivity per axis measured on the node graph",
+                        save_figure(fig, outdir, "fig_graph_margins"), data, summary)
+
+
 #: `amb figures` entries of the bringup (`amb_analysis.cli.add_parsers(extra_figures=...)`)
-GRAPH_FIGURES = {"fig_graph_decoupling": fig_graph_decoupling}
+GRAPH_FIGURES = {"fig_graph_decoupling": fig_graph_decoupling,
+                 "fig_graph_margins": fig_graph_margins}

@@ -90,6 +90,8 @@ class RunOptions:
     # the plant simulator's sensor noise (its `sensor_noise` parameter); off for measurements of
     # couplings far below the noise (`amb_analysis.graph.graph_couplings`)
     sensor_noise: bool = True
+    # the plant simulator's noise seed (its `seed` parameter); None: the config's
+    seed: int | None = None
 
 
 def node_overrides(name: str, options: RunOptions) -> dict[str, object]:
@@ -103,6 +105,8 @@ def node_overrides(name: str, options: RunOptions) -> dict[str, object]:
             overrides["wait_for_recorder"] = True   # the recording starts at sample 0
         if not options.sensor_noise:
             overrides["sensor_noise"] = False
+        if options.seed is not None:
+            overrides["seed"] = int(options.seed)
     if name in ("plant_sim", "controller"):
         overrides["initial_state"] = options.initial_state
     if name == "controller":
