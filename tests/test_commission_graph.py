@@ -238,7 +238,9 @@ def test_commissioning_the_running_graph(tmp_path):
     assert abs(report.mass_kg - WORKPIECE[0]) < 0.02 * WORKPIECE[0]
     assert np.all(np.abs(report.cog_m - WORKPIECE[1]) < 5e-3), report.cog_m
     assert set(report.zones.values()) <= set(ZONES)
-    print("tunings measured", [(t.tolist(), peaks) for t, peaks in report.refinement],
+    print("k_i, k_s error %", np.round(100 * (report.k_i_q / EMPTY.k_i_q - 1), 2),
+          np.round(100 * (report.k_s_q / np.diag(EMPTY.stiffness_q) - 1), 2),
+          "tunings measured", [(t.tolist(), peaks) for t, peaks in report.refinement],
           "zones", report.zones)
     files = write_outputs(report, tmp_path / "out", str(config_path("rtp1")))
     data = json.loads(Path(files["commission.json"]).read_text())

@@ -75,8 +75,12 @@ ZONES = tuple(zone for zone, _ in ISO_14839_3_ZONE_LIMITS) + ("D",)
 #: T_sigma scan (s) of step 3 (from the admissible bound up)
 T_SIGMA_SCAN_S = (2.5e-3, 3e-3, 4e-3, 5e-3, 6e-3, 8e-3)
 #: random binary force command of step 1 as a share of the force limit per DOF (x, y carry one
-#: radial sensor each: more excitation against the noise)
-TABLE_EXCITATION = (0.1, 0.1, 0.02, 0.02, 0.02)
+#: radial sensor each: more excitation against the noise). In closed loop the command carries
+#: the controller's answer to the sensor noise, which the measured q'' carries too: a bias of
+#: k_i and k_s that falls with the square of the excitation (tilts, seeds 0-7 on RTP1: mean
+#: -1.0 % at 2 %, -0.35 % at 3 %). 3 % takes the tilts to 0.47 of the clearance (trip 0.667;
+#: 4 %: 0.63, and a trip on some seeds).
+TABLE_EXCITATION = (0.1, 0.1, 0.03, 0.03, 0.03)
 #: ... of step 2 (lateral and tilt)
 BODY_EXCITATION = (0.1, 0.1, 0.0, 0.02, 0.02)
 EXCITATION_SAMPLES = 1500   # per DOF (0.75 s)
