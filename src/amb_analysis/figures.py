@@ -606,6 +606,50 @@ def margins_table(summary: dict) -> str:
     return "\n".join(lines)
 
 
+def sensitivity_grid(configs, modes, measure, progress=None, what: str = "margins"):
+    """The sensitivity per axis per table (a row of the figure), tuning of `MARGIN_TUNINGS` (a
+    column) and mode, the cascade's curves plotted with the ISO 14839-3 zone limits.
+
+    measure(config, model, t_sigma, mode) -> ({axis: SensitivityPeak}, freq (5, n), |S_jj| (5,
+    n), datum). Returns (figure, axes (rows, 2), {table: {tuning: {mode: {axis: peak dict}}}},
+    {(table, tuning, mode): datum})."""
+    fig = new_figure(10.0, 3.4 * len(configs))
+    axes = np.atleast_2d(fig.subplots(len(configs), 2, sharex=True, sharey=True))
+    sens, data = {}, {}
+    for row, config in zip(axes, configs):
+        model = sim.load_model(config)
+        table = model.name or config.stem
+        sens[table] = {}
+        for ax, (tuning, t_sigma) in zip(row, MARGIN_TUNINGS.items()):
+            sens[table][tuning], f_label = {}, None
+            for mode in modes:
+                if progress:
+                    progress(f"{what}: {table} sensitivity, {tuning}, {mode}")
+                peaks, freqs, mags, datum = measure(config, model, t_sigma, mode)
+                sens[table][tuning][mode] = {n: p.to_dict() for n, p in peaks.items()}
+                data[(table, tuning, mode)] = datum
+                if mode != "cascade":
+                    continue
+                for color, (j, (axis, p)) in zip(COLORS, enumerate(peaks.items())):
+                    ax.semilogx(freqs[j], db(mags[j]), color=color, label=(
+                        f"{axis}: {p.peak_db:.1f} dB at {p.frequency_hz:.0f} Hz ({p.zone})"))
+                f_label = 1.05 * float(np.min(freqs))
+            for zone, limit in ISO_14839_3_ZONE_LIMITS:
+                ax.axhline(db(limit), color="0.5", lw=0.6, ls=":")
+                if f_label is not None:
+                    ax.text(f_label, db(limit) + 0.3, f"{zone}/{chr(ord(zone) + 1)}",
+                            fontsize=7, color="0.4")
+            ms = ", ".join(f"{t * 1e3:g}" for t in np.broadcast_to(t_sigma, (5,)))
+            ax.set(title=f"{table}, cascade, T_sigma = ({ms}) ms", ylim=(-30, 20))
+            ax.grid(alpha=0.3, which="both", lw=0.4)
+            ax.legend(fontsize=7, loc="lower right")
+    for ax in axes[:, 0]:
+        ax.set_ylabel("|S_jj| (dB)")
+    for ax in axes[-1]:
+        ax.set_xlabel("f (Hz)")
+    return fig, axes, sens, data
+
+
 def fig_margins(outdir=None, quick=False, cache=None, progress=None) -> FigureResult:
     """Sensitivity per axis at the paper's 5 ms (the default; before) and at `MARGIN_T_SIGMA_S`
     (after: 3 ms on dz, 2.7 ms on the tilts, the observer's disturbance state following
@@ -613,40 +657,18 @@ def fig_margins(outdir=None, quick=False, cache=None, progress=None) -> FigureRe
     decoupling at the latter."""
     configs = (RTP1,) if quick else (RTP1, RTP2)  # quick (tests): RTP1, two modes
     modes = ("cascade", "decoupled") if quick else MODES
-    fig = new_figure(10.0, 3.4 * len(configs))
-    axes = np.atleast_2d(fig.subplots(len(configs), 2, sharex=True, sharey=True))
-    sens, off = {}, {}
-    data = {}
-    for row, config in zip(axes, configs):
+
+    def measure(config, model, t_sigma, mode):
+        excitation, n_periods = _sensitivity_excitation(model, quick)
+        frf = offline.sensitivity_frf(excitation, n_periods=n_periods, config=config,
+                                      model=model, mode=mode, t_sigma_s=t_sigma)
+        return (offline.sensitivity_peaks(frf), *frf.diagonal(), frf)
+
+    fig, _, sens, data = sensitivity_grid(configs, modes, measure, progress)
+    off = {}
+    for config in configs:
         model = sim.load_model(config)
         table = model.name or config.stem
-        excitation, n_periods = _sensitivity_excitation(model, quick)
-        sens[table] = {}
-        for ax, (tuning, t_sigma) in zip(row, MARGIN_TUNINGS.items()):
-            sens[table][tuning] = {}
-            for mode in modes:
-                if progress:
-                    progress(f"margins: {table} sensitivity, {tuning}, {mode}")
-                frf = offline.sensitivity_frf(excitation, n_periods=n_periods, config=config,
-                                              model=model, mode=mode, t_sigma_s=t_sigma)
-                peaks = offline.sensitivity_peaks(frf)
-                sens[table][tuning][mode] = {n: p.to_dict() for n, p in peaks.items()}
-                data[(table, tuning, mode)] = frf
-                if mode != "cascade":
-                    continue
-                freqs, diag = frf.diagonal()
-                for color, (j, axis) in zip(COLORS, enumerate(frf.input_names)):
-                    p = peaks[axis]
-                    ax.semilogx(freqs[j], db(diag[j]), color=color, label=(
-                        f"{axis}: {p.peak_db:.1f} dB at {p.frequency_hz:.0f} Hz ({p.zone})"))
-            for zone, limit in ISO_14839_3_ZONE_LIMITS:
-                ax.axhline(db(limit), color="0.5", lw=0.6, ls=":")
-                ax.text(2.1, db(limit) + 0.3, f"{zone}/{chr(ord(zone) + 1)}", fontsize=7,
-                        color="0.4")
-            ms = ", ".join(f"{t * 1e3:g}" for t in np.broadcast_to(t_sigma, (5,)))
-            ax.set(title=f"{table}, cascade, T_sigma = ({ms}) ms", ylim=(-30, 20))
-            ax.grid(alpha=0.3, which="both", lw=0.4)
-            ax.legend(fontsize=7, loc="lower right")
         # off-diagonal peaks with and without decoupling, MARGIN_T_SIGMA_S, no sensor noise
         m_exc, m_periods = matrix_excitation(model, quick)
         matrices = {}
@@ -666,10 +688,6 @@ def fig_margins(outdir=None, quick=False, cache=None, progress=None) -> FigureRe
                       "max_decoupled_db": _finite_max(decoupled),
                       "min_reduction_db": round(float(reduction[i, j]), 1),
                       "min_reduction_pair": f"{DOF_NAMES[i]} / {DOF_NAMES[j]}"}
-    for ax in axes[:, 0]:
-        ax.set_ylabel("|S_jj| (dB)")
-    for ax in axes[-1]:
-        ax.set_xlabel("f (Hz)")
     fig.suptitle("Sensitivity per axis (injection at the controller input), full plant with "
                  "noise; left (before): the paper's T_sigma = 5 ms, right (after): MARGIN_T_SIGMA_S, "
                  "3 ms on dz, 2.7 ms on the tilts; dotted: ISO 14839-3 zone limits", fontsize=9)

@@ -33,7 +33,6 @@ from amb_analysis.commission_graph import (
     sensitivity_excitation,
 )
 from amb_analysis.figures import (
-    COLORS,
     MARGIN_TUNINGS,
     RTP1,
     RTP2,
@@ -43,16 +42,10 @@ from amb_analysis.figures import (
     margins_table,
     matrix_excitation,
     matrix_plot,
-    new_figure,
     save_figure,
+    sensitivity_grid,
 )
-from amb_analysis.frf import (
-    ISO_14839_3_ZONE_LIMITS,
-    FrequencyResponse,
-    Multisine,
-    SensitivityPeak,
-    db,
-)
+from amb_analysis.frf import FrequencyResponse, Multisine, SensitivityPeak
 from amb_analysis.graph import ProbeError, graph_frf, run_probe
 from amb_controller.parameters import MODES
 from amb_loop import sim
@@ -172,35 +165,12 @@ def fig_graph_margins(outdir=None, quick=False, cache=None, progress=None) -> Fi
     at both tunings."""
     configs = (RTP1,) if quick else (RTP1, RTP2)
     modes = ("cascade",) if quick else MODES
-    fig = new_figure(10.0, 3.4 * len(configs))
-    axes = np.atleast_2d(fig.subplots(len(configs), 2, sharex=True, sharey=True))
-    sens, data = {}, {}
-    for row, config in zip(axes, configs):
-        table = sim.load_model(config).name or config.stem
-        sens[table] = {}
-        for ax, (tuning, t_sigma) in zip(row, MARGIN_TUNINGS.items()):
-            sens[table][tuning] = {}
-            for mode in modes:
-                if progress:
-                    progress(f"graph: {table} sensitivity, {tuning}, {mode}")
-                peaks, (freq, mag) = graph_sensitivity_peaks(config, t_sigma, mode)
-                sens[table][tuning][mode] = {n: p.to_dict() for n, p in peaks.items()}
-                data[(table, tuning, mode)] = (freq, mag)
-                if mode != "cascade":
-                    continue
-                for color, (j, (axis, p)) in zip(COLORS, enumerate(peaks.items())):
-                    ax.semilogx(freq[j], db(mag[j]), color=color, label=(
-                        f"{axis}: {p.peak_db:.1f} dB at {p.frequency_hz:.0f} Hz ({p.zone})"))
-            for zone, limit in ISO_14839_3_ZONE_LIMITS:
-                ax.axhline(db(limit), color="0.5", lw=0.6, ls=":")
-            ms = ", ".join(f"{t * 1e3:g}" for t in np.broadcast_to(t_sigma, (5,)))
-            ax.set(title=f"{table}, cascade, T_sigma = ({ms}) ms", ylim=(-30, 20))
-            ax.grid(alpha=0.3, which="both", lw=0.4)
-            ax.legend(fontsize=7, loc="lower right")
-    for ax in axes[:, 0]:
-        ax.set_ylabel("|S_jj| (dB)")
-    for ax in axes[-1]:
-        ax.set_xlabel("f (Hz)")
+
+    def measure(config, model, t_sigma, mode):
+        peaks, (freq, mag) = graph_sensitivity_peaks(config, t_sigma, mode)
+        return peaks, freq, mag, (freq, mag)
+
+    fig, _, sens, data = sensitivity_grid(configs, modes, measure, progress, what="graph")
     fig.suptitle("Sensitivity per axis measured on the node graph (composed, lockstep, full "
                  "plant with noise; input sensitivity through controller/excitation)\nleft: the "
                  "paper's T_sigma = 5 ms, right: MARGIN_T_SIGMA_S; dotted: ISO 14839-3 zone "
