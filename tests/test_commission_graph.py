@@ -229,11 +229,10 @@ def test_commissioning_the_running_graph(tmp_path):
             t_sigma_scan_s=(3e-3, 4e-3, 6e-3))
     finally:
         graph.close()
-    # the 2 % holds offline on seeds 0-2 (worst 1.8 %, on z and the tilts, which come
-    # out 0.4-1.8 % low on every seed); this run's noise gave phi_y's k_s 2.2 % low once: the
-    # target is not met with margin (README "amb commission"), 2.5 % is what this run checks
-    np.testing.assert_allclose(report.k_i_q, EMPTY.k_i_q, rtol=0.025)
-    np.testing.assert_allclose(report.k_s_q, np.diag(EMPTY.stiffness_q), rtol=0.025)
+    # the 2 %: offline the worst of seeds 0-7 is 1.71 % (k_s of z), in this set-up
+    # 1.19-1.44 % over four runs (k_s of z; README "amb commission")
+    np.testing.assert_allclose(report.k_i_q, EMPTY.k_i_q, rtol=0.02)
+    np.testing.assert_allclose(report.k_s_q, np.diag(EMPTY.stiffness_q), rtol=0.02)
     assert np.any(np.abs(MODEL.k_i_q / EMPTY.k_i_q - 1.0) > 0.025)
     assert abs(report.mass_kg - WORKPIECE[0]) < 0.02 * WORKPIECE[0]
     assert np.all(np.abs(report.cog_m - WORKPIECE[1]) < 5e-3), report.cog_m
