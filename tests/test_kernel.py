@@ -92,7 +92,13 @@ def test_observer_step_agrees_on_random_inputs_over_both_clip_branches(model, mo
         assert_close(q_c, q_ref, q_ref, "q_hat")
         assert_close(v_c, v_ref, v_ref, "v_hat")
         assert_close(comp.disturbance, ref.disturbance, ref.disturbance, "disturbance")
-        assert_close(comp.extra, ref.extra, ref.extra, "f_s(q_hat)")
+        # f_s(q_hat) sums terms far larger than itself where a gap is near its clip: the bound
+        # is relative to the sum of the terms' magnitudes (the products' rounding in numpy's
+        # BLAS depends on the CPU: 8.4e-9 N against 3.3e-9 N of |f_s| on an AMD EPYC, seed 4)
+        clipped = np.minimum(np.maximum(gaps, g.gap_min), g.gap_max)
+        terms = (np.abs(g.force_matrix) @ clipped**-2 + np.abs(g.force_offset)
+                 + np.abs(g.linear) @ np.abs(q_ref))
+        assert_close(comp.extra, ref.extra, terms, "f_s(q_hat)")
         assert_close(comp.x_pred, ref.x_pred, ref.x_pred, "next prediction")
         f_cmd = rng.normal(size=5) * 2e3
         ref.commit(f_cmd)
