@@ -212,10 +212,15 @@ def test_a_killed_amb_run_leaves_a_file_readable_up_to_its_last_flush(rtp1_confi
         assert watch.spin_until(lambda: watch.seq >= 2000, 120), "the graph did not run"
         seen = watch.seq
         watch.spin_until(lambda: False, 3.0)  # six flush periods
+        # the watch goes first: destroying its subscription while DDS takes the killed peer's
+        # endpoints down crashed this process once (SIGSEGV in destroy_node, 2026-12-23)
+        watch.close()
+        watch = None
         proc.kill()
         proc.wait(timeout=30)
     finally:
-        watch.close()
+        if watch is not None:
+            watch.close()
         _reap(proc, namespace)
 
     seqs = _seqs_by_topic(path, complete=False)
