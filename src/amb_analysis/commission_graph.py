@@ -48,7 +48,7 @@ from .frf import Multisine, SensitivityPeak, measure_matrix, sensitivity_peak
 from .offline import AXES
 
 __all__ = ["CommissionSession", "GraphError", "GraphTable", "commission_graph", "graph_sensitivity",
-           "sensitivity_excitation"]
+           "sensitivity_excitation", "t_sigma_parameter"]
 
 #: the recorded topics: reliable like their publishers, a deep queue (a graph in other processes
 #: runs on while this process takes a burst)
@@ -70,6 +70,12 @@ SENSITIVITY_SETTLE_S = 0.1
 
 class GraphError(RuntimeError):
     """The graph did not do what the procedure asked (a refused request, a timeout)."""
+
+
+def t_sigma_parameter(t_sigma) -> float | list[float]:
+    """The controller's `t_sigma` parameter value of T_sigma (s): one double for one value, a
+    double array for five."""
+    return float(t_sigma) if np.ndim(t_sigma) == 0 else [float(t) for t in t_sigma]
 
 
 def sensitivity_excitation(model: TableModel, period_s: float = 1.0) -> Multisine:
@@ -335,7 +341,7 @@ def commission_graph(session: CommissionSession, model: TableModel, *,
     settle = round(SENSITIVITY_SETTLE_S / session.sample_time_s)
 
     def measure(t_sigma, i):
-        value = float(t_sigma) if np.ndim(t_sigma) == 0 else [float(t) for t in t_sigma]
+        value = t_sigma_parameter(t_sigma)
         session.set_parameters(t_sigma=value)
         session.record(settle)
         return graph_sensitivity(session, excitation)

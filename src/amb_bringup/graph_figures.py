@@ -31,6 +31,7 @@ from amb_analysis.commission_graph import (
     CommissionSession,
     graph_sensitivity,
     sensitivity_excitation,
+    t_sigma_parameter,
 )
 from amb_analysis.figures import (
     MARGIN_TUNINGS,
@@ -147,9 +148,8 @@ def graph_sensitivity_peaks(config, t_sigma, mode: str = "cascade", *, seed: int
     (freq (5, n), |S_jj| (5, n))) through controller/excitation (`graph_sensitivity`;
     `excitation` default `sensitivity_excitation`)."""
     model = sim.load_model(config)
-    value = float(t_sigma) if np.ndim(t_sigma) == 0 else [float(t) for t in t_sigma]
     with composed_graph(config, seed=seed, controller_parameters={
-            "mode": mode, "t_sigma": value, "commissioning": True}) as (context, namespace,
+            "mode": mode, "t_sigma": t_sigma_parameter(t_sigma), "commissioning": True}) as (context, namespace,
                                                                         nodes):
         session = CommissionSession(context, namespace, nodes=nodes,
                                     sample_time_s=model.sample_time_s)
