@@ -23,7 +23,6 @@ measure. Otherwise the table cannot levitate on them: the controller lands it (c
 
 from __future__ import annotations
 
-import collections
 import math
 from dataclasses import dataclass
 
@@ -148,30 +147,48 @@ class CoilMonitor:
     def __init__(self, model: TableModel, settings: CoilFaultSettings | None = None):
         self.settings = s = settings or CoilFaultSettings()
         self._limit = np.array(model.current_limit_a, dtype=float)
+        self._neg_limit = -self._limit
         self._threshold = s.residual_fraction * self._limit
         self._open = s.open_fraction * self._limit
         delay = model.command_delay_samples if s.delay_samples is None else s.delay_samples
         self.delays = tuple(range(max(delay - s.delay_spread, 0), delay + s.delay_spread + 1))
-        self._loops = _discrete_loops(model, s.current_loop)
-        self._x = None if self._loops is None else np.zeros(self._loops[0].shape[0])
-        self._history = collections.deque([np.zeros(10)] * (max(self.delays) + 1),
-                                          maxlen=max(self.delays) + 1)
+        loops = _discrete_loops(model, s.current_loop)
+        # the loop model's step as one product: [x; u] -> Phi x + Gamma u, in place
+        self._step = None if loops is None else np.hstack(loops)
+        self._xu = None if loops is None else np.zeros(self._step.shape[1])
+        self._m = 0 if loops is None else loops[0].shape[0]
+        # y's history: a ring of the last max(delays) + 1 model currents, row `_head` the newest;
+        # the rows of the delays allowed, for each position of the head
+        n_rows = max(self.delays) + 1
+        self._history = np.zeros((n_rows, 10))
+        self._head = 0
+        self._rows = [np.array([(head - d) % n_rows for d in self.delays]) for head in
+                      range(n_rows)]
+        self._exact_rows = [np.array([head]) for head in range(n_rows)]
         self._sent: dict[int, np.ndarray] = {}
         self._last_input = self._zero = np.zeros(10)
         self._seq: int | None = None
         self._count = np.zeros(10, int)
+        self._counting = False                     # a pair's count is above zero
         self._all_open = np.ones(10, bool)
         self.failed: dict[int, str] = {}          # pair -> kind, latched
         self.detected_seq: dict[int, int] = {}
-        self.residual_a = np.zeros(10)            # of the last measured sample (A)
+        self._residuals = self._abs_residuals = np.zeros((1, 10))
         self._pairs = np.arange(10)
         self.current_a = np.zeros(10)             # measured, last sample
+
+    @property
+    def residual_a(self) -> np.ndarray:
+        """(10,) A: the residual of the last measured sample, against the delay that fits best
+        (built when asked: the usual sample needs only its magnitude)."""
+        return self._residuals[self._abs_residuals.argmin(axis=0), self._pairs]
 
     def sent(self, seq: int, i_ref) -> None:
         """The reference answered for sample `seq` (only the first counts, as in the plant)."""
         seq = int(seq)
         if seq not in self._sent:
-            self._sent[seq] = np.minimum(np.maximum(i_ref, -self._limit), self._limit)
+            clipped = np.maximum(i_ref, self._neg_limit)
+            self._sent[seq] = np.minimum(clipped, self._limit, out=clipped)
 
     def _advance(self, seq: int, ref_seq: int | None) -> None:
         """y from t_(seq-1) to t_seq. Delay mode (`ref_seq` None): the reference of sample
@@ -185,12 +202,17 @@ class CoilMonitor:
             u = self._sent.get(ref_seq)
         if u is not None:
             self._last_input = u
-        if self._loops is None:
-            self._history.append(self._last_input)
+        head = self._head + 1
+        if head == len(self._history):
+            head = 0
+        self._head = head
+        if self._step is None:
+            self._history[head] = self._last_input
             return
-        phi, gamma = self._loops
-        self._x = phi.dot(self._x) + gamma.dot(self._last_input)
-        self._history.append(self._x[:10])
+        xu, m = self._xu, self._m
+        xu[m:] = self._last_input
+        xu[:m] = self._step.dot(xu)               # x_(k+1) = Phi x_k + Gamma u_k
+        self._history[head] = xu[:10]
 
     def measured(self, seq: int, i_meas, ref_seq: int | None = None) -> list[int]:
         """Currents measured at sample `seq` (A, (10,)). Returns the pairs failed just now.
@@ -216,16 +238,15 @@ class CoilMonitor:
             for old in [k for k in self._sent if k < seq - 64]:
                 del self._sent[old]
         self.current_a = i_meas
-        history = self._history
         # against the model's current of the delay allowed that fits best (exact: the one)
-        delays = self.delays if ref_seq is None else (0,)
-        residuals = np.array([i_meas - history[-1 - d] for d in delays])
-        best = np.abs(residuals).argmin(axis=0)
-        self.residual_a = residual = residuals[best, self._pairs]
-        over = np.abs(residual) > self._threshold
-        if not over.any() and not self._count.any():   # the usual case
+        rows = (self._rows if ref_seq is None else self._exact_rows)[self._head]
+        self._residuals = residuals = i_meas - self._history[rows]
+        self._abs_residuals = magnitude = np.abs(residuals)
+        over = magnitude.min(axis=0) > self._threshold
+        if not self._counting and not over.any():   # the usual case
             return []
         self._count = np.where(over, self._count + 1, 0)
+        self._counting = bool(self._count.any())
         self._all_open = np.where(self._count == 1, True, self._all_open)
         self._all_open &= (np.abs(i_meas) < self._open) | ~over
         new = [int(j) for j in np.flatnonzero(self._count >= self.settings.samples)

@@ -33,6 +33,7 @@ from __future__ import annotations
 
 import ctypes
 import gc
+import inspect
 import os
 import time
 import traceback
@@ -164,6 +165,9 @@ class ControlLoop:
                        if self.backend == "fast" else None)
         self._stopping = False
         self._signature = None
+        self._direct: dict = {}
+        self._fast: list = []
+        self._ring: list = []
         self._periodic: tuple[float, Callable[[], None]] | None = None
         self.iterations = 0
         self.slow_spins = 0
@@ -203,14 +207,46 @@ class ControlLoop:
             clients.extend(node.clients)
             guards.extend(node.guards)
         self._fast = self._waits.build(fast, slow_subs, guards, timers, clients, services)
+        # The control subscriptions whose topic a node of this loop publishes get a message
+        # during a pass (a publish in one process is delivered at once) and are taken on every
+        # pass; the others (CNC references, excitation, ...) only come from other processes,
+        # whose messages wake the wait: they are taken on the first pass after each wait.
+        local = {pub.topic_name for node in self._nodes for pub in node.publishers}
+        self._ring = [entry for entry in self._fast if entry[4].topic_name in local]
+        # The other subscriptions with plain callbacks (every node's /clock in lockstep,
+        # operator and CNC inputs) are taken here as the executor would, without its wait-set
+        # rebuild per spin (about 0.5 ms each here, about 26 us per sample for /clock alone);
+        # coroutine callbacks are left to the executor.
+        direct = [s for s in slow_subs if not inspect.iscoroutinefunction(s.callback)]
+        self._direct = {rclpy_private.pointer(s): entry
+                        for s, entry in zip(direct, rclpy_private.takers(direct))}
         self._signature = _entity_signature(self._nodes)
 
     def _service_slow(self) -> None:
-        for _ in range(16):  # bounded: each spin_once handles one ready entity
-            if not self._waits.others_ready():
+        """The other entities' turn: each ready subscription's next message, then one
+        executor spin for a ready timer, service, client or guard condition (or a coroutine
+        subscription); bounded, so a flood of them cannot hold the control path up."""
+        direct = self._direct
+        for _ in range(16):
+            ready_subs, others = self._waits.others_ready()
+            for ptr in ready_subs:
+                entry = direct.get(ptr)
+                if entry is None:
+                    others = True
+                    continue
+                take, msg_type, raw, callback, _, with_info = entry
+                info = take(msg_type, raw)
+                if info is None:
+                    continue
+                if with_info:
+                    callback(info[0], info[1])
+                else:
+                    callback(info[0])
+            if others:
+                self._slow.spin_once(timeout_sec=0.0)
+                self.slow_spins += 1
+            elif not ready_subs:
                 return
-            self._slow.spin_once(timeout_sec=0.0)
-            self.slow_spins += 1
 
     def spin(self, until: Callable[[], bool] | None = None,
              rebuild_check_period_s: float = 0.5) -> None:
@@ -253,25 +289,29 @@ class ControlLoop:
             self.iterations += 1
             if not self._context.ok():
                 break
-            # Take until a pass finds nothing (bounded, so the slow path and the pacing get their
-            # turn): in one process a publish is delivered at once, so a whole ring of hops runs
-            # in a couple of passes without waiting again.
+            # One message per subscription per pass, until a pass finds nothing (bounded, so the
+            # slow path and the pacing get their turn): in one process a publish is delivered at
+            # once, so a whole ring of hops runs in one pass, and a queue of several messages
+            # is taken over several passes in order. (Taking each queue until it is empty cost
+            # two takes per message, the second one empty: 12 empty takes per composed sample.)
+            entries = self._fast
             for _ in range(self.max_passes):
                 took = False
-                for take, msg_type, raw, callback, sub, with_info in self._fast:
+                for take, msg_type, raw, callback, sub, with_info in entries:
                     info = take(msg_type, raw)
-                    while info is not None:
-                        took = True
-                        try:
-                            if with_info:
-                                callback(info[0], info[1])
-                            else:
-                                callback(info[0])
-                        except Exception:  # noqa: BLE001 - last resort, the loop must go on
-                            self._callback_failed(sub.topic_name, traceback.format_exc())
-                        info = take(msg_type, raw)
+                    if info is None:
+                        continue
+                    took = True
+                    try:
+                        if with_info:
+                            callback(info[0], info[1])
+                        else:
+                            callback(info[0])
+                    except Exception:  # noqa: BLE001 - last resort, the loop must go on
+                        self._callback_failed(sub.topic_name, traceback.format_exc())
                 if not took:
                     break
+                entries = self._ring
             now, next_tick, ticked = self._pace(next_tick)
             # With pacing, the other entities get only the idle time between the control path
             # and the next period (a parameter answer waits, a sample does not).

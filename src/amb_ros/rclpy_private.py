@@ -151,6 +151,22 @@ def available() -> tuple[bool, str]:
     return True, f"{reason} [version from {source}]; private API present"
 
 
+def takers(subscriptions: Sequence) -> list[tuple[Callable, type, bool, Callable, object]]:
+    """One ``(take, msg_type, raw, callback, subscription, with_info)`` per subscription, where
+    ``take(msg_type, raw)`` returns ``(msg, info)`` or None and `with_info` says that the
+    callback takes ``(msg, info)``: what an executor does for a ready subscription, without it."""
+    from rclpy.subscription import Subscription
+
+    with_info = Subscription.CallbackType.WithMessageInfo
+    return [(s.handle.take_message, s.msg_type, s.raw, s.callback, s,
+             s._callback_type is with_info) for s in subscriptions]
+
+
+def pointer(entity) -> int:
+    """The address a wait set reports for a ready `entity` (a subscription)."""
+    return entity.handle.pointer
+
+
 class FastWaitSets:
     """The fast backend's two static wait sets.
 
@@ -178,8 +194,7 @@ class FastWaitSets:
               timers: Sequence, clients: Sequence, services: Sequence
               ) -> list[tuple[Callable, type, bool, Callable, object]]:
         """(Re)build both sets; returns one ``(take, msg_type, raw, callback, subscription,
-        with_info)`` per control subscription, where ``take(msg_type, raw)`` returns ``(msg,
-        info)`` or None and `with_info` says that the callback takes ``(msg, info)``."""
+        with_info)`` per control subscription (:func:`takers`)."""
         with self._context.handle:
             self._control_ws = _rclpy.WaitSet(len(control), len(self._guard_handles), 0, 0, 0, 0,
                                               self._context.handle)
@@ -189,11 +204,7 @@ class FastWaitSets:
         self._others = (tuple(s.handle for s in slow_subs), tuple(guards),
                         tuple(t.handle for t in timers), tuple(c.handle for c in clients),
                         tuple(s.handle for s in services))
-        from rclpy.subscription import Subscription
-
-        with_info = Subscription.CallbackType.WithMessageInfo
-        return [(s.handle.take_message, s.msg_type, s.raw, s.callback, s,
-                 s._callback_type is with_info) for s in control]
+        return takers(control)
 
     def wait_control(self, timeout_ns: int) -> None:
         """Wait until a control subscription has a message, stop/SIGINT, or the timeout."""
@@ -205,8 +216,9 @@ class FastWaitSets:
             ws.add_guard_condition(handle)
         ws.wait(timeout_ns)
 
-    def others_ready(self) -> bool:
-        """Poll the other entities: True if an executor would find work.
+    def others_ready(self) -> tuple[set, bool]:
+        """Poll the other entities: ``(pointers of the ready other subscriptions, whether a
+        timer, client, service or guard condition is ready)``.
 
         A guard condition is consumed by the wait that saw it, so a ready one is triggered again
         for the executor.
@@ -229,9 +241,9 @@ class FastWaitSets:
         for guard in guards:
             if guard.handle.pointer in ready_guards:
                 guard.trigger()
-        return bool(ws.get_ready_entities("subscription") or ready_guards
-                    or ws.get_ready_entities("timer") or ws.get_ready_entities("client")
-                    or ws.get_ready_entities("service"))
+        return set(ws.get_ready_entities("subscription")), bool(
+            ready_guards or ws.get_ready_entities("timer") or ws.get_ready_entities("client")
+            or ws.get_ready_entities("service"))
 
     def destroy(self) -> None:
         self._sigint.destroy()
