@@ -166,6 +166,7 @@ class ControlLoop:
         self._stopping = False
         self._signature = None
         self._direct: dict = {}
+        self._direct_timers: dict = {}
         self._fast: list = []
         self._ring: list = []
         self._periodic: tuple[float, Callable[[], None]] | None = None
@@ -213,22 +214,31 @@ class ControlLoop:
         # whose messages wake the wait: they are taken on the first pass after each wait.
         local = {pub.topic_name for node in self._nodes for pub in node.publishers}
         self._ring = [entry for entry in self._fast if entry[4].topic_name in local]
-        # The other subscriptions with plain callbacks (every node's /clock in lockstep,
-        # operator and CNC inputs) are taken here as the executor would, without its wait-set
-        # rebuild per spin (about 0.5 ms each here, about 26 us per sample for /clock alone);
-        # coroutine callbacks are left to the executor.
+        # The other subscriptions and the timers with plain callbacks (every node's /clock in
+        # lockstep, operator and CNC inputs; the silence watches' 2 ms timers in realtime) are
+        # run here as the executor would, without its wait-set rebuild per spin (about 0.45 ms
+        # each on the 2-core machines: 26 us per lockstep sample for /clock alone, 13 % of a
+        # core for the realtime timers); coroutine callbacks are left to the executor.
         direct = [s for s in slow_subs if not inspect.iscoroutinefunction(s.callback)]
         self._direct = {rclpy_private.pointer(s): entry
                         for s, entry in zip(direct, rclpy_private.takers(direct))}
+        self._direct_timers = {rclpy_private.pointer(t): t for t in timers
+                               if not inspect.iscoroutinefunction(t.callback)}
         self._signature = _entity_signature(self._nodes)
 
     def _service_slow(self) -> None:
-        """The other entities' turn: each ready subscription's next message, then one
-        executor spin for a ready timer, service, client or guard condition (or a coroutine
-        subscription); bounded, so a flood of them cannot hold the control path up."""
-        direct = self._direct
+        """The other entities' turn: each ready subscription's next message and each ready
+        timer, then one executor spin for a ready service, client or guard condition (or a
+        coroutine callback); bounded, so a flood of them cannot hold the control path up."""
+        direct, direct_timers = self._direct, self._direct_timers
         for _ in range(16):
-            ready_subs, others = self._waits.others_ready()
+            ready_subs, ready_timers, others = self._waits.others_ready()
+            for ptr in ready_timers:
+                timer = direct_timers.get(ptr)
+                if timer is None:
+                    others = True
+                else:
+                    rclpy_private.call_timer(timer)
             for ptr in ready_subs:
                 entry = direct.get(ptr)
                 if entry is None:
@@ -245,7 +255,7 @@ class ControlLoop:
             if others:
                 self._slow.spin_once(timeout_sec=0.0)
                 self.slow_spins += 1
-            elif not ready_subs:
+            elif not ready_subs and not ready_timers:
                 return
 
     def spin(self, until: Callable[[], bool] | None = None,

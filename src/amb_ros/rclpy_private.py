@@ -15,6 +15,8 @@ What is private here (none of it is in rclpy's documented API):
   ``.pointer`` of handles (to tell which entity a wait found ready);
 - ``Subscription.handle.take_message`` (take a message without an executor) and
   ``Subscription._callback_type`` (whether the callback takes the message info too);
+- ``Timer.handle.call_timer`` and ``is_timer_canceled`` (run a ready timer without an executor,
+  as the executor's ``_take_timer`` does);
 - ``rclpy.signals.SignalHandlerGuardCondition`` (undocumented; wakes the wait on rclpy's SIGINT).
 
 The API the control loop uses: :func:`available`, :func:`check_version`, :func:`rclpy_version`
@@ -31,6 +33,7 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 
 import rclpy
+from rclpy.exceptions import InvalidHandle
 
 try:  # an rclpy without these names must not break the import: available() says why
     from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
@@ -119,6 +122,9 @@ def _missing_attributes() -> list[str]:
     wait_set = getattr(_rclpy, "WaitSet", None)
     if wait_set is not None:
         missing += [f"_rclpy.WaitSet.{m}" for m in _WAIT_SET_METHODS if not hasattr(wait_set, m)]
+    timer = getattr(_rclpy, "Timer", None)
+    missing += [f"_rclpy.Timer.{m}" for m in ("call_timer", "is_timer_canceled", "pointer")
+                if not hasattr(timer, m)]
     subscription = getattr(_rclpy, "Subscription", None)
     if subscription is not None:
         missing += [f"_rclpy.Subscription.{m}" for m in ("take_message", "pointer")
@@ -163,8 +169,21 @@ def takers(subscriptions: Sequence) -> list[tuple[Callable, type, bool, Callable
 
 
 def pointer(entity) -> int:
-    """The address a wait set reports for a ready `entity` (a subscription)."""
+    """The address a wait set reports for a ready `entity` (a subscription, a timer)."""
     return entity.handle.pointer
+
+
+def call_timer(timer) -> None:
+    """Run a ready `timer` as an executor does: mark it called (its next period starts), then
+    its callback; nothing if it was cancelled or destroyed since the wait saw it ready."""
+    try:
+        with timer.handle:
+            if timer.handle.is_timer_canceled():
+                return
+            timer.handle.call_timer()
+    except InvalidHandle:
+        return
+    timer.callback()
 
 
 class FastWaitSets:
@@ -216,9 +235,9 @@ class FastWaitSets:
             ws.add_guard_condition(handle)
         ws.wait(timeout_ns)
 
-    def others_ready(self) -> tuple[set, bool]:
-        """Poll the other entities: ``(pointers of the ready other subscriptions, whether a
-        timer, client, service or guard condition is ready)``.
+    def others_ready(self) -> tuple[set, set, bool]:
+        """Poll the other entities: ``(pointers of the ready other subscriptions, pointers of
+        the ready timers, whether a client, service or guard condition is ready)``.
 
         A guard condition is consumed by the wait that saw it, so a ready one is triggered again
         for the executor.
@@ -241,9 +260,9 @@ class FastWaitSets:
         for guard in guards:
             if guard.handle.pointer in ready_guards:
                 guard.trigger()
-        return set(ws.get_ready_entities("subscription")), bool(
-            ready_guards or ws.get_ready_entities("timer") or ws.get_ready_entities("client")
-            or ws.get_ready_entities("service"))
+        return (set(ws.get_ready_entities("subscription")), set(ws.get_ready_entities("timer")),
+                bool(ready_guards or ws.get_ready_entities("client")
+                     or ws.get_ready_entities("service")))
 
     def destroy(self) -> None:
         self._sigint.destroy()
