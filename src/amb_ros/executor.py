@@ -9,8 +9,10 @@ machines.  :class:`ControlLoop` has two backends:
   - the control-path subscriptions (those created in a :class:`FastPathGroup`), whose messages it
     takes and hands to their callbacks itself, and
   - everything else the nodes wait on (services, including the parameter services behind
-    ``ros2 param set``, timers, other subscriptions, guard conditions), which it only watches:
-    when one of them is ready it lets an ordinary ``SingleThreadedExecutor`` handle it.
+    ``ros2 param set``, timers, other subscriptions, guard conditions), which it polls: a ready
+    subscription or timer with a plain callback it runs itself, as an executor does; for the
+    rest (services, clients, guard conditions, coroutine callbacks) it lets an ordinary
+    ``SingleThreadedExecutor`` handle it.
 
   So parameter and service traffic is answered while the loop runs, in the same thread as the
   control callbacks (no locks; a parameter change lands between two samples), and the loop costs
