@@ -147,6 +147,7 @@ class PublisherPin:
         self._counter = counter
         self._window = int(window)
         self._last: int | None = None
+        self._tap = None          # the in-process publisher followed, if any
 
     def refused(self, info) -> bool:
         """True (counted in `counter`, logged) if the message must be dropped (`refusal`)."""
@@ -160,13 +161,21 @@ class PublisherPin:
     def refusal(self, info) -> str | None:
         """None if the message with this message info may drive the node, else the reason."""
         n = info["publication_sequence_number"]
+        # A publisher in this process marks its messages (`amb_ros.executor.PublisherTap`):
+        # the pin follows the first one it heard, and once it follows one, only its messages.
+        tap = info.get("local_publisher")
         last = self._last
-        if n is None or last is None or last < n <= last + self._window:
+        if tap is not None:
+            if self._tap is None or tap is self._tap:
+                self._tap = tap
+                self._last = last if n is None else n
+                return None
+        elif self._tap is None and (n is None or last is None or last < n <= last + self._window):
             self._last = n
             return None
         publishers = self._node.get_publishers_info_by_topic(self.topic)
         if len(publishers) <= 1:          # the followed writer was replaced
-            self._last = n
+            self._tap, self._last = tap, n
             return None
         names = ", ".join(sorted(f"{p.node_namespace.rstrip('/')}/{p.node_name}"
                                  for p in publishers))

@@ -16,9 +16,12 @@ machines.  :class:`ControlLoop` has two backends:
 
   So parameter and service traffic is answered while the loop runs, in the same thread as the
   control callbacks (no locks; a parameter change lands between two samples), and the loop costs
-  one ``wait`` plus a ``take`` per message when nothing but control traffic is going on.  This
-  needs rclpy's private API, which only :mod:`amb_ros.rclpy_private` touches; it checks the rclpy
-  version it was written for (:func:`amb_ros.rclpy_private.available`).
+  one ``wait`` plus a ``take`` per message when nothing but control traffic is going on.  Between
+  nodes of one loop (``--composed``) the control-path messages go within the process, as
+  rclcpp's intra-process delivery does, and over DDS only while someone else subscribes
+  (:class:`PublisherTap`): no wait and no take for them.  This needs rclpy's private API, which
+  only :mod:`amb_ros.rclpy_private` touches; it checks the rclpy version it was written for
+  (:func:`amb_ros.rclpy_private.available`).
 - ``public``: public rclpy API alone.  A ``SingleThreadedExecutor`` runs every entity, the
   control path included (its :class:`FastPathGroup` s are made executable while the loop spins);
   pacing spins it with a timeout until the next deadline.  Same behaviour, a fraction of the rate
@@ -33,6 +36,7 @@ it is available and otherwise ``public``, with one logged warning that says why.
 
 from __future__ import annotations
 
+import collections
 import ctypes
 import gc
 import inspect
@@ -51,8 +55,10 @@ from rclpy.executors import (
     TimeoutException,
 )
 from rclpy.guard_condition import GuardCondition
+from rclpy.lifecycle.managed_entity import SimpleManagedEntity
 from rclpy.logging import get_logger
 from rclpy.node import Node
+from rclpy.serialization import serialize_message
 
 from amb_ros import rclpy_private
 
@@ -133,6 +139,108 @@ def _entity_signature(nodes: Iterable[Node]) -> tuple:
                   len(list(n.clients)), len(list(n.guards))) for n in nodes)
 
 
+class PublisherTap:
+    """In-process delivery for one control-path publisher, as rclcpp's intra-process delivery
+    does it: put on a publisher that a fast :class:`ControlLoop` runs together with raw control
+    subscriptions of its topic, and kept for the publisher's life (:meth:`of`).
+
+    While a loop has given it its subscriptions' queues (:meth:`deliver_to`: the topic's one
+    publisher in that loop, raw subscriptions only), a message goes into those queues
+    (keep-last, each subscription's depth), and over DDS instead whenever the publisher has more
+    matched subscriptions than the loop's own (``ros2 topic echo``, a recorder, a node in
+    another process): each message one way, the same CDR bytes either way. What went over DDS
+    lately is kept, so that a subscription in this process can tell this publisher's DDS
+    messages from another participant's (:meth:`marker`). Its messages, queued or over DDS,
+    carry the tap in their message info as ``local_publisher`` (a publisher identity, which
+    rclpy's message info lacks: `amb_ros.common.PublisherPin` follows it).
+    """
+
+    def __init__(self, publisher) -> None:
+        self.topic_name = publisher.topic_name
+        self.queues: dict[int, collections.deque] = {}
+        self._queues: tuple = ()
+        self._dds_sent: dict[int, list] = {}
+        # what went over DDS lately (a subscription holds at most its depth of them)
+        self.sent: collections.deque = collections.deque(maxlen=16)
+        self._count = publisher.get_subscription_count
+        self._publish_dds = type(publisher).publish.__get__(publisher)
+        self.info = {"publication_sequence_number": None, "local_publisher": self}
+        # a lifecycle publisher publishes only while active (rclpy drops the message otherwise)
+        self._managed = publisher if isinstance(publisher, SimpleManagedEntity) else None
+        publisher.publish = self.publish          # the nodes' calls come here
+
+    @classmethod
+    def of(cls, publisher) -> PublisherTap:
+        """The publisher's tap, put on at the first call."""
+        tap = publisher.__dict__.get("_amb_tap")
+        if tap is None:
+            tap = publisher.__dict__["_amb_tap"] = cls(publisher)
+        return tap
+
+    def deliver_to(self, subscriptions) -> None:
+        """Queue the messages for these subscriptions of a loop (none: over DDS alone); what
+        queues of the same subscriptions hold is kept."""
+        old = self.queues
+        self.queues = {}
+        for sub in subscriptions:
+            ptr = rclpy_private.pointer(sub)
+            queue = collections.deque(old.get(ptr, ()), maxlen=sub.qos_profile.depth)
+            self.queues[ptr] = queue
+        self._queues = tuple(self.queues.values())
+        self._dds_sent = {ptr: [True] for ptr in self.queues}
+        self._local_count = len(self._queues)
+
+    def publish(self, msg) -> None:
+        data = msg if type(msg) is bytes else serialize_message(msg)
+        if self._managed is not None and not self._managed.is_activated:
+            self._publish_dds(data)               # which drops it, as rclpy does
+            return
+        if not self._queues or self._count() > self._local_count:
+            self.sent.append(data)
+            for flag in self._dds_sent.values():
+                flag[0] = True
+            self._publish_dds(data)
+            return
+        for queue in self._queues:
+            queue.append(data)
+
+    def pending(self) -> bool:
+        return any(self._queues)
+
+    def marker(self, take):
+        """`take` whose DDS messages from this publisher carry ``local_publisher``."""
+        sent = self.sent
+
+        def marked(msg_type, raw):
+            info = take(msg_type, raw)
+            if info is not None and info[0] in sent:
+                info[1]["local_publisher"] = self
+            return info
+        return marked
+
+    def takers(self, subscription, take) -> tuple[Callable, Callable]:
+        """``take`` of one of the subscriptions it delivers to, for the first pass of a loop's
+        turn and for its later passes: a DDS message before a queued one (it is older), on
+        the first pass (another participant's message) and on later passes while this
+        publisher has sent over DDS since that subscription's last empty DDS take."""
+        ptr = rclpy_private.pointer(subscription)
+        queue, dds_sent, marked = self.queues[ptr], self._dds_sent[ptr], self.marker(take)
+        local = self.info
+
+        def first(msg_type, raw):
+            taken = marked(msg_type, raw)
+            if taken is not None:
+                return taken
+            dds_sent[0] = False
+            return (queue.popleft(), local) if queue else None
+
+        def later(msg_type, raw):
+            if dds_sent[0]:
+                return first(msg_type, raw)
+            return (queue.popleft(), local) if queue else None
+        return first, later
+
+
 class ControlLoop:
     """Run nodes with a lean wait set for their control path.
 
@@ -145,6 +253,8 @@ class ControlLoop:
         timeout when nothing else bounds it).
     backend : ``"auto"``, ``"fast"`` or ``"public"`` (module docstring); None reads
         ``AMB_EXECUTOR``.  The one in use is :attr:`backend`, and why :attr:`backend_reason`.
+    local_delivery : fast backend: control-path messages between nodes of this loop go within
+        the process, over DDS only while someone else subscribes (:class:`PublisherTap`).
 
     With pacing (:meth:`set_periodic`, fast backend) the other entities run in the idle time
     before the next period, but never wait longer than :attr:`max_slow_wait_s` (50 ms) once due:
@@ -153,8 +263,11 @@ class ControlLoop:
     """
 
     def __init__(self, nodes: list[Node], context: Context, slow_period_s: float = 0.01,
-                 backend: str | None = None):
+                 backend: str | None = None, local_delivery: bool = True):
         self.backend, self.backend_reason = resolve_backend(backend)
+        self.local_delivery = bool(local_delivery) and self.backend == "fast"
+        self._taps: list[PublisherTap] = []   # of the topics its control subscriptions take
+        self._local: list[PublisherTap] = []  # ... that queue for them
         self._nodes = list(nodes)
         self._context = context
         # fast: handles the other entities; public: runs everything.
@@ -210,12 +323,17 @@ class ControlLoop:
             clients.extend(node.clients)
             guards.extend(node.guards)
         self._fast = self._waits.build(fast, slow_subs, guards, timers, clients, services)
+        publishers = collections.defaultdict(list)
+        for node in self._nodes:
+            for pub in node.publishers:
+                publishers[pub.topic_name].append(pub)
+        later = self._tap_publishers(fast, publishers)
         # The control subscriptions whose topic a node of this loop publishes get a message
         # during a pass (a publish in one process is delivered at once) and are taken on every
-        # pass; the others (CNC references, excitation, ...) only come from other processes,
-        # whose messages wake the wait: they are taken on the first pass after each wait.
-        local = {pub.topic_name for node in self._nodes for pub in node.publishers}
-        self._ring = [entry for entry in self._fast if entry[4].topic_name in local]
+        # pass; the others (CNC references, excitation, ...) only come from other processes:
+        # they are taken on the first pass of each turn (after its wait, if it waited).
+        self._ring = [(later[i], *entry[1:]) if i in later else entry
+                      for i, entry in enumerate(self._fast) if entry[4].topic_name in publishers]
         # The other subscriptions and the timers with plain callbacks (every node's /clock in
         # lockstep, operator and CNC inputs; the silence watches' 2 ms timers in realtime) are
         # run here as the executor would, without its wait-set rebuild per spin (about 0.45 ms
@@ -227,6 +345,39 @@ class ControlLoop:
         self._direct_timers = {rclpy_private.pointer(t): t for t in timers
                                if not inspect.iscoroutinefunction(t.callback)}
         self._signature = _entity_signature(self._nodes)
+
+    def _tap_publishers(self, fast: list, publishers: dict) -> dict:
+        """In-process delivery (`PublisherTap`): a tap on every publisher of a topic that the
+        control subscriptions `fast` take; it queues for them where it is the topic's one
+        publisher here and they are raw, and marks its DDS messages for all of them. Sets
+        the entries of `_fast` to take through the taps; returns the takes for the later
+        passes ``{index in _fast: take}``."""
+        by_topic = collections.defaultdict(list)
+        for sub in fast:
+            by_topic[sub.topic_name].append(sub)
+        before = self._local
+        self._taps, self._local = [], []
+        if self.local_delivery:
+            for topic, subs in by_topic.items():
+                taps = [PublisherTap.of(pub) for pub in publishers.get(topic, ())]
+                self._taps += taps
+                if len(taps) == 1 and all(sub.raw for sub in subs):
+                    taps[0].deliver_to(subs)      # keeps what their queues hold
+                    self._local.append(taps[0])
+        for tap in before:
+            if tap not in self._local:
+                tap.deliver_to(())
+        later = {}
+        for i, (take, msg_type, raw, callback, sub, with_info) in enumerate(self._fast):
+            for tap in self._taps:
+                if tap.topic_name != sub.topic_name:
+                    continue
+                if rclpy_private.pointer(sub) in tap.queues:
+                    take, later[i] = tap.takers(sub, take)
+                else:
+                    take = tap.marker(take)
+            self._fast[i] = (take, msg_type, raw, callback, sub, with_info)
+        return later
 
     def _service_slow(self) -> None:
         """The other entities' turn: each ready subscription's next message and each ready
@@ -297,7 +448,11 @@ class ControlLoop:
                     timeout = to_tick
                 else:
                     timeout = min(timeout, to_tick)
-            wait(max(0, int(timeout * 1e9)))
+            # No wait while a message of this process is queued (it cannot wake one, and a
+            # wait that finds nothing costs about 70 us here even with a zero timeout); the
+            # first pass takes the subscriptions that other processes feed anyway.
+            if not any(topic.pending() for topic in self._local):
+                wait(max(0, int(timeout * 1e9)))
             self.iterations += 1
             if not self._context.ok():
                 break
@@ -439,6 +594,9 @@ class ControlLoop:
                       throttle_duration_sec=1.0)
 
     def destroy(self) -> None:
+        for tap in self._taps:
+            tap.deliver_to(())
+        self._taps, self._local = [], []
         if self._waits is not None:
             self._waits.destroy()
         self._stop.destroy()
