@@ -10,7 +10,7 @@ max:
   hop), in cycles (4 hops) per second: in one process on one static wait set, one wait, take
   and publish per hop, as the floor probes of ../shared/probes do (``ring_static_wait_set``,
   the floor of the issue's lockstep target), in one process on the :class:`ControlLoop` on raw
-  bytes (``ring_control_loop``: it takes every message a pass finds without waiting again), in
+  bytes (``ring_control_loop``: its hops delivered within the process, `PublisherTap`), in
   one process on rclpy's default ``SingleThreadedExecutor`` (``ring_default_executor``), and
   one process per hop on the probes' loop (``ring_processes``);
 - lockstep cycles/s with all nodes in one process on the :class:`ControlLoop`, the same graph on
