@@ -160,6 +160,7 @@ class PublisherTap:
         self.queues: dict[int, collections.deque] = {}
         self._queues: tuple = ()
         self._dds_sent: dict[int, list] = {}
+        self._local_count = 0
         # what went over DDS lately (a subscription holds at most its depth of them)
         self.sent: collections.deque = collections.deque(maxlen=16)
         self._count = publisher.get_subscription_count
@@ -322,6 +323,11 @@ class ControlLoop:
             timers.extend(node.timers)
             clients.extend(node.clients)
             guards.extend(node.guards)
+        # the executor's own wake-up: a task of its (a service answer's or a future's done
+        # callback, a coroutine to resume) is run at the next turn, not when something else is
+        wake = rclpy_private.executor_guard(self._slow)
+        if wake is not None:
+            guards.append(wake)
         self._fast = self._waits.build(fast, slow_subs, guards, timers, clients, services)
         publishers = collections.defaultdict(list)
         for node in self._nodes:

@@ -17,6 +17,7 @@ What is private here (none of it is in rclpy's documented API):
   ``Subscription._callback_type`` (whether the callback takes the message info too);
 - ``Timer.handle.call_timer`` and ``is_timer_canceled`` (run a ready timer without an executor,
   as the executor's ``_take_timer`` does);
+- ``Executor._guard`` (the guard condition an executor wakes itself with when it has a task);
 - ``rclpy.signals.SignalHandlerGuardCondition`` (undocumented; wakes the wait on rclpy's SIGINT).
 
 The API the control loop uses: :func:`available`, :func:`check_version`, :func:`rclpy_version`
@@ -171,6 +172,13 @@ def takers(subscriptions: Sequence) -> list[tuple[Callable, type, bool, Callable
 def pointer(entity) -> int:
     """The address a wait set reports for a ready `entity` (a subscription, a timer)."""
     return entity.handle.pointer
+
+
+def executor_guard(executor):
+    """The guard condition an rclpy executor triggers to wake itself: when a task is created
+    (a future's done callback, a coroutine to resume) or a callback has run; None if this
+    rclpy has none."""
+    return getattr(executor, "_guard", None)
 
 
 def call_timer(timer) -> None:
