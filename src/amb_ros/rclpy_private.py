@@ -20,8 +20,9 @@ What is private here (none of it is in rclpy's documented API):
 - ``Executor._guard`` (the guard condition an executor wakes itself with when it has a task);
 - ``rclpy.signals.SignalHandlerGuardCondition`` (undocumented; wakes the wait on rclpy's SIGINT).
 
-The API the control loop uses: :func:`available`, :func:`check_version`, :func:`rclpy_version`
-and :class:`FastWaitSets`.
+The API the control loop uses: :func:`available`, :func:`check_version`, :func:`rclpy_version`,
+:class:`FastWaitSets`, :func:`takers`, :func:`pointer`, :func:`call_timer` and
+:func:`executor_guard`.
 """
 
 from __future__ import annotations
