@@ -18,12 +18,10 @@ import collections
 import inspect
 import json
 import sys
-import tempfile
 import time
 from pathlib import Path
 
-import rclpy
-
+from amb_bringup.bench import RECORDS_DIR, close_graph, graph_context
 from amb_bringup.run import RunOptions, make_nodes
 from amb_model.configs import DEFAULT_CONFIG
 from amb_ros.executor import ControlLoop, FastPathGroup
@@ -49,10 +47,9 @@ def main(argv=None) -> int:
     argv = sys.argv[1:] if argv is None else argv
     seconds = float(argv[0]) if argv else 5.0
     config = Path(argv[1]) if len(argv) > 1 else DEFAULT_CONFIG
-    context = rclpy.Context()
-    rclpy.init(context=context, args=["--ros-args", "--params-file", str(config)])
+    context = graph_context(config)
     options = RunOptions(config=config, namespace=f"amb_budget_{os.getpid()}", timing="lockstep",
-                         record_dir=Path(tempfile.gettempdir()) / "amb_bench_records")
+                         record_dir=RECORDS_DIR)
     nodes = make_nodes(options, context)
     totals: dict = collections.defaultdict(lambda: [0, 0])
     for node in nodes:
@@ -70,10 +67,7 @@ def main(argv=None) -> int:
         loop.spin(until=lambda: time.monotonic() >= t0 + seconds)
         elapsed, samples = time.monotonic() - t0, plant.plant.k - k0
     finally:
-        loop.destroy()
-        for node in nodes:
-            node.destroy_node()
-        context.try_shutdown()
+        close_graph(context, nodes, loop)
     cycle_us = 1e6 * elapsed / samples
     rows = {name: ns / 1e3 / samples for name, (ns, _) in totals.items()}
     rows["rest: waits, takes, other entities"] = cycle_us - sum(rows.values())

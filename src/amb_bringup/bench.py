@@ -77,7 +77,8 @@ from amb_ros.executor import ControlLoop, FastPathGroup
 from amb_sensors.core import SensorTransform
 
 # The controller's event log of a benchmark run is of no use: keep it out of the working folder.
-_RECORDS = Path(tempfile.gettempdir()) / "amb_bench_records"
+#: where the benchmarked graphs write their pre-fault buffers
+RECORDS_DIR = Path(tempfile.gettempdir()) / "amb_bench_records"
 RING_HOPS = 4
 _WARMUP_S = 0.5
 _ns = time.perf_counter_ns
@@ -103,14 +104,16 @@ def spread(values) -> dict:
             "runs": values}
 
 
-def _context(config: Path | None = None) -> rclpy.Context:
+def graph_context(config: Path | None = None) -> rclpy.Context:
+    """An initialised rclpy context, with `config` as its params file."""
     context = rclpy.Context()
     args = None if config is None else ["--ros-args", "--params-file", str(config)]
     rclpy.init(context=context, args=args)
     return context
 
 
-def _close(context, nodes, loop=None) -> None:
+def close_graph(context, nodes, loop=None) -> None:
+    """Destroy `loop`, then `nodes`, then shut `context` down."""
     if loop is not None:
         loop.destroy()
     for node in nodes:
@@ -185,7 +188,7 @@ def ring_inprocess(seconds: float, kind: str = "static_wait_set") -> float:
     ``"default_executor"`` rclpy's SingleThreadedExecutor (raw bytes)."""
     if kind not in RING_KINDS:
         raise ValueError(f"ring kind: expected one of {', '.join(RING_KINDS)}, got {kind!r}")
-    context = _context()
+    context = graph_context()
     namespace = f"amb_bench_ring_{os.getpid()}"
     nodes = [Node(f"hop{i}", namespace=namespace, context=context) for i in range(RING_HOPS)]
     hops = [_Hop(node, i, fast_path=kind == "control_loop", raw=kind != "static_wait_set")
@@ -223,14 +226,14 @@ def ring_inprocess(seconds: float, kind: str = "static_wait_set") -> float:
             probe.destroy()
         if spinner is not None:
             spinner.shutdown(timeout_sec=0.0)
-        _close(context, nodes, loop)
+        close_graph(context, nodes, loop)
 
 
 def _ring_hop_main(i: int, namespace: str, seconds: float) -> int:
     """One hop of the process ring (the probes' loop); hop 0 starts the message once the ring is
     matched and prints ``{"cycles_per_s": ...}`` after `seconds`. Every hop ends by itself after
     its time."""
-    context = _context()
+    context = graph_context()
     node = Node(f"hop{i}", namespace=namespace, context=context)
     hop = _Hop(node, i, fast_path=False, raw=False)
     spinner = _StaticWaitSetSpinner(context, [hop])
@@ -255,7 +258,7 @@ def _ring_hop_main(i: int, namespace: str, seconds: float) -> int:
         return 0
     finally:
         spinner.destroy()
-        _close(context, [node])
+        close_graph(context, [node])
 
 
 def ring_processes(seconds: float) -> float:
@@ -283,9 +286,9 @@ def composed(config: Path, seconds: float, fast_path: bool, timing: str = "locks
 
     ``backend``: of the ControlLoop (``fast_path``); None: ``$AMB_EXECUTOR``, else auto.
     """
-    context = _context(config)
+    context = graph_context(config)
     options = RunOptions(config=config, namespace=f"amb_bench_{os.getpid()}", timing=timing,
-                         record_dir=_RECORDS)
+                         record_dir=RECORDS_DIR)
     nodes = make_nodes(options, context, fast_path=fast_path)
     plant, sensors, controller, actuators = nodes
     loop = None
@@ -329,16 +332,16 @@ def composed(config: Path, seconds: float, fast_path: bool, timing: str = "locks
                 "lateness_us": plant.lateness_us()})
         return result
     finally:
-        _close(context, nodes, loop)
+        close_graph(context, nodes, loop)
 
 
 def processes(config: Path, seconds: float) -> dict:
     """One process per node, lockstep; cycles/s from the controller state's sample numbers."""
     namespace = f"amb_bench_p{os.getpid()}"
-    options = RunOptions(config=config, namespace=namespace, record_dir=_RECORDS)
+    options = RunOptions(config=config, namespace=namespace, record_dir=RECORDS_DIR)
     children = [subprocess.Popen(child_command(name, options), stdout=subprocess.DEVNULL)
                 for name in NODE_MODULES]
-    context = _context(config)
+    context = graph_context(config)
     probe = rclpy.create_node("bench_probe", namespace=namespace, context=context)
     seen = []
     probe.create_subscription(Float64MultiArray, "controller/state",
@@ -357,7 +360,7 @@ def processes(config: Path, seconds: float) -> dict:
         return {"cycles_per_s": (s1 - s0) / (t1 - t0), "samples": s1 - s0}
     finally:
         stop_children(children)
-        _close(context, [probe], loop)
+        close_graph(context, [probe], loop)
 
 
 # -- the control path's compute, without DDS ------------------------------------------------------

@@ -148,9 +148,9 @@ def graph_sensitivity_peaks(config, t_sigma, mode: str = "cascade", *, seed: int
     (freq (5, n), |S_jj| (5, n))) through controller/excitation (`graph_sensitivity`;
     `excitation` default `sensitivity_excitation`)."""
     model = sim.load_model(config)
-    with composed_graph(config, seed=seed, controller_parameters={
-            "mode": mode, "t_sigma": t_sigma_parameter(t_sigma), "commissioning": True}) as (context, namespace,
-                                                                        nodes):
+    parameters = {"mode": mode, "t_sigma": t_sigma_parameter(t_sigma), "commissioning": True}
+    with composed_graph(config, seed=seed, controller_parameters=parameters) as (context, namespace,
+                                                                                nodes):
         session = CommissionSession(context, namespace, nodes=nodes,
                                     sample_time_s=model.sample_time_s)
         try:
