@@ -22,6 +22,8 @@ from typing import NamedTuple
 
 import numpy as np
 
+import amb_kernel
+
 from .laws import CascadeLaw, MagnetStiffness, SlidingModeLaw
 from .observer import DirectEstimator, KalmanObserver, ObserverTuning
 from .parameters import N_DOF, ControllerSettings
@@ -62,6 +64,58 @@ class ControllerState(NamedTuple):
     switching: np.ndarray
 
 
+class _KernelUpdate:
+    """`Controller.update` as one call of the C kernel (`amb_controller_update`, kernel.c) on
+    the controller's law and its observer's folded step `step` (the observer's buffers): the
+    inputs (5, 5) [q_meas, q_ref, limit, v_ref, f_ref] in, the state (qf, z, means) held here
+    while the controller runs in C, the outputs and what `last` reads."""
+
+    def __init__(self, controller: Controller, step):
+        law, observer = controller._law, controller._estimator
+        self.step = step
+        self.inputs = np.zeros((5, N_DOF))
+        self.qf, self.z, self.z_used = np.zeros(N_DOF), np.zeros(N_DOF), np.zeros(N_DOF)
+        self.means = np.zeros(7 * N_DOF)
+        self.out, self.e, self.s = np.zeros(N_DOF), np.zeros(N_DOF), np.zeros(N_DOF)
+        self.saturated = np.zeros(N_DOF, bool)
+        zeros = np.zeros(N_DOF)
+        if isinstance(law, SlidingModeLaw):
+            code = 3 if law.law == "sign" else 2
+            gains = (zeros, zeros, zeros, zeros, law.mass_q, law.k_e, law.k_z, law.u_max,
+                     law._m_d, law.layer)
+            velocity_gain = np.zeros((N_DOF, N_DOF))
+        else:
+            code = 0 if law._diagonal else 1
+            gains = (law.p_q, law.i_q, law.velocity_limit, np.diag(law.velocity_gain),
+                     zeros, zeros, zeros, zeros, zeros, zeros)
+            velocity_gain = law.velocity_gain
+        self.constants = np.ascontiguousarray(np.concatenate(
+            [np.broadcast_to(np.asarray(v, dtype=float), (N_DOF,))
+             for v in (controller._prefilter_alpha, controller._force_limit, *gains)]))
+        vgt = amb_kernel.column_major(velocity_gain)
+        dkbt = amb_kernel.column_major(law.stiffness.bias_stiffness_q)
+        h1, h2, x, n = observer._h1, observer._h2, observer._buffer, observer.n
+        n_u = len(observer._cmd_views)
+        f_s = observer._extra if observer._output_force is not None else h2[n + 2 * N_DOF:]
+        #: (q_hat, v_hat) of the last call: views of the observer's output
+        self.q_hat, self.v_hat = h2[n:n + N_DOF], h2[n + N_DOF:n + 2 * N_DOF]
+        ptr = amb_kernel.pointer
+        arrays = (self.inputs, self.constants, vgt, dkbt, h1, h2, x, f_s, self.qf, self.z,
+                  self.z_used, self.means, self.out, self.e, self.s, self.saturated)
+        self.call = observer._kernel.bind(
+            "amb_controller_update", keep=(step, *arrays),
+            obs=amb_kernel.struct_address(step), y=ptr(x) + 8 * (n + N_DOF * n_u),
+            cmd=ptr(x) + 8 * n, inputs=ptr(self.inputs), c=ptr(self.constants),
+            vgt=ptr(vgt), dkbt=ptr(dkbt), q_hat=ptr(h2) + 8 * n,
+            v_hat=ptr(h2) + 8 * (n + N_DOF), f_s=ptr(f_s),
+            d_hat=ptr(h1) + 8 * observer._n_g, qf=ptr(self.qf), z=ptr(self.z),
+            z_used=ptr(self.z_used), means=ptr(self.means), out=ptr(self.out), e=ptr(self.e),
+            s=ptr(self.s), saturated=ptr(self.saturated), t_s=controller.sample_time_s,
+            mean_keep=controller._average_keep, mean_new=controller._average_alpha, n_u=n_u,
+            law=code, ff=int(controller._disturbance_feedforward),
+            bias=int(controller._bias_correction))
+
+
 class Controller:
     """Position controller of the five DOF (DESIGN.md `amb_controller`).
 
@@ -84,6 +138,8 @@ class Controller:
         self.sample_time_s = float(sample_time_s or model.sample_time_s)
         self.observer_tuning = observer_tuning or ObserverTuning()
         self._estimator = self._make_estimator(model, settings)
+        self._kernel = None            # `_KernelUpdate` of this law and observer design, or None
+        self._in_kernel = False        # the state (q_filtered, z, means) lives in its buffers
         self._configure(model, settings)
         self.reset()
 
@@ -101,6 +157,7 @@ class Controller:
 
     def _configure(self, model, settings) -> None:
         """Law, limits and prefilter coefficient for (model, settings); no state touched."""
+        self._leave_kernel()           # bound again at the next update, to this law
         t = settings.t_sigma
         stiffness = MagnetStiffness(model, settings.stiffness_compensation)
         # f_s(q) - K_s q: None for the linear kind, else folded into the observer's matrices
@@ -155,6 +212,7 @@ class Controller:
         """Forget all states. With `f_hold_q` (5,), start in equilibrium at rest at q (default 0):
         the integrators are set so that the output is f_hold_q at zero error, and the observer
         knows that force is holding the table."""
+        self._in_kernel = False
         zeros = np.zeros(N_DOF)
         f_hold = zeros.copy() if f_hold_q is None else np.array(f_hold_q, dtype=float)
         q0 = zeros.copy() if q is None else np.array(q, dtype=float)
@@ -175,12 +233,18 @@ class Controller:
         self._means = np.concatenate([zeros, q0, zeros, zeros, zeros, f_hold, d_hold]).tolist()
         self._last = ControllerState(q0, q0, zeros, f_hold, zeros, np.zeros(N_DOF, bool),
                                      z.copy(), zeros)
-        self._last_lists = None
+        self._last_lists = self._last_kernel = None
         self.saturated = self._last.saturated
 
     @property
     def last(self) -> ControllerState:
         """What the last `update` did (built on first access: most samples nobody asks)."""
+        k = self._last_kernel
+        if k is not None:
+            self._last = ControllerState(
+                k.qf.copy(), k.q_hat.copy(), k.e.copy(), k.out.copy(), k.v_hat.copy(),
+                self.saturated, k.z_used.copy(), k.s.copy() if self._sliding else _ZEROS)
+            self._last_kernel = None
         lists = self._last_lists
         if lists is not None:
             q_filtered, q_hat, e, output, v_hat, z, s = lists
@@ -200,6 +264,20 @@ class Controller:
         `reference_limit_q` (5,), optional: the |q_ref| limit for this sample instead of
         position_limit_fraction x clearance (the supervisor's lift-off and landing paths run to
         the safety bearings)."""
+        kernel = self._kernel_for_sample()
+        if kernel is not None:    # the lines below in one C call (amb_kernel)
+            inputs = kernel.inputs
+            inputs[0] = q_meas
+            inputs[1] = q_ref
+            inputs[2] = self._position_limit if reference_limit_q is None else reference_limit_q
+            inputs[3] = 0.0 if v_ref is None else v_ref
+            inputs[4] = 0.0 if f_ref is None else f_ref
+            self.saturated = (kernel.saturated.copy() if kernel.call()
+                              else np.zeros(N_DOF, bool))
+            self._last_kernel, self._last_lists = kernel, None
+            return kernel.out.copy()
+        if self._in_kernel:
+            self._leave_kernel()
         limit = (self._position_limit_list if reference_limit_q is None
                  else _floats(reference_limit_q))
         v_ref = _ZERO_LIST if v_ref is None else _floats(v_ref)
@@ -258,7 +336,51 @@ class Controller:
         # the state (`last`) is built from these only when asked for
         self._last_lists = (q_filtered, q_hat, e, output, v_hat, z,
                             law.last_switch if self._sliding else None)
+        self._last_kernel = None
         return output
+
+    # -- the C kernel -----------------------------------------------------------------------------
+    @property
+    def kernel(self) -> str:
+        """"c" where `update` runs in the C kernel (amb_kernel, with the observer's folded
+        step), else "numpy" (the Python lines of `update`)."""
+        return "numpy" if self._observer_step() is None else "c"
+
+    def _observer_step(self):
+        """The observer's folded step in C (its `_kernel_step`), or None."""
+        estimator = self._estimator
+        step = getattr(estimator, "_kernel_step", None)
+        return step if step is not None and estimator._fast else None
+
+    def _kernel_for_sample(self):
+        """The `_KernelUpdate` for this sample, bound to the observer's present design and
+        holding the state; None where the observer's step is not the C kernel's."""
+        step = self._observer_step()
+        if step is None:
+            return None
+        kernel = self._kernel
+        if kernel is None or kernel.step is not step:
+            self._leave_kernel()
+            kernel = self._kernel = _KernelUpdate(self, step)
+        if not self._in_kernel:
+            kernel.qf[:] = self._q_filtered
+            kernel.z[:] = self._z
+            kernel.means[:] = self._means
+            self._in_kernel = True
+        return kernel
+
+    def _leave_kernel(self) -> None:
+        """The state back from the kernel's buffers into the lists of the Python lines (before
+        a reset, a switch or a new design), and the binding dropped."""
+        kernel = self._kernel
+        if self._in_kernel and kernel is not None:
+            self._q_filtered = kernel.qf.tolist()
+            self._z = kernel.z.tolist()
+            self._means = kernel.means.tolist()
+            if self._last_kernel is not None:
+                _ = self.last                  # built now, from buffers still valid
+        self._in_kernel = False
+        self._kernel = None
 
     # -- switching ------------------------------------------------------------------------------
     def apply(self, settings: ControllerSettings) -> None:
@@ -279,6 +401,7 @@ class Controller:
 
     def _switch(self, model, settings) -> None:
         old = self.settings
+        self._leave_kernel()
         means = np.array(self._means, float).reshape(7, N_DOF)
         if settings.estimator != old.estimator:
             estimator = self._make_estimator(model, settings)

@@ -37,7 +37,7 @@ from typing import ClassVar
 import numpy as np
 
 __all__ = ["KernelUnavailable", "Library", "bind", "column_major", "library", "pointer",
-           "status"]
+           "status", "struct_address"]
 
 SOURCE = Path(__file__).with_name("kernel.c")
 #: -ffp-contract=off: no fused multiply-add, so the order written in kernel.c is the order
@@ -70,13 +70,35 @@ class _PlantFree(ctypes.Structure):
                (name, ctypes.c_long) for name in ("n", "nz", "size")]
 
 
+class _Controller(ctypes.Structure):
+    _fields_ = [(name, ctypes.c_void_p) for name in
+                ("obs", "y", "cmd", "inputs", "c", "vgt", "dkbt", "q_hat", "v_hat", "f_s",
+                 "d_hat", "qf", "z", "z_used", "means", "out", "e", "s", "saturated")] + [
+               (name, ctypes.c_double) for name in ("t_s", "mean_keep", "mean_new")] + [
+               (name, ctypes.c_long) for name in ("n_u", "law", "ff", "bias")]
+
+
+class _Sensors(ctypes.Structure):
+    _fields_ = [(name, ctypes.c_void_p) for name in
+                ("x", "jt", "w", "range", "healthy", "redundant", "prev", "same", "energy",
+                 "q_prev", "dq", "q")] + [
+               (name, ctypes.c_double) for name in
+               ("residual", "mean", "above", "since_residual", "stuck_residual", "threshold",
+                "drift_threshold", "a_drift", "a_burst", "burst_ratio", "stuck_samples",
+                "persist_samples", "alpha", "dt")] + [
+               (name, ctypes.c_long) for name in ("detect", "parity", "inconsistent",
+                                                  "have_prev", "have_q_prev", "filtered")]
+
+
 class Library:
     """The loaded kernel: ``bind(name, **fields)`` gives a call of one function on one struct."""
 
     #: kernel function -> (its struct, its return type)
     STRUCTS: ClassVar[dict] = {"amb_observer_estimate": (_Observer, None),
                "amb_allocator_currents": (_Allocator, ctypes.c_int),
-               "amb_plant_free_step": (_PlantFree, ctypes.c_int)}
+               "amb_plant_free_step": (_PlantFree, ctypes.c_int),
+               "amb_controller_update": (_Controller, ctypes.c_int),
+               "amb_sensors_update": (_Sensors, ctypes.c_int)}
 
     def __init__(self, path: Path) -> None:
         self.path = path
@@ -107,6 +129,12 @@ def pointer(array: np.ndarray) -> int:
         raise ValueError(f"amb_kernel.pointer: expected a C-contiguous float64 or bool array, "
                          f"got {array.dtype} with flags {array.flags}")
     return array.ctypes.data
+
+
+def struct_address(call) -> int:
+    """Address of the struct a `bind` call passes (for a kernel function that calls another
+    bound one: `amb_controller_update` runs the observer's step)."""
+    return ctypes.addressof(call.keep[0])
 
 
 def column_major(matrix) -> np.ndarray:

@@ -176,3 +176,240 @@ int amb_plant_free_step(const amb_plant_free *s)
     memcpy(u, s->x_next, (size_t)n * sizeof(double));
     return 1;
 }
+
+/* ---- Controller.update (amb_controller/core.py) after a folded observer step --------------
+ * inputs = [q_meas, q_ref, limit, v_ref, f_ref] (5 each).  y = q_meas; the observer's step
+ * (amb_observer_estimate: q_hat, v_hat, f_s(q_hat), d_hat in its buffers); the reference
+ * limited and prefiltered (21) into qf, e = qf - q_hat; the law's force (law 0: cascade with
+ * a diagonal velocity gain (18)-(20), 1: the same with the full mass matrix (32), 2: sliding
+ * mode with the boundary layer, 3: the sign law (24)-(30)); f_ref - d_hat for the sliding
+ * mode's disturbance feed-forward (ff); + dK_b (q_meas - q_hat) (bias); the output limit,
+ * the integrator with its anti-windup hold, the command into the observer's history (commit)
+ * and the handover's 35 running means.  c = [alpha, force limit, P_q, I_q, velocity limit,
+ * velocity gain, m, k_e, k_z, u_max, m d, phi] (5 each); z_used: the z this sample's law
+ * used (`Controller.last`).  Returns 1 if any output saturated.
+ * Every expression in the order of core.py and laws.py. */
+typedef struct {
+    const amb_observer *obs;
+    double *y, *cmd;
+    const double *inputs, *c, *vgt, *dkbt;
+    const double *q_hat, *v_hat, *f_s, *d_hat;
+    double *qf, *z, *z_used, *means, *out, *e, *s;
+    unsigned char *saturated;
+    double t_s, mean_keep, mean_new;
+    long n_u, law, ff, bias;
+} amb_controller;
+
+int amb_controller_update(const amb_controller *s)
+{
+    const double *in = s->inputs, *c = s->c;
+    const double *q_meas = in, *q_ref = in + 5, *limit = in + 10, *v_ref = in + 15,
+                 *f_ref = in + 20;
+    const double *alpha = c, *f_lim = c + 5, *p = c + 10, *ig = c + 15, *v_lim = c + 20,
+                 *vg = c + 25, *m = c + 30, *k_e = c + 35, *k_z = c + 40, *u_max = c + 45,
+                 *m_d = c + 50, *layer = c + 55;
+    memcpy(s->y, q_meas, 5 * sizeof(double));
+    amb_observer_estimate(s->obs);
+    const double *q_hat = s->q_hat, *v_hat = s->v_hat, *f_s = s->f_s, *d_hat = s->d_hat;
+    double *qf = s->qf, *z = s->z, *e = s->e, *out = s->out;
+    double f_law[5], force[5], hold[5], dv[5], fv[5], b[5];
+    for (int j = 0; j < 5; j++) {
+        const double r = q_ref[j], lim = limit[j];
+        double f = qf[j];
+        f += alpha[j] * ((r > lim ? lim : (r < -lim ? -lim : r)) - f);
+        qf[j] = f;
+        e[j] = f - q_hat[j];
+        f_law[j] = s->ff ? f_ref[j] - d_hat[j] : f_ref[j];
+    }
+    if (s->law <= 1) {                                   /* cascade (18)-(20), (32) */
+        for (int j = 0; j < 5; j++) {
+            double v = p[j] * e[j] + ig[j] * z[j] + v_ref[j];
+            if (v > v_lim[j]) {
+                v = v_lim[j];
+                hold[j] = 1.0;
+            } else if (v < -v_lim[j]) {
+                v = -v_lim[j];
+                hold[j] = -1.0;
+            } else {
+                hold[j] = isnan(v) ? v : 0.0;
+            }
+            dv[j] = v - v_hat[j];
+        }
+        if (s->law == 0)
+            for (int j = 0; j < 5; j++)
+                fv[j] = vg[j] * dv[j];
+        else
+            matvec(s->vgt, dv, fv, 5, 5);
+        for (int j = 0; j < 5; j++)
+            force[j] = fv[j] - f_s[j] + f_law[j];
+    } else {                                             /* sliding mode (24)-(30) */
+        for (int j = 0; j < 5; j++) {
+            const double de = v_ref[j] - v_hat[j];
+            const double sv = de + k_e[j] * e[j] + k_z[j] * z[j];
+            const double f_eq = m[j] * (k_e[j] * de + k_z[j] * e[j]) - f_s[j];
+            double sw;
+            if (s->law == 3) {
+                sw = sv > 0.0 ? 1.0 : (sv < 0.0 ? -1.0 : sv * 0.0);
+                hold[j] = 0.0;
+            } else {
+                sw = sv / layer[j];
+                sw = sw > 1.0 ? 1.0 : (sw < -1.0 ? -1.0 : sw);
+                hold[j] = sv > layer[j] ? 1.0 : (sv < -layer[j] ? -1.0 : (isnan(sv) ? sv : 0.0));
+            }
+            force[j] = f_eq + u_max[j] * sw + m_d[j] * sv + f_law[j];
+            s->s[j] = sv;
+        }
+    }
+    if (s->bias) {                      /* the bias-current stiffness at q_hat, not q_meas */
+        for (int j = 0; j < 5; j++)
+            dv[j] = q_meas[j] - q_hat[j];
+        matvec(s->dkbt, dv, b, 5, 5);
+        for (int j = 0; j < 5; j++)
+            force[j] = force[j] + b[j];
+    }
+    memcpy(s->z_used, z, 5 * sizeof(double));
+    int any = 0;
+    for (int j = 0; j < 5; j++) {      /* output limit; anti-windup */
+        const double f = force[j], lim = f_lim[j];
+        double h = hold[j], o;
+        if (f > lim) {
+            o = lim;
+            h += 1.0;
+        } else if (f < -lim) {
+            o = -lim;
+            h -= 1.0;
+        } else {
+            o = f;
+            if (isnan(f))
+                h = f;
+        }
+        out[j] = o;
+        z[j] = z[j] + s->t_s * e[j] * (h * e[j] <= 0.0 ? 1.0 : 0.0);
+        s->saturated[j] = f != o;
+        any |= f != o;
+    }
+    if (s->n_u > 1)                     /* KalmanObserver.commit */
+        memmove(s->cmd, s->cmd + 5, (size_t)(s->n_u - 1) * 5 * sizeof(double));
+    memcpy(s->cmd + (s->n_u - 1) * 5, out, 5 * sizeof(double));
+    const double *parts[7] = {e, q_hat, v_hat, v_ref, f_ref, out, d_hat};
+    double *means = s->means;
+    for (int k = 0; k < 7; k++)
+        for (int j = 0; j < 5; j++)
+            means[5 * k + j] = s->mean_keep * means[5 * k + j] + s->mean_new * parts[k][j];
+    return any;
+}
+
+/* ---- SensorTransform.update (amb_sensors/core.py) with SensorFaultDetector.check ----------
+ * (amb_sensors/fault.py) on a sample where nothing is found: the parity r = w . x, the
+ * dropout, stuck, burst and drift detectors' memories, q = J_SB x (2) and the filtered
+ * backward difference dq.  Returns 0 when that is the whole sample (state and q, dq written);
+ * 1 when the sample is not finite, a detector fires or the health changes: then nothing is
+ * written and the Python lines run this sample (messages, the reduced J_SB, the health).
+ * Counts are held as doubles (exact below 2^53). */
+typedef struct {
+    const double *x, *jt, *w, *range, *healthy, *redundant;
+    double *prev, *same, *energy, *q_prev, *dq, *q;
+    double residual, mean, above, since_residual;
+    double stuck_residual, threshold, drift_threshold, a_drift, a_burst, burst_ratio,
+           stuck_samples, persist_samples, alpha, dt;
+    long detect, parity, inconsistent, have_prev, have_q_prev, filtered;
+} amb_sensors;
+
+/* SensorFaultDetector._burst_sensor: the redundant healthy sensor whose increment energy is
+ * burst_ratio times every other's (ties as Python's sort of (energy, index), descending). */
+static int burst_sensor(const amb_sensors *s, const double *energy)
+{
+    int i1 = -1, i2 = -1;
+    for (int i = 0; i < 6; i++) {
+        if (!(s->healthy[i] != 0.0 && s->redundant[i] != 0.0))
+            continue;
+        if (i1 < 0 || energy[i] >= energy[i1]) {
+            i2 = i1;
+            i1 = i;
+        } else if (i2 < 0 || energy[i] >= energy[i2]) {
+            i2 = i;
+        }
+    }
+    if (i2 < 0)
+        return -1;
+    return energy[i1] > s->burst_ratio * energy[i2] ? i1 : -1;
+}
+
+int amb_sensors_update(amb_sensors *s)
+{
+    const double *x = s->x;
+    for (int i = 0; i < 6; i++)
+        if (!isfinite(x[i]))
+            return 1;
+    double same[6], energy[6];
+    double r = 0.0, mean = s->mean, above = s->above, since = s->since_residual;
+    if (s->detect) {
+        if (s->parity)
+            for (int i = 0; i < 6; i++)
+                r += s->w[i] * x[i];
+        for (int i = 0; i < 6; i++)           /* dropout */
+            if (s->healthy[i] != 0.0 && (x[i] > s->range[i] || x[i] < -s->range[i]))
+                return 1;
+        since = fabs(r) > s->stuck_residual ? 0.0 : since + 1.0;
+        memcpy(same, s->same, sizeof same);
+        memcpy(energy, s->energy, sizeof energy);
+        if (s->have_prev) {                    /* stuck; increment energies */
+            const double b = s->a_burst;
+            int changing = 0;
+            for (int i = 0; i < 6; i++) {
+                const double d = x[i] - s->prev[i];
+                energy[i] = b * energy[i] + (1.0 - b) * d * d;
+                if (d == 0.0) {
+                    same[i] += 1.0;
+                } else {
+                    same[i] = 0.0;
+                    changing += s->healthy[i] != 0.0;
+                }
+            }
+            const int confirmed = s->parity ? since < s->stuck_samples : changing >= 3;
+            if (confirmed)
+                for (int i = 0; i < 6; i++)
+                    if (s->healthy[i] != 0.0 && same[i] >= s->stuck_samples)
+                        return 1;
+        }
+        if (s->parity) {                       /* burst, drift */
+            above = fabs(r) > s->threshold ? above + 1.0 : 0.0;
+            const double a = s->a_drift;
+            mean = a * mean + (1.0 - a) * r;
+            if (above >= s->persist_samples) {
+                if (burst_sensor(s, energy) >= 0 || !s->inconsistent)
+                    return 1;
+            } else if (fabs(mean) > s->drift_threshold && !s->inconsistent) {
+                return 1;
+            }
+        }
+    }
+    double *q = s->q, *q_prev = s->q_prev, *dq = s->dq;
+    matvec(s->jt, x, q, 5, 6);                                       /* (2) */
+    if (s->have_q_prev) {
+        if (s->filtered) {
+            const double alpha = s->alpha, gain = 1.0 - alpha;
+            for (int j = 0; j < 5; j++)
+                dq[j] = dq[j] * alpha + ((q[j] - q_prev[j]) / s->dt) * gain;
+        } else {
+            for (int j = 0; j < 5; j++)
+                dq[j] = (q[j] - q_prev[j]) / s->dt;
+        }
+    } else {
+        for (int j = 0; j < 5; j++)
+            dq[j] = 0.0;
+        s->have_q_prev = 1;
+    }
+    memcpy(q_prev, q, 5 * sizeof(double));
+    if (s->detect) {
+        memcpy(s->same, same, sizeof same);
+        memcpy(s->energy, energy, sizeof energy);
+        memcpy(s->prev, x, 6 * sizeof(double));
+        s->have_prev = 1;
+        s->residual = r;
+        s->mean = mean;
+        s->above = above;
+        s->since_residual = since;
+    }
+    return 0;
+}

@@ -8,6 +8,7 @@ import math
 
 import numpy as np
 
+import amb_kernel
 from amb_model import TableModel
 
 from .fault import HEALTHY, SensorFaultDetector, SensorFaultSettings, SensorHealth
@@ -51,6 +52,8 @@ class SensorTransform:
             model.C_sensors, model.clearance_q_m, model.sensor_noise_std_m,
             model.sensor_quantisation_m, model.sample_time_s, fault_detection)
             if fault_detection else None)
+        self._library = amb_kernel.library()   # C or Python for `update` (amb_kernel)
+        self._kernel = None        # `_KernelUpdate` while the state lives in its buffers
         self.set_model(model)
         self.reset()
 
@@ -61,10 +64,19 @@ class SensorTransform:
 
     @property
     def detector(self) -> SensorFaultDetector | None:
+        """The fault detector (None: detection off), its state up to date."""
+        self._leave_kernel()
         return self._detector
+
+    @property
+    def kernel(self) -> str:
+        """"c" where `update` runs in the C kernel (amb_kernel), else "numpy" (its Python
+        lines)."""
+        return "numpy" if self._library is None else "c"
 
     def reset_faults(self) -> None:
         """All six sensors in use again (after a repair)."""
+        self._leave_kernel()
         if self._detector is not None:
             self._detector.reset()
         self._j_sb = self._j_sb_all
@@ -72,6 +84,7 @@ class SensorTransform:
     def set_model(self, model: TableModel) -> None:
         """Take J_SB and T_S from another model (the filter state and the excluded sensors are
         kept)."""
+        self._leave_kernel()
         self._j_sb_all = np.array(model.J_SB)
         self._j_sb = (self._j_sb_all if self._detector is None or not self._detector.health.excluded
                       else self._detector.j_sb)
@@ -81,6 +94,7 @@ class SensorTransform:
                          if self.velocity_filter_s > 0.0 else 0.0)
 
     def reset(self) -> None:
+        self._leave_kernel()       # the detector's state goes on
         self._q_prev = None        # the last pose and rate, as lists of 5 floats
         self._dq = [0.0] * 5
 
@@ -102,6 +116,14 @@ class SensorTransform:
         dq : ndarray (5,)
             Its rate (m/s, rad/s).
         """
+        if (self._library is not None and samples_since_last == 1
+                and type(samples_since_last) is int and type(x_s) is np.ndarray
+                and x_s.shape == (6,) and x_s.dtype == np.float64):
+            kernel = self._kernel or self._enter_kernel()
+            kernel.x[:] = x_s
+            if not kernel.call():   # nothing found: the whole sample, the lines below in C
+                return kernel.q.copy(), kernel.dq.copy()
+        self._leave_kernel()        # the Python lines on this sample, from the same state
         x = np.asarray(x_s, dtype=float)
         # a sum is finite only if every element is (inf - inf is nan); the elementwise check
         # only runs for sums that overflow
@@ -135,3 +157,74 @@ class SensorTransform:
         else:
             self._dq = [(now - prev) / dt for now, prev in zip(q_now, q_prev)]
         return q, np.array(self._dq)
+
+    # -- the C kernel ---------------------------------------------------------------------------
+    def _enter_kernel(self) -> _KernelUpdate:
+        """The state and the settings of this sample into a new binding of the kernel."""
+        self._kernel = _KernelUpdate(self)
+        return self._kernel
+
+    def _leave_kernel(self) -> None:
+        """The state back from the kernel's buffers into the Python lines' (before the Python
+        lines run a sample, a reset, a new model, or someone reads the detector)."""
+        kernel, self._kernel = self._kernel, None
+        if kernel is None:
+            return
+        st = kernel.struct
+        if st.have_q_prev:
+            self._q_prev, self._dq = kernel.q_prev.tolist(), kernel.dq.tolist()
+        d = self._detector
+        if d is not None and st.have_prev:
+            d._prev, d._energy = kernel.prev.tolist(), kernel.energy.tolist()
+            d._same = [int(v) for v in kernel.same]
+            d._above, d._since_residual = int(st.above), int(st.since_residual)
+            d._mean, d.residual_m = st.mean, st.residual
+
+
+class _KernelUpdate:
+    """`SensorTransform.update` with its detector's check as one call of the C kernel
+    (`amb_sensors_update`, kernel.c), on buffers holding the transform's and the detector's
+    per-sample state, filled from them when bound (the settings: J_SB in use, the healthy set,
+    the parity vector, the thresholds, as the Python lines hold them now)."""
+
+    def __init__(self, transform: SensorTransform):
+        d = transform._detector
+        self.x = np.zeros(6)
+        self.q, self.q_prev, self.dq = np.zeros(5), np.zeros(5), np.zeros(5)
+        have_q_prev = transform._q_prev is not None
+        if have_q_prev:
+            self.q_prev[:], self.dq[:] = transform._q_prev, transform._dq
+        self.jt = amb_kernel.column_major(transform._j_sb)
+        if d is not None:
+            self.w, self.range = np.array(d._w_now, float), np.array(d.range_m, float)
+            self.healthy = np.array(d.healthy, float)
+            self.redundant = np.array(d._redundant, float)
+            self.prev = np.array(d._prev if d._prev is not None else [0.0] * 6, float)
+            self.same, self.energy = np.array(d._same, float), np.array(d._energy, float)
+            settings = d.settings
+            detector = {
+                "residual": d.residual_m, "mean": d._mean, "above": float(d._above),
+                "since_residual": float(d._since_residual),
+                "stuck_residual": d.stuck_residual_m, "threshold": d.threshold_m,
+                "drift_threshold": d.drift_threshold_m, "a_drift": d._a_drift,
+                "a_burst": d._a_burst, "burst_ratio": settings.burst_ratio,
+                "stuck_samples": float(settings.stuck_samples),
+                "persist_samples": float(settings.persist_samples), "detect": 1,
+                "parity": int(d.parity), "inconsistent": int(d.health.inconsistent),
+                "have_prev": int(d._prev is not None)}
+        else:
+            self.w = self.range = self.healthy = self.redundant = np.zeros(6)
+            self.prev, self.same, self.energy = np.zeros(6), np.zeros(6), np.zeros(6)
+            detector = {"detect": 0}
+        arrays = (self.x, self.jt, self.w, self.range, self.healthy, self.redundant, self.prev,
+                  self.same, self.energy, self.q_prev, self.dq, self.q)
+        ptr = amb_kernel.pointer
+        self.call = transform._library.bind(
+            "amb_sensors_update", keep=arrays,
+            x=ptr(self.x), jt=ptr(self.jt), w=ptr(self.w), range=ptr(self.range),
+            healthy=ptr(self.healthy), redundant=ptr(self.redundant), prev=ptr(self.prev),
+            same=ptr(self.same), energy=ptr(self.energy), q_prev=ptr(self.q_prev),
+            dq=ptr(self.dq), q=ptr(self.q), alpha=transform._alpha_1, dt=transform._ts,
+            filtered=int(transform.velocity_filter_s > 0.0), have_q_prev=int(have_q_prev),
+            **detector)
+        self.struct = self.call.keep[0]
