@@ -10,6 +10,7 @@ samples: measured up to 4e-13 of each signal's largest value (bench/equivalence.
 scenarios), bounded here at 1e-11.
 """
 
+import dataclasses
 import os
 import subprocess
 import sys
@@ -20,6 +21,7 @@ import pytest
 
 import amb_kernel
 from amb_actuators.core import ActuatorAllocator
+from amb_controller.core import Controller
 from amb_controller.laws import MagnetStiffness
 from amb_controller.observer import KalmanObserver
 from amb_controller.parameters import ControllerSettings
@@ -28,6 +30,7 @@ from amb_model import holding_currents, load_table
 from amb_model.configs import config_path
 from amb_model.force_law import MIN_GAP_M
 from amb_plant_sim.plant import Plant, PlantOptions
+from amb_sensors.core import SensorTransform
 
 SRC = Path(__file__).resolve().parents[1] / "src"
 SEEDS = range(12)
@@ -177,6 +180,118 @@ def test_plant_step_agrees_from_random_states_with_and_without_contact(model, mo
             assert_close(x_c[:, j], x_ref[:, j], scale[j] * (100.0 if contact else 1.0),
                          f"state[{j}]")
     assert (contacts > 0) == contact, contacts
+
+
+CONTROLLER_SETTINGS = {
+    "cascade": ControllerSettings(),
+    "decoupled": ControllerSettings(mode="decoupled"),
+    "boundary layer": ControllerSettings(mode="sliding_mode"),
+    "sign law": ControllerSettings(mode="sliding_mode", sliding_law="sign"),
+    "linear stiffness": ControllerSettings(stiffness_compensation="linear"),
+    "predicted stiffness": ControllerSettings(stiffness_compensation="predicted"),
+}
+
+
+@pytest.mark.parametrize("seed", range(4))
+@pytest.mark.parametrize("case", CONTROLLER_SETTINGS)
+def test_controller_update_agrees_with_limits_saturation_and_a_switch(model, monkeypatch, case,
+                                                                      seed):
+    """`Controller.update` in C against its Python lines: random poses and references beyond
+    the position limit, pre-steering velocity and force now and then, a reference limit of
+    its own now and then, forces beyond the output limit (saturation, the anti-windup hold),
+    and a T_sigma switch halfway (the handover's means and z go back to the Python lines and
+    the C kernel is bound to the new law). Each output against the force limit, `last`
+    against each field's scale: the integrator and the running means carry the rounding of
+    the observer's products (module docstring) over the run, measured below 1e-13."""
+    settings = CONTROLLER_SETTINGS[case]
+    ref, comp = both(monkeypatch, lambda: Controller(model, settings))
+    assert (ref.kernel, comp.kernel) == ("numpy", "c")
+    rng = np.random.default_rng(seed)
+    clearance = np.asarray(model.clearance_q_m, dtype=float)
+    f_hold = rng.normal(size=5) * 1e3
+    for c in (ref, comp):
+        c.reset(f_hold_q=f_hold)
+    limit = settings.force_limit_fraction * np.asarray(model.force_limit_q, dtype=float)
+    saturated = 0
+    for k in range(1200):
+        q = rng.normal(size=5) * clearance * 0.1
+        q_ref = rng.normal(size=5) * clearance * 0.3
+        v_ref = rng.normal(size=5) * 1e-3 if k % 3 == 0 else None
+        f_ref = rng.normal(size=5) * limit * 0.3 if k % 5 == 0 else None
+        ref_limit = clearance * 0.05 if k % 7 == 0 else None
+        if k == 600:
+            switched = dataclasses.replace(settings, t_sigma_s=(3e-3,) * 5)
+            for c in (ref, comp):
+                c.apply(switched)
+        out_ref = ref.update(q, q_ref, v_ref, f_ref, ref_limit)
+        out_c = comp.update(q, q_ref, v_ref, f_ref, ref_limit)
+        assert_close(out_c, out_ref, limit, f"output, sample {k}")
+        near = np.abs(np.abs(out_ref) - limit) <= 1e-9 * limit
+        assert np.array_equal(comp.saturated[~near], ref.saturated[~near]), k
+        saturated += int(ref.saturated.any())
+        if k % 50 == 0 or k == 599:
+            for name, a, b in zip(ref.last._fields, comp.last, ref.last):
+                if name == "saturated":
+                    continue
+                scale = np.max(np.abs(b)) * 10.0 if np.any(b) else 1.0
+                assert_close(a, b, scale, f"last.{name}, sample {k}")
+    assert comp.kernel == "c"
+    assert 0 < saturated < 1200, saturated     # both sides of the output limit
+
+
+def _sensor_run(model, transform, seed: int, fault: str):
+    """Signals of a rotor moving around the centre with the shipped noise and quantisation, and
+    one fault from sample 800 on; q, dq per sample and the health at the end."""
+    rng = np.random.default_rng(seed)
+    c = np.asarray(model.C_sensors, dtype=float)
+    clearance = np.asarray(model.clearance_q_m, dtype=float)
+    out = []
+    for k in range(2000):
+        x = c @ (0.05 * clearance * np.sin(k / 40.0 + np.arange(5))) + rng.normal(size=6) * 5e-7
+        x = np.round(x / 1e-7) * 1e-7
+        if k >= 800:
+            if fault == "stuck":
+                x[2] = 1e-5
+            elif fault == "burst" and k < 900:
+                x[0] += 2e-5 * rng.normal()
+            elif fault == "drift":
+                x[1] += (k - 800) * 3e-9
+            elif fault == "dropout" and k == 1200:
+                x[4] = 1.0
+            elif fault == "gap" and k % 100 == 0:
+                out.append(transform.update(x, samples_since_last=2))
+                continue
+            elif fault == "reset" and k % 300 == 0:
+                transform.reset()
+                _ = transform.detector.residual_m      # a read takes the state back
+        out.append(transform.update(x))
+    return np.array([np.concatenate(qd) for qd in out]), transform.health
+
+
+@pytest.mark.parametrize("seed", range(3))
+@pytest.mark.parametrize("fault", ["none", "stuck", "burst", "drift", "dropout", "gap",
+                                   "reset"])
+def test_sensor_transform_agrees_with_its_python_lines_through_each_fault(model, monkeypatch,
+                                                                          fault, seed):
+    """`SensorTransform.update` in C (samples where nothing is found) against its Python lines
+    (every sample), through each fault the detector isolates or reports, a missed sample, a
+    reset and a read of the detector: the same health, the same detector memories, q and dq
+    within the products' rounding (q against the clearance, dq against its largest value)."""
+    ref, comp = both(monkeypatch, lambda: SensorTransform(model))
+    assert (ref.kernel, comp.kernel) == ("numpy", "c")
+    out_ref, health_ref = _sensor_run(model, ref, seed, fault)
+    out_c, health_c = _sensor_run(model, comp, seed, fault)
+    assert health_c == health_ref
+    assert health_ref.degraded == (fault in ("stuck", "burst", "drift", "dropout")), health_ref
+    clearance = np.asarray(model.clearance_q_m, dtype=float)
+    assert_close(out_c[:, :5], out_ref[:, :5], clearance, "q")
+    assert_close(out_c[:, 5:], out_ref[:, 5:], out_ref[:, 5:], "dq")
+    d_ref, d_c = ref.detector, comp.detector
+    for name in ("_prev", "_same", "_energy", "_above", "_since_residual", "healthy"):
+        assert np.array_equal(np.asarray(getattr(d_c, name), float),
+                              np.asarray(getattr(d_ref, name), float)), name
+    assert d_c._mean == pytest.approx(d_ref._mean, rel=1e-12, abs=1e-24)
+    assert d_c.residual_m == pytest.approx(d_ref.residual_m, rel=1e-12, abs=1e-24)
 
 
 @pytest.mark.parametrize("mode", ["cascade", "sliding_mode", "decoupled"])
