@@ -69,6 +69,9 @@ _LOGGER = get_logger("amb_control_loop")
 #: 2-core machine (84 / 108 us with the default slack), so 60 us of spinning per period is
 #: enough; every us spun is a us of CPU the other node processes do not get.
 PACING_LEAD_S = 60e-6
+#: Messages taken from one other subscription per turn of the other entities (in lockstep
+#: every node's /clock brings several per turn).
+SLOW_TAKES = 64
 #: prctl(2) option: the calling thread's timer slack in ns.
 _PR_SET_TIMERSLACK = 29
 #: Backend names of :class:`ControlLoop` (``--executor`` of ``amb run``, ``AMB_EXECUTOR``).
@@ -323,11 +326,6 @@ class ControlLoop:
             timers.extend(node.timers)
             clients.extend(node.clients)
             guards.extend(node.guards)
-        # the executor's own wake-up: a task of its (a service answer's or a future's done
-        # callback, a coroutine to resume) is run at the next turn, not when something else is
-        wake = rclpy_private.executor_guard(self._slow)
-        if wake is not None:
-            guards.append(wake)
         self._fast = self._waits.build(fast, slow_subs, guards, timers, clients, services)
         publishers = collections.defaultdict(list)
         for node in self._nodes:
@@ -385,37 +383,46 @@ class ControlLoop:
             self._fast[i] = (take, msg_type, raw, callback, sub, with_info)
         return later
 
-    def _service_slow(self) -> None:
-        """The other entities' turn: each ready subscription's next message and each ready
-        timer, then one executor spin for a ready service, client or guard condition (or a
-        coroutine callback); bounded, so a flood of them cannot hold the control path up."""
+    def _service_slow(self, deadline: float | None = None) -> None:
+        """The other entities' turn: one poll, then each ready timer and each ready
+        subscription's messages (at most `SLOW_TAKES` each), then one executor spin for a ready
+        service, client or guard condition, a coroutine callback or a task of the executor's
+        own (a service answer's done callback, run at this turn, not when something else is
+        ready). Bounded, so a flood cannot hold the control path up; with a `deadline`
+        (monotonic s: the next period's) it ends there, between two entities, and what is left
+        is still ready at the next turn."""
         direct, direct_timers = self._direct, self._direct_timers
-        for _ in range(16):
-            ready_subs, ready_timers, others = self._waits.others_ready()
-            for ptr in ready_timers:
-                timer = direct_timers.get(ptr)
-                if timer is None:
-                    others = True
-                else:
-                    rclpy_private.call_timer(timer)
-            for ptr in ready_subs:
-                entry = direct.get(ptr)
-                if entry is None:
-                    others = True
-                    continue
-                take, msg_type, raw, callback, _, with_info = entry
+        ready_subs, ready_timers, others = self._waits.others_ready()
+        clock = time.monotonic
+        for ptr in ready_timers:
+            timer = direct_timers.get(ptr)
+            if timer is None:
+                others = True
+                continue
+            if deadline is not None and clock() >= deadline:
+                return
+            rclpy_private.call_timer(timer)
+        for ptr in ready_subs:
+            entry = direct.get(ptr)
+            if entry is None:
+                others = True
+                continue
+            take, msg_type, raw, callback, _, with_info = entry
+            for _ in range(SLOW_TAKES):
+                if deadline is not None and clock() >= deadline:
+                    return
                 info = take(msg_type, raw)
                 if info is None:
-                    continue
+                    break
                 if with_info:
                     callback(info[0], info[1])
                 else:
                     callback(info[0])
-            if others:
-                self._slow.spin_once(timeout_sec=0.0)
-                self.slow_spins += 1
-            elif not ready_subs and not ready_timers:
+        if others or rclpy_private.executor_has_tasks(self._slow):
+            if deadline is not None and clock() >= deadline:
                 return
+            self._slow.spin_once(timeout_sec=0.0)
+            self.slow_spins += 1
 
     def spin(self, until: Callable[[], bool] | None = None,
              rebuild_check_period_s: float = 0.5) -> None:
@@ -495,7 +502,9 @@ class ControlLoop:
             if now >= next_slow and (idle or forced):
                 self.slow_forced += forced and not idle
                 next_slow = now + self._slow_period
-                self._service_slow()
+                # in the idle time only (a forced turn runs whole: the tick is late anyway)
+                self._service_slow(next_tick - PACING_LEAD_S if self._periodic and idle
+                                   else None)
                 if now >= next_check:
                     next_check = now + rebuild_check_period_s
                     # Waitables (QoS events) are not in either set: give them a turn here.

@@ -17,12 +17,13 @@ What is private here (none of it is in rclpy's documented API):
   ``Subscription._callback_type`` (whether the callback takes the message info too);
 - ``Timer.handle.call_timer`` and ``is_timer_canceled`` (run a ready timer without an executor,
   as the executor's ``_take_timer`` does);
-- ``Executor._guard`` (the guard condition an executor wakes itself with when it has a task);
+- ``Executor._tasks`` (the tasks an executor has to run: a future's done callback, a coroutine
+  to resume, and the handlers of the entities it ran itself, until it next waits);
 - ``rclpy.signals.SignalHandlerGuardCondition`` (undocumented; wakes the wait on rclpy's SIGINT).
 
 The API the control loop uses: :func:`available`, :func:`check_version`, :func:`rclpy_version`,
 :class:`FastWaitSets`, :func:`takers`, :func:`pointer`, :func:`call_timer` and
-:func:`executor_guard`.
+:func:`executor_has_tasks`.
 """
 
 from __future__ import annotations
@@ -175,11 +176,12 @@ def pointer(entity) -> int:
     return entity.handle.pointer
 
 
-def executor_guard(executor):
-    """The guard condition an rclpy executor triggers to wake itself: when a task is created
-    (a future's done callback, a coroutine to resume) or a callback has run; None if this
-    rclpy has none."""
-    return getattr(executor, "_guard", None)
+def executor_has_tasks(executor) -> bool:
+    """Whether an rclpy executor has a task not done yet: a future's done callback (a service
+    answer's), a coroutine to resume. (Its wake-up guard condition says less: every handler
+    of an entity the executor ran triggers it too, so a loop that spun the executor whenever
+    the guard was set spun it again at every turn, about 0.8 ms each on the 2-core machines.)"""
+    return any(not task.done() for task, _, _ in list(getattr(executor, "_tasks", ())))
 
 
 def call_timer(timer) -> None:
