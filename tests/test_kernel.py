@@ -25,6 +25,7 @@ from amb_controller.core import Controller
 from amb_controller.laws import MagnetStiffness
 from amb_controller.observer import KalmanObserver
 from amb_controller.parameters import ControllerSettings
+from amb_controller.vibration import VibrationMonitor
 from amb_loop.closed_loop import ClosedLoop
 from amb_model import holding_currents, load_table
 from amb_model.configs import config_path
@@ -292,6 +293,32 @@ def test_sensor_transform_agrees_with_its_python_lines_through_each_fault(model,
                               np.asarray(getattr(d_ref, name), float)), name
     assert d_c._mean == pytest.approx(d_ref._mean, rel=1e-12, abs=1e-24)
     assert d_c.residual_m == pytest.approx(d_ref.residual_m, rel=1e-12, abs=1e-24)
+
+
+@pytest.mark.parametrize("window_s", [5e-4, 0.01, 0.2])
+def test_vibration_monitor_agrees_bit_for_bit_across_both_paths(model, monkeypatch, window_s):
+    """`VibrationMonitor.push` in C against its Python lines, windows of 1, 20 and 400
+    samples: the same statistics bit for bit (the same operations in the same order, no
+    product), with repeated peaks (ties in the deque), a non-finite sample refused without a
+    change, and the Python lines taking over for a sample given as a list and handing back."""
+    clearance = np.asarray(model.clearance_q_m, dtype=float)
+    ref, comp = both(monkeypatch, lambda: VibrationMonitor(model.sample_time_s, window_s,
+                                                           clearance))
+    assert (ref.kernel, comp.kernel) == ("numpy", "c")
+    rng = np.random.default_rng(3)
+    for k in range(3000):
+        q = rng.normal(size=5) * 0.1 * clearance * (1.0 + np.sin(k / 100.0))
+        if k % 333 == 0:
+            q = np.zeros(5)
+        if k % 500 == 7:
+            with pytest.raises(ValueError, match="finite"):
+                comp.push(np.full(5, np.nan))
+        ref.push(q)
+        comp.push(q.tolist() if k == 1500 else q)
+        if k % 17 == 0 or k == 1501:
+            for name, a, b in zip(ref.state._fields, comp.state, ref.state):
+                assert np.array_equal(np.asarray(a), np.asarray(b)), (k, name)
+            assert comp.worst_zone() == ref.worst_zone()
 
 
 @pytest.mark.parametrize("mode", ["cascade", "sliding_mode", "decoupled"])

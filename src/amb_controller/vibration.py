@@ -25,6 +25,8 @@ from typing import NamedTuple
 
 import numpy as np
 
+import amb_kernel
+
 __all__ = ["ZONES", "ZONE_LIMITS", "VibrationMonitor", "VibrationState", "zone_of"]
 
 #: Upper boundaries of zones A, B, C as fractions of the clearance C_min; above the last: D.
@@ -83,10 +85,19 @@ class VibrationMonitor:
         self.window_s = self.window_samples * t
         self.clearance_q_m = c
         self._clearance_list = c.tolist()
+        self._dof = np.arange(c.size)
         self.n = c.size
+        self._library = amb_kernel.library()   # C or Python for `push` (amb_kernel)
         self.reset()
 
+    @property
+    def kernel(self) -> str:
+        """"c" where `push` runs in the C kernel (amb_kernel), else "numpy" (its Python
+        lines)."""
+        return "numpy" if self._library is None else "c"
+
     def reset(self) -> None:
+        self._kernel = None      # `_KernelPush` while the window lives in its buffers
         n, w = self.n, self.window_samples
         self._buffer = [[0.0] * n] * w   # ring of the window's samples (lists, replaced whole)
         self._count = 0          # samples seen
@@ -113,12 +124,31 @@ class VibrationMonitor:
     def worst_zone(self) -> str:
         """The worst zone of the window's peaks (what `state` gives as ``zone``), cheaply: from
         the peak candidates on floats, no statistics computed."""
-        if self._count == 0:
+        count, _, _, peaks = self._window()
+        if count == 0:
             return "A"
-        return zone_of(max(p[0][1] / c for p, c in zip(self._peaks, self._clearance_list)))
+        return zone_of(max(p / c for p, c in zip(peaks, self._clearance_list)))
+
+    def _window(self) -> tuple[int, list, list, list]:
+        """(samples seen, the sums of q and q^2, the window's peak |q|) per DOF, from the
+        kernel's buffers or the Python lines'."""
+        kernel = self._kernel
+        if kernel is not None:
+            return (int(kernel.struct.count), kernel.sums[0].tolist(), kernel.sums[2].tolist(),
+                    kernel.peak_value[self._dof, kernel.head.astype(int)].tolist())
+        return (self._count, self._sum, self._sq,
+                [p[0][1] if p else 0.0 for p in self._peaks])
 
     def push(self, q) -> None:
         """Add one sample q (n,) (m, rad) without computing the statistics (cheap)."""
+        if (self._library is not None and type(q) is np.ndarray and q.shape == (self.n,)
+                and q.dtype == np.float64):
+            kernel = self._kernel or self._enter_kernel()
+            kernel.x[:] = q
+            if not kernel.call():     # the lines below in C
+                self._state_cache = None
+                return
+        self._leave_kernel()          # the Python lines, from the same window
         values = (q.tolist() if type(q) is np.ndarray and q.dtype == np.float64 and q.ndim == 1
                   else np.asarray(q, dtype=float).reshape(-1).tolist())
         if len(values) != self.n or not (math.isfinite(sum(values))
@@ -156,17 +186,68 @@ class VibrationMonitor:
         self._state_cache = None
 
     def _state(self) -> VibrationState:
-        n_in = min(self._count, self.window_samples)
+        count, total, total_sq, peaks = self._window()
+        n_in = min(count, self.window_samples)
         if n_in == 0:
             zeros = np.zeros(self.n)
             return VibrationState(zeros, zeros, zeros, zeros, zeros, ("A",) * self.n, "A", False)
-        mean = np.array(self._sum) / n_in
-        mean_sq = np.maximum(np.array(self._sq) / n_in, 0.0)
+        mean = np.array(total) / n_in
+        mean_sq = np.maximum(np.array(total_sq) / n_in, 0.0)
         rms = np.sqrt(mean_sq)
         rms_ac = np.sqrt(np.maximum(mean_sq - mean * mean, 0.0))
-        peak = np.array([p[0][1] for p in self._peaks])
+        peak = np.array(peaks)
         ratio = peak / self.clearance_q_m
         zones = tuple(zone_of(r) for r in ratio)
         worst = max(zones)               # "A" < "B" < "C" < "D"
         return VibrationState(mean, rms, rms_ac, peak, ratio, zones, worst,
-                              self._count >= self.window_samples)
+                              count >= self.window_samples)
+
+    # -- the C kernel -----------------------------------------------------------------------------
+    def _enter_kernel(self) -> _KernelPush:
+        """The window of the Python lines into a new binding of the kernel."""
+        self._kernel = _KernelPush(self)
+        return self._kernel
+
+    def _leave_kernel(self) -> None:
+        """The window back from the kernel's buffers into the Python lines' (before they run
+        a sample)."""
+        kernel, self._kernel = self._kernel, None
+        if kernel is None:
+            return
+        self._count = int(kernel.struct.count)
+        self._sum, self._sum_c, self._sq, self._sq_c = kernel.sums.tolist()
+        self._buffer = kernel.ring.tolist()
+        cap = self.window_samples + 1
+        self._peaks = [deque((int(kernel.peak_index[j, (h + i) % cap]),
+                              float(kernel.peak_value[j, (h + i) % cap]))
+                             for i in range(int(length)))
+                       for j, (h, length) in enumerate(zip(kernel.head.astype(int),
+                                                           kernel.len))]
+
+
+class _KernelPush:
+    """`VibrationMonitor.push` as one call of the C kernel (`amb_vibration_push`, kernel.c) on
+    buffers holding the window: the ring of samples, the four Kahan sums and each DOF's deque
+    of peak candidates, filled from the Python lines' when bound."""
+
+    def __init__(self, monitor: VibrationMonitor):
+        n, w = monitor.n, monitor.window_samples
+        self.x = np.zeros(n)
+        self.ring = np.array(monitor._buffer, dtype=float).reshape(w, n)
+        self.sums = np.array([monitor._sum, monitor._sum_c, monitor._sq, monitor._sq_c],
+                             dtype=float)
+        self.peak_index, self.peak_value = np.zeros((n, w + 1)), np.zeros((n, w + 1))
+        self.head, self.len = np.zeros(n), np.zeros(n)
+        for j, peaks in enumerate(monitor._peaks):
+            self.len[j] = len(peaks)
+            for i, (index, value) in enumerate(peaks):
+                self.peak_index[j, i], self.peak_value[j, i] = index, value
+        arrays = (self.x, self.ring, self.sums, self.peak_index, self.peak_value, self.head,
+                  self.len)
+        ptr = amb_kernel.pointer
+        self.call = monitor._library.bind(
+            "amb_vibration_push", keep=arrays, x=ptr(self.x), ring=ptr(self.ring),
+            sums=ptr(self.sums), peak_index=ptr(self.peak_index),
+            peak_value=ptr(self.peak_value), head=ptr(self.head), len=ptr(self.len),
+            count=float(monitor._count), n=n, w=w)
+        self.struct = self.call.keep[0]

@@ -90,6 +90,12 @@ class _Sensors(ctypes.Structure):
                                                   "have_prev", "have_q_prev", "filtered")]
 
 
+class _Vibration(ctypes.Structure):
+    _fields_ = [(name, ctypes.c_void_p) for name in
+                ("x", "ring", "sums", "peak_index", "peak_value", "head", "len")] + [
+               ("count", ctypes.c_double), ("n", ctypes.c_long), ("w", ctypes.c_long)]
+
+
 class Library:
     """The loaded kernel: ``bind(name, **fields)`` gives a call of one function on one struct."""
 
@@ -98,7 +104,8 @@ class Library:
                "amb_allocator_currents": (_Allocator, ctypes.c_int),
                "amb_plant_free_step": (_PlantFree, ctypes.c_int),
                "amb_controller_update": (_Controller, ctypes.c_int),
-               "amb_sensors_update": (_Sensors, ctypes.c_int)}
+               "amb_sensors_update": (_Sensors, ctypes.c_int),
+               "amb_vibration_push": (_Vibration, ctypes.c_int)}
 
     def __init__(self, path: Path) -> None:
         self.path = path

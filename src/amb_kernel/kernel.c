@@ -413,3 +413,67 @@ int amb_sensors_update(amb_sensors *s)
     }
     return 0;
 }
+
+/* ---- VibrationMonitor.push (amb_controller/vibration.py) -----------------------------------
+ * One sample x (n): the Kahan sums of x and x^2 over the window (plus this sample, minus the
+ * one leaving the ring of w samples), and per DOF the deque of (index, |x|) with decreasing
+ * |x| (a ring of w + 1 entries from head[j], len[j] long): the window maximum at its head.
+ * Returns 1 (nothing changed) if a value is not finite, else 0. */
+typedef struct {
+    const double *x;
+    double *ring, *sums, *peak_index, *peak_value, *head, *len;
+    double count;
+    long n, w;
+} amb_vibration;
+
+int amb_vibration_push(amb_vibration *s)
+{
+    const long n = s->n, w = s->w, cap = w + 1;
+    const double *x = s->x;
+    for (long j = 0; j < n; j++)
+        if (!isfinite(x[j]))
+            return 1;
+    const double k = s->count;
+    const long slot = (long)fmod(k, (double)w);
+    const double *leaving = k >= (double)w ? s->ring + slot * n : NULL;
+    const double oldest = k - (double)w + 1.0;
+    double *total = s->sums, *comp = s->sums + n, *total_sq = s->sums + 2 * n,
+           *comp_sq = s->sums + 3 * n;
+    for (long j = 0; j < n; j++) {
+        const double value = x[j];
+        double add, add_sq;
+        if (leaving == NULL) {
+            add = value;
+            add_sq = value * value;
+        } else {
+            const double old = leaving[j];
+            add = value - old;
+            add_sq = value * value - old * old;
+        }
+        double y = add - comp[j];
+        double t = total[j] + y;
+        comp[j] = (t - total[j]) - y;
+        total[j] = t;
+        y = add_sq - comp_sq[j];
+        t = total_sq[j] + y;
+        comp_sq[j] = (t - total_sq[j]) - y;
+        total_sq[j] = t;
+        const double magnitude = fabs(value);
+        double *index = s->peak_index + j * cap, *peak = s->peak_value + j * cap;
+        long head = (long)s->head[j], len = (long)s->len[j];
+        while (len > 0 && peak[(head + len - 1) % cap] <= magnitude)
+            len--;
+        index[(head + len) % cap] = k;
+        peak[(head + len) % cap] = magnitude;
+        len++;
+        if (index[head] < oldest) {
+            head = (head + 1) % cap;
+            len--;
+        }
+        s->head[j] = (double)head;
+        s->len[j] = (double)len;
+    }
+    memcpy(s->ring + slot * n, x, (size_t)n * sizeof(double));
+    s->count = k + 1.0;
+    return 0;
+}
