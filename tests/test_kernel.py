@@ -20,6 +20,7 @@ import numpy as np
 import pytest
 
 import amb_kernel
+from amb_actuators.coil_fault import CURRENT_LOOP_MODELS, CoilFaultSettings, CoilMonitor
 from amb_actuators.core import ActuatorAllocator
 from amb_controller.core import Controller
 from amb_controller.laws import MagnetStiffness
@@ -319,6 +320,44 @@ def test_vibration_monitor_agrees_bit_for_bit_across_both_paths(model, monkeypat
             for name, a, b in zip(ref.state._fields, comp.state, ref.state):
                 assert np.array_equal(np.asarray(a), np.asarray(b)), (k, name)
             assert comp.worst_zone() == ref.worst_zone()
+
+
+@pytest.mark.parametrize("seed", range(3))
+@pytest.mark.parametrize("current_loop", CURRENT_LOOP_MODELS)
+def test_coil_monitor_agrees_through_failures_gaps_and_both_reference_modes(model, monkeypatch,
+                                                                           current_loop,
+                                                                           seed):
+    """`CoilMonitor.measured` with its step and residual in C against the numpy lines, each
+    current-loop model: slow references around the holding currents, the measured currents
+    those references plus noise, one pair stuck and one open from halfway, gaps in the
+    sequence (the numpy lines then step the periods), repeated samples, the exact reference
+    seq and the delay model in turns. The same pairs failed at the same samples, the
+    residuals within the loop model's rounding (against the current limit)."""
+    settings = CoilFaultSettings(current_loop=current_loop)
+    ref, comp = both(monkeypatch, lambda: CoilMonitor(model, settings))
+    assert (ref.kernel, comp.kernel) == ("numpy", "c")
+    rng = np.random.default_rng(seed)
+    hold = holding_currents(model)
+    limit = np.asarray(model.current_limit_a, dtype=float)
+    failures, seq, phase = [], 0, rng.uniform(0.0, 6.0, size=10)
+    for k in range(1500):
+        seq += 3 if k % 97 == 0 else 1
+        i_ref = hold + 0.05 * limit * np.sin(seq / 200.0 + phase)   # slow: the loops follow
+        for mon in (ref, comp):
+            mon.sent(seq, i_ref)
+        i_meas = i_ref + rng.normal(size=10) * 0.002 * limit
+        if k >= 750:
+            i_meas[3], i_meas[7] = 0.0, 0.9 * limit[7]          # open, stuck
+        ref_seq = seq - 1 if k % 2 else None
+        new_ref = ref.measured(seq, i_meas, ref_seq)
+        new_comp = comp.measured(seq, i_meas, ref_seq)
+        if k % 211 == 0:                                         # repeated: nothing new
+            assert comp.measured(seq, i_meas, ref_seq) == [] == ref.measured(seq, i_meas,
+                                                                           ref_seq)
+        assert new_comp == new_ref, k
+        failures += new_ref
+        assert_close(comp.residual_a, ref.residual_a, limit, f"residual, sample {k}")
+    assert sorted(failures) == [3, 7] and comp.failed == ref.failed == {3: "open", 7: "stuck"}
 
 
 @pytest.mark.parametrize("mode", ["cascade", "sliding_mode", "decoupled"])

@@ -29,6 +29,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.linalg import expm
 
+import amb_kernel
 from amb_model import TableModel
 from amb_model.allocation import bounded_minimum_norm, controllable_dof
 from amb_model.force_law import force_increment_range, hybrid_force
@@ -176,6 +177,14 @@ class CoilMonitor:
         self._residuals = self._abs_residuals = np.zeros((1, 10))
         self._pairs = np.arange(10)
         self.current_a = np.zeros(10)             # measured, last sample
+        library = amb_kernel.library()            # C or numpy for a sample's step (amb_kernel)
+        self._kernel = None if library is None else _KernelResidual(self, library)
+
+    @property
+    def kernel(self) -> str:
+        """"c" where a sample's loop-model step and residual run in the C kernel
+        (amb_kernel), else "numpy"."""
+        return "numpy" if self._kernel is None else "c"
 
     @property
     def residual_a(self) -> np.ndarray:
@@ -190,10 +199,11 @@ class CoilMonitor:
             clipped = np.maximum(i_ref, self._neg_limit)
             self._sent[seq] = np.minimum(clipped, self._limit, out=clipped)
 
-    def _advance(self, seq: int, ref_seq: int | None) -> None:
+    def _advance(self, seq: int, ref_seq: int | None, kernel=None) -> None:
         """y from t_(seq-1) to t_seq. Delay mode (`ref_seq` None): the reference of sample
         seq - 1 acted; exact (the plant says which): that of `ref_seq`, none (zero) for -1.
-        A reference never sent: the last one before it (the coils hold it)."""
+        A reference never sent: the last one before it (the coils hold it). With `kernel`
+        (`_KernelResidual`): the input and the head set for its call, which steps."""
         if ref_seq is None:
             u = self._sent.get(seq - 1)
         elif ref_seq < 0:
@@ -206,6 +216,10 @@ class CoilMonitor:
         if head == len(self._history):
             head = 0
         self._head = head
+        if kernel is not None:
+            kernel.u[:] = self._last_input
+            kernel.struct.head = head
+            return
         if self._step is None:
             self._history[head] = self._last_input
             return
@@ -231,20 +245,30 @@ class CoilMonitor:
         if ref_seq is not None and int(ref_seq) < -1:
             ref_seq = None
         start = 1 if self._seq is None else self._seq + 1
+        kernel = self._kernel if start == seq else None   # one period: the C kernel's step
         for k in range(max(start, seq - 64), seq + 1):   # a long gap: the last 64 samples
-            self._advance(k, None if ref_seq is None or k < seq else int(ref_seq))
+            self._advance(k, None if ref_seq is None or k < seq else int(ref_seq), kernel)
         self._seq = seq
         if len(self._sent) > 128:                    # references no longer needed
             for old in [k for k in self._sent if k < seq - 64]:
                 del self._sent[old]
         self.current_a = i_meas
-        # against the model's current of the delay allowed that fits best (exact: the one)
-        rows = (self._rows if ref_seq is None else self._exact_rows)[self._head]
-        self._residuals = residuals = i_meas - self._history[rows]
-        self._abs_residuals = magnitude = np.abs(residuals)
-        over = magnitude.min(axis=0) > self._threshold
-        if not self._counting and not over.any():   # the usual case
-            return []
+        if kernel is not None:   # `_advance`'s step and the residual lines below in C
+            kernel.i_meas[:] = i_meas
+            kernel.struct.exact = ref_seq is not None
+            any_over = kernel.call()
+            self._residuals, self._abs_residuals = kernel.views[ref_seq is not None]
+            if not self._counting and not any_over:   # the usual case
+                return []
+            over = kernel.best > self._threshold
+        else:
+            # against the model's current of the delay allowed that fits best (exact: the one)
+            rows = (self._rows if ref_seq is None else self._exact_rows)[self._head]
+            self._residuals = residuals = i_meas - self._history[rows]
+            self._abs_residuals = magnitude = np.abs(residuals)
+            over = magnitude.min(axis=0) > self._threshold
+            if not self._counting and not over.any():   # the usual case
+                return []
         self._count = np.where(over, self._count + 1, 0)
         self._counting = bool(self._count.any())
         self._all_open = np.where(self._count == 1, True, self._all_open)
@@ -255,6 +279,41 @@ class CoilMonitor:
             self.failed[j] = "open" if self._all_open[j] else "stuck"
             self.detected_seq[j] = seq
         return new
+
+
+class _KernelResidual:
+    """A `CoilMonitor` sample's loop-model step and residual as one call of the C kernel
+    (`amb_coil_residual`, kernel.c) on the monitor's own state (its [x; u] and y's history,
+    so the Python lines and the kernel take turns on the same arrays)."""
+
+    def __init__(self, monitor: CoilMonitor, library):
+        m = monitor._m
+        if monitor._xu is None:          # the ideal loop: y = u
+            monitor._xu = np.zeros(10)
+        xu = monitor._xu
+        self.u = xu[m:]
+        self.step = (amb_kernel.column_major(monitor._step) if monitor._step is not None
+                     else np.zeros(1))
+        self.x_next = np.zeros(max(m, 1))
+        n_d = len(monitor.delays)
+        self.rows = np.array(monitor._rows, dtype=float)          # (rows, n_delays)
+        self.i_meas = np.zeros(10)
+        self.threshold = np.ascontiguousarray(monitor._threshold, dtype=float)
+        self.residuals, self.magnitude = np.zeros((n_d, 10)), np.zeros((n_d, 10))
+        self.best = np.zeros(10)
+        #: (residuals, magnitudes) as the Python lines hold them: delay mode, exact
+        self.views = ((self.residuals, self.magnitude),
+                      (self.residuals[:1], self.magnitude[:1]))
+        arrays = (self.step, xu, self.x_next, monitor._history, self.rows, self.i_meas,
+                  self.threshold, self.residuals, self.magnitude, self.best)
+        ptr = amb_kernel.pointer
+        self.call = library.bind(
+            "amb_coil_residual", keep=arrays, step=ptr(self.step), xu=ptr(xu),
+            x_next=ptr(self.x_next), history=ptr(monitor._history), rows=ptr(self.rows),
+            i_meas=ptr(self.i_meas), threshold=ptr(self.threshold),
+            residuals=ptr(self.residuals), magnitude=ptr(self.magnitude), best=ptr(self.best),
+            m=m, n_delays=n_d, head=0, exact=0)
+        self.struct = self.call.keep[0]
 
 
 def failed_pair_forces(model: TableModel, failed, i_failed, q=None) -> np.ndarray:

@@ -96,6 +96,13 @@ class _Vibration(ctypes.Structure):
                ("count", ctypes.c_double), ("n", ctypes.c_long), ("w", ctypes.c_long)]
 
 
+class _Coil(ctypes.Structure):
+    _fields_ = [(name, ctypes.c_void_p) for name in
+                ("step", "xu", "x_next", "history", "rows", "i_meas", "threshold",
+                 "residuals", "magnitude", "best")] + [
+               (name, ctypes.c_long) for name in ("m", "n_delays", "head", "exact")]
+
+
 class Library:
     """The loaded kernel: ``bind(name, **fields)`` gives a call of one function on one struct."""
 
@@ -105,7 +112,8 @@ class Library:
                "amb_plant_free_step": (_PlantFree, ctypes.c_int),
                "amb_controller_update": (_Controller, ctypes.c_int),
                "amb_sensors_update": (_Sensors, ctypes.c_int),
-               "amb_vibration_push": (_Vibration, ctypes.c_int)}
+               "amb_vibration_push": (_Vibration, ctypes.c_int),
+               "amb_coil_residual": (_Coil, ctypes.c_int)}
 
     def __init__(self, path: Path) -> None:
         self.path = path

@@ -477,3 +477,45 @@ int amb_vibration_push(amb_vibration *s)
     s->count = k + 1.0;
     return 0;
 }
+
+/* ---- CoilMonitor (amb_actuators/coil_fault.py): one period of the current-loop model and
+ * the residual of the currents measured at its end ------------------------------------------
+ * xu = [x (m); u (10)]: x = [Phi Gamma] xu (m > 0), y = x[:10] (else y = u) into history row
+ * `head`; the residuals i_meas - history[row] for the rows of the delays allowed at this head
+ * (rows[head], n_delays of them; exact: the head's row alone), their magnitudes and, per
+ * pair, the smallest (best).  Returns 1 if a pair's best is above its threshold, else 0. */
+typedef struct {
+    const double *step;
+    double *xu, *x_next, *history;
+    const double *rows, *i_meas, *threshold;
+    double *residuals, *magnitude, *best;
+    long m, n_delays, head, exact;
+} amb_coil;
+
+int amb_coil_residual(const amb_coil *s)
+{
+    const long m = s->m, head = s->head;
+    double *xu = s->xu;
+    if (m > 0) {
+        matvec(s->step, xu, s->x_next, m, m + 10);              /* x' = Phi x + Gamma u */
+        memcpy(xu, s->x_next, (size_t)m * sizeof(double));
+    }
+    memcpy(s->history + head * 10, xu, 10 * sizeof(double));
+    const long n_d = s->exact ? 1 : s->n_delays;
+    int over = 0;
+    for (long j = 0; j < 10; j++) {
+        double best = 0.0;
+        for (long d = 0; d < n_d; d++) {
+            const long row = s->exact ? head : (long)s->rows[head * s->n_delays + d];
+            const double r = s->i_meas[j] - s->history[row * 10 + j];
+            const double a = fabs(r);
+            s->residuals[d * 10 + j] = r;
+            s->magnitude[d * 10 + j] = a;
+            if (d == 0 || a < best)
+                best = a;
+        }
+        s->best[j] = best;
+        over |= best > s->threshold[j];
+    }
+    return over;
+}
