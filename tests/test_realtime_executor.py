@@ -10,13 +10,14 @@ No speed is asserted. The bounds are behaviour: a parameter answered within 1 s 
 import os
 import time
 
+import numpy as np
 import pytest
 import rclpy
 from rcl_interfaces.srv import SetParameters
 from rclpy.parameter import Parameter
 
 from amb_ros import rclpy_private
-from amb_ros.common import STEADY
+from amb_ros.common import STEADY, LoopStatistics
 from amb_ros.executor import ControlLoop
 
 PERIOD_S = 0.0005
@@ -78,3 +79,69 @@ def test_an_overrunning_loop_still_answers_parameters_and_serves_timers(context)
         server.destroy_node()
         client_node.destroy_node()
 
+
+
+def test_the_other_entities_turn_ends_at_its_deadline_and_leaves_the_rest_ready(context):
+    """`_service_slow(deadline)`: between two entities, a passed deadline ends the turn; the
+    timers not yet run are still ready at the next turn, which runs them (no time measured:
+    the deadline is already past, or there is none)."""
+    server, client_node, _ = _nodes(context)
+    fired = []
+    for i in range(3):
+        server.create_timer(0.001, lambda i=i: fired.append(i), clock=STEADY)
+    loop = ControlLoop([server, client_node], context, backend="fast")
+    try:
+        loop._build()
+        time.sleep(0.01)                          # every timer is due
+        loop._service_slow(deadline=time.monotonic())
+        assert fired == [], "a turn whose deadline had passed ran a timer"
+        loop._service_slow(deadline=None)
+        assert sorted(fired) == [0, 1, 2], fired
+    finally:
+        loop.destroy()
+        server.destroy_node()
+        client_node.destroy_node()
+
+
+def test_the_executor_is_spun_for_its_tasks_not_for_its_own_wake_up(context):
+    """A parameter answered through the executor (a service and a client answer: its tasks)
+    and then only plain 2 ms timers, which the loop runs itself: after the answer the loop
+    spins the executor no more. (Every handler the executor runs triggers its wake-up guard
+    condition; a loop that spun it whenever that guard was set, as this one did, spun it at
+    every other turn from then on, about 0.8 ms each.)"""
+    server, client_node, client = _nodes(context)
+    fired = []
+    server.create_timer(0.002, lambda: fired.append(1), clock=STEADY)
+    loop = ControlLoop([server, client_node], context, backend="fast")
+    try:
+        deadline = time.monotonic() + 30.0
+        loop.spin(until=lambda: client.service_is_ready() or time.monotonic() > deadline)
+        assert client.service_is_ready(), "no parameter service within 30 s (discovery)"
+        future = client.call_async(SetParameters.Request(
+            parameters=[Parameter("gain", value=3.0).to_parameter_msg()]))
+        loop.spin(until=lambda: future.done() or time.monotonic() > deadline)
+        assert future.done() and future.result().results[0].successful
+        assert loop.slow_spins > 0               # the answer went through the executor
+        spins, before = loop.slow_spins, len(fired)
+        t0 = time.monotonic()
+        loop.spin(until=lambda: time.monotonic() > t0 + 1.0)
+        assert len(fired) - before > 50, "the 2 ms timer was not served"
+        assert loop.slow_spins - spins <= 2, (
+            f"{loop.slow_spins - spins} executor spins in 1 s with no task of its own")
+    finally:
+        loop.destroy()
+        server.destroy_node()
+        client_node.destroy_node()
+
+
+def test_loop_statistics_percentiles_are_numpys_linear_percentiles():
+    """`LoopStatistics.compute_percentiles_us` (one partition) against np.percentile, windows
+    of 1 to 4,000 values and a window that has wrapped."""
+    rng = np.random.default_rng(0)
+    for n in (1, 2, 3, 7, 100, 3999, 4000, 9000):
+        stats = LoopStatistics(window=4000)
+        for v in rng.exponential(1e-5, size=n):
+            stats.record_compute(v)
+        window = stats._compute[:min(n, 4000)]
+        assert np.allclose(stats.compute_percentiles_us(), 1e6 * np.percentile(window, [50, 99]),
+                           rtol=1e-12, atol=0.0), n

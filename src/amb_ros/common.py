@@ -76,11 +76,18 @@ class LoopStatistics:
         self.counters[name] = self.counters.get(name, 0) + n
 
     def compute_percentiles_us(self) -> tuple[float, float]:
+        """p50, p99 (us) of the window: numpy's default (linear) percentile, from one
+        partition (np.percentile took about 0.1 ms for 4,000 values here, in the idle time of
+        a realtime period)."""
         if self._n == 0:
             return float("nan"), float("nan")
         window = self._compute[:min(self._n, self._compute.size)]
-        p50, p99 = np.percentile(window, [50, 99])
-        return p50 * 1e6, p99 * 1e6
+        last = window.size - 1
+        ranks = [(q * last, int(q * last)) for q in (0.5, 0.99)]
+        kth = sorted({k for _, lo in ranks for k in (lo, min(lo + 1, last))})
+        part = np.partition(window, kth)
+        return tuple(1e6 * float(part[lo] + (part[min(lo + 1, last)] - part[lo]) * (r - lo))
+                     for r, lo in ranks)
 
     def update_rate(self) -> float:
         now = time.monotonic()
