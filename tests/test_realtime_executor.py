@@ -104,11 +104,11 @@ def test_the_other_entities_turn_ends_at_its_deadline_and_leaves_the_rest_ready(
 
 
 def test_the_executor_is_spun_for_its_tasks_not_for_its_own_wake_up(context):
-    """A parameter answered through the executor (a service and a client answer: its tasks)
-    and then only plain 2 ms timers, which the loop runs itself: after the answer the loop
-    spins the executor no more. (Every handler the executor runs triggers its wake-up guard
-    condition; a loop that spun it whenever that guard was set, as this one did, spun it at
-    every other turn from then on, about 0.8 ms each.)"""
+    """A parameter answered through the executor (the service, and the client's answer: a
+    task of the executor's own, which the loop finds without the executor's wake-up guard
+    condition), then only a plain 2 ms timer, which the loop runs itself: no more executor
+    spins. (The realtime graph's case, where the guard kept the executor spinning, is in
+    tests/test_realtime_run.py.)"""
     server, client_node, client = _nodes(context)
     fired = []
     server.create_timer(0.002, lambda: fired.append(1), clock=STEADY)

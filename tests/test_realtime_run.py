@@ -224,9 +224,13 @@ def test_nodes_created_one_by_one_in_random_order_in_one_process_end_ready(rtp1_
                 assert table.plant.k == 0 and not running, f"{why}: not held"
         assert probe.spin_until(lambda: probe.state in ("ready", "fault"), 60.0), \
             f"{why}: state {probe.state} 60 s after the last node"
+        spins = probe.loop.slow_spins
         probe.spin_until(lambda: False, 5.0)
         states = [state for _, state in probe.states]
         assert "fault" not in states and probe.state == "ready", f"{why}: {states}"
+        # ready, nothing asked of any service: the loop runs the timers and subscriptions
+        # itself and leaves the executor alone (each spin of it about 0.8 ms of a period)
+        assert probe.loop.slow_spins - spins <= 2, f"{why}: {probe.loop.slow_spins - spins}"
         counters = nodes["plant_sim"].statistics.counters
         assert counters.get("started") == 1, f"{why}: {counters}"
         assert nodes["controller"].statistics.counters.get("faults", 0) == 0, why
