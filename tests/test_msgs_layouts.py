@@ -101,3 +101,20 @@ def test_serialized_path_reports_foreign_messages_precisely():
         DISTURBANCE.unpack_serialized(DISTURBANCE.serialize(np.array([0, 0, np.nan, 0, 0.]), 1, 0, 0))
     with pytest.raises(LayoutError):
         DISTURBANCE.unpack_serialized(b"\x00\x01garbage")
+
+
+def test_the_same_bytes_are_checked_once_and_equal_bytes_again():
+    """In one process a message reaches each subscription of its topic as the same bytes
+    object: the second unpack gives the first's Sample (read-only values); equal bytes in
+    another object, or a changed message, are checked again."""
+    raw = POSITION.serialize(np.arange(10, dtype=float), 7, 0.5, 1.0)
+    first = POSITION.unpack_serialized(raw)
+    assert POSITION.unpack_serialized(raw) is first
+    assert not first.values.flags.writeable
+    again = POSITION.unpack_serialized(bytes(bytearray(raw)))
+    assert again is not first and again.seq == 7
+    bad = POSITION.serialize(np.full(10, np.nan), 8, 0.5, 1.0)
+    with pytest.raises(NonFiniteError):
+        POSITION.unpack_serialized(bad)
+    with pytest.raises(NonFiniteError):
+        POSITION.unpack_serialized(bad)

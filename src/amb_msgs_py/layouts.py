@@ -88,6 +88,7 @@ class TopicLayout:
     _raw_size: int = field(init=False, repr=False)
     _spans: tuple = field(init=False, repr=False)
     _all: struct.Struct = field(init=False, repr=False)
+    _last: list = field(init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
         all_elements = HEADER + self.elements
@@ -116,6 +117,10 @@ class TopicLayout:
         object.__setattr__(self, "_spans", tuple((prefix[a:b], a)
                                                  for a, b in self._checked_spans))
         object.__setattr__(self, "_all", struct.Struct(f"<{n}d"))
+        # the last (bytes, Sample) `unpack_serialized` checked: in one process a message goes
+        # to each subscription of its topic as the same bytes object (the position sample to
+        # the controller and the actuators), checked once; one tuple, replaced whole
+        object.__setattr__(self, "_last", [(None, None)])
 
     @property
     def names(self) -> tuple[str, ...]:
@@ -156,9 +161,13 @@ class TopicLayout:
                          values.tobytes()))
 
     def unpack_serialized(self, raw: bytes, check_finite: bool = True) -> Sample:
-        """Validate CDR bytes of a message of this layout and return its :class:`Sample`."""
+        """Validate CDR bytes of a message of this layout and return its :class:`Sample`
+        (its values a read-only view of `raw`)."""
         if type(raw) is not bytes:
             raw = bytes(raw)
+        last_raw, last = self._last[0]
+        if raw is last_raw and check_finite:
+            return last
         (label, at_label), (counts, at_counts) = self._spans
         if (len(raw) != self._raw_size or not raw.startswith(label, at_label)
                 or not raw.startswith(counts, at_counts)):
@@ -176,8 +185,11 @@ class TopicLayout:
         seq, t_sample, t_origin = every[0], every[1], every[2]
         if seq < 0 or seq != int(seq):
             raise LayoutError(f"{self.name}: seq must be a non-negative integer, got {seq!r}")
-        return Sample(int(seq), t_sample, t_origin,
-                      np.frombuffer(raw, dtype=np.float64, offset=offset + 8 * HEADER_SIZE))
+        sample = Sample(int(seq), t_sample, t_origin,
+                        np.frombuffer(raw, dtype=np.float64, offset=offset + 8 * HEADER_SIZE))
+        if check_finite:
+            self._last[0] = (raw, sample)
+        return sample
 
     def unpack(self, msg: Float64MultiArray, check_finite: bool = True) -> Sample:
         """Validate ``msg`` (length, labels, finite values) and return its :class:`Sample`."""
