@@ -73,6 +73,7 @@ class TableTopics:
         self._last_progress = time.monotonic()
         self._truth_wanted = True
         self._gaps_pub = self._truth_pub = self._clock_pub = self._currents_pub = None
+        self._currents_payload = np.zeros(CURRENTS.size)   # serialize copies it
         self.resends = 0  # lockstep: samples published again for want of an answer
         #: (k, kind, value) of every input taken, with the sample whose step it acts on first
         self.input_log: list[tuple[int, str, object]] = []
@@ -144,7 +145,9 @@ class TableTopics:
         clock_period_s in lockstep."""
         wall = time.time()
         if currents_a is not None:
-            values = np.append(currents_a, float(ref_seq))
+            values = self._currents_payload
+            values[:-1] = currents_a
+            values[-1] = ref_seq
             self._currents_pub.publish(CURRENTS.serialize(values, k, t, wall))
         self._gaps_pub.publish(GAPS.serialize(gaps_m, k, t, wall))
         if plant is not None:
