@@ -72,6 +72,8 @@ PACING_LEAD_S = 60e-6
 #: Messages taken from one other subscription per turn of the other entities (in lockstep
 #: every node's /clock brings several per turn).
 SLOW_TAKES = 64
+#: Executor spins (each followed by a poll) in one turn of the other entities at most.
+SLOW_POLLS = 16
 #: prctl(2) option: the calling thread's timer slack in ns.
 _PR_SET_TIMERSLACK = 29
 #: Backend names of :class:`ControlLoop` (``--executor`` of ``amb run``, ``AMB_EXECUTOR``).
@@ -384,42 +386,42 @@ class ControlLoop:
         return later
 
     def _service_slow(self, deadline: float | None = None) -> None:
-        """The other entities' turn: one poll, then each ready timer and each ready
-        subscription's messages (at most `SLOW_TAKES` each), then one executor spin for a ready
-        service, client or guard condition, a coroutine callback or a task of the executor's
-        own (a service answer's done callback, run at this turn, not when something else is
-        ready). Bounded, so a flood cannot hold the control path up; with a `deadline`
-        (monotonic s: the next period's) it ends there, between two entities, and what is left
-        is still ready at the next turn."""
+        """The other entities' turn: a poll, each ready timer and each ready subscription's
+        messages (at most `SLOW_TAKES` each), then, if a service, client or guard condition is
+        ready, a timer or subscription the loop does not run itself (a coroutine callback), or
+        the executor has a task of its own (a service answer's done callback), one executor
+        spin and the next poll, at most `SLOW_POLLS` times. Bounded, so a flood cannot hold the
+        control path up. With a `deadline` (monotonic s: the next period's) the timers and
+        subscriptions end there, between two of them (what is left is still ready at the next
+        turn); the executor's work does not wait for the next turn: a parameter or service
+        request is answered at once whatever the timers cost."""
         direct, direct_timers = self._direct, self._direct_timers
-        ready_subs, ready_timers, others = self._waits.others_ready()
         clock = time.monotonic
-        for ptr in ready_timers:
-            timer = direct_timers.get(ptr)
-            if timer is None:
-                others = True
-                continue
-            if deadline is not None and clock() >= deadline:
-                return
-            rclpy_private.call_timer(timer)
-        for ptr in ready_subs:
-            entry = direct.get(ptr)
-            if entry is None:
-                others = True
-                continue
-            take, msg_type, raw, callback, _, with_info = entry
-            for _ in range(SLOW_TAKES):
-                if deadline is not None and clock() >= deadline:
-                    return
-                info = take(msg_type, raw)
-                if info is None:
-                    break
-                if with_info:
-                    callback(info[0], info[1])
-                else:
-                    callback(info[0])
-        if others or rclpy_private.executor_has_tasks(self._slow):
-            if deadline is not None and clock() >= deadline:
+        for _ in range(SLOW_POLLS):
+            ready_subs, ready_timers, others = self._waits.others_ready()
+            for ptr in ready_timers:
+                timer = direct_timers.get(ptr)
+                if timer is None:
+                    others = True
+                elif deadline is None or clock() < deadline:
+                    rclpy_private.call_timer(timer)
+            for ptr in ready_subs:
+                entry = direct.get(ptr)
+                if entry is None:
+                    others = True
+                    continue
+                take, msg_type, raw, callback, _, with_info = entry
+                for _ in range(SLOW_TAKES):
+                    if deadline is not None and clock() >= deadline:
+                        break
+                    info = take(msg_type, raw)
+                    if info is None:
+                        break
+                    if with_info:
+                        callback(info[0], info[1])
+                    else:
+                        callback(info[0])
+            if not (others or rclpy_private.executor_has_tasks(self._slow)):
                 return
             self._slow.spin_once(timeout_sec=0.0)
             self.slow_spins += 1
