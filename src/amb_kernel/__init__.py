@@ -1,11 +1,14 @@
-"""A compiled per-sample kernel (kernel.c) for three numerical cores, loaded with ctypes.
+"""A compiled per-sample kernel (kernel.c) for the numerical cores, loaded with ctypes.
 
-Why it is here (README "The 2 kHz control path: measured", docs/performance.md, fourth round):
-after three rounds of trimming numpy calls, the plant's contact-free step, the observer's two
-folded products with the clip and power of (8) and the allocator were still a few dozen numpy
-calls each, and each numpy call costs 0.5-1 us whatever its size: call overhead, not
-arithmetic. One C call per stage (about 1 us through ctypes, one address passed) does the same
-operations. The numpy code of each core stays: it is the reference, and the fallback.
+Why it is here (README "The compiled per-sample kernel", docs/performance.md, fourth and sixth
+rounds): after three rounds of trimming numpy calls, the plant's contact-free step, the
+observer's two folded products with the clip and power of (8) and the allocator were still a
+few dozen numpy calls each, and each numpy call costs 0.5-1 us whatever its size: call
+overhead, not arithmetic; the controller's update, the sensor transform with its fault check
+and the vibration and coil monitors were a few dozen lines of float arithmetic each, at a
+fraction of a us per line. One C call per stage (about 1 us through ctypes, one address
+passed) does the same operations. The numpy/Python code of each core stays: it is the
+reference, and the fallback.
 
 Which is used, decided per core instance when it is built (`library`):
 
