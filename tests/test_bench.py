@@ -77,3 +77,19 @@ def test_every_target_is_listed_also_when_its_measurement_is_missing():
     listed = bench.targets({})
     assert {t["target"] for t in listed} == TARGETS
     assert not any(t["met"] for t in listed)
+
+
+def test_a_floor_that_went_round_not_once_is_not_measured():
+    """A short window on a slow start can leave a floor ring at 0 cycles/s (the fresh-clone
+    suite's `--seconds 0.3` run of the process ring did): its ratio is not measured, not a
+    division by zero."""
+    zero = bench.spread([0.0, 0.0, 0.0])
+    report = {"ring_static_wait_set": zero, "ring_processes": zero,
+              "lockstep_composed": {"cycles_per_s": bench.spread([3000.0])},
+              "lockstep_processes": {"cycles_per_s": bench.spread([1000.0])}}
+    by_name = {t["target"]: t for t in bench.targets(report)}
+    for name in ("composed lockstep / in-process static wait-set ring",
+                 "processes lockstep / process ring floor"):
+        assert by_name[name]["ratio"] is None and not by_name[name]["met"], name
+        assert by_name[name]["note"] == "not measured", name
+    assert by_name["processes lockstep"]["reached"] == 1000.0

@@ -248,9 +248,12 @@ def _ring_hop_main(i: int, namespace: str, seconds: float) -> int:
             graph.spin_once(timeout_sec=0.05)
         graph.spin_once(timeout_sec=0.5)
         graph.shutdown(timeout_sec=0.0)
-        hop.pub.publish(hop.first)                         # to hop 1: the ring starts
-        t_end = time.monotonic() + _WARMUP_S
-        spinner.spin(lambda: time.monotonic() >= t_end)
+        for _ in range(3):   # to hop 1: the ring starts (again if the message was lost: the
+            hop.pub.publish(hop.first)   # graph said matched before the data path was)
+            t_end = time.monotonic() + _WARMUP_S
+            spinner.spin(lambda t_end=t_end: time.monotonic() >= t_end)
+            if hop.count:
+                break
         c0, t0 = hop.count, time.monotonic()
         spinner.spin(lambda: time.monotonic() >= t0 + seconds)
         print(json.dumps({"cycles_per_s": (hop.count - c0) / (time.monotonic() - t0)}),
@@ -499,8 +502,12 @@ def targets(report: dict) -> list[dict]:
     else:
         add("control path compute p99 (no DDS)", None, 100.0, "us", True)
         add("controller node's share p99 (no DDS)", None, 50.0, "us", True)
+    def floor(name):   # a floor ring that went round not once in its window is no floor
+        ring = report.get(name)
+        return ring if ring and ring["median"] > 0 else None
+
     lock = report.get("lockstep_composed")
-    ring = report.get("ring_static_wait_set")
+    ring = floor("ring_static_wait_set")
     if lock and ring:
         own = report.get("ring_control_loop")
         add("composed lockstep / in-process static wait-set ring",
@@ -528,7 +535,7 @@ def targets(report: dict) -> list[dict]:
         add("realtime samples without a fresh command, worst run", None, 0.0, "%", True)
         add("realtime samples per second, worst run", None, 2000.0, "1/s", False)
     proc = report.get("lockstep_processes")
-    pring = report.get("ring_processes")
+    pring = floor("ring_processes")
     add("processes lockstep", proc["cycles_per_s"]["median"] if proc else None, 1500.0,
         "cycles/s", False)
     if proc and pring:
