@@ -304,15 +304,11 @@ class _KernelResidual:
         #: (residuals, magnitudes) as the Python lines hold them: delay mode, exact
         self.views = ((self.residuals, self.magnitude),
                       (self.residuals[:1], self.magnitude[:1]))
-        arrays = (self.step, xu, self.x_next, monitor._history, self.rows, self.i_meas,
-                  self.threshold, self.residuals, self.magnitude, self.best)
-        ptr = amb_kernel.pointer
         self.call = library.bind(
-            "amb_coil_residual", keep=arrays, step=ptr(self.step), xu=ptr(xu),
-            x_next=ptr(self.x_next), history=ptr(monitor._history), rows=ptr(self.rows),
-            i_meas=ptr(self.i_meas), threshold=ptr(self.threshold),
-            residuals=ptr(self.residuals), magnitude=ptr(self.magnitude), best=ptr(self.best),
-            m=m, n_delays=n_d, head=0, exact=0)
+            "amb_coil_residual", step=self.step, xu=xu, x_next=self.x_next,
+            history=monitor._history, rows=self.rows, i_meas=self.i_meas,
+            threshold=self.threshold, residuals=self.residuals, magnitude=self.magnitude,
+            best=self.best, m=m, n_delays=n_d, head=0, exact=0)
         self.struct = self.call.keep[0]
 
 

@@ -98,14 +98,11 @@ class ActuatorAllocator:
             self._disc = np.zeros(n)
             self._out = np.zeros(2 * n)               # [F_A, clipped currents]
             self._saturated = np.zeros(n, dtype=bool)
-            arrays = (mt, abt, self._u, self._h, self._ab_out, self._disc, self._out,
-                      self._saturated, self._gap_lo, self._gap_hi, self._limit)
-            ptr = amb_kernel.pointer
             self._kernel_currents = self._kernel.bind(
-                "amb_allocator_currents", keep=arrays, mt=ptr(mt), abt=ptr(abt),
-                u=ptr(self._u), h=ptr(self._h), ab=ptr(self._ab_out), disc=ptr(self._disc),
-                out=ptr(self._out), saturated=ptr(self._saturated), gap_lo=ptr(self._gap_lo),
-                gap_hi=ptr(self._gap_hi), limit=ptr(self._limit), n=n, cols=m.shape[1])
+                "amb_allocator_currents", mt=mt, abt=abt, u=self._u, h=self._h,
+                ab=self._ab_out, disc=self._disc, out=self._out, saturated=self._saturated,
+                gap_lo=self._gap_lo, gap_hi=self._gap_hi, limit=self._limit, n=n,
+                cols=m.shape[1])
 
     @property
     def kernel(self) -> str:

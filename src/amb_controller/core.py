@@ -99,18 +99,12 @@ class _KernelUpdate:
         f_s = observer._extra if observer._output_force is not None else h2[n + 2 * N_DOF:]
         #: (q_hat, v_hat) of the last call: views of the observer's output
         self.q_hat, self.v_hat = h2[n:n + N_DOF], h2[n + N_DOF:n + 2 * N_DOF]
-        ptr = amb_kernel.pointer
-        arrays = (self.inputs, self.constants, vgt, dkbt, h1, h2, x, f_s, self.qf, self.z,
-                  self.z_used, self.means, self.out, self.e, self.s, self.saturated)
         self.call = observer._kernel.bind(
-            "amb_controller_update", keep=(step, *arrays),
-            obs=amb_kernel.struct_address(step), y=ptr(x) + 8 * (n + N_DOF * n_u),
-            cmd=ptr(x) + 8 * n, inputs=ptr(self.inputs), c=ptr(self.constants),
-            vgt=ptr(vgt), dkbt=ptr(dkbt), q_hat=ptr(h2) + 8 * n,
-            v_hat=ptr(h2) + 8 * (n + N_DOF), f_s=ptr(f_s),
-            d_hat=ptr(h1) + 8 * observer._n_g, qf=ptr(self.qf), z=ptr(self.z),
-            z_used=ptr(self.z_used), means=ptr(self.means), out=ptr(self.out), e=ptr(self.e),
-            s=ptr(self.s), saturated=ptr(self.saturated), t_s=controller.sample_time_s,
+            "amb_controller_update", obs=step, y=x[n + N_DOF * n_u:], cmd=x[n:],
+            inputs=self.inputs, c=self.constants, vgt=vgt, dkbt=dkbt, q_hat=self.q_hat,
+            v_hat=self.v_hat, f_s=f_s, d_hat=h1[observer._n_g:], qf=self.qf, z=self.z,
+            z_used=self.z_used, means=self.means, out=self.out, e=self.e, s=self.s,
+            saturated=self.saturated, t_s=controller.sample_time_s,
             mean_keep=controller._average_keep, mean_new=controller._average_alpha, n_u=n_u,
             law=code, ff=int(controller._disturbance_feedforward),
             bias=int(controller._bias_correction))

@@ -430,15 +430,10 @@ class KalmanObserver:
             f_t = r_ext = o_min = o_max = np.zeros(1)
             n_o = rows_f = 0
         self._extra = np.zeros(rows_f)
-        arrays = (m1t, m2t, self._buffer, self._h1, self._h2, gap_min, gap_max, f_t, r_ext,
-                  o_min, o_max, self._extra)
-        ptr = amb_kernel.pointer
         return self._kernel.bind(
-            "amb_observer_estimate", keep=arrays,
-            m1t=ptr(m1t), m2t=ptr(m2t), x=ptr(self._buffer), h1=ptr(self._h1),
-            h2=ptr(self._h2), gap_min=ptr(gap_min), gap_max=ptr(gap_max), ft=ptr(f_t),
-            r_ext=ptr(r_ext), out_min=ptr(o_min), out_max=ptr(o_max), extra=ptr(self._extra),
-            size=self._buffer.size, rows1=self._m1.shape[0], rows2=self._m2.shape[0],
+            "amb_observer_estimate", m1t=m1t, m2t=m2t, x=self._buffer, h1=self._h1,
+            h2=self._h2, gap_min=gap_min, gap_max=gap_max, ft=f_t, r_ext=r_ext, out_min=o_min,
+            out_max=o_max, extra=self._extra, size=self._buffer.size, rows1=self._m1.shape[0], rows2=self._m2.shape[0],
             n_g=n_g, i_g=i_g, n=self.n, n_o=n_o, i_o=self.n + 2 * N_DOF, rows_f=rows_f)
 
     @property

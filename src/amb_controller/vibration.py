@@ -242,12 +242,8 @@ class _KernelPush:
             self.len[j] = len(peaks)
             for i, (index, value) in enumerate(peaks):
                 self.peak_index[j, i], self.peak_value[j, i] = index, value
-        arrays = (self.x, self.ring, self.sums, self.peak_index, self.peak_value, self.head,
-                  self.len)
-        ptr = amb_kernel.pointer
         self.call = monitor._library.bind(
-            "amb_vibration_push", keep=arrays, x=ptr(self.x), ring=ptr(self.ring),
-            sums=ptr(self.sums), peak_index=ptr(self.peak_index),
-            peak_value=ptr(self.peak_value), head=ptr(self.head), len=ptr(self.len),
-            count=float(monitor._count), n=n, w=w)
+            "amb_vibration_push", x=self.x, ring=self.ring, sums=self.sums,
+            peak_index=self.peak_index, peak_value=self.peak_value, head=self.head,
+            len=self.len, count=float(monitor._count), n=n, w=w)
         self.struct = self.call.keep[0]

@@ -40,7 +40,7 @@ from typing import ClassVar
 import numpy as np
 
 __all__ = ["KernelUnavailable", "Library", "bind", "column_major", "library", "pointer",
-           "status", "struct_address"]
+           "status"]
 
 SOURCE = Path(__file__).with_name("kernel.c")
 #: -ffp-contract=off: no fused multiply-add, so the order written in kernel.c is the order
@@ -130,14 +130,21 @@ class Library:
             fn.restype = restype
             self._functions[name] = fn
 
-    def bind(self, name: str, keep=(), **fields):
-        """``call()`` of kernel function `name` on a struct of `fields` (addresses from
-        `pointer`, sizes as ints). `keep`: the arrays the addresses point into, held by the
-        call so that they live as long as it does."""
+    def bind(self, name: str, **fields):
+        """``call()`` of kernel function `name` on a struct of `fields`: an array field takes
+        the array's address (`pointer`, checked; a view for an offset into a buffer), a field
+        given another ``bind`` call the address of that call's struct (a kernel function that
+        runs another: `amb_controller_update` the observer's step), the others their value.
+        The call holds the arrays and calls, so they live as long as it does."""
         struct_type, _ = self.STRUCTS[name]
-        struct = struct_type(**fields)
+        held = [value for value in fields.values()
+                if isinstance(value, (np.ndarray, functools.partial))]
+        struct = struct_type(**{key: pointer(value) if isinstance(value, np.ndarray)
+                                else ctypes.addressof(value.keep[0])
+                                if isinstance(value, functools.partial) else value
+                                for key, value in fields.items()})
         call = functools.partial(self._functions[name], ctypes.addressof(struct))
-        call.keep = (struct, tuple(keep))
+        call.keep = (struct, tuple(held))
         return call
 
 
@@ -149,20 +156,14 @@ def pointer(array: np.ndarray) -> int:
     return array.ctypes.data
 
 
-def struct_address(call) -> int:
-    """Address of the struct a `bind` call passes (for a kernel function that calls another
-    bound one: `amb_controller_update` runs the observer's step)."""
-    return ctypes.addressof(call.keep[0])
-
-
 def column_major(matrix) -> np.ndarray:
     """A matrix's column-major copy as the kernel reads it (a C-contiguous array of M^T)."""
     return np.ascontiguousarray(np.asarray(matrix, dtype=float).T)
 
 
-def bind(name: str, keep=(), **fields):
+def bind(name: str, **fields):
     """`Library.bind` on the process's kernel (only after `library` returned it)."""
-    return _load().bind(name, keep, **fields)
+    return _load().bind(name, **fields)
 
 
 def _cache_dir() -> Path:

@@ -481,11 +481,9 @@ class Plant:
         if self._kernel is not None and self._nonlinear:
             kt, pt, qt = (amb_kernel.column_major(m) for m in (self._K, self._p_free, q))
             gap_limit = np.ascontiguousarray(self._gap_limit, dtype=float)
-            ptr = amb_kernel.pointer
             self._kernel_free = self._kernel.bind(
-                "amb_plant_free_step", keep=(kt, pt, qt, u, self._v, self._x_next, gap_limit),
-                kt=ptr(kt), pt=ptr(pt), qt=ptr(qt), u=ptr(u), v=ptr(self._v),
-                x_next=ptr(self._x_next), gap_limit=ptr(gap_limit), n=n, nz=nz, size=size)
+                "amb_plant_free_step", kt=kt, pt=pt, qt=qt, u=u, v=self._v,
+                x_next=self._x_next, gap_limit=gap_limit, n=n, nz=nz, size=size)
 
     def _continuous(self, contact: np.ndarray):
         """Linear part: ``xdot = Ac x + B_i i_applied + S_F F`` with the generalised force

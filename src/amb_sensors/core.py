@@ -216,15 +216,11 @@ class _KernelUpdate:
             self.w = self.range = self.healthy = self.redundant = np.zeros(6)
             self.prev, self.same, self.energy = np.zeros(6), np.zeros(6), np.zeros(6)
             detector = {"detect": 0}
-        arrays = (self.x, self.jt, self.w, self.range, self.healthy, self.redundant, self.prev,
-                  self.same, self.energy, self.q_prev, self.dq, self.q)
-        ptr = amb_kernel.pointer
         self.call = transform._library.bind(
-            "amb_sensors_update", keep=arrays,
-            x=ptr(self.x), jt=ptr(self.jt), w=ptr(self.w), range=ptr(self.range),
-            healthy=ptr(self.healthy), redundant=ptr(self.redundant), prev=ptr(self.prev),
-            same=ptr(self.same), energy=ptr(self.energy), q_prev=ptr(self.q_prev),
-            dq=ptr(self.dq), q=ptr(self.q), alpha=transform._alpha_1, dt=transform._ts,
+            "amb_sensors_update", x=self.x, jt=self.jt, w=self.w, range=self.range,
+            healthy=self.healthy, redundant=self.redundant, prev=self.prev, same=self.same,
+            energy=self.energy, q_prev=self.q_prev, dq=self.dq, q=self.q,
+            alpha=transform._alpha_1, dt=transform._ts,
             filtered=int(transform.velocity_filter_s > 0.0), have_q_prev=int(have_q_prev),
             **detector)
         self.struct = self.call.keep[0]
