@@ -24,6 +24,7 @@ import numpy as np
 
 from amb_model import load_table
 from amb_plant_sim import Plant
+from amb_plant_sim.plant import EVENT_UNITS
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -68,15 +69,20 @@ def main() -> None:
     sample_us = (time.perf_counter() - start) / steps * 1e6
     start = time.perf_counter()
     for _ in range(20):
-        plant._discretise(plant._no_contact, model.sample_time_s)
+        plant._exp_cache.clear()
+        plant._exponentials(plant._no_contact)
     expm_ms = (time.perf_counter() - start) / 20 * 1e3
+    start = time.perf_counter()
+    for _ in range(20):
+        plant._discretise(plant._no_contact, EVENT_UNITS)
+    step_ms = (time.perf_counter() - start) / 20 * 1e3
     print(f"{model.name}: Plant.step levitating: median {np.median(levitating):.1f} us, "
           f"mean {levitating.mean():.1f} us per step (T_S = {model.sample_time_s * 1e6:.0f} us)")
     print(f"{model.name}: Plant.step resting on the bearings: median {np.median(resting):.1f} "
           f"us, mean {resting.mean():.1f} us per step")
     print(f"{model.name}: Plant.sample (noise, quantisation): {sample_us:.1f} us per call")
-    print(f"{model.name}: one discretisation (expm, per contact set and block length, cached): "
-          f"{expm_ms:.2f} ms")
+    print(f"{model.name}: a new contact set's exponentials (one expm, ten squarings, cached): "
+          f"{expm_ms:.2f} ms; one block length's matrices from them (cached): {step_ms:.2f} ms")
 
 
 if __name__ == "__main__":

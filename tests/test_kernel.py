@@ -149,8 +149,9 @@ def test_plant_step_agrees_from_random_states_with_and_without_contact(model, mo
     """Contact-free: the holding currents with small random changes, near the centre (the C
     step every period). With contact: random currents up to the limits push the rotor onto
     the bearings, where periods are marched in blocks down to T_S / 1024 with the event times
-    found by interpolation (a ratio of small differences), which amplifies the rounding of the
-    contact-free steps before: measured up to 5e-12 of the state's scale, bounded at 1e-10."""
+    found by interpolation (a ratio of small differences), which amplifies the
+    rounding of the steps before (each block with contact in C as well, `amb_plant_try_block`):
+    measured up to 8.4e-11 of the state's scale over seeds 0-11, bounded at 1e-9."""
     rng = np.random.default_rng(seed)
     options = PlantOptions(noise_std_m=0.0, quantisation_m=0.0)
     ref, comp = both(monkeypatch, lambda: Plant(model, options))
@@ -179,7 +180,7 @@ def test_plant_step_agrees_from_random_states_with_and_without_contact(model, mo
         x_c = np.array([s[1] for s in states])
         scale = np.max(np.abs(x_ref), axis=0)
         for j in range(x_ref.shape[1]):
-            assert_close(x_c[:, j], x_ref[:, j], scale[j] * (100.0 if contact else 1.0),
+            assert_close(x_c[:, j], x_ref[:, j], scale[j] * (1000.0 if contact else 1.0),
                          f"state[{j}]")
     assert (contacts > 0) == contact, contacts
 

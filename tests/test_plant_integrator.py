@@ -174,3 +174,27 @@ def test_set_model_keeps_the_state_and_changes_the_dynamics():
     assert dx[lay.dq][2] < -2.0      # about 1000 kg * g more on the same magnets
     plant.step(np.zeros(10))
     assert plant.dq[2] < x[lay.dq][2]
+
+
+@pytest.mark.parametrize("current_loop", ["second_order", "ideal"])
+def test_discretisations_by_squaring_agree_with_one_expm_per_block_length(current_loop):
+    """The 11 block lengths of a contact set come from one expm and squarings; each agrees with
+    its own expm of the generator, with the ramp normalised to 0 -> 1 over the block (relative
+    to each column's largest entry: measured 3e-13 at most)."""
+    from scipy.linalg import expm
+    plant = Plant(RTP1, PlantOptions(current_loop=current_loop))
+    n = plant._n
+    contact = np.zeros(20, dtype=bool)
+    contact[[0, 3, 17]] = True
+    powers, ni, _ = plant._exponentials(contact)
+    big, _, _ = plant._augmented(contact)
+    ramp = slice(n + ni + 5, None)
+    for level, units in enumerate(2 ** np.arange(11)):
+        h = RTP1.sample_time_s * units / 1024
+        scaled = big.copy()
+        scaled[n + ni:n + ni + 5, ramp] /= h               # the ramp 0 -> 1 over h
+        direct = expm(scaled * h)[:n]
+        squared = powers[level][:n].copy()
+        squared[:, ramp] /= h
+        scale = np.abs(direct).max(axis=0)
+        assert np.all(np.abs(squared - direct) <= 1e-10 * scale), units

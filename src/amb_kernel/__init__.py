@@ -73,6 +73,14 @@ class _PlantFree(ctypes.Structure):
                (name, ctypes.c_long) for name in ("n", "nz", "size")]
 
 
+class _PlantTry(ctypes.Structure):
+    _fields_ = [(name, ctypes.c_void_p) for name in
+                ("kt", "kgt", "krt", "pzt", "prt", "pft", "qrt", "qxt", "gap_limit", "hg", "hrg",
+                 "z", "f", "active", "x_new", "pen0", "rate0", "pen", "force", "work")] + [
+               (name, ctypes.c_double) for name in ("kc", "cc", "tau")] + [
+               (name, ctypes.c_long) for name in ("n", "nz")]
+
+
 class _Controller(ctypes.Structure):
     _fields_ = [(name, ctypes.c_void_p) for name in
                 ("obs", "y", "cmd", "inputs", "c", "vgt", "dkbt", "q_hat", "v_hat", "f_s",
@@ -113,6 +121,7 @@ class Library:
     STRUCTS: ClassVar[dict] = {"amb_observer_estimate": (_Observer, None),
                "amb_allocator_currents": (_Allocator, ctypes.c_int),
                "amb_plant_free_step": (_PlantFree, ctypes.c_int),
+               "amb_plant_try_block": (_PlantTry, ctypes.c_int),
                "amb_controller_update": (_Controller, ctypes.c_int),
                "amb_sensors_update": (_Sensors, ctypes.c_int),
                "amb_vibration_push": (_Vibration, ctypes.c_int),

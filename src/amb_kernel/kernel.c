@@ -177,6 +177,94 @@ int amb_plant_free_step(const amb_plant_free *s)
     return 1;
 }
 
+/* ---- Plant._try (amb_plant_sim/plant.py), the nonlinear force law ------------------------
+ * One block of length tau with a fixed contact set from z (nz) and the held force f (5):
+ * pen0, rate0 = gap_limit - K_gap z, -K_rate x; the predictor-corrector of Plant._advance
+ * with this block's matrices (v = K z, r2 = (v[:20] / v[20:])^2, x* = Pz z + Pr r2 + Pf f,
+ * the same on z* = [x*, z[n:]], x' = x* + Qr (r2* - r2) - Qx (x* - x)) into x_new; pen1,
+ * rate1 at [x', z[n:]]; on the cubic Hermite grid (hg, hrg: 8 x 4, row-major, of the ends
+ * [pen0, tau rate0, pen1, tau rate1]) the penetration and the contact force
+ * kc pen + (cc / tau) rate into pen, force (8 x 20).  Returns 1 if the contact rule changes a
+ * row's state somewhere on the grid (Python then locates the change), else 0. */
+typedef struct {
+    const double *kt, *kgt, *krt, *pzt, *prt, *pft, *qrt, *qxt;
+    const double *gap_limit, *hg, *hrg;
+    const double *z, *f;
+    const unsigned char *active;
+    double *x_new, *pen0, *rate0, *pen, *force, *work;
+    double kc, cc, tau;
+    long n, nz;
+} amb_plant_try;
+
+int amb_plant_try_block(const amb_plant_try *s)
+{
+    const long n = s->n, nz = s->nz;
+    const double *z = s->z;
+    double *v = s->work, *r2 = v + 40, *r2s = r2 + 20, *zs = r2s + 20, *t = zs + nz;
+    double *ends = t + nz;                                 /* (4, 20) */
+    matvec(s->kgt, z, s->pen0, 20, nz);
+    for (long j = 0; j < 20; j++)
+        s->pen0[j] = s->gap_limit[j] - s->pen0[j];
+    matvec(s->krt, z, s->rate0, 20, n);
+    for (long j = 0; j < 20; j++)
+        s->rate0[j] = -s->rate0[j];
+    matvec(s->kt, z, v, 40, nz);
+    for (long j = 0; j < 20; j++) {
+        const double r = v[j] / v[20 + j];
+        r2[j] = r * r;
+    }
+    matvec(s->pzt, z, zs, n, nz);                          /* predictor x* */
+    matvec(s->prt, r2, t, n, 20);
+    for (long i = 0; i < n; i++)
+        zs[i] += t[i];
+    matvec(s->pft, s->f, t, n, 5);
+    for (long i = 0; i < n; i++)
+        zs[i] += t[i];
+    memcpy(zs + n, z + n, (size_t)(nz - n) * sizeof(double));
+    matvec(s->kt, zs, v, 40, nz);
+    for (long j = 0; j < 20; j++) {
+        const double r = v[j] / v[20 + j];
+        r2s[j] = r * r - r2[j];
+    }
+    matvec(s->qrt, r2s, t, n, 20);                         /* corrector */
+    for (long i = 0; i < n; i++)
+        s->x_new[i] = zs[i] + t[i];
+    double *dx = t;                                        /* t is free again: x* - x */
+    for (long i = 0; i < n; i++)
+        dx[i] = zs[i] - z[i];
+    matvec(s->qxt, dx, v, n, n);
+    for (long i = 0; i < n; i++)
+        s->x_new[i] -= v[i];
+    memcpy(zs, s->x_new, (size_t)n * sizeof(double));      /* the end state [x', z[n:]] */
+    double *pen1 = ends + 40, *rate1 = ends + 60;
+    matvec(s->kgt, zs, pen1, 20, nz);
+    matvec(s->krt, zs, rate1, 20, n);
+    for (long j = 0; j < 20; j++) {
+        ends[j] = s->pen0[j];
+        ends[20 + j] = s->tau * s->rate0[j];
+        pen1[j] = s->gap_limit[j] - pen1[j];
+        rate1[j] = s->tau * -rate1[j];
+    }
+    int changed = 0;
+    const double damping = s->cc / s->tau;
+    for (long g = 0; g < 8; g++) {
+        const double *hg = s->hg + 4 * g, *hrg = s->hrg + 4 * g;
+        for (long j = 0; j < 20; j++) {
+            double p = 0.0, q = 0.0;
+            for (long c = 0; c < 4; c++) {
+                p += hg[c] * ends[20 * c + j];
+                q += (s->kc * hg[c] + damping * hrg[c]) * ends[20 * c + j];
+            }
+            s->pen[20 * g + j] = p;
+            s->force[20 * g + j] = q;
+            const int on = s->active[j] != 0;
+            const int now = (q >= 0.0) && (on || p >= 0.0);
+            changed |= now != on;
+        }
+    }
+    return changed;
+}
+
 /* ---- Controller.update (amb_controller/core.py) after a folded observer step --------------
  * inputs = [q_meas, q_ref, limit, v_ref, f_ref] (5 each).  y = q_meas; the observer's step
  * (amb_observer_estimate: q_hat, v_hat, f_s(q_hat), d_hat in its buffers); the reference

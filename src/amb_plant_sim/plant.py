@@ -55,6 +55,8 @@ FORCE_LAWS = ("nonlinear", "linear")
 EVENT_UNITS = 1024
 _NOISE_BLOCK = 4096
 _CACHE_LIMIT = 512
+_LEVELS = EVENT_UNITS.bit_length()        # the 11 block lengths T_S / 1024 .. T_S
+_EXP_CACHE_LIMIT = 64                     # contact sets (11 exponentials of 46 x 46 each)
 # cubic Hermite basis (h00, h10, h01, h11) and its derivative at s = 1/8 .. 7/8 (columns
 # broadcast over the 20 contact rows); the end point s = 1 is appended as the exact end state.
 _S = (np.arange(1, 8) / 8.0)[:, None]
@@ -309,6 +311,7 @@ class _Step(NamedTuple):
     pf: np.ndarray    # (n, 5) disturbance force -> predictor and result
     qr: np.ndarray    # (n, 20) corrector on the change of the squared ratios
     qx: np.ndarray    # (n, n) corrector on the change of the state
+    block: object = None   # `Plant._try` of this block in C (amb_kernel), or None
 
 
 class Plant:
@@ -381,6 +384,8 @@ class Plant:
         self._h = model.sample_time_s
         self._build_matrices()
         self._cache: OrderedDict[tuple[bytes, int], _Step] = OrderedDict()
+        self._exp_cache: OrderedDict[bytes, tuple[np.ndarray, ...]] = OrderedDict()
+        self._build_try_block()
         self._free = self._discretisation(self._no_contact, EVENT_UNITS)
         self._build_free_step()
         if self._z is not None:
@@ -434,6 +439,28 @@ class Plant:
         L[rows, cur_cols] = m.k_i_pair
         self._L = L
         self._f0_pair = L[:, const].copy()
+
+    def _build_try_block(self) -> None:
+        """The buffers of `_try` in C (nonlinear force law, kernel loaded), shared by every
+        block's bound call; ``_try_fields`` None otherwise."""
+        self._try_fields = None
+        if self._kernel is None or not self._nonlinear:
+            return
+        n, nz = self._n, self._nz
+        self._t_z, self._t_f = np.zeros(nz), np.zeros(5)
+        self._t_active = np.zeros(20, dtype=bool)
+        self._t_x, self._t_pen0, self._t_rate0 = np.zeros(n), np.zeros(20), np.zeros(20)
+        self._t_pen, self._t_force = np.zeros((8, 20)), np.zeros((8, 20))
+        self._try_fields = {
+            "kt": amb_kernel.column_major(self._K), "kgt": amb_kernel.column_major(self._K_gap),
+            "krt": amb_kernel.column_major(self._K_rate),
+            "gap_limit": np.ascontiguousarray(self._gap_limit, dtype=float),
+            "hg": np.ascontiguousarray(_HERMITE_GRID),
+            "hrg": np.ascontiguousarray(_HERMITE_RATE_GRID),
+            "z": self._t_z, "f": self._t_f, "active": self._t_active, "x_new": self._t_x,
+            "pen0": self._t_pen0, "rate0": self._t_rate0, "pen": self._t_pen,
+            "force": self._t_force, "work": np.zeros(40 + 20 + 20 + 2 * nz + 80),
+            "kc": float(self._kc), "cc": float(self._cc), "n": n, "nz": nz}
 
     def _build_free_step(self) -> None:
         """The contact-free step on the buffer U (module docstring): U = [z (nz), r2 (20),
@@ -528,10 +555,11 @@ class Plant:
         s_f[lay.dq] = minv
         return ac, b_i, s_f, f_const
 
-    def _discretise(self, contact: np.ndarray, h: float) -> _Step:
-        """Exact discretisation of the linear part over h: inputs held (zero-order hold), the
-        remainder F_hyb - F_lin as held value plus ramp; one expm of the augmented matrix
-        ``[[Ac, B_i, S_F, 0], [0, 0, 0, 0], [0, 0, 0, I/h], [0, 0, 0, 0]]``."""
+    def _augmented(self, contact: np.ndarray) -> tuple[np.ndarray, int, np.ndarray]:
+        """The generator ``[[Ac, B_i, S_F, 0], [0, 0, 0, 0], [0, 0, 0, I], [0, 0, 0, 0]]`` of the
+        linear part with its inputs held (zero-order hold) and the remainder F_hyb - F_lin as
+        held value plus a unit-rate ramp, independent of the step length; B_i's width (0 for
+        the ideal current loop); f_const."""
         ac, b_i, s_f, f_const = self._continuous(contact)
         n = self._n
         ni = 0 if b_i is None else 10
@@ -541,13 +569,45 @@ class Plant:
         if b_i is not None:
             big[:n, n:n + ni] = b_i
         big[:n, n + ni:n + ni + 5] = s_f
-        big[n + ni:n + ni + 5, n + ni + 5:] = np.eye(5) / h
-        ex = expm(big * h)
+        big[n + ni:n + ni + 5, n + ni + 5:] = np.eye(5)
+        return big, ni, f_const
+
+    def _exponentials(self, contact: np.ndarray) -> tuple[tuple[np.ndarray, ...], int, np.ndarray]:
+        """``expm(M tau)`` of `_augmented` for the 11 dyadic block lengths tau = T_S / 1024 ..
+        T_S: one expm of the shortest, then squared (exp(2 M tau) = exp(M tau)^2), so that a new
+        contact set costs one expm instead of one per block length it is marched with; with
+        B_i's width and f_const (cached per contact set; the least recently used set goes when
+        the cache is full)."""
+        key = contact.tobytes()
+        cache = self._exp_cache
+        found = cache.get(key)
+        if found is not None:
+            cache.move_to_end(key)
+            return found
+        big, ni, f_const = self._augmented(contact)
+        ex = expm(big * (self._h / EVENT_UNITS))
+        powers = [ex]
+        for _ in range(_LEVELS - 1):
+            ex = ex @ ex
+            powers.append(ex)
+        found = (tuple(powers), ni, f_const)
+        if len(cache) >= _EXP_CACHE_LIMIT:
+            cache.popitem(last=False)
+        cache[key] = found
+        return found
+
+    def _discretise(self, contact: np.ndarray, units: int) -> _Step:
+        """Exact discretisation of the linear part over ``units`` of T_S / EVENT_UNITS (a power
+        of two): the blocks of the exponential of `_augmented` (`_exponentials`)."""
+        h = self._h * units / EVENT_UNITS
+        powers, ni, f_const = self._exponentials(contact)
+        ex = powers[units.bit_length() - 1]
+        n = self._n
         phi = ex[:n, :n]
         g_force = ex[:n, n + ni:n + ni + 5]          # held generalised force
-        g_ramp = ex[:n, n + ni + 5:]                # generalised force ramping 0 -> 1 over h
+        g_ramp = ex[:n, n + ni + 5:] / h            # generalised force ramping 0 -> 1 over h
         At = self._A.T
-        if b_i is None:
+        if ni == 0:
             g_current = g_force @ (At * self._model.k_i_pair)
         else:
             g_current = ex[:n, n:n + ni]
@@ -571,7 +631,13 @@ class Plant:
         if disc is None:
             if len(cache) >= _CACHE_LIMIT:
                 cache.popitem(last=False)
-            disc = self._discretise(contact, self._h * units / EVENT_UNITS)
+            disc = self._discretise(contact, units)
+            if self._try_fields is not None:
+                tau = self._h * units / EVENT_UNITS
+                disc = disc._replace(block=self._kernel.bind(
+                    "amb_plant_try_block", tau=tau, **self._try_fields,
+                    **{f"{name}t": amb_kernel.column_major(getattr(disc, name))
+                       for name in ("pz", "pr", "pf", "qr", "qx")}))
             cache[key] = disc
         else:
             cache.move_to_end(key)
@@ -892,14 +958,26 @@ class Plant:
         rows whose state changes there.
         """
         kc, cc = self._kc, self._cc
-        pen0, rate0 = self._penetration(z)
-        x_new, _ = self._advance(z, disc, f)
-        end = z.copy()
-        end[:self._n] = x_new
-        pen1, rate1 = self._penetration(end)
-        ends = np.stack([pen0, tau * rate0, pen1, tau * rate1])      # (4, 20)
-        pen = _HERMITE_GRID @ ends                                   # (8, 20), last row = end
-        force = (kc * _HERMITE_GRID + (cc / tau) * _HERMITE_RATE_GRID) @ ends
+        if disc.block is not None:                 # the block below in C (amb_kernel)
+            self._t_z[:] = z
+            self._t_active[:] = active
+            if f is None:
+                self._t_f[:] = 0.0
+            else:
+                self._t_f[:] = f
+            if disc.block() == 0:
+                return self._t_x.copy(), None
+            x_new, pen0, rate0 = self._t_x.copy(), self._t_pen0, self._t_rate0
+            pen, force = self._t_pen, self._t_force
+        else:
+            pen0, rate0 = self._penetration(z)
+            x_new, _ = self._advance(z, disc, f)
+            end = z.copy()
+            end[:self._n] = x_new
+            pen1, rate1 = self._penetration(end)
+            ends = np.stack([pen0, tau * rate0, pen1, tau * rate1])      # (4, 20)
+            pen = _HERMITE_GRID @ ends                                   # (8, 20), last = end
+            force = (kc * _HERMITE_GRID + (cc / tau) * _HERMITE_RATE_GRID) @ ends
         changed = self._contact_rule(pen, force, active) != active
         if not changed.any():
             return x_new, None
