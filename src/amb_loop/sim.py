@@ -243,8 +243,14 @@ def run_signals(model, *, n_samples: int, settings: ControllerSettings, plant: s
     q_ref, f_dist, q_inject, f_inject = signals.values()
     side = loop.side
     t0 = time.perf_counter()
+    # the target as a CNC sends it, when it changes (set_target ignores an unchanged one)
+    changes = np.zeros(n_samples, dtype=bool)
+    changes[:1] = True
+    if q_ref is not None:
+        changes[1:] = np.any(q_ref[1:] != q_ref[:-1], axis=1)
     for k in range(n_samples):
-        side.set_target(zeros if q_ref is None else q_ref[k])
+        if changes[k]:
+            side.set_target(zeros if q_ref is None else q_ref[k])
         loop.step(None if f_dist is None else f_dist[k],
                   q_inject=None if q_inject is None else q_inject[k],
                   f_inject=None if f_inject is None else f_inject[k])
