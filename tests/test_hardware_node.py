@@ -46,11 +46,53 @@ class LosingBoard(SimulatedBoard):
                 self.plant.step(np.asarray(currents, dtype=float))
 
 
+class AheadBoard(SimulatedBoard):
+    """The simulator as a board on its own clock (`tick` is not the host's): one sample every
+    ``period_s`` of wall time once enabled, returned in order, and ``ahead`` more at once when
+    the first reference comes (the board ran on while the host's first answer came)."""
+
+    def __init__(self, ahead: int, period_s: float, **options):
+        super().__init__(clock="host", **options)
+        self.ahead, self.period_s = ahead, period_s
+        self._ready: list = []
+        self._due_from = None
+
+    def set_enabled(self, enabled):
+        super().set_enabled(enabled)
+        if enabled and self._due_from is None:
+            self._due_from = time.monotonic()
+
+    def write_raw(self, seq, currents):
+        super().write_raw(seq, currents)
+        for _ in range(self.ahead):
+            self._produce()
+        self.ahead = 0
+
+    def _produce(self):
+        self._step(self._current)
+        sample = super().read_raw()
+        if sample is not None:
+            self._ready.append(sample)
+
+    def read_raw(self, timeout_s=0.0):
+        if self._due_from is None:
+            return super().read_raw()
+        while time.monotonic() - self._due_from >= self.period_s:
+            self._due_from += self.period_s
+            self._produce()
+        return self._ready.pop(0) if self._ready else None
+
+    def tick(self):
+        return False
+
+
 class HardwareGraph(Graph):
     """The test graph of graph_harness with the hardware node in place of plant_sim."""
 
     def __init__(self, config: Path, hardware: str = "sim", autostart: bool = True,
-                 initial_state: str = "levitating", driver_factory=None):
+                 initial_state: str = "levitating", driver_factory=None,
+                 timing: str = "lockstep"):
+        self.timing = timing
         self.namespace = f"amb_hw{os.getpid()}_{id(self) % 10000}"
         self.context = rclpy.Context()
         rclpy.init(context=self.context, domain_id=int(os.environ["ROS_DOMAIN_ID"]),
@@ -64,7 +106,7 @@ class HardwareGraph(Graph):
 
     def _build(self, config, hardware, autostart, initial_state, driver_factory):
         self.record_dir = Path(tempfile.mkdtemp(prefix="amb_records_"))
-        options = RunOptions(config=config, namespace=self.namespace,
+        options = RunOptions(config=config, namespace=self.namespace, timing=self.timing,
                              initial_state=initial_state, record_dir=self.record_dir)
 
         def overrides(name, extra=None):
@@ -97,6 +139,8 @@ class HardwareGraph(Graph):
         self.change_state = self.probe.create_client(ChangeState, f"{hw}/change_state")
         self.get_state = self.probe.create_client(GetState, f"{hw}/get_state")
         self.loop = ControlLoop(self.nodes + [self.probe], self.context)
+        if self.timing == "realtime":
+            self.loop.set_periodic(self.plant_node.sample_time_s, self.plant_node.tick)
 
     def _on_machine_state(self, msg):
         self.machine_state = MACHINE_STATES[int(MACHINE_STATE.unpack(msg).values[0])]
@@ -293,5 +337,27 @@ def test_lost_sample_frames_are_a_sensor_fault_with_the_documented_landing(rtp1_
         # the actuators' landing currents (from the holding force they measured) reach the coils
         np.testing.assert_allclose(graph.plant_node.plant.i_applied,
                                    graph.actuators.landing_currents.currents_a, rtol=1e-9)
+    finally:
+        graph.close()
+
+
+def test_realtime_start_up_takes_a_board_s_backlog_in_order_without_a_gap(rtp1_config):
+    """A board on its own clock has run 30 samples ahead when the graph's first answer comes
+    (the first answers are its slowest): the start-up handshake publishes the samples in
+    order, each once the one before was answered, until none waits, so the controller sees no
+    gap in them (the sensor watchdog would fault on 4).  The board's clock (1 kHz of wall time
+    here) runs slower than the graph, so the backlog is caught up on any machine; what comes
+    after the start-up is not looked at (it depends on the machine)."""
+    graph = HardwareGraph(rtp1_config, initial_state="landed", timing="realtime",
+                          driver_factory=lambda node: AheadBoard(30, 0.001, landed=True))
+    try:
+        node = graph.plant_node
+        counters = node.statistics.counters
+        graph.run_until(lambda: counters.get("started", 0) >= 1, 60.0)
+        answered = node._start_answered
+        assert answered >= max(30, node._start_answers), answered
+        # the start-up's publications: the held sample, then each answered one's successor
+        seq = np.array(graph.gaps.seq[:answered + 1])
+        assert len(seq) == answered + 1 and np.all(np.diff(seq) == 1), seq
     finally:
         graph.close()

@@ -264,3 +264,72 @@ def test_board_emulator_process_steps_on_request_and_reports():
     assert proc.returncode == 0
     assert summary["periods"] == 200 and summary["step_mode"]
     assert summary["corrupted_commands"] == 0
+
+
+# -- the free-running board's clock, driven here period by period -------------------------------
+def _command(board, seq, current):
+    """A command frame answering sample `seq`, handled by the board as its socket would."""
+    board.handle(frames.encode(frames.KIND_COMMAND, seq, seq * T_S, None,
+                               board.calibration.currents_raw(current), frames.COMMAND_ENABLE),
+                 (LOOPBACK, 9))
+
+
+@pytest.fixture
+def free_running():
+    board = BoardEmulator(RTP1, HardwareConfig(), seed=5)
+    yield board
+    board.close()
+
+
+def test_free_running_board_acts_on_a_reference_from_the_next_sample_instant(free_running):
+    """The answer to sample k, received during period k, acts over [t_k+1, t_k+2] (the model's
+    one sample of computation delay, as the README's timing requirements say); a period
+    without a new reference carries the previous one a period longer.  A table started
+    levitating is held (its sensors still sampling noise) until the host has answered
+    `HOLD_ANSWERS` samples in time in a row; an older sample's answer starts the count again."""
+    board = free_running
+    reference = Plant(RTP1, PlantOptions(seed=5))
+    held = holding_currents(RTP1)
+    for _ in range(3):                        # held: no reference yet
+        board.period()
+        reference.hold()
+    assert_array_equal(board.plant.x, reference.x)
+    assert not np.array_equal(board.plant.sample(), Plant(RTP1, PlantOptions(seed=5)).sample())
+    for k in range(emulator.HOLD_ANSWERS + 1):
+        # the first answer is for an older sample: not in time
+        _command(board, board.seq - (3 if k == 0 else 0), held)
+        assert board.frozen == (k < emulator.HOLD_ANSWERS), k
+        board.period()
+        if board.frozen or k < emulator.HOLD_ANSWERS:
+            reference.hold()
+        else:
+            reference.step(held)
+    rng = np.random.default_rng(1)
+    current = held
+    for k in range(60):
+        if k % 7 != 3:                        # every 7th period without a new reference
+            current = held + rng.normal(0.0, 0.3, 10)
+            _command(board, board.seq, current)
+        board.period()
+        reference.step(current)
+        assert_array_equal(board.plant.sample(), reference.sample())
+    assert_array_equal(board.plant.x, reference.x)
+
+
+def test_a_free_running_board_started_landed_has_settled_on_its_bearings():
+    """At power-up the rotor rests: on the lower bearings, and pulled onto the radial ones by
+    the magnets (the slide's contact events happen before the clock runs).  The test mode keeps
+    the simulator's landed pose, sample for sample."""
+    settled = BoardEmulator(RTP1, HardwareConfig(), landed=True)
+    stepped = BoardEmulator(RTP1, HardwareConfig(), landed=True, step_mode=True)
+    try:
+        plant = settled.plant
+        assert np.all(np.abs(plant.dq) < 1e-6), plant.dq
+        assert plant.q[2] == pytest.approx(RTP1.landed_q_m[2], abs=2e-6)
+        assert np.all(np.abs(plant.q[:2]) > 0.5 * RTP1.clearance_q_m[:2]), plant.q
+        reference = Plant(RTP1, PlantOptions(seed=0))
+        reference.reset(landed=True)
+        assert_array_equal(stepped.plant.x, reference.x)
+    finally:
+        settled.close()
+        stepped.close()

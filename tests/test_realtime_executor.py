@@ -145,3 +145,32 @@ def test_loop_statistics_percentiles_are_numpys_linear_percentiles():
         window = stats._compute[:min(n, 4000)]
         assert np.allclose(stats.compute_percentiles_us(), 1e6 * np.percentile(window, [50, 99]),
                            rtol=1e-12, atol=0.0), n
+
+
+def test_a_periodic_callback_moves_its_next_deadline_by_the_shift_it_returns(context):
+    """A clock that is not the host's (an I/O board's samples): the callback's returned shift
+    moves its next deadline, clipped to half a period; None keeps the period. Deadlines are
+    computed, not measured, so each step is the period plus the shift, or whole periods more
+    where the loop skipped some (a busy machine)."""
+    node = rclpy.create_node("pacer", namespace=f"amb_rtshift_{os.getpid()}", context=context)
+    loop = ControlLoop([node], context, backend="fast")
+    shifts = [None, 0.2 * PERIOD_S, -0.3 * PERIOD_S, 2.0 * PERIOD_S, -2.0 * PERIOD_S]
+    deadlines = []
+
+    def tick(deadline):
+        deadlines.append(deadline)
+        return shifts[len(deadlines) % len(shifts)]
+
+    try:
+        loop.set_periodic(PERIOD_S, tick)
+        loop.spin(until=lambda: len(deadlines) >= 200)
+    finally:
+        loop.destroy()
+        node.destroy_node()
+    steps = np.diff(deadlines)
+    applied = np.array([0.0 if s is None else np.clip(s, -0.5 * PERIOD_S, 0.5 * PERIOD_S)
+                        for s in (shifts[(i + 1) % len(shifts)]
+                                  for i in range(len(steps)))])
+    periods = (steps - applied) / PERIOD_S
+    assert np.allclose(periods, np.round(periods), atol=1e-6), periods
+    assert np.all(np.round(periods) >= 1)

@@ -7,10 +7,14 @@ and serves until SIGINT / SIGTERM, then prints one JSON line of timing figures.
 
 - Free-running (default): every T_S of wall time the board takes sample k (the plant's sensor
   signals, in board units by the config's calibration) and sends it to the host that spoke
-  last, then integrates one period with the newest references received (the transport's and the
-  host's latency is the computation delay; the model adds none).  A period that starts more than
-  T_S / 2 late is flagged (``STATUS_OVERRUN``); whole periods missed are integrated without being
-  sent (the host sees lost samples), as the board's clock does not wait.
+  last, then integrates one period with the newest references received; a reference acts from
+  the sample instant after it arrived, as a board's outputs update on its clock (the model's
+  one sample of computation delay: the answer to sample k, received before t_k+1, acts over
+  [t_k+1, t_k+2]; one received later acts a period later, and the period is counted in
+  ``late_commands``).  A period that starts more than
+  T_S / 2 late is flagged (``STATUS_OVERRUN``); whole periods missed (the emulator's process
+  stalled, or a period with bearing contacts took longer than T_S) are integrated and each sent
+  at once, late, as the board's clock does not wait and a board samples every period.
 - ``--step`` (test mode): no clock; the board integrates one period when the command answering
   its newest sample arrives (the model holds the one sample of computation delay, as the
   simulator does in lockstep), or on a tick frame (a period without a new reference), and then
@@ -19,7 +23,9 @@ and serves until SIGINT / SIGTERM, then prints one JSON line of timing figures.
   board periods and it drives the landing currents, ``hardware.landing_s`` later it disables the
   amplifiers, latched until the host's enable bit rises again.  References beyond a current
   limit are clamped (``STATUS_CLAMPED``).  A table started levitating is held as it is (its state
-  frozen, like a rotor held before the amplifiers come on) until they are first enabled.
+  frozen, like a rotor held before the amplifiers come on, while the sensors sample it) until
+  the host answers in time (a reference for the newest sample or the one before), in the test
+  mode at once, free-running ``HOLD_ANSWERS`` times in a row.
 """
 
 from __future__ import annotations
@@ -53,6 +59,11 @@ from .udp import LOOPBACK
 READY_PREFIX = "amb board emulator: listening on "
 #: free-running: wake this much before a period and spin the rest (select overshoots)
 SPIN_LEAD_S = 100e-6
+#: free-running and landed: the rotor settles on its bearings this long before the clock runs
+SETTLE_S = 0.5
+#: free-running, started levitating: the table is held until the host has answered this many
+#: samples in time in a row (its first samples, at its slowest, then act on a held table)
+HOLD_ANSWERS = 200
 _RING = 4096
 
 
@@ -77,9 +88,16 @@ class BoardEmulator:
         self.calibration = config.calibration
         self.step_mode = bool(step_mode)
         self.t_s = model.sample_time_s
-        self.plant = Plant(model, PlantOptions(
-            seed=seed, command_delay_samples=None if step_mode else 0))
+        # the model's computation delay in both modes: the reference answering sample k acts
+        # from t_k+1 (module docstring)
+        self.plant = Plant(model, PlantOptions(seed=seed))
         self.plant.reset(landed=landed)
+        if landed and not step_mode:
+            # at power-up the rotor has come to rest on its bearings (the magnets' pull takes it
+            # onto the radial ones as well): settled here, before the clock runs, so that the
+            # first periods are not that slide's contact events (20-70 ms of computing)
+            for _ in range(round(SETTLE_S / self.t_s)):
+                self.plant.step(np.zeros(10))
         self.watchdog_samples = config.samples(config.watchdog_s, self.t_s)
         self.landing_samples = config.samples(config.landing_s, self.t_s) if config.landing_s \
             else 0
@@ -87,6 +105,7 @@ class BoardEmulator:
         self.limit_a = np.asarray(model.current_limit_a, dtype=float)
         self.current_a = np.zeros(10) if landed else holding_currents(model)
         self.frozen = not landed
+        self.in_time = 0                  # answers in time in a row while held
         self.enabled = False
         self.host_enable = False
         self.watchdog = "ok"
@@ -165,7 +184,7 @@ class BoardEmulator:
         rising = enable and not self.host_enable
         self.host_enable = enable
         if rising:
-            self.watchdog, self.since_command, self.frozen = "ok", 0, False
+            self.watchdog, self.since_command = "ok", 0
             self.enabled = True
         elif not enable:
             self.enabled = False
@@ -193,6 +212,9 @@ class BoardEmulator:
             self.pending_status |= frames.STATUS_CLAMPED
         self.current_a = current
         self.since_command = 0
+        if self.frozen:                   # held until the host answers in time, in a row
+            self.in_time = self.in_time + 1 if frame.seq >= self.seq - 1 else 0
+            self.frozen = self.in_time < (1 if self.step_mode else HOLD_ANSWERS)
         if self.step_mode:
             self.period()
             self.send_sample()
@@ -216,7 +238,9 @@ class BoardEmulator:
             current = self.landing_a
         else:
             current = self.current_a if self.enabled else np.zeros(10)
-        if not self.frozen:
+        if self.frozen:
+            self.plant.hold()
+        else:
             self.plant.step(current)
         self.seq += 1
 
@@ -245,8 +269,9 @@ class BoardEmulator:
             if late > 0.5 * self.t_s:
                 self.counts["overruns"] += 1
                 self.pending_status |= frames.STATUS_OVERRUN
-            for _ in range(missed):           # the board's clock does not wait
-                self.period()
+            for _ in range(missed):           # the board's clock does not wait: every
+                self.period()                 # period is sampled and sent, late
+                self.send_sample()
             self.counts["missed_periods"] += missed
             next_tick += (missed + 1) * self.t_s
             self.period()
@@ -357,7 +382,8 @@ def main(argv=None) -> int:
         board.run(lambda: bool(stopping) or (end is not None and time.monotonic() > end))
     finally:
         board.close()
-        print(json.dumps(board.summary()), flush=True)
+        with contextlib.suppress(BrokenPipeError):   # the host that started it has gone
+            print(json.dumps(board.summary()), flush=True)
     return 0
 
 

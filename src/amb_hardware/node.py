@@ -23,22 +23,29 @@ With ``autostart`` (default) the node configures itself at start and activates i
 once, in realtime once its start gate opens (:class:`amb_ros.common.StartGate`, the one of
 ``plant_sim``: the control path matched and the controller's ``machine_state`` heard); without
 it, ``ros2 lifecycle set`` (the ``~/change_state`` service) drives it.  Realtime, once
-activated by autostart: until the first answer comes back, a simulator's clock is not ticked (the rotor stays as it
-lies) and the newest sample is sent again every ``start_resend_s`` instead of every period, so
-the first samples of the 2 kHz stream do not fall out of the queue of a node that does not
-spin yet (a board on its own clock runs on meanwhile, held by its own watchdog).
+activated by autostart, the start-up handshake (`HardwareNode._start_up`, the second step of
+``plant_sim``'s): the newest sample, then the samples in order, each published once the one
+before was answered, ``start_answers`` of them (a simulator's clock ticks once per answer; a
+board on its own clock runs on, and what it sent meanwhile is published in order until none
+waits), so that the first samples of the 2 kHz stream neither fall out of the queue of a node
+that does not spin yet nor leave a gap while the nodes take their first, slow samples; an
+unanswered sample is sent again every ``start_resend_s``.
 
 Timing: ``lockstep`` publishes sample k and writes the references answering it when they come;
 the simulator then integrates one period at once, a board in its test mode when its command
 frame arrives (the node waits up to ``udp.read_timeout_s`` for the next sample).  ``realtime``:
-the board's clock owns the time; every T_S of the host's clock the node takes every sample that
-arrived and publishes the newest (an older one is of no use by then: counted as skipped, a gap
-to the nodes above; the simulator is ticked first, its clock is the host's), and writes each
-reference the moment it arrives.
+the board's clock owns the time.  Every T_S of the host's clock (the simulator ticked first,
+its clock is the host's) the node publishes the oldest sample that waits; a board's sample
+that is not there yet is waited for up to T_S / 2, and the host's next tick moves by that
+wait (or `PHASE_CREEP_S` earlier when it was there already), so that the ticks come just
+before the samples.  Each reference is written the moment it arrives, and the next waiting
+sample published at once; more than ``catch_up_samples`` waiting (the host fell behind): only
+the newest (counted as skipped, a gap to the nodes above, which the controller judges).
 """
 
 from __future__ import annotations
 
+import collections
 import tempfile
 import time
 from pathlib import Path
@@ -61,6 +68,11 @@ from .sim import SimulatedBoard
 from .udp import UdpBoard
 
 HARDWARE_KINDS = ("sim", "udp")
+#: realtime, a board on its own clock: a sample already there at the tick moves the next tick
+#: this much earlier (a wait for it moves it later by the wait)
+PHASE_CREEP_S = 10e-6
+#: realtime: the most samples of a start-up's backlog taken in order (1 s at 2 kHz)
+START_BACKLOG = 2000
 NODE_PARAMETERS = (
     ParamSpec("hardware", "string", "", "sim: the plant simulator behind the hardware contract; "
               "udp: an I/O board over the example UDP transport", default="sim",
@@ -72,9 +84,17 @@ NODE_PARAMETERS = (
               "runs; false: wait for lifecycle transitions", default=True),
     shared.CLOCK_PERIOD,
     shared.RESEND_TIMEOUT,
+    shared.START_ANSWERS,
     shared.START_RESEND,
     shared.TRUTH_DECIMATION,
     shared.MAX_DISTURBANCE_FRACTION,
+    ParamSpec("catch_up_samples", "integer", "samples", "realtime, behind a board on its own "
+              "clock (a host stall, a late tick): up to this many of its samples waiting are "
+              "published in order, each as soon as the one before is answered (a short stall "
+              "costs delay, not samples); more: the newest, a gap the controller judges "
+              "(max_missed_samples: after a longer stall the rotor has drifted too far for late "
+              "samples to help); the start-up's backlog is always taken in order", default=10,
+              min=0, max=1000),
     ParamSpec("udp.board_port", "integer", "", "UDP port of the board on 127.0.0.1; 0: start "
               "the board emulator (in its test mode in lockstep)", default=0, min=0, max=65535),
     ParamSpec("udp.emulator_fifo_priority", "integer", "", "the started emulator runs under "
@@ -120,8 +140,14 @@ class HardwareNode(params.RefusalsLogged, TableTopics, LifecycleNode):
         self.hardware: Hardware | None = None
         self._emulator = None
         self._active = False
-        self._answered = False            # realtime: the first answer since activation came
-        self._held_since = 0.0
+        # realtime: the start-up handshake (`_start_up`) runs; the samples waiting, in order
+        self._starting = False
+        self._start_answered = 0
+        self._sent_at = 0.0
+        self._waiting: collections.deque[Reading] = collections.deque()
+        self._published_seq = -1
+        self._last_published: Reading | None = None
+        self._start_answers = int(values["start_answers"])
         self._publishers: list = []
         # Subscriptions and timers live as long as the node (a control loop's wait sets hold
         # them); they act only while there is something to act on.  Publishers come and go with
@@ -211,8 +237,11 @@ class HardwareNode(params.RefusalsLogged, TableTopics, LifecycleNode):
         self._active = True
         self._command_seq = -1
         # the first answer is awaited by autostart's handshake; an operator's activation is theirs
-        self._answered = self.lockstep or not self._values["autostart"]
-        self._held_since = 0.0
+        self._starting = not self.lockstep and self._values["autostart"]
+        self._start_answered = 0
+        self._sent_at = 0.0
+        self._waiting.clear()
+        self._published_seq = -1
         self.get_logger().info("active: amplifiers enabled")
         if self.lockstep:
             self._publish(self.hardware.last)
@@ -267,6 +296,8 @@ class HardwareNode(params.RefusalsLogged, TableTopics, LifecycleNode):
         # residual cannot tell from a fault without the seq the board applied (not in Reading)
         self._publish_table_sample(reading.gaps_m, reading.seq, reading.t_sample_s, self.plant,
                                    reading.currents_a if self.lockstep else None)
+        self._published_seq = reading.seq
+        self._last_published = reading
         self._last_progress = time.monotonic()
 
     def _on_current_ref(self, msg: bytes, info: dict) -> None:
@@ -291,6 +322,8 @@ class HardwareNode(params.RefusalsLogged, TableTopics, LifecycleNode):
         elif sample.seq > self._command_seq:
             self._command_seq = sample.seq
             hardware.write(sample.values, sample.seq)
+            if self._waiting and sample.seq >= self._published_seq:
+                self._publish_waiting()          # behind the board: the next one at once
         else:
             self._stats.count("current_ref_stale")
 
@@ -307,8 +340,11 @@ class HardwareNode(params.RefusalsLogged, TableTopics, LifecycleNode):
             self.hardware.driver.hello()
         self._publish(self.hardware.last)
 
-    def tick(self, deadline: float) -> None:
-        """One period of the host's clock (realtime; called by the ControlLoop's pacing)."""
+    def tick(self, deadline: float) -> float | None:
+        """One period of the host's clock (realtime; called by the ControlLoop's pacing).  A
+        board on its own clock: the next sample is waited for up to T_S / 2 if it is not there
+        yet, and the shift returned moves the host's next tick by the wait (or
+        `PHASE_CREEP_S` earlier if it was there), so the ticks come just before the samples."""
         hardware = self.hardware
         if hardware is None:
             return
@@ -325,44 +361,88 @@ class HardwareNode(params.RefusalsLogged, TableTopics, LifecycleNode):
                                        "activating")
                 self.trigger_activate()
             return
-        if not self._answered:
-            self._hold_until_answered()
+        if self._starting:
+            self._start_up()
             self._last_deadline = None
             return
         self._count_period(deadline)
         t0 = time.perf_counter()
-        hardware.tick()
-        newest = None
-        while (reading := hardware.read(0.0)) is not None:
-            if newest is not None:    # behind the board: an older sample is of no use now
-                self._stats.count("samples_skipped")
-            newest = reading
-        if newest is None:
+        shift = None
+        if hardware.tick():                      # a simulator: its clock is this host's
+            self._take_arrived()
+        elif self._take_arrived() or self._waiting:
+            shift = -PHASE_CREEP_S               # it was here already: a little earlier next time
+        else:                                    # a board's sample is due: wait for it (bounded)
+            waited = time.monotonic()
+            reading = hardware.read(0.5 * self.sample_time_s)
+            if reading is not None:
+                self._waiting.append(reading)
+                shift = time.monotonic() - waited     # the host's ticks follow the board's clock
+        if not self._waiting:
             self._stats.count("no_sample")
-            return
-        if self._command_seq >= 0 and self._command_seq < newest.seq - 1:
-            self._stats.count("command_missing")
-        self._publish(newest)
+            return shift
+        self._publish_waiting()
         self._stats.record_compute(time.perf_counter() - t0)
+        return shift
 
-    def _hold_until_answered(self) -> None:
-        """Realtime, active, before the first answer: no tick of a host-clocked simulator; the
-        newest sample again every `start_resend_s`."""
+    def _take_arrived(self) -> bool:
+        """Queue the samples that arrived (in order); more than ``catch_up_samples`` waiting
+        (`START_BACKLOG` until the start-up's backlog was caught up): only the newest stays (the
+        others counted as skipped).  True if any arrived."""
+        hardware, waiting = self.hardware, self._waiting
+        arrived = False
+        while (reading := hardware.read(0.0)) is not None:
+            waiting.append(reading)
+            arrived = True
+        limit = START_BACKLOG if self._starting else max(self._values["catch_up_samples"], 1)
+        if len(waiting) > limit:
+            for _ in range(len(waiting) - 1):
+                waiting.popleft()
+                self._stats.count("samples_skipped")
+        return arrived
+
+    def _publish_waiting(self) -> None:
+        """The oldest waiting sample (realtime); during the start-up, it answers the one before
+        it, and the last of `start_answers` with none left waiting ends the start-up."""
+        reading = self._waiting.popleft()
+        if self._starting:
+            self._start_answered += 1
+            if self._start_answered >= self._start_answers and not self._waiting:
+                self._starting = False
+                self._stats.count("started")
+                self.get_logger().info(f"{self._start_answered} samples answered one by one "
+                                       "(the board's since activation caught up): the clock "
+                                       "runs")
+        elif self._command_seq >= 0 and self._command_seq < reading.seq - 1:
+            self._stats.count("command_missing")
+        self._sent_at = time.monotonic()
+        self._publish(reading)
+
+    def _start_up(self) -> None:
+        """Realtime, active, autostart: the start-up handshake.  The newest sample at
+        activation first, then the samples in order, each once the one before was answered
+        (a host-clocked simulator ticked once per answer; what a board on its own clock sent
+        meanwhile waits, `_take_arrived`, and `_on_current_ref` publishes the next at once),
+        until `start_answers` were answered and none waits; an unanswered one again every
+        `start_resend_s`."""
         hardware = self.hardware
-        newest = hardware.last
-        while (reading := hardware.read(0.0)) is not None:   # a board's own clock runs on
-            newest = reading
-        if self._command_seq >= 0:
-            self._answered = True
-            self._stats.count("started")
-            self.get_logger().info(f"sample {self._command_seq} answered: the clock runs")
-            return
         now = time.monotonic()
-        if now - self._held_since >= self._start_resend_s:
-            if self._held_since:
-                self._stats.count("start_resent")
-            self._held_since = now
-            self._publish(newest)
+        if self._published_seq < 0:
+            while hardware.read(0.0) is not None:
+                pass
+            self._sent_at = now
+            self._publish(hardware.last)
+            return
+        self._take_arrived()
+        if self._command_seq >= self._published_seq:
+            if not self._waiting and hardware.tick():   # a simulator: one period per answer
+                self._take_arrived()
+            if self._waiting:
+                self._publish_waiting()
+        elif now - self._sent_at >= self._start_resend_s:
+            self._stats.count("start_resent")
+            self._sent_at = now
+            self._publish(self._last_published)
 
     # -- simulator inputs -----------------------------------------------------------------------
     def _on_disturbance(self, msg: bytes) -> None:

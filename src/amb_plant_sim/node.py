@@ -58,9 +58,7 @@ NODE_PARAMETERS = (
               "subscriber than the graph's own (a recorder) is matched on every control-path "
               "topic, so that the recording starts at sample 0 (amb run --record sets it)",
               default=False),
-    ParamSpec("start_answers", "integer", "samples", "realtime: samples published one by one, "
-              "each once the previous was answered, before the wall clock paces them (the "
-              "second step of the start-up handshake)", default=20, min=1, max=100000),
+    shared.START_ANSWERS,
     shared.START_RESEND,
     shared.MAX_DISTURBANCE_FRACTION,
     ParamSpec("sensor_noise", "bool", "", "the table config's sensor noise and quantisation "

@@ -41,6 +41,11 @@ RESEND_TIMEOUT = ParamSpec(
     "resend_timeout_s", "double", "s", "lockstep: publish the newest sample again when no "
     "current references answered it for this long (wall clock)", default=0.2, min=0.01,
     max=10.0)
+START_ANSWERS = ParamSpec(
+    "start_answers", "integer", "samples", "realtime: samples published one by one, each once "
+    "the previous was answered, before the wall clock paces them (the second step of the "
+    "start-up handshake; a board on its own clock: its samples in order, until what it sent "
+    "meanwhile is caught up)", default=20, min=1, max=100000)
 START_RESEND = ParamSpec(
     "start_resend_s", "double", "s", "realtime start-up: the held sample is sent again after "
     "this long without its answer (keep it below the controller's position_silence_s, whose "

@@ -54,9 +54,9 @@ FORCE_LAWS = ("nonlinear", "linear")
 #: (cached).
 EVENT_UNITS = 1024
 _NOISE_BLOCK = 4096
-_CACHE_LIMIT = 512
+_CACHE_LIMIT = 512                        # (contact set, block length) entries, 37 kB each
 _LEVELS = EVENT_UNITS.bit_length()        # the 11 block lengths T_S / 1024 .. T_S
-_EXP_CACHE_LIMIT = 64                     # contact sets (11 exponentials of 46 x 46 each)
+_EXP_CACHE_LIMIT = 128                    # contact sets (11 exponentials of 46 x 46 each)
 # cubic Hermite basis (h00, h10, h01, h11) and its derivative at s = 1/8 .. 7/8 (columns
 # broadcast over the 20 contact rows); the end point s = 1 is appended as the exact end state.
 _S = (np.arange(1, 8) / 8.0)[:, None]
@@ -775,6 +775,12 @@ class Plant:
         return xs.copy()
 
     # -- integration ----------------------------------------------------------------------------
+    def hold(self) -> None:
+        """One period with the rotor held as it is (nothing integrated, the commands queue
+        untouched): the sample index advances, so the next `sample` reads new sensor noise (a
+        board emulator's table held until its first reference)."""
+        self.k += 1
+
     def step(self, i_ref, f_disturbance_q=None) -> None:
         """Advance exactly one sample period T_S.
 

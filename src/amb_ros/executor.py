@@ -313,8 +313,10 @@ class ControlLoop:
         """Call ``callback(deadline_monotonic_s)`` every ``period_s`` of wall time (pacing).
 
         The callback gets its deadline so it can tell how late it runs; a deadline missed by
-        more than a period is skipped (the callback sees the next one), never bunched.  The
-        calling thread (the one that spins) gets precise timeouts (:func:`precise_timeouts`).
+        more than a period is skipped (the callback sees the next one), never bunched.  It may
+        return a shift (s, within half a period) of its next deadline, to follow a clock that is
+        not this host's (an I/O board's samples); None keeps the period.  The calling thread
+        (the one that spins) gets precise timeouts (:func:`precise_timeouts`).
         """
         self._periodic = (period_s, callback)
         precise_timeouts()
@@ -538,7 +540,9 @@ class ControlLoop:
         period, tick = self._periodic
         if now - next_tick > period:  # missed whole periods: skip, do not bunch
             next_tick += period * int((now - next_tick) / period)
-        tick(next_tick)
+        shift = tick(next_tick)
+        if shift is not None:
+            next_tick += min(max(shift, -0.5 * period), 0.5 * period)
         return now, next_tick + period, True
 
     def _fast_groups(self) -> set[FastPathGroup]:
