@@ -67,7 +67,10 @@ def test_recorder_on_the_running_graph_and_plot(graph, tmp_path):
     rec = read_recording(path)
     truth = rec.samples("plant_sim/truth")
     state = rec.samples("controller/state")
-    assert truth.seq.size >= 600 and np.all(np.diff(truth.seq) == 1)  # every sample
+    # every sample, in order; one may come twice (lockstep's plant publishes a sample again
+    # when no answer came within resend_timeout_s: seen once, at the recording's first sample,
+    # with two CPU hogs)
+    assert truth.seq.size >= 600 and np.all(np.isin(np.diff(truth.seq), (0, 1)))
     assert not missed
     assert state.seq.size >= 60  # state_decimation 10
     assert len(rec[rec.find("actuators/current_ref")]) >= 600

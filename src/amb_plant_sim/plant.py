@@ -778,7 +778,7 @@ class Plant:
     def hold(self) -> None:
         """One period with the rotor held as it is (nothing integrated, the commands queue
         untouched): the sample index advances, so the next `sample` reads new sensor noise (a
-        board emulator's table held until its first reference)."""
+        board emulator's table held until the host answers in time)."""
         self.k += 1
 
     def step(self, i_ref, f_disturbance_q=None) -> None:
