@@ -143,9 +143,7 @@ class HardwareNode(params.RefusalsLogged, TableTopics, LifecycleNode):
         # realtime: the start-up handshake (`_start_up`) runs; the samples waiting, in order
         self._starting = False
         self._start_answered = 0
-        self._sent_at = 0.0
         self._waiting: collections.deque[Reading] = collections.deque()
-        self._published_seq = -1
         self._last_published: Reading | None = None
         self._start_answers = int(values["start_answers"])
         self._publishers: list = []
@@ -239,9 +237,8 @@ class HardwareNode(params.RefusalsLogged, TableTopics, LifecycleNode):
         # the first answer is awaited by autostart's handshake; an operator's activation is theirs
         self._starting = not self.lockstep and self._values["autostart"]
         self._start_answered = 0
-        self._sent_at = 0.0
         self._waiting.clear()
-        self._published_seq = -1
+        self._last_published = None
         self.get_logger().info("active: amplifiers enabled")
         if self.lockstep:
             self._publish(self.hardware.last)
@@ -296,9 +293,13 @@ class HardwareNode(params.RefusalsLogged, TableTopics, LifecycleNode):
         # residual cannot tell from a fault without the seq the board applied (not in Reading)
         self._publish_table_sample(reading.gaps_m, reading.seq, reading.t_sample_s, self.plant,
                                    reading.currents_a if self.lockstep else None)
-        self._published_seq = reading.seq
         self._last_published = reading
         self._last_progress = time.monotonic()
+
+    @property
+    def _published_seq(self) -> int:
+        """The newest published sample's seq (realtime), -1 before the first."""
+        return -1 if self._last_published is None else self._last_published.seq
 
     def _on_current_ref(self, msg: bytes, info: dict) -> None:
         sample = self._current_ref_sample(msg, info)
@@ -415,7 +416,6 @@ class HardwareNode(params.RefusalsLogged, TableTopics, LifecycleNode):
                                        "runs")
         elif self._command_seq >= 0 and self._command_seq < reading.seq - 1:
             self._stats.count("command_missing")
-        self._sent_at = time.monotonic()
         self._publish(reading)
 
     def _start_up(self) -> None:
@@ -426,11 +426,9 @@ class HardwareNode(params.RefusalsLogged, TableTopics, LifecycleNode):
         until `start_answers` were answered and none waits; an unanswered one again every
         `start_resend_s`."""
         hardware = self.hardware
-        now = time.monotonic()
-        if self._published_seq < 0:
+        if self._last_published is None:
             while hardware.read(0.0) is not None:
                 pass
-            self._sent_at = now
             self._publish(hardware.last)
             return
         self._take_arrived()
@@ -439,9 +437,8 @@ class HardwareNode(params.RefusalsLogged, TableTopics, LifecycleNode):
                 self._take_arrived()
             if self._waiting:
                 self._publish_waiting()
-        elif now - self._sent_at >= self._start_resend_s:
+        elif time.monotonic() - self._last_progress >= self._start_resend_s:
             self._stats.count("start_resent")
-            self._sent_at = now
             self._publish(self._last_published)
 
     # -- simulator inputs -----------------------------------------------------------------------

@@ -442,7 +442,8 @@ class Plant:
 
     def _build_try_block(self) -> None:
         """The buffers of `_try` in C (nonlinear force law, kernel loaded), shared by every
-        block's bound call; ``_try_fields`` None otherwise."""
+        block's bound call (K and the gap limits by the contact-free step's too);
+        ``_try_fields`` None otherwise."""
         self._try_fields = None
         if self._kernel is None or not self._nonlinear:
             return
@@ -505,12 +506,12 @@ class Plant:
         self._no_contact_bytes = self._below.tobytes()
         self._f_held = False
         self._kernel_free = None
-        if self._kernel is not None and self._nonlinear:
-            kt, pt, qt = (amb_kernel.column_major(m) for m in (self._K, self._p_free, q))
-            gap_limit = np.ascontiguousarray(self._gap_limit, dtype=float)
+        if self._try_fields is not None:      # the kernel, the nonlinear force law
+            pt, qt = (amb_kernel.column_major(m) for m in (self._p_free, q))
             self._kernel_free = self._kernel.bind(
-                "amb_plant_free_step", kt=kt, pt=pt, qt=qt, u=u, v=self._v,
-                x_next=self._x_next, gap_limit=gap_limit, n=n, nz=nz, size=size)
+                "amb_plant_free_step", kt=self._try_fields["kt"], pt=pt, qt=qt, u=u,
+                v=self._v, x_next=self._x_next, gap_limit=self._try_fields["gap_limit"], n=n,
+                nz=nz, size=size)
 
     def _continuous(self, contact: np.ndarray):
         """Linear part: ``xdot = Ac x + B_i i_applied + S_F F`` with the generalised force
