@@ -4,6 +4,7 @@ current clamp.  No test depends on wall-clock timing: waits are bounded, arrival
 
 import socket
 import struct
+import time
 import zlib
 from pathlib import Path
 
@@ -314,6 +315,31 @@ def test_free_running_board_acts_on_a_reference_from_the_next_sample_instant(fre
         reference.step(current)
         assert_array_equal(board.plant.sample(), reference.sample())
     assert_array_equal(board.plant.x, reference.x)
+
+
+def test_a_free_running_board_times_a_reference_by_its_arrival_not_by_its_read(free_running):
+    """The free-running board reads its socket at its sample instants only (a wake-up on each
+    reference put it on the host's core); the round trip is still sample sent -> reference
+    arrived, by the kernel's receive time: not later than the host's send returned."""
+    board = free_running
+    host = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    try:
+        host.bind((LOOPBACK, 0))
+        board.peer = host.getsockname()
+        board.send_sample()
+        seq = frames.decode(host.recv(2 * frames.FRAME_SIZE)).seq
+        host.sendto(frames.encode(frames.KIND_COMMAND, seq, seq * T_S, None,
+                                  board.calibration.currents_raw(holding_currents(RTP1)),
+                                  frames.COMMAND_ENABLE), (LOOPBACK, board.port))
+        answered = time.monotonic() - board.sent_at[seq % len(board.sent_at)]
+        time.sleep(0.05)                          # the board reads it later
+        read = time.monotonic() - board.sent_at[seq % len(board.sent_at)]
+        board.poll()
+        assert board.command_seq == seq and len(board.round_trip_s) == 1
+        assert 0.0 < board.round_trip_s[0] <= answered + 1e-4 < read, (board.round_trip_s,
+                                                                          answered, read)
+    finally:
+        host.close()
 
 
 def test_a_free_running_board_started_landed_has_settled_on_its_bearings():

@@ -159,6 +159,27 @@ def test_parameters_round_trip_through_the_settings():
         assert not spec.read_only and spec.description
 
 
+def test_a_deferred_retune_without_orders_is_installed_at_once():
+    """Deferred: a tuning without orders (the spindle stopped, or below MIN_SPINDLE_RPM) has
+    nothing to compute, so it is installed at once (no worker process at the start of every
+    realtime run) and a pending retune it replaces is no longer asked for."""
+    model = load_table(config_path("rtp1"))
+    law = ControllerSettings().validated(model)
+    harmonic = HarmonicFeedforward(model, law, deferred=True)
+    assert harmonic.pending is None
+    harmonic.set_loop(model, law)
+    assert harmonic.pending is None
+    harmonic.set_spindle(600.0, 6)
+    assert harmonic.pending is not None and harmonic.orders.size == 0
+    harmonic.set_spindle(0.0, 6)
+    assert harmonic.pending is None and harmonic.orders.size == 0
+    harmonic.set_spindle(600.0, 6)
+    harmonic.install(plan_tuning(*harmonic.pending))
+    assert harmonic.orders.size > 0
+    harmonic.set_spindle(0.0, 6)          # stopped: off at once, not after a worker's answer
+    assert harmonic.pending is None and harmonic.orders.size == 0
+
+
 def test_a_deferred_retune_waits_for_its_install_and_gives_the_same_tuning():
     """Deferred (a realtime node): a speed change only asks for the retune (`pending`, the
     arguments of `plan_tuning`, picklable for a worker process) and the present tuning stays;

@@ -18,6 +18,7 @@ from graph_harness import Graph
 from std_msgs.msg import Float64MultiArray
 
 from amb_controller.harmonic import HarmonicFeedforward
+from amb_controller.node import LOWEST_NICE
 from amb_controller.supervisor import MachineState
 from amb_loop.machining import MACHINING_CASES
 from amb_msgs_py import DISTURBANCE, POSITION, SPINDLE
@@ -125,7 +126,15 @@ def test_in_realtime_a_retune_is_computed_in_a_worker_and_installed_between_samp
         g.run_until(lambda: side.state is MachineState.READY, 60)
         spindle = g.probe.create_publisher(Float64MultiArray, "controller/spindle", CONTROL_QOS)
         g.run_until(lambda: spindle.get_subscription_count() > 0, 10)
+        before = _children()
+        assert not any("spawn_main" in command for command in before.values()), \
+            "a retune worker before the first retune with orders"
         spindle.publish(SPINDLE.serialize(np.array([600.0, 6.0]), g.k, 0.0, 0.0))
+        g.run_until(lambda: _children().keys() - before.keys(), 10)
+        # at the lowest priority from its start (its imports take a second before the
+        # initializer runs), whatever the niceness of the node's process
+        started = {pid: nice for pid, nice in _niceness(_children().keys() - before.keys())}
+        assert set(started.values()) == {LOWEST_NICE}, started
         g.run_until(lambda: side.harmonic.orders.size > 0, 60)
         kinds = {kind: seq for seq, kind, _ in side.input_log}
         assert kinds["harmonic_tuning"] > kinds["spindle"], kinds
@@ -138,6 +147,24 @@ def test_in_realtime_a_retune_is_computed_in_a_worker_and_installed_between_samp
         g.close()
         with contextlib.suppress(OSError):
             os.setpriority(os.PRIO_PROCESS, 0, niceness)
+
+
+def _children() -> dict[int, str]:
+    """The command lines of this process's living children, by pid."""
+    found = {}
+    for entry in os.listdir("/proc"):
+        if entry.isdigit():
+            with contextlib.suppress(OSError):
+                with open(f"/proc/{entry}/stat") as stat:
+                    state, ppid = stat.read().rsplit(")", 1)[1].split()[:2]
+                if int(ppid) == os.getpid() and state != "Z":
+                    with open(f"/proc/{entry}/cmdline") as cmdline:
+                        found[int(entry)] = cmdline.read().replace("\0", " ")
+    return found
+
+
+def _niceness(pids) -> list[tuple[int, int]]:
+    return [(pid, os.getpriority(os.PRIO_PROCESS, pid)) for pid in pids]
 
 
 _ORPHAN_SCRIPT = """

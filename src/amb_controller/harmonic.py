@@ -269,16 +269,23 @@ class HarmonicTuning:
     ring_samples: int
 
 
-def plan_tuning(model, controller_settings, settings: HarmonicSettings, speed_rpm: float,
-                teeth: int) -> HarmonicTuning:
-    """The expensive part of a retune (the loop at the harmonics and `adaptation_rates`: tens
-    to hundreds of ms), a pure function of its arguments, so that a node can compute it away
-    from the sample path (`HarmonicFeedforward(deferred=True)`)."""
+def tuned_orders(settings: HarmonicSettings, speed_rpm: float, teeth: int) -> np.ndarray:
+    """The orders a tuning at this speed and teeth adapts: `harmonic_orders` up to
+    ``max_frequency_hz``, none below ``MIN_SPINDLE_RPM``."""
     spindle_hz = speed_rpm / 60.0
     orders = harmonic_orders(teeth, settings)
     if spindle_hz < MIN_SPINDLE_RPM / 60.0:
         orders = orders[:0]
-    orders = orders[orders * spindle_hz <= settings.max_frequency_hz]
+    return orders[orders * spindle_hz <= settings.max_frequency_hz]
+
+
+def plan_tuning(model, controller_settings, settings: HarmonicSettings, speed_rpm: float,
+                teeth: int) -> HarmonicTuning:
+    """The expensive part of a retune (the loop at the harmonics and `adaptation_rates`: tens
+    to hundreds of ms; none without orders), a pure function of its arguments, so that a node
+    can compute it away from the sample path (`HarmonicFeedforward(deferred=True)`)."""
+    spindle_hz = speed_rpm / 60.0
+    orders = tuned_orders(settings, speed_rpm, teeth)
     key = (speed_rpm, teeth)
     if not orders.size:
         return HarmonicTuning(key, orders, np.zeros((0, 5, 5), dtype=complex), np.zeros(0), 1)
@@ -423,11 +430,12 @@ class HarmonicFeedforward:
 
     def _retune(self) -> None:
         """A retune for the present speed, teeth, settings and loop: at once, or asked for
-        (`deferred`)."""
+        (`deferred`, unless it has no orders: nothing to compute)."""
         request = (self._model, self._law, self.settings, self.speed_rpm, self.teeth)
-        if self.deferred:
+        if self.deferred and tuned_orders(self.settings, self.speed_rpm, self.teeth).size:
             self.pending = request
-        else:
+        else:                             # and an asked-for one is no longer wanted
+            self.pending = None
             self.install(plan_tuning(*request))
 
     def install(self, tuning: HarmonicTuning) -> None:

@@ -16,6 +16,7 @@ import dataclasses
 import multiprocessing
 import os
 import signal
+import threading
 import time
 from concurrent.futures import ProcessPoolExecutor
 
@@ -581,10 +582,12 @@ class ControllerNode(params.RefusalsLogged, Node):
 
 #: how often a realtime controller looks for a finished retune of the harmonic feed-forward (s)
 _RETUNE_POLL_S = 0.01
+#: the retunes' worker process
+LOWEST_NICE = 19
 
 
 def _lowest_priority(parent_pid: int) -> None:  # in the worker process before its first task
-    os.nice(19)
+    os.setpriority(os.PRIO_PROCESS, 0, LOWEST_NICE)   # absolute: the node may run at -20
     # and it ends with the node's process, however that ends (PR_SET_PDEATHSIG = 1) ...
     with contextlib.suppress(OSError, AttributeError):
         ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGTERM)
@@ -602,14 +605,21 @@ class _Retunes:
     def __init__(self, side: ControllerSide, logger):
         self._side, self._logger = side, logger
         self._pool: ProcessPoolExecutor | None = None
+        self._starter: threading.Thread | None = None
         self._future = None
         self._asked = None
 
     def poll(self) -> None:
+        if self._starter is not None:
+            if self._starter.is_alive():
+                return
+            self._starter = None
         side = self._side
         pending = side.harmonic.pending
-        if self._future is not None:
-            if not self._future.done():
+        if self._asked is not None:
+            if self._future is None or not self._future.done():
+                if self._future is None:       # the start failed (logged by the thread)
+                    self.close()
                 return
             future, asked = self._future, self._asked
             self._future = self._asked = None
@@ -623,14 +633,35 @@ class _Retunes:
                 side.install_harmonic(tuning)
                 return
         if pending is not None:
+            self._asked = pending
             if self._pool is None:
-                self._pool = ProcessPoolExecutor(
-                    1, mp_context=multiprocessing.get_context("spawn"),
-                    initializer=_lowest_priority, initargs=(os.getpid(),))
-            self._future, self._asked = self._pool.submit(plan_tuning, *pending), pending
+                # The worker's interpreter imports for a second before its initializer runs,
+                # and the fork of this process takes milliseconds: both away from the loop, in
+                # a thread at the lowest priority (a Linux niceness is per thread, and a child
+                # inherits its creator's; at the node's -20 that second took a core from it).
+                self._starter = threading.Thread(target=self._start, args=(pending,),
+                                                 name="amb-retunes-start", daemon=True)
+                self._starter.start()
+            else:
+                self._future = self._pool.submit(plan_tuning, *pending)
+
+    def _start(self, pending: tuple) -> None:  # in the starter thread
+        with contextlib.suppress(OSError):
+            os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), LOWEST_NICE)
+        try:
+            self._pool = ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn"),
+                                             initializer=_lowest_priority,
+                                             initargs=(os.getpid(),))
+            self._future = self._pool.submit(plan_tuning, *pending)
+        except Exception as err:  # noqa: BLE001 - logged; asked again on the next poll
+            self._logger.error(f"harmonic retune worker did not start: {err!r}",
+                               throttle_duration_sec=10.0)
 
     def close(self) -> None:
         """Stop the worker process and wait for it (at most the retune it is computing)."""
+        if self._starter is not None:
+            self._starter.join()
+            self._starter = None
         if self._pool is not None:
             self._pool.shutdown(wait=True, cancel_futures=True)
             self._pool = None

@@ -11,7 +11,9 @@ and serves until SIGINT / SIGTERM, then prints one JSON line of timing figures.
   the sample instant after it arrived, as a board's outputs update on its clock (the model's
   one sample of computation delay: the answer to sample k, received before t_k+1, acts over
   [t_k+1, t_k+2]; one received later acts a period later, and the period is counted in
-  ``late_commands``).  A period that starts more than
+  ``late_commands``).  It reads its socket at its sample instants (asleep between them: a
+  wake-up on each reference took the host's core), timing each frame by the kernel's receive
+  time.  A period that starts more than
   T_S / 2 late is flagged (``STATUS_OVERRUN``); whole periods missed (the emulator's process
   stalled, or a period with bearing contacts took longer than T_S) are integrated and each sent
   at once, late, as the board's clock does not wait and a board samples every period.
@@ -38,6 +40,7 @@ import os
 import select
 import signal
 import socket
+import struct
 import subprocess
 import sys
 import time
@@ -65,6 +68,10 @@ SETTLE_S = 0.5
 #: samples in time in a row (its first samples, at its slowest, then act on a held table)
 HOLD_ANSWERS = 200
 _RING = 4096
+#: Linux's SO_TIMESTAMPNS (not in Python's socket module): the kernel's receive time, a timespec
+_SO_TIMESTAMPNS = 35 if sys.platform.startswith("linux") else None
+_TIMESPEC = struct.Struct("@qq")
+_TIMESTAMP_SPACE = socket.CMSG_SPACE(_TIMESPEC.size)
 
 
 class BoardEmulator:
@@ -124,6 +131,8 @@ class BoardEmulator:
         sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         sock.bind((LOOPBACK, port))
         sock.setblocking(False)
+        if _SO_TIMESTAMPNS is not None:
+            sock.setsockopt(socket.SOL_SOCKET, _SO_TIMESTAMPNS, 1)
         self.sock = sock
         self.port = sock.getsockname()[1]
 
@@ -149,15 +158,24 @@ class BoardEmulator:
             pass
 
     def poll(self) -> None:
-        """Handle every frame that has arrived (non-blocking)."""
+        """Handle every frame that has arrived (non-blocking), each with its arrival time (the
+        kernel's receive timestamp where it gives one: the free-running board reads its socket
+        at its sample instants only)."""
+        offset = time.monotonic() - time.time()        # the timestamps are CLOCK_REALTIME
         while True:
             try:
-                data, sender = self.sock.recvfrom(2 * frames.FRAME_SIZE)
+                data, ancillary, _, sender = self.sock.recvmsg(2 * frames.FRAME_SIZE,
+                                                               _TIMESTAMP_SPACE)
             except (BlockingIOError, ConnectionRefusedError):
                 return
-            self.handle(data, sender)
+            arrival = None
+            for level, kind, value in ancillary:
+                if level == socket.SOL_SOCKET and kind == _SO_TIMESTAMPNS:
+                    sec, nsec = _TIMESPEC.unpack(value[:_TIMESPEC.size])
+                    arrival = sec + 1e-9 * nsec + offset
+            self.handle(data, sender, arrival)
 
-    def handle(self, data: bytes, sender) -> None:
+    def handle(self, data: bytes, sender, arrival_s: float | None = None) -> None:
         try:
             frame = frames.decode(data)
         except frames.FrameError:
@@ -178,7 +196,7 @@ class BoardEmulator:
                 self.period()
                 self.send_sample()
         elif frame.kind == frames.KIND_COMMAND:
-            self._command(frame)
+            self._command(frame, arrival_s)
 
     def _enable_bit(self, enable: bool) -> None:
         rising = enable and not self.host_enable
@@ -189,7 +207,7 @@ class BoardEmulator:
         elif not enable:
             self.enabled = False
 
-    def _command(self, frame: frames.Frame) -> None:
+    def _command(self, frame: frames.Frame, arrival_s: float | None = None) -> None:
         if frame.seq <= self.command_seq:
             self.counts["stale_commands"] += 1
             if self.step_mode and frame.seq == self.seq - 1:
@@ -199,9 +217,9 @@ class BoardEmulator:
             self.counts["stale_commands"] += 1
             return
         sent = self.sent_at[frame.seq % _RING]
-        now = time.monotonic()
         if np.isfinite(sent):
-            self.round_trip_s.append(now - sent)
+            self.round_trip_s.append((time.monotonic() if arrival_s is None else arrival_s)
+                                     - sent)
             if not self.step_mode and frame.seq < self.seq:
                 self.counts["late_commands"] += 1   # after the next period began
         self.command_seq = frame.seq
@@ -251,18 +269,20 @@ class BoardEmulator:
                 select.select([self.sock], [], [], 0.05)
                 self.poll()
             return
+        # Free-running: asleep between its sample instants, not waiting on its socket: a
+        # reference that arrives acts from the next instant anyway, and a wake-up on each one
+        # (a sync wake-up: the scheduler puts the board on the sender's core) preempted the
+        # host on 15 % of its writes here, for 160 us on average.
         next_tick = time.monotonic() + self.t_s
         while not stop():
-            now = time.monotonic()
-            wait = next_tick - now - SPIN_LEAD_S
+            wait = next_tick - time.monotonic() - SPIN_LEAD_S
             if wait > 0:
-                if select.select([self.sock], [], [], wait)[0]:
-                    self.poll()
+                time.sleep(wait)
                 continue
-            self.poll()
             while time.monotonic() < next_tick:   # bounded: at most SPIN_LEAD_S
                 pass
             now = time.monotonic()
+            self.poll()
             late = now - next_tick
             self.lateness_s.append(late)
             missed = int(late / self.t_s)
