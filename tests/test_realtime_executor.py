@@ -81,6 +81,32 @@ def test_an_overrunning_loop_still_answers_parameters_and_serves_timers(context)
 
 
 
+def test_a_bounded_turn_starts_one_entity_further_on_so_none_starves(context):
+    """Each timer here outlasts the turn's deadline, so a bounded turn runs one of them: the
+    next turns start further on, and within as many turns as there are timers each has run
+    (a fixed order ran the first one only, turn after turn)."""
+    server, client_node, _ = _nodes(context)
+    fired = []
+
+    def slow(i):
+        fired.append(i)
+        _busy(0.01)
+
+    for i in range(3):
+        server.create_timer(0.001, lambda i=i: slow(i), clock=STEADY)
+    loop = ControlLoop([server, client_node], context, backend="fast")
+    try:
+        loop._build()
+        time.sleep(0.01)                          # every timer is due, and stays due
+        for _ in range(3):
+            loop._service_slow(deadline=time.monotonic() + 0.005)
+        assert len(fired) == 3 and sorted(fired) == [0, 1, 2], fired
+    finally:
+        loop.destroy()
+        server.destroy_node()
+        client_node.destroy_node()
+
+
 def test_the_other_entities_turn_ends_at_its_deadline_and_leaves_the_rest_ready(context):
     """`_service_slow(deadline)`: between two entities, a passed deadline ends the turn; the
     timers not yet run are still ready at the next turn, which runs them (no time measured:

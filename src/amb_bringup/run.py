@@ -124,7 +124,7 @@ class Monitor(Node):
         self.machine_state = "unknown"
         self._seq0 = None
         self.create_subscription(Float64MultiArray, "controller/state", self._on_state,
-                                 MONITOR_QOS)
+                                 MONITOR_QOS, raw=True)   # 200 Hz: unpacked from its bytes
         self.create_subscription(Float64MultiArray, "controller/machine_state",
                                  self._on_machine_state, LATCHED_QOS)
         # the node that owns the table's clock: the plant simulator or the hardware node
@@ -167,9 +167,9 @@ class Monitor(Node):
         v = np.array([s.values[5:10] for s in self.truth])
         return bool(np.abs(v).max() < 1e-4)
 
-    def _on_state(self, msg):
+    def _on_state(self, msg: bytes):
         try:
-            self.state = STATE.unpack(msg)
+            self.state = STATE.unpack_serialized(msg)
         except LayoutError as err:
             self.rejected += 1
             self.last_rejection = str(err)

@@ -74,6 +74,9 @@ PACING_LEAD_S = 60e-6
 SLOW_TAKES = 64
 #: Executor spins (each followed by a poll) in one turn of the other entities at most.
 SLOW_POLLS = 16
+#: A forced turn of the other entities (the control path overran `max_slow_wait_s`) ends its
+#: timers and subscriptions after this many periods, between two of them.
+FORCED_TURN_PERIODS = 2.0
 #: prctl(2) option: the calling thread's timer slack in ns.
 _PR_SET_TIMERSLACK = 29
 #: Backend names of :class:`ControlLoop` (``--executor`` of ``amb run``, ``AMB_EXECUTOR``).
@@ -247,6 +250,15 @@ class PublisherTap:
         return first, later
 
 
+def _rotated(ready: set, turn: int) -> list:
+    """The pointers of `ready`, sorted, starting at the turn-th (modulo their number)."""
+    order = sorted(ready)
+    if len(order) > 1:
+        k = turn % len(order)
+        order = order[k:] + order[:k]
+    return order
+
+
 class ControlLoop:
     """Run nodes with a lean wait set for their control path.
 
@@ -294,6 +306,7 @@ class ControlLoop:
         self.iterations = 0
         self.slow_spins = 0
         self.slow_forced = 0  # turns of the other entities taken from a late control path
+        self._slow_turns = 0
         self.max_slow_wait_s = 0.05
         self.max_passes = 4
         self._frozen = False
@@ -393,14 +406,19 @@ class ControlLoop:
         ready, a timer or subscription the loop does not run itself (a coroutine callback), or
         the executor has a task of its own (a service answer's done callback), one executor
         spin and the next poll, at most `SLOW_POLLS` times. Bounded, so a flood cannot hold the
-        control path up. With a `deadline` (monotonic s: the next period's) the timers and
-        subscriptions end there, between two of them (what is left is still ready at the next
+        control path up. With a `deadline` (monotonic s: the next period's, or a forced turn's
+        `FORCED_TURN_PERIODS` on) the timers and subscriptions end there, between two of them,
+        each turn starting one entity further on (what is left is still ready at the next
         turn); the executor's work does not wait for the next turn: a parameter or service
         request is answered at once whatever the timers cost."""
         direct, direct_timers = self._direct, self._direct_timers
         clock = time.monotonic
+        self._slow_turns += 1
         for _ in range(SLOW_POLLS):
             ready_subs, ready_timers, others = self._waits.others_ready()
+            if deadline is not None:      # bounded: each turn starts one entity further on,
+                ready_subs = _rotated(ready_subs, self._slow_turns)     # so none starves
+                ready_timers = _rotated(ready_timers, self._slow_turns)
             for ptr in ready_timers:
                 timer = direct_timers.get(ptr)
                 if timer is None:
@@ -506,9 +524,16 @@ class ControlLoop:
             if now >= next_slow and (idle or forced):
                 self.slow_forced += forced and not idle
                 next_slow = now + self._slow_period
-                # in the idle time only (a forced turn runs whole: the tick is late anyway)
-                self._service_slow(next_tick - PACING_LEAD_S if self._periodic and idle
-                                   else None)
+                # in the idle time only; a forced turn for at most FORCED_TURN_PERIODS (a
+                # turn run whole, the tick being late anyway, took a status monitor's backlog
+                # of 64 state messages, 4 ms, and made the late loop later still)
+                if not self._periodic:
+                    deadline = None
+                elif idle:
+                    deadline = next_tick - PACING_LEAD_S
+                else:                 # from now: the tick since `now` may have taken long
+                    deadline = time.monotonic() + FORCED_TURN_PERIODS * self._periodic[0]
+                self._service_slow(deadline)
                 if now >= next_check:
                     next_check = now + rebuild_check_period_s
                     # Waitables (QoS events) are not in either set: give them a turn here.
