@@ -42,7 +42,13 @@ from amb_msgs_py import (
     TRUTH,
     LayoutError,
 )
-from amb_ros.common import LATCHED_QOS, MONITOR_QOS, STEADY, stop_on_signals
+from amb_ros.common import (
+    CONTROL_QOS,
+    LATCHED_QOS,
+    MONITOR_QOS,
+    STEADY,
+    stop_on_signals,
+)
 from amb_ros.executor import BACKEND_ENV, BACKENDS, ControlLoop
 
 #: the clock owner's diagnostics counters the status line reads (realtime: all but the first)
@@ -123,8 +129,10 @@ class Monitor(Node):
         self.state = None
         self.machine_state = "unknown"
         self._seq0 = None
+        # 200 Hz, taken from its bytes in the loop's turns of the other entities, shallow: a
+        # status line shows the newest state (a deep queue fell seconds behind a busy loop)
         self.create_subscription(Float64MultiArray, "controller/state", self._on_state,
-                                 MONITOR_QOS, raw=True)   # 200 Hz: unpacked from its bytes
+                                 CONTROL_QOS, raw=True)
         self.create_subscription(Float64MultiArray, "controller/machine_state",
                                  self._on_machine_state, LATCHED_QOS)
         # the node that owns the table's clock: the plant simulator or the hardware node
