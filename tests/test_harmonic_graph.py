@@ -155,8 +155,7 @@ def _children() -> dict[int, str]:
     for entry in os.listdir("/proc"):
         if entry.isdigit():
             with contextlib.suppress(OSError):
-                with open(f"/proc/{entry}/stat") as stat:
-                    state, ppid = stat.read().rsplit(")", 1)[1].split()[:2]
+                state, ppid = _stat(int(entry))[:2]
                 if int(ppid) == os.getpid() and state != "Z":
                     with open(f"/proc/{entry}/cmdline") as cmdline:
                         found[int(entry)] = cmdline.read().replace("\0", " ")
@@ -201,9 +200,14 @@ def test_the_retune_worker_ends_when_its_node_process_dies_while_it_starts(tmp_p
             os.kill(worker, signal.SIGKILL)
 
 
+def _stat(pid: int) -> list[str]:
+    """The fields of /proc/PID/stat after the command name: state, ppid, ..."""
+    with open(f"/proc/{pid}/stat") as stat:
+        return stat.read().rsplit(")", 1)[1].split()
+
+
 def _alive(pid: int) -> bool:
     try:
-        with open(f"/proc/{pid}/stat") as stat:
-            return stat.read().split(")")[-1].split()[0] != "Z"
+        return _stat(pid)[0] != "Z"
     except FileNotFoundError:
         return False
