@@ -77,3 +77,25 @@ def test_landing_currents_after_a_coil_failure_leave_the_pair_out(heaviest, seed
     speeds = [float(text.split(" at ")[1].split()[0]) * 1e-3 for text in touches]
     assert speeds and max(speeds) < landing.touchdown_bound_m_s(), touches
     assert not any(" upper " in text for text in touches), touches
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_late_references_are_no_coil_fault_where_the_table_says_which_acted(seed):
+    """Realtime: 30 % of the references (random) come after the table's next period began, and
+    the table holds the one before a period longer. Told which reference drove the coils over
+    each period (a board's `ref_seq`, `ClosedLoop.report_applied`), the residual finds no pair
+    failed and the table still levitates after 1 s (the vibration then keeps it from ready);
+    assuming the nominal delay, it finds a healthy pair
+    failed: why the board reports it (without, the graph widens the residual in realtime,
+    `coil_fault_realtime_spread_samples`)."""
+    model = load_table(config_path("rtp1"))
+    for report, found in ((True, False), (False, True)):
+        loop = ClosedLoop(model, plant_options=PlantOptions(seed=seed),
+                          initial_state="levitating")
+        late = np.random.default_rng(seed).random(round(1.0 / model.sample_time_s) + 1) < 0.3
+        loop.late_reference = late.__getitem__
+        loop.report_applied = report
+        loop.run(1.0)
+        assert bool(loop.side.failed_pairs) == found, (report, loop.events)
+        if report:
+            assert loop.state in (MachineState.LEVITATING, MachineState.READY), loop.events

@@ -23,7 +23,7 @@ from amb_bringup.run import RunOptions, node_overrides
 from amb_controller.node import ControllerNode
 from amb_hardware.node import HardwareNode
 from amb_hardware.sim import SimulatedBoard
-from amb_msgs_py import GAPS, MACHINE_STATE, MACHINE_STATES, STATE, TRUTH
+from amb_msgs_py import CURRENTS, GAPS, MACHINE_STATE, MACHINE_STATES, STATE, TRUTH
 from amb_ros.common import CONTROL_QOS, LATCHED_QOS
 from amb_ros.executor import ControlLoop, FastPathGroup
 from amb_sensors.node import SensorsNode
@@ -69,7 +69,7 @@ class AheadBoard(SimulatedBoard):
         self.ahead = 0
 
     def _produce(self):
-        self._step(self._current)
+        super().tick()                        # one period of the simulated board's clock
         sample = super().read_raw()
         if sample is not None:
             self._ready.append(sample)
@@ -251,7 +251,10 @@ def test_graph_levitates_the_board_emulator_over_udp_in_lockstep(rtp1_config):
 def test_realtime_node_ticks_the_simulator_and_its_watchdog_lands_a_silent_graph(rtp1_config):
     """Realtime with the simulator: each tick of the host's clock is one period and one
     published sample; with nobody answering, the hardware layer's watchdog (below ROS, counted
-    in samples) drives the landing currents, then disables the amplifiers.  The test calls the
+    in samples) drives the landing currents, then disables the amplifiers.  The measured
+    currents go out with the seq of the reference that drove the coils, as the board says
+    (`ref_seq`): none (-1) before a write, the watchdog's landing currents (written as the answer
+    to the sample it tripped at) from the next period on, none once disabled.  The test calls the
     ticks itself: no wall-clock pacing."""
     context = rclpy.Context()
     rclpy.init(context=context, domain_id=int(os.environ["ROS_DOMAIN_ID"]),
@@ -264,6 +267,9 @@ def test_realtime_node_ticks_the_simulator_and_its_watchdog_lands_a_silent_graph
     gaps = Recording()
     probe.create_subscription(Float64MultiArray, "plant_sim/gaps",
                               lambda m: gaps.seq.append(GAPS.unpack(m).seq), CONTROL_QOS)
+    applied = {}
+    probe.create_subscription(Float64MultiArray, "plant_sim/currents", lambda m: applied.update(
+        {CURRENTS.unpack(m).seq: int(CURRENTS.unpack(m).values[-1])}), CONTROL_QOS)
     loop = ControlLoop([node, probe], context)
     try:
         node.trigger_configure()
@@ -289,6 +295,8 @@ def test_realtime_node_ticks_the_simulator_and_its_watchdog_lands_a_silent_graph
         assert node.plant.k == 40, "one period per tick"
         assert gaps.seq == list(range(1, 41))
         assert node.hardware.fault_report().watchdog_trips == 1
+        tripped, off = states.index("landing") + 1, states.index("off") + 1
+        assert applied == {k: tripped if tripped < k <= off else -1 for k in range(1, 41)}
     finally:
         loop.destroy()
         node.destroy_node()

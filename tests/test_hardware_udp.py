@@ -34,15 +34,19 @@ def _frame(seq, kind=frames.KIND_SAMPLE, status=0):
 
 # -- codec --------------------------------------------------------------------------------------
 def test_frame_layout_is_fixed_and_little_endian():
-    data = frames.encode(frames.KIND_SAMPLE, 2**40 + 7, 123.25, GAPS, CURRENTS, 0b101)
-    assert len(data) == frames.FRAME_SIZE == 160
+    data = frames.encode(frames.KIND_SAMPLE, 2**40 + 7, 123.25, GAPS, CURRENTS, 0b101,
+                         2**40 + 5)
+    assert len(data) == frames.FRAME_SIZE == 168
     assert data[:4] == b"AMBF"
-    assert struct.unpack_from("<HHQd", data, 4) == (1, 1, 2**40 + 7, 123.25)
+    assert struct.unpack_from("<HHQd", data, 4) == (2, 1, 2**40 + 7, 123.25)
     assert_array_equal(struct.unpack_from("<6d", data, 24), GAPS)
     assert_array_equal(struct.unpack_from("<10d", data, 72), CURRENTS)
-    assert struct.unpack_from("<II", data, 152) == (0b101, zlib.crc32(data[:156]))
+    assert struct.unpack_from("<qII", data, 152) == (2**40 + 5, 0b101, zlib.crc32(data[:164]))
     frame = frames.decode(data)
-    assert (frame.kind, frame.seq, frame.t_sample_s, frame.status) == (1, 2**40 + 7, 123.25, 5)
+    assert (frame.kind, frame.seq, frame.t_sample_s, frame.status, frame.ref_seq) == (
+        1, 2**40 + 7, 123.25, 5, 2**40 + 5)
+    assert frames.decode(frames.encode(frames.KIND_SAMPLE, 1, T_S, GAPS, CURRENTS, 0, -2)
+                         ).ref_seq == -2
     assert_array_equal(frame.gaps, GAPS)
     assert_array_equal(frame.currents, CURRENTS)
 
@@ -57,17 +61,17 @@ def test_every_single_byte_corruption_is_refused():
 
 
 def _resealed(body: bytes) -> bytes:
-    return body[:156] + struct.pack("<I", zlib.crc32(body[:156]))
+    return body[:164] + struct.pack("<I", zlib.crc32(body[:164]))
 
 
 @pytest.mark.parametrize("edit, reason", [
     (lambda d: d[:-1], "size"),
     (lambda d: d + b"\0", "size"),
     (lambda d: _resealed(b"XMBF" + d[4:]), "magic"),
-    (lambda d: _resealed(d[:4] + struct.pack("<H", 2) + d[6:]), "version"),
+    (lambda d: _resealed(d[:4] + struct.pack("<H", 1) + d[6:]), "version"),
     (lambda d: _resealed(d[:6] + struct.pack("<H", 9) + d[8:]), "kind"),
     (lambda d: _resealed(d[:24] + struct.pack("<d", float("nan")) + d[32:]), "nonfinite"),
-    (lambda d: d[:156] + struct.pack("<I", zlib.crc32(d[:156]) ^ 1), "checksum"),
+    (lambda d: d[:164] + struct.pack("<I", zlib.crc32(d[:164]) ^ 1), "checksum"),
 ])
 def test_refusals_name_their_reason(edit, reason):
     with pytest.raises(frames.FrameError) as err:
@@ -315,6 +319,47 @@ def test_free_running_board_acts_on_a_reference_from_the_next_sample_instant(fre
         reference.step(current)
         assert_array_equal(board.plant.sample(), reference.sample())
     assert_array_equal(board.plant.x, reference.x)
+
+
+def test_a_free_running_board_says_which_reference_drove_each_period(free_running):
+    """Each sample carries the seq of the command whose references drove the coils over the
+    period before it (`ref_seq`), checked against what the plant integrated with: the answer
+    to k - 2 at sample k while the answers come in time, the older one again after an answer
+    that came late, -2 while held and while the board's watchdog drives its landing currents,
+    -1 once it has disabled the amplifiers."""
+    board = free_running
+    held = holding_currents(RTP1)
+    sent = {}
+    for _ in range(3):                        # held: no reference yet
+        board.period()
+        assert board.applied_seq == -2
+    rng = np.random.default_rng(3)
+    reports = []
+    for k in range(emulator.HOLD_ANSWERS + 60):
+        late = k > emulator.HOLD_ANSWERS and k % 4 == 0
+        seq = board.seq
+        sent[seq] = held + rng.normal(0.0, 0.3, 10)
+        if not late:
+            _command(board, seq, sent[seq])
+        board.period()
+        if late:                              # after the board's next period began
+            _command(board, seq, sent[seq])
+        reports.append((board.seq, board.applied_seq))
+        if board.applied_seq >= 0:
+            assert_allclose(board.plant.i_applied, sent[board.applied_seq], atol=1e-12)
+        else:
+            assert board.frozen or k <= emulator.HOLD_ANSWERS + 1
+    tail = reports[emulator.HOLD_ANSWERS + 2:]
+    assert sum(r == k - 2 for k, r in tail) > 30 and sum(r == k - 3 for k, r in tail) > 10
+    assert all(r in (k - 2, k - 3) for k, r in tail)
+    states = []
+    for _ in range(board.watchdog_samples + board.landing_samples + 4):   # the host is gone
+        board.period()
+        states.append((board.watchdog, board.applied_seq))
+        if board.watchdog == "landing" and board.applied_seq == -2:
+            assert_allclose(board.plant.i_applied, board.landing_a, atol=1e-12)
+    assert ("landing", -2) in states and states[-1] == ("off", -1)
+    assert_array_equal(board.plant.i_applied, np.zeros(10))
 
 
 def test_a_free_running_board_times_a_reference_by_its_arrival_not_by_its_read(free_running):

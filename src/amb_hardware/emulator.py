@@ -17,6 +17,9 @@ and serves until SIGINT / SIGTERM, then prints one JSON line of timing figures.
   T_S / 2 late is flagged (``STATUS_OVERRUN``); whole periods missed (the emulator's process
   stalled, or a period with bearing contacts took longer than T_S) are integrated and each sent
   at once, late, as the board's clock does not wait and a board samples every period.
+- Every sample says which command's references drove the coils over the period before it
+  (``ref_seq``: normally the answer to k - 2 at sample k; the older one again after an answer
+  that came late; -2 while held or driving the watchdog's landing currents, -1 disabled).
 - ``--step`` (test mode): no clock; the board integrates one period when the command answering
   its newest sample arrives (the model holds the one sample of computation delay, as the
   simulator does in lockstep), or on a tick frame (a period without a new reference), and then
@@ -33,6 +36,7 @@ and serves until SIGINT / SIGTERM, then prints one JSON line of timing figures.
 from __future__ import annotations
 
 import argparse
+import collections
 import contextlib
 import ctypes
 import json
@@ -98,6 +102,8 @@ class BoardEmulator:
         # the model's computation delay in both modes: the reference answering sample k acts
         # from t_k+1 (module docstring)
         self.plant = Plant(model, PlantOptions(seed=seed))
+        # the seqs of the references in the plant's delay queue, oldest first
+        self._queued = collections.deque([-2] * self.plant.command_delay_samples)
         self.plant.reset(landed=landed)
         if landed and not step_mode:
             # at power-up the rotor has come to rest on its bearings (the magnets' pull takes it
@@ -120,6 +126,7 @@ class BoardEmulator:
         self.landing_periods = 0
         self.seq = 0
         self.command_seq = -1
+        self.applied_seq = -1             # the command that drove the coils over the last period
         self.peer = None
         self.pending_status = 0
         self.counts = {"periods": 0, "overruns": 0, "missed_periods": 0, "command_missing": 0,
@@ -148,7 +155,7 @@ class BoardEmulator:
         status |= frames.STATUS_STEP_MODE if self.step_mode else 0
         data = frames.encode(frames.KIND_SAMPLE, self.seq, self.seq * self.t_s,
                              cal.gaps_raw(plant.sample()), cal.currents_raw(plant.coil_current),
-                             status)
+                             status, self.applied_seq)
         self.pending_status = 0
         self.sent_at[self.seq % _RING] = time.monotonic()
         try:
@@ -253,13 +260,18 @@ class BoardEmulator:
                     self.watchdog, self.enabled = "off", False
             self.since_command += 1
         if self.watchdog == "landing" and self.enabled:
-            current = self.landing_a
+            current, seq = self.landing_a, -2
+        elif self.enabled:
+            current, seq = self.current_a, self.command_seq
         else:
-            current = self.current_a if self.enabled else np.zeros(10)
+            current, seq = np.zeros(10), -1
         if self.frozen:
             self.plant.hold()
+            self.applied_seq = -2
         else:
             self.plant.step(current)
+            self._queued.append(seq)
+            self.applied_seq = self._queued.popleft()
         self.seq += 1
 
     def run(self, stop: Callable[[], bool]) -> None:

@@ -1,10 +1,10 @@
 """Fixed-size binary frames of the example I/O-board transport (UDP), both directions.
 
-One layout of 160 bytes, little endian, for every frame::
+One layout of 168 bytes, little endian, for every frame::
 
     offset size  field
          0    4  magic          b"AMBF"
-         4    2  version        1 (uint16)
+         4    2  version        2 (uint16)
          6    2  kind           1 sample (board -> host); 2 command, 3 hello (where to send,
                                 and in test mode: send the newest sample again), 4 tick (test
                                 mode: one period without a new reference), 5 enable (host -> board)
@@ -13,8 +13,12 @@ One layout of 160 bytes, little endian, for every frame::
         24   48  gaps           6 float64: S1..S6 in board units (zero in host frames)
         72   80  currents       10 float64: measured coil currents (sample) or references (command),
                                 board units
-       152    4  status         uint32: STATUS_* bits (sample), COMMAND_ENABLE (host frames)
-       156    4  crc32          uint32: zlib.crc32 of bytes 0..155
+       152    8  ref_seq        int64 (sample): the seq of the command whose references drove the
+                                coils over the period that ended at this sample; -1 none (the
+                                amplifiers off or no command yet), -2 not a host reference (the
+                                board's watchdog landing currents, a held start); host frames -1
+       160    4  status         uint32: STATUS_* bits (sample), COMMAND_ENABLE (host frames)
+       164    4  crc32          uint32: zlib.crc32 of bytes 0..163
 
 ``decode`` refuses a frame of the wrong size, magic, version or kind, with a checksum that does
 not match, or with values that are not finite (:class:`FrameError`, ``reason`` says which); the
@@ -31,7 +35,7 @@ from typing import NamedTuple
 import numpy as np
 
 MAGIC = b"AMBF"
-VERSION = 1
+VERSION = 2
 KIND_SAMPLE, KIND_COMMAND, KIND_HELLO, KIND_TICK, KIND_ENABLE = 1, 2, 3, 4, 5
 KINDS = {KIND_SAMPLE: "sample", KIND_COMMAND: "command", KIND_HELLO: "hello", KIND_TICK: "tick",
          KIND_ENABLE: "enable"}
@@ -51,10 +55,10 @@ STATUS_NAMES = {STATUS_ENABLED: "enabled", STATUS_WATCHDOG_LANDING: "watchdog_la
 # Command bits (host -> board).
 COMMAND_ENABLE = 1 << 0            # amplifiers enabled (a rising edge re-arms a tripped watchdog)
 
-_BODY = struct.Struct("<4sHHQd6d10dI")
+_BODY = struct.Struct("<4sHHQd6d10dqI")
 _CRC = struct.Struct("<I")
 FRAME_SIZE = _BODY.size + _CRC.size
-assert FRAME_SIZE == 160
+assert FRAME_SIZE == 168
 
 
 class FrameError(ValueError):
@@ -75,6 +79,7 @@ class Frame(NamedTuple):
     gaps: np.ndarray
     currents: np.ndarray
     status: int
+    ref_seq: int = -1
 
 
 _ZERO_GAPS = (0.0,) * 6
@@ -82,14 +87,15 @@ _ZERO_CURRENTS = (0.0,) * 10
 
 
 def encode(kind: int, seq: int, t_sample_s: float, gaps=None, currents=None,
-           status: int = 0) -> bytes:
-    """The 160 bytes of one frame (gaps (6,), currents (10,) in board units; None: zeros)."""
+           status: int = 0, ref_seq: int = -1) -> bytes:
+    """The 168 bytes of one frame (gaps (6,), currents (10,) in board units; None: zeros)."""
     gaps = _ZERO_GAPS if gaps is None else tuple(float(g) for g in gaps)
     currents = _ZERO_CURRENTS if currents is None else tuple(float(i) for i in currents)
     if len(gaps) != 6 or len(currents) != 10:
         raise ValueError(f"frames.encode: expected 6 gaps and 10 currents, got {len(gaps)} and "
                          f"{len(currents)}")
-    body = _BODY.pack(MAGIC, VERSION, kind, seq, t_sample_s, *gaps, *currents, status)
+    body = _BODY.pack(MAGIC, VERSION, kind, seq, t_sample_s, *gaps, *currents, ref_seq,
+                       status)
     return body + _CRC.pack(zlib.crc32(body))
 
 
@@ -111,7 +117,8 @@ def decode(data: bytes) -> Frame:
     values = fields[5:21]
     if not math.isfinite(t_sample + sum(values)):
         raise FrameError("nonfinite", f"frame {seq}: NaN or Inf among the values")
-    return Frame(kind, seq, t_sample, np.array(values[:6]), np.array(values[6:]), fields[21])
+    return Frame(kind, seq, t_sample, np.array(values[:6]), np.array(values[6:]), fields[22],
+                 fields[21])
 
 
 def status_names(status: int) -> list[str]:

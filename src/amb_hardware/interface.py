@@ -190,6 +190,10 @@ class RawSample(NamedTuple):
         Measured coil currents, if the board has them.
     status : int
         The board's status bits (``amb_hardware.frames`` for the example transport; 0 if none).
+    ref_seq : int
+        The seq of the written references that drove the coils over the period that ended at
+        this sample (the board says which it applied); -1 none (amplifiers off, nothing written
+        yet), -2 not known (a board that does not say, or currents that were not the host's).
     """
 
     seq: int
@@ -197,16 +201,19 @@ class RawSample(NamedTuple):
     gaps: np.ndarray
     currents: np.ndarray | None
     status: int = 0
+    ref_seq: int = -2
 
 
 class Reading(NamedTuple):
-    """One sample in SI units: gap signals S1..S6 (m), measured coil currents (A) or None."""
+    """One sample in SI units: gap signals S1..S6 (m), measured coil currents (A) or None, and
+    `RawSample.ref_seq`."""
 
     seq: int
     t_sample_s: float
     gaps_m: np.ndarray
     currents_a: np.ndarray | None
     status: int
+    ref_seq: int = -2
 
 
 @dataclass
@@ -362,7 +369,8 @@ class Hardware:
             return None
         cal = self.calibration
         currents = None if raw.currents is None else cal.currents_a(raw.currents)
-        reading = Reading(raw.seq, raw.t_sample_s, cal.gaps_m(raw.gaps), currents, raw.status)
+        reading = Reading(raw.seq, raw.t_sample_s, cal.gaps_m(raw.gaps), currents, raw.status,
+                          raw.ref_seq)
         self.last = reading
         self._report.board_status = raw.status
         if self._enabled:

@@ -142,7 +142,7 @@ class UdpBoard(Driver):
         self._last_seq = frame.seq
         if frame.status & frames.STATUS_STEP_MODE:   # no board clock to be late against
             return RawSample(frame.seq, frame.t_sample_s, frame.gaps, frame.currents,
-                             frame.status)
+                             frame.status, frame.ref_seq)
         offset = arrival_s - frame.seq * self._t_s
         if self._offset is None or offset < self._offset + DRIFT_PER_FRAME_S:
             self._offset = offset
@@ -150,7 +150,8 @@ class UdpBoard(Driver):
             self._offset += DRIFT_PER_FRAME_S
             if offset - self._offset > self.late_after_s:
                 self.counts["late"] += 1
-        return RawSample(frame.seq, frame.t_sample_s, frame.gaps, frame.currents, frame.status)
+        return RawSample(frame.seq, frame.t_sample_s, frame.gaps, frame.currents, frame.status,
+                         frame.ref_seq)
 
     def _corrupted(self, reason: str) -> None:
         self.counts["corrupted"] += 1

@@ -32,10 +32,18 @@ Hooks: a disturbance force per step; q_inject / f_inject at the controller's inp
 i_ref`, which the actuators' current residual sees as a coil fault; the plant's own sensor and
 coil faults are `PlantOptions.sensor_faults`, `PlantOptions.coil_faults`); inputs of the controller side scheduled at a sample (`schedule`, e.g. a graph's
 `input_log` replayed).
+
+Realtime's late references: with `late_reference(k)` True the answer to sample k came after the
+table's next period began, and the table holds the reference it had a period longer (a board's
+`late_commands`). With `report_applied` the table says which reference drove the coils over
+each period (`ref_seq` of ``plant_sim/currents``, as the plant simulator and the hardware node
+over a board that reports it publish it in realtime), and the actuators' coil-fault residual
+follows it; without, the residual assumes the nominal delay.
 """
 
 from __future__ import annotations
 
+import collections
 import dataclasses
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -252,6 +260,8 @@ class ClosedLoop:
         self.stale_sample = False
         self.sensor_fault: Callable[[int, np.ndarray], np.ndarray] | None = None
         self.coil_fault: Callable[[int, np.ndarray], np.ndarray] | None = None
+        self.late_reference: Callable[[int], bool] | None = None
+        self.report_applied = False
         self.events: list[tuple[float, str]] = []
         self._scheduled: dict[int, list[tuple[str, object]]] = {}
         self._i_ref = np.zeros(self.n_act)
@@ -261,6 +271,12 @@ class ClosedLoop:
         self._rows: list[tuple] = []
         # the sensors' fault detection (`SensorTransform.health`), None for the linear plant
         self._sensor_health = getattr(self.sensors, "health", None)
+        # the reference the table holds and its seq (-2: not an answer), the seqs in the
+        # plant's delay queue, and the one that drove the coils over the last period
+        self._held: tuple[np.ndarray | None, int] = (None, -2)
+        self._queued_seqs = collections.deque([-2] * getattr(self.plant,
+                                                             "command_delay_samples", 0))
+        self._applied_seq = -2
 
     # -- inputs ------------------------------------------------------------------------------------
     @property
@@ -312,7 +328,8 @@ class ClosedLoop:
         f_q = _ZEROS
         self._answered = False
         if self.n_act:   # the amplifiers' measured currents: the coil-fault residual
-            self._check_coil_health(self.actuators.on_currents(k, coil))
+            self._check_coil_health(self.actuators.on_currents(
+                k, coil, self._applied_seq if self.report_applied else None))
         if self.sensor_silent:
             # nothing arrives; the nodes' own sample clocks notice (realtime watchdogs)
             if not self.controller_silent and side.check_silence(k):
@@ -342,6 +359,15 @@ class ClosedLoop:
                     for text in out.output.events:
                         self._note(text)
         i_ref = self._i_ref if self.coil_fault is None else self.coil_fault(k, self._i_ref)
+        if self.n_act:      # what the table holds from t_k+d on, and its seq
+            held = (i_ref, k if self._answered else self._held[1])
+            if (self.late_reference is not None and self._held[0] is not None
+                    and self.late_reference(k)):
+                held = self._held
+            self._held = held
+            i_ref = held[0]
+            self._queued_seqs.append(held[1])
+            self._applied_seq = self._queued_seqs.popleft()
         saturated = self.actuators.saturated
         self._rows.append((k, _STATE_INDEX[side.state], q_true, dq_true, self._q_meas, q_c,
                            side.q_ref, f_q, f_dist, self._i_ref.copy() if self.n_act else coil,
