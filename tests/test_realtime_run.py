@@ -306,3 +306,65 @@ def test_periods_the_pacing_skips_are_counted_as_overruns(rtp1_config, tmp_path)
         assert plant.plant.k == k + 1
     finally:
         g.close()
+
+
+FIFO = 5
+
+
+def _threads(pid: int) -> dict[int, tuple[str, int, int]]:
+    """tid -> (name, scheduling policy, realtime priority) of a process's threads (/proc)."""
+    found = {}
+    for task in os.listdir(f"/proc/{pid}/task"):
+        with contextlib.suppress(OSError):
+            with open(f"/proc/{pid}/task/{task}/stat") as f:
+                text = f.read()
+            name = text[text.index("(") + 1:text.rindex(")")]
+            fields = text[text.rindex(")") + 2:].split()
+            found[int(task)] = (name, int(fields[38]), int(fields[37]))   # policy, rt_priority
+    return found
+
+
+@pytest.mark.skipif(sys.platform != "linux", reason="reads /proc")
+def test_fifo_puts_the_composed_loop_and_the_board_above_the_middleware(rtp1_config, tmp_path):
+    """`amb run --composed --fifo-priority P` with the UDP board: SCHED_FIFO P on the loop's own
+    thread only, the middleware's threads (made with the nodes) under normal scheduling, and
+    the started board emulator at P + 1: a board's clock does not wait for its host. (With
+    every thread at one FIFO priority, one of two quiet runs faulted on a 16 ms gap; with the
+    loop at niceness -20 alone, one CPU hog or one CLI call faulted the levitating table in
+    each run tried.)"""
+    from amb_bringup.run import fifo_allowed
+    why = fifo_allowed(FIFO + 1)
+    if why is not None:
+        pytest.skip(f"SCHED_FIFO not allowed here: {why}")
+    namespace = f"amb_fifo_{os.getpid()}"
+    cmd = [sys.executable, "-m", "amb_bringup.cli", "run", "--config", str(rtp1_config),
+           "--namespace", namespace, "--timing", "realtime", "--composed", "--hardware", "udp",
+           "--fifo-priority", str(FIFO), "--nice", str(NICE), "--duration", "60",
+           "--no-status", "--record-dir", str(tmp_path / "records")]
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    lines: list[tuple[float, str]] = []
+    _timed_lines(proc, lines)
+    out = lambda: "\n".join(line for _, line in lines)
+    try:
+        deadline = time.monotonic() + 60.0
+        while not any("the clock runs" in line for _, line in lines):
+            assert proc.poll() is None and time.monotonic() < deadline, out()
+            time.sleep(0.05)
+        host = _threads(proc.pid)
+        fifo = {name for name, policy, _ in host.values() if policy == os.SCHED_FIFO}
+        assert host[proc.pid][1:] == (os.SCHED_FIFO, FIFO), (host, out())
+        dds = [(name, policy) for name, policy, _ in host.values() if name.startswith("dds.")]
+        assert dds and all(policy == os.SCHED_OTHER for _, policy in dds), (host, out())
+        assert fifo == {host[proc.pid][0]} and sum(
+            policy == os.SCHED_FIFO for _, policy, _ in host.values()) == 1, host
+        with open(f"/proc/{proc.pid}/task/{proc.pid}/children") as f:
+            children = [int(p) for p in f.read().split()]
+        boards = [p for p in children if b"amb_hardware.emulator" in open(
+            f"/proc/{p}/cmdline", "rb").read()]
+        assert len(boards) == 1, children
+        assert _threads(boards[0])[boards[0]][1:] == (os.SCHED_FIFO, FIFO + 1)
+        proc.send_signal(signal.SIGINT)
+        proc.wait(timeout=60)
+        assert proc.returncode == 0, out()
+    finally:
+        _reap([proc])

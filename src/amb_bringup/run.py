@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import collections
 import contextlib
+import dataclasses
 import ctypes
 import os
 import signal
@@ -83,8 +84,9 @@ class RunOptions:
     # None: the plant simulator node; "sim" / "udp": the hardware node (amb_hardware.node) with
     # the simulator or the example UDP board emulator behind the hardware contract
     hardware: str | None = None
-    # realtime: SCHED_FIFO priority (1-99) of the node processes (--composed: of this one); 0:
-    # normal scheduling. A 2 kHz loop on a busy 2-core machine loses samples to other work.
+    # realtime: SCHED_FIFO priority (1-99) of the node processes (--composed: of this one's loop
+    # thread; a started UDP board emulator one above); 0: normal scheduling. A 2 kHz loop on a
+    # busy 2-core machine loses samples to other work.
     fifo_priority: int = 0
     # realtime: niceness (-20..19) of the node processes (--composed: of this one); None: as
     # inherited. -20 lets the loop preempt ordinary work without SCHED_FIFO's throttling.
@@ -113,6 +115,9 @@ def node_overrides(name: str, options: RunOptions) -> dict[str, object]:
             overrides["sensor_noise"] = False
         if options.seed is not None:
             overrides["seed"] = int(options.seed)
+        if options.hardware == "udp" and options.fifo_priority:
+            # the board's clock above the host's loop: a board does not wait for its host
+            overrides["udp.emulator_fifo_priority"] = min(options.fifo_priority + 1, 99)
     if name in ("plant_sim", "controller"):
         overrides["initial_state"] = options.initial_state
     if name == "controller":
@@ -470,13 +475,18 @@ def run(options: RunOptions, extra_nodes=None, until=None) -> int:
             print(f"amb run: niceness {nice} refused ({why}): left as it is",
                   file=sys.stderr, flush=True)
             nice = None
+    options = dataclasses.replace(options, fifo_priority=fifo, nice=nice)
     try:
         if options.composed:
             if nice is not None:
                 os.setpriority(os.PRIO_PROCESS, 0, nice)
-            if fifo:
-                os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(fifo))
             nodes = make_nodes(options, context)
+            if fifo:
+                # this thread only, once the nodes exist: the middleware's threads made with
+                # them stay under normal scheduling (threads at one FIFO priority do not share
+                # a core by time slices), and a started board emulator has its own priority,
+                # one above this one (`node_overrides`)
+                os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(fifo))
         else:
             if options.timing == "realtime" and not options.control_path_process:
                 print(REALTIME_PROCESSES_WARNING, file=sys.stderr, flush=True)
@@ -593,9 +603,11 @@ def add_run_parser(subparsers) -> None:
                         "sim (the simulator behind the hardware contract) or udp (the example "
                         "UDP board emulator, started by the node)")
     p.add_argument("--fifo-priority", type=int, default=0, metavar="P",
-                   help="realtime: run the node processes (with --composed: this one) under "
-                        "SCHED_FIFO at priority P (1-99; needs root or CAP_SYS_NICE, else a "
-                        "warning and normal scheduling); 0 (default): normal scheduling")
+                   help="realtime: run the node processes (with --composed: this process's "
+                        "loop thread, not the middleware's threads) under SCHED_FIFO at "
+                        "priority P (1-99; needs root or CAP_SYS_NICE, else a warning and "
+                        "normal scheduling), and a started UDP board emulator at P + 1; 0 "
+                        "(default): normal scheduling")
     p.add_argument("--nice", type=int, default=None, metavar="N",
                    help="realtime: run the node processes (with --composed: this one) at "
                         "niceness N (-20..19; below 0 needs root or CAP_SYS_NICE, else a warning "
