@@ -387,6 +387,60 @@ def test_a_free_running_board_times_a_reference_by_its_arrival_not_by_its_read(f
         host.close()
 
 
+class _Clock:
+    """A test's own clock for `BoardEmulator.run`: sleeping moves it on, and so does each
+    reading, by 1 us (what the board's spin before its instants waits for)."""
+
+    def __init__(self) -> None:
+        self.now = 0.0
+
+    def __call__(self) -> float:
+        self.now += 1e-6
+        return self.now
+
+    def sleep(self, seconds: float) -> None:
+        self.now += seconds
+
+
+def test_a_free_running_board_stretches_its_clock_over_its_own_computing_only(free_running):
+    """A period the plant model takes longer than T_S to compute (bearing contacts: 1-30 ms
+    here) stretches the board's clock by the excess: the next instant comes when it ends, with
+    nothing integrated late to catch up (a real board computes no plant). A stall of the board's process
+    elsewhere does not: the periods it missed are integrated and sent at once, late. On the
+    test's own clock (`_Clock`): the model's 4 ms and the stall's 4 ms are steps of that clock."""
+    board, clock = free_running, _Clock()
+    starts = []
+    period, hold, poll = board.period, board.plant.hold, board.poll
+
+    def timed_period():
+        starts.append(clock.now)
+        period()
+
+    def slow_hold():                          # the held table's period 10 takes 4 ms
+        if len(starts) == 11:
+            clock.sleep(0.004)
+        hold()
+
+    board.period, board.plant.hold = timed_period, slow_hold
+    board.run(lambda: len(starts) >= 30, clock, clock.sleep)
+    gaps = np.diff(starts)
+    assert gaps[10] == pytest.approx(0.004, abs=5e-5), gaps     # at the end of the slow one
+    assert np.abs(np.delete(gaps, 10) - T_S).max() < 5e-5, gaps
+    assert board.counts["missed_periods"] == 0 and board.counts["stretched_periods"] == 1
+    assert board.counts["stretched_s"] == pytest.approx(0.004 - T_S, abs=5e-5)
+
+    def stalled_poll():                       # the process stalls 4 ms once, not the plant
+        if len(starts) == 40:
+            clock.sleep(0.004)
+        poll()
+
+    board.plant.hold, board.poll = hold, stalled_poll
+    board.run(lambda: len(starts) >= 60, clock, clock.sleep)
+    # the next instant 3.5 ms late: its 7 missed periods and its own at once
+    assert board.counts["missed_periods"] == 7 and board.counts["stretched_periods"] == 1
+    assert np.diff(starts[41:49]).max() < 5e-5
+
+
 def test_a_free_running_board_started_landed_has_settled_on_its_bearings():
     """At power-up the rotor rests: on the lower bearings, and pulled onto the radial ones by
     the magnets (the slide's contact events happen before the clock runs).  The test mode keeps

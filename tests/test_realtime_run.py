@@ -20,6 +20,7 @@ import subprocess
 import sys
 import threading
 import time
+from pathlib import Path
 
 import pytest
 import rclpy
@@ -359,8 +360,8 @@ def test_fifo_puts_the_composed_loop_and_the_board_above_the_middleware(rtp1_con
             policy == os.SCHED_FIFO for _, policy, _ in host.values()) == 1, host
         with open(f"/proc/{proc.pid}/task/{proc.pid}/children") as f:
             children = [int(p) for p in f.read().split()]
-        boards = [p for p in children if b"amb_hardware.emulator" in open(
-            f"/proc/{p}/cmdline", "rb").read()]
+        boards = [p for p in children
+                  if b"amb_hardware.emulator" in Path(f"/proc/{p}/cmdline").read_bytes()]
         assert len(boards) == 1, children
         assert _threads(boards[0])[boards[0]][1:] == (os.SCHED_FIFO, FIFO + 1)
         proc.send_signal(signal.SIGINT)

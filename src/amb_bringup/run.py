@@ -15,8 +15,8 @@ from __future__ import annotations
 
 import collections
 import contextlib
-import dataclasses
 import ctypes
+import dataclasses
 import os
 import signal
 import subprocess

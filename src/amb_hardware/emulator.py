@@ -15,8 +15,10 @@ and serves until SIGINT / SIGTERM, then prints one JSON line of timing figures.
   wake-up on each reference took the host's core), timing each frame by the kernel's receive
   time.  A period that starts more than
   T_S / 2 late is flagged (``STATUS_OVERRUN``); whole periods missed (the emulator's process
-  stalled, or a period with bearing contacts took longer than T_S) are integrated and each sent
-  at once, late, as the board's clock does not wait and a board samples every period.
+  stalled) are integrated and each sent at once, late, as the board's clock does not wait and a
+  board samples every period. A period the plant model itself takes longer than T_S to compute
+  (bearing contacts) stretches the clock by the excess instead: a real board has no plant to
+  compute (``stretched_periods``, ``stretched_s``).
 - Every sample says which command's references drove the coils over the period before it
   (``ref_seq``: normally the answer to k - 2 at sample k; the older one again after an answer
   that came late; -2 while held or driving the watchdog's landing currents, -1 disabled).
@@ -131,8 +133,10 @@ class BoardEmulator:
         self.pending_status = 0
         self.counts = {"periods": 0, "overruns": 0, "missed_periods": 0, "command_missing": 0,
                        "late_commands": 0, "corrupted_commands": 0, "stale_commands": 0,
-                       "clamped": 0, "watchdog_trips": 0, "samples_sent": 0}
+                       "clamped": 0, "watchdog_trips": 0, "samples_sent": 0,
+                       "stretched_periods": 0, "stretched_s": 0.0}
         self.sent_at = np.full(_RING, np.nan)
+        self._clock = time.monotonic      # the free-running clock (`run`)
         self.round_trip_s: list[float] = []
         self.lateness_s: list[float] = []
         sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
@@ -274,8 +278,10 @@ class BoardEmulator:
             self.applied_seq = self._queued.popleft()
         self.seq += 1
 
-    def run(self, stop: Callable[[], bool]) -> None:
-        """Serve until ``stop()``: free-running on the wall clock, or stepping on request."""
+    def run(self, stop: Callable[[], bool], clock: Callable[[], float] = time.monotonic,
+            sleep: Callable[[float], None] = time.sleep) -> None:
+        """Serve until ``stop()``: free-running on `clock` (s; `sleep` waits on it: the wall
+        clock, a test's own), or stepping on request."""
         if self.step_mode:
             while not stop():
                 select.select([self.sock], [], [], 0.05)
@@ -285,15 +291,16 @@ class BoardEmulator:
         # reference that arrives acts from the next instant anyway, and a wake-up on each one
         # (a sync wake-up: the scheduler puts the board on the sender's core) preempted the
         # host on 15 % of its writes here, for 160 us on average.
-        next_tick = time.monotonic() + self.t_s
+        self._clock = clock
+        next_tick = clock() + self.t_s
         while not stop():
-            wait = next_tick - time.monotonic() - SPIN_LEAD_S
+            wait = next_tick - clock() - SPIN_LEAD_S
             if wait > 0:
-                time.sleep(wait)
+                sleep(wait)
                 continue
-            while time.monotonic() < next_tick:   # bounded: at most SPIN_LEAD_S
+            while clock() < next_tick:   # bounded: at most SPIN_LEAD_S
                 pass
-            now = time.monotonic()
+            now = clock()
             self.poll()
             late = now - next_tick
             self.lateness_s.append(late)
@@ -301,13 +308,25 @@ class BoardEmulator:
             if late > 0.5 * self.t_s:
                 self.counts["overruns"] += 1
                 self.pending_status |= frames.STATUS_OVERRUN
-            for _ in range(missed):           # the board's clock does not wait: every
-                self.period()                 # period is sampled and sent, late
-                self.send_sample()
-            self.counts["missed_periods"] += missed
             next_tick += (missed + 1) * self.t_s
-            self.period()
-            self.send_sample()
+            for _ in range(missed + 1):       # the board's clock does not wait: every period
+                next_tick += self._sampled_period()     # is sampled and sent, late
+            self.counts["missed_periods"] += missed
+
+    def _sampled_period(self) -> float:
+        """One period and its sample; the time the plant model took beyond T_S (s), by which
+        the free-running board's clock is stretched: a real board has no plant to compute, so
+        the model's own cost (a period with bearing contacts: 1-30 ms here) must not come to
+        the host as a backlog of late samples (`stretched_periods`, `stretched_s`)."""
+        start = self._clock()
+        self.period()
+        self.send_sample()
+        excess = self._clock() - start - self.t_s
+        if excess <= 0.0:
+            return 0.0
+        self.counts["stretched_periods"] += 1
+        self.counts["stretched_s"] += excess
+        return excess
 
     def summary(self) -> dict:
         """Timing figures: period lateness and command round trip (p50 / p99, us), counters."""
