@@ -289,9 +289,9 @@ class HardwareNode(params.RefusalsLogged, TableTopics, LifecycleNode):
     # -- per sample -----------------------------------------------------------------------------
     def _publish(self, reading: Reading) -> None:
         # the measured currents (the actuators' coil-fault residual) with the seq of the
-        # reference they followed (the controller's observer in realtime): in realtime only
-        # where the board says which (the board's latency and its own watchdog put currents on
-        # the coils that the residual cannot tell from a fault without it)
+        # reference they followed: in realtime only where the board says which (the board's
+        # latency and its own watchdog put currents on the coils that the residual cannot
+        # tell from a fault without it)
         known = self.lockstep or reading.ref_seq >= -1
         self._publish_table_sample(reading.gaps_m, reading.seq, reading.t_sample_s, self.plant,
                                    reading.currents_a if known else None, reading.ref_seq)
