@@ -38,7 +38,6 @@ and serves until SIGINT / SIGTERM, then prints one JSON line of timing figures.
 from __future__ import annotations
 
 import argparse
-import collections
 import contextlib
 import ctypes
 import json
@@ -104,8 +103,6 @@ class BoardEmulator:
         # the model's computation delay in both modes: the reference answering sample k acts
         # from t_k+1 (module docstring)
         self.plant = Plant(model, PlantOptions(seed=seed))
-        # the seqs of the references in the plant's delay queue, oldest first
-        self._queued = collections.deque([-2] * self.plant.command_delay_samples)
         self.plant.reset(landed=landed)
         if landed and not step_mode:
             # at power-up the rotor has come to rest on its bearings (the magnets' pull takes it
@@ -136,7 +133,6 @@ class BoardEmulator:
                        "clamped": 0, "watchdog_trips": 0, "samples_sent": 0,
                        "stretched_periods": 0, "stretched_s": 0.0}
         self.sent_at = np.full(_RING, np.nan)
-        self._clock = time.monotonic      # the free-running clock (`run`)
         self.round_trip_s: list[float] = []
         self.lateness_s: list[float] = []
         sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
@@ -273,9 +269,8 @@ class BoardEmulator:
             self.plant.hold()
             self.applied_seq = -2
         else:
-            self.plant.step(current)
-            self._queued.append(seq)
-            self.applied_seq = self._queued.popleft()
+            self.plant.step(current, ref_seq=seq)
+            self.applied_seq = self.plant.applied_seq
         self.seq += 1
 
     def run(self, stop: Callable[[], bool], clock: Callable[[], float] = time.monotonic,
@@ -291,7 +286,6 @@ class BoardEmulator:
         # reference that arrives acts from the next instant anyway, and a wake-up on each one
         # (a sync wake-up: the scheduler puts the board on the sender's core) preempted the
         # host on 15 % of its writes here, for 160 us on average.
-        self._clock = clock
         next_tick = clock() + self.t_s
         while not stop():
             wait = next_tick - clock() - SPIN_LEAD_S
@@ -310,18 +304,18 @@ class BoardEmulator:
                 self.pending_status |= frames.STATUS_OVERRUN
             next_tick += (missed + 1) * self.t_s
             for _ in range(missed + 1):       # the board's clock does not wait: every period
-                next_tick += self._sampled_period()     # is sampled and sent, late
+                next_tick += self._sampled_period(clock)    # is sampled and sent, late
             self.counts["missed_periods"] += missed
 
-    def _sampled_period(self) -> float:
+    def _sampled_period(self, clock: Callable[[], float]) -> float:
         """One period and its sample; the time the plant model took beyond T_S (s), by which
         the free-running board's clock is stretched: a real board has no plant to compute, so
         the model's own cost (a period with bearing contacts: 1-30 ms here) must not come to
         the host as a backlog of late samples (`stretched_periods`, `stretched_s`)."""
-        start = self._clock()
+        start = clock()
         self.period()
         self.send_sample()
-        excess = self._clock() - start - self.t_s
+        excess = clock() - start - self.t_s
         if excess <= 0.0:
             return 0.0
         self.counts["stretched_periods"] += 1

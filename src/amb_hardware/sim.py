@@ -60,7 +60,6 @@ class SimulatedBoard(Driver):
         self._enabled = False
         self._returned = -1
         self._current_seq = -1        # the seq of `_current` (host clock)
-        self._applied = -1            # the seq that drove the coils over the last period
 
     def read_raw(self, timeout_s: float = 0.0) -> RawSample | None:
         plant = self.plant
@@ -70,13 +69,13 @@ class SimulatedBoard(Driver):
         cal = self._calibration
         return RawSample(plant.k, plant.t, cal.gaps_raw(plant.sample()),
                          cal.currents_raw(plant.coil_current), 1 if self._enabled else 0,
-                         self._applied)
+                         plant.applied_seq)
 
     def write_raw(self, seq: int, currents: np.ndarray) -> None:
         current = self._calibration.currents_a(np.asarray(currents, dtype=float))
         if self.clock == "lockstep":
-            if seq == self.plant.k:   # the plant delays it: the answer of seq - d drives [k, k+1]
-                self._step(current, max(seq - self.plant.command_delay_samples, -1))
+            if seq == self.plant.k:
+                self._step(current, seq)
         else:
             self._current, self._current_seq = current.copy(), int(seq)
 
@@ -96,8 +95,10 @@ class SimulatedBoard(Driver):
 
     def _step(self, current: np.ndarray, seq: int) -> None:
         force = self.disturbance_q if self.disturbance_q.any() else None
-        self.plant.step(current if self._enabled else np.zeros(10), force)
-        self._applied = seq if self._enabled else -1
+        if self._enabled:
+            self.plant.step(current, force, seq)
+        else:
+            self.plant.step(np.zeros(10), force, -1)
 
     def set_model(self, model: TableModel) -> None:
         """A workpiece put on (or taken off) the simulated table."""

@@ -43,7 +43,6 @@ follows it; without, the residual assumes the nominal delay.
 
 from __future__ import annotations
 
-import collections
 import dataclasses
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -152,7 +151,7 @@ class _LinearTable:
             self._measured, self._measured_k = self.linear.measure(), self.k
         return self._measured
 
-    def step(self, f_q, f_dist) -> None:
+    def step(self, f_q, f_dist, ref_seq: int = -2) -> None:   # no coils: no ref_seq
         self.linear.step(f_q, f_dist)
 
     def set_model(self, model) -> None:
@@ -271,12 +270,9 @@ class ClosedLoop:
         self._rows: list[tuple] = []
         # the sensors' fault detection (`SensorTransform.health`), None for the linear plant
         self._sensor_health = getattr(self.sensors, "health", None)
-        # the reference the table holds and its seq (-2: not an answer), the seqs in the
-        # plant's delay queue, and the one that drove the coils over the last period
+        # the reference the table holds and its seq (-2: not an answer), queued with it in the
+        # plant (`Plant.applied_seq`)
         self._held: tuple[np.ndarray | None, int] = (None, -2)
-        self._queued_seqs = collections.deque([-2] * getattr(self.plant,
-                                                             "command_delay_samples", 0))
-        self._applied_seq = -2
 
     # -- inputs ------------------------------------------------------------------------------------
     @property
@@ -329,7 +325,7 @@ class ClosedLoop:
         self._answered = False
         if self.n_act:   # the amplifiers' measured currents: the coil-fault residual
             self._check_coil_health(self.actuators.on_currents(
-                k, coil, self._applied_seq if self.report_applied else None))
+                k, coil, plant.applied_seq if self.report_applied else None))
         if self.sensor_silent:
             # nothing arrives; the nodes' own sample clocks notice (realtime watchdogs)
             if not self.controller_silent and side.check_silence(k):
@@ -366,15 +362,13 @@ class ClosedLoop:
                 held = self._held
             self._held = held
             i_ref = held[0]
-            self._queued_seqs.append(held[1])
-            self._applied_seq = self._queued_seqs.popleft()
         saturated = self.actuators.saturated
         self._rows.append((k, _STATE_INDEX[side.state], q_true, dq_true, self._q_meas, q_c,
                            side.q_ref, f_q, f_dist, self._i_ref.copy() if self.n_act else coil,
                            coil, contact, saturated.tobytes() != bytes(saturated.size)))
         if self.meter is not None:
             self.meter.before()
-        plant.step(i_ref, f_dist)
+        plant.step(i_ref, f_dist, self._held[1])
         if self.meter is not None:
             for touch in self.meter.after(f_dist):
                 if touch.speed_m_s >= 1e-6:     # a resting contact re-closing is not an event

@@ -94,7 +94,6 @@ class PlantSimNode(params.RefusalsLogged, TableTopics, Node):
         self._answered = 0                # realtime start-up: samples answered one by one
         self._held_since = None           # ... when the held sample was last sent
         self._f_dist = np.zeros(5)
-        self._ref_seq = -1                # the current_ref applied over the last period
         # realtime: how late each sample instant came after its deadline (s), the last ones
         self._lateness = np.zeros(_LATENESS_KEPT)
         self._ticks = 0
@@ -146,7 +145,7 @@ class PlantSimNode(params.RefusalsLogged, TableTopics, Node):
             if sample.seq != self._plant.k:
                 self._stats.count("current_ref_stale")
                 return
-            self._advance(sample.values)
+            self._advance(sample.values, sample.seq)
         elif sample.seq > self._command_seq:
             self._current_ref = sample.values.copy()
             self._command_seq = sample.seq
@@ -192,7 +191,7 @@ class PlantSimNode(params.RefusalsLogged, TableTopics, Node):
             self.get_logger().info(f"{self._answered} samples answered one by one: the table's "
                                    "clock starts")
         self._held_since = now
-        self._advance(self._current_ref)  # integrates with the answer, sends the next sample
+        self._advance(self._current_ref, self._command_seq)  # with the answer; the next sample
 
     def tick(self, deadline: float) -> None:
         """One realtime period (called by the ControlLoop's pacing)."""
@@ -204,7 +203,7 @@ class PlantSimNode(params.RefusalsLogged, TableTopics, Node):
         self._ticks += 1
         if self._command_seq < self._plant.k - 1:
             self._stats.count("command_missing")
-        self._advance(self._current_ref)
+        self._advance(self._current_ref, self._command_seq)
 
     def reset_lateness(self) -> None:
         """Forget the sample instants so far (a benchmark's warm-up)."""
@@ -221,14 +220,12 @@ class PlantSimNode(params.RefusalsLogged, TableTopics, Node):
         return {"p50": float(p50), "p99": float(p99), "max": float(window.max()), "n": n}
 
     # -- common ---------------------------------------------------------------------------------
-    def _advance(self, current_ref: np.ndarray) -> None:
+    def _advance(self, current_ref: np.ndarray, seq: int) -> None:
+        """One period with `current_ref`, the answer to sample `seq`: in lockstep it acts d =
+        command delay samples later, in realtime (no delay in the plant) at once; the plant
+        says which acted (`Plant.applied_seq`, in plant_sim/currents)."""
         t0 = time.perf_counter()
-        # the reference over [t_k, t_k+1]: given d = command delay samples ago in lockstep (the
-        # answer of sample k - d), the newest one received in realtime (no delay in the plant)
-        plant = self._plant
-        self._ref_seq = (max(plant.k - plant.command_delay_samples, -1) if self.lockstep
-                         else self._command_seq)
-        self._plant.step(current_ref, self._f_dist)
+        self._plant.step(current_ref, self._f_dist, seq)
         self._stats.record_compute(time.perf_counter() - t0)
         self._last_progress = time.monotonic()
         self._publish_sample()
@@ -236,7 +233,7 @@ class PlantSimNode(params.RefusalsLogged, TableTopics, Node):
     def _publish_sample(self) -> None:
         plant = self._plant
         self._publish_table_sample(plant.sample(), plant.k, plant.t, plant,
-                                   plant.coil_current, self._ref_seq)
+                                   plant.coil_current, plant.applied_seq)
 
     def _on_disturbance(self, msg: bytes) -> None:
         force = self._disturbance_force(msg)

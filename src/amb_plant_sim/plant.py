@@ -670,7 +670,10 @@ class Plant:
         pen, rate = self._penetration(z)
         self._active = self._contact_rule(pen, self._kc * pen + self._cc * rate, self._no_contact)
         self._any_active = bool(self._active.any())
-        self._queue = deque(np.zeros(10) for _ in range(self._delay))
+        # the queued references and their `ref_seq` tags (zero currents: -1, none)
+        self._queue = deque((np.zeros(10), -1) for _ in range(self._delay))
+        #: the `ref_seq` of the reference that acted over the last `step` (-1 before one)
+        self.applied_seq = -1
         self._rng = np.random.default_rng(self.options.seed)
         self._noise_block_index = -1
         self._sample_k = -1
@@ -782,7 +785,7 @@ class Plant:
         board emulator's table held until the host answers in time)."""
         self.k += 1
 
-    def step(self, i_ref, f_disturbance_q=None) -> None:
+    def step(self, i_ref, f_disturbance_q=None, ref_seq: int = -2) -> None:
         """Advance exactly one sample period T_S.
 
         Parameters
@@ -792,6 +795,9 @@ class Plant:
             ``command_delay_samples`` d they act over [t_(k+d), t_(k+d+1)].
         f_disturbance_q : array_like (5,), optional
             Generalised disturbance force at B (N, N m), held over this period.
+        ref_seq : int
+            A tag of i_ref (the seq of the command it answers; -1 none, -2 not known), queued
+            with it: `applied_seq` says which acted over this period.
         """
         i_ref = np.asarray(i_ref, dtype=float)
         # a sum is finite only if every element is (the elementwise check for overflowing sums)
@@ -812,10 +818,10 @@ class Plant:
         n = self._n
         if self._delay:
             queue = self._queue
-            queue.append(i_ref)
-            z[n + 1:] = queue.popleft()
+            queue.append((i_ref, ref_seq))
+            z[n + 1:], self.applied_seq = queue.popleft()
         else:
-            z[n + 1:] = i_ref
+            z[n + 1:], self.applied_seq = i_ref, ref_seq
         if self._coil_faults:
             self._apply_coil_faults()
         if self._any_active or not self._step_free(f):
