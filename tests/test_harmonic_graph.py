@@ -18,7 +18,7 @@ from graph_harness import Graph
 from std_msgs.msg import Float64MultiArray
 
 from amb_controller.harmonic import HarmonicFeedforward
-from amb_controller.node import LOWEST_NICE
+from amb_controller.node import retune_niceness
 from amb_controller.supervisor import MachineState
 from amb_loop.machining import MACHINING_CASES
 from amb_msgs_py import DISTURBANCE, POSITION, SPINDLE
@@ -131,10 +131,12 @@ def test_in_realtime_a_retune_is_computed_in_a_worker_and_installed_between_samp
             "a retune worker before the first retune with orders"
         spindle.publish(SPINDLE.serialize(np.array([600.0, 6.0]), g.k, 0.0, 0.0))
         g.run_until(lambda: _children().keys() - before.keys(), 10)
-        # at the lowest priority from its start (its imports take a second before the
-        # initializer runs), whatever the niceness of the node's process
+        # 20 niceness steps below the node from its start (its imports take a second before
+        # the initializer runs): 0 at the node's -20, 19 where -20 is not allowed
         started = {pid: nice for pid, nice in _niceness(_children().keys() - before.keys())}
-        assert set(started.values()) == {LOWEST_NICE}, started
+        assert (retune_niceness(-20), retune_niceness(-5), retune_niceness(0)) == (0, 15, 19)
+        expected = retune_niceness(os.getpriority(os.PRIO_PROCESS, 0))
+        assert set(started.values()) == {expected}, started
         g.run_until(lambda: side.harmonic.orders.size > 0, 60)
         kinds = {kind: seq for seq, kind, _ in side.input_log}
         assert kinds["harmonic_tuning"] > kinds["spindle"], kinds
@@ -169,9 +171,9 @@ def _niceness(pids) -> list[tuple[int, int]]:
 _ORPHAN_SCRIPT = """
 import multiprocessing, os, signal, sys
 from concurrent.futures import ProcessPoolExecutor
-from amb_controller.node import _lowest_priority
+from amb_controller.node import _low_priority
 pool = ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn"),
-                           initializer=_lowest_priority, initargs=(os.getpid(),))
+                           initializer=_low_priority, initargs=(os.getpid(), 19))
 pool.submit(os.getpid)
 print(*pool._processes, flush=True)
 os.kill(os.getpid(), signal.SIGKILL)   # before the worker has started: no death signal set yet

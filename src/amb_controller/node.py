@@ -582,12 +582,20 @@ class ControllerNode(params.RefusalsLogged, Node):
 
 #: how often a realtime controller looks for a finished retune of the harmonic feed-forward (s)
 _RETUNE_POLL_S = 0.01
-#: the retunes' worker process
+#: the lowest niceness there is
 LOWEST_NICE = 19
+#: niceness steps between a realtime node and its retune worker: 20 below the node, at most 19
+#: (at the realtime -20 the worker runs as an ordinary process, at 0 as the lowest; at an
+#: absolute 19 behind ordinary busy processes its second of imports took minutes)
+RETUNE_NICE_STEPS = 20
 
 
-def _lowest_priority(parent_pid: int) -> None:  # in the worker process before its first task
-    os.setpriority(os.PRIO_PROCESS, 0, LOWEST_NICE)   # absolute: the node may run at -20
+def retune_niceness(node_niceness: int) -> int:
+    return min(LOWEST_NICE, node_niceness + RETUNE_NICE_STEPS)
+
+
+def _low_priority(parent_pid: int, niceness: int) -> None:  # in the worker before its first task
+    os.setpriority(os.PRIO_PROCESS, 0, niceness)
     # and it ends with the node's process, however that ends (PR_SET_PDEATHSIG = 1) ...
     with contextlib.suppress(OSError, AttributeError):
         ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGTERM)
@@ -597,7 +605,7 @@ def _lowest_priority(parent_pid: int) -> None:  # in the worker process before i
 
 class _Retunes:
     """A realtime controller's harmonic retunes (`plan_tuning` of `harmonic.pending`) in one
-    worker process at the lowest priority, started on the first one: a retune takes tens to
+    worker process 20 niceness steps below the node (`retune_niceness`), started on the first one: a retune takes tens to
     hundreds of ms, which no sample may wait for. The result is installed between two samples
     (`ControllerSide.install_harmonic`, logged at the next sample for the replay); a request
     that a newer one replaced meanwhile is dropped, and the newer one is computed next."""
@@ -637,21 +645,22 @@ class _Retunes:
             if self._pool is None:
                 # The worker's interpreter imports for a second before its initializer runs,
                 # and the fork of this process takes milliseconds: both away from the loop, in
-                # a thread at the lowest priority (a Linux niceness is per thread, and a child
+                # a thread at the worker's niceness (a Linux niceness is per thread, and a child
                 # inherits its creator's; at the node's -20 that second took a core from it).
-                self._starter = threading.Thread(target=self._start, args=(pending,),
+                niceness = retune_niceness(os.getpriority(os.PRIO_PROCESS, 0))  # this thread's
+                self._starter = threading.Thread(target=self._start, args=(pending, niceness),
                                                  name="amb-retunes-start", daemon=True)
                 self._starter.start()
             else:
                 self._future = self._pool.submit(plan_tuning, *pending)
 
-    def _start(self, pending: tuple) -> None:  # in the starter thread
+    def _start(self, pending: tuple, niceness: int) -> None:  # in the starter thread
         with contextlib.suppress(OSError):
-            os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), LOWEST_NICE)
+            os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), niceness)
         try:
             self._pool = ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn"),
-                                             initializer=_lowest_priority,
-                                             initargs=(os.getpid(),))
+                                             initializer=_low_priority,
+                                             initargs=(os.getpid(), niceness))
             self._future = self._pool.submit(plan_tuning, *pending)
         except Exception as err:  # noqa: BLE001 - logged; asked again on the next poll
             self._logger.error(f"harmonic retune worker did not start: {err!r}",
