@@ -429,16 +429,21 @@ def test_a_free_running_board_stretches_its_clock_over_its_own_computing_only(fr
     assert board.counts["missed_periods"] == 0 and board.counts["stretched_periods"] == 1
     assert board.counts["stretched_s"] == pytest.approx(0.004 - T_S, abs=5e-5)
 
+    stalled = []
+
     def stalled_poll():                       # the process stalls 4 ms once, not the plant
-        if len(starts) == 40:
+        if len(starts) == 40 and not stalled:
+            stalled.append(clock.now)
             clock.sleep(0.004)
         poll()
 
     board.plant.hold, board.poll = hold, stalled_poll
     board.run(lambda: len(starts) >= 60, clock, clock.sleep)
-    # the next instant 3.5 ms late: its 7 missed periods and its own at once
+    # (in the spin before instant 40) the instant 3.5 ms late: its 7 missed periods and its
+    # own at once
     assert board.counts["missed_periods"] == 7 and board.counts["stretched_periods"] == 1
-    assert np.diff(starts[41:49]).max() < 5e-5
+    assert 0.004 < starts[40] - starts[39] < 0.004 + T_S
+    assert np.diff(starts[40:48]).max() < 5e-5
 
 
 def test_a_free_running_board_started_landed_has_settled_on_its_bearings():

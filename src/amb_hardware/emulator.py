@@ -11,9 +11,11 @@ and serves until SIGINT / SIGTERM, then prints one JSON line of timing figures.
   the sample instant after it arrived, as a board's outputs update on its clock (the model's
   one sample of computation delay: the answer to sample k, received before t_k+1, acts over
   [t_k+1, t_k+2]; one received later acts a period later, and the period is counted in
-  ``late_commands``).  It reads its socket at its sample instants (asleep between them: a
-  wake-up on each reference took the host's core), timing each frame by the kernel's receive
-  time.  A period that starts more than
+  ``late_commands``).  It reads its socket in the last ``SPIN_LEAD_S`` before each instant and
+  at the instant (asleep between them: a wake-up on each reference took the host's core), timing
+  each frame by the kernel's receive time, so that at the instant it only decides and sends:
+  the sample was integrated right after the instant before (the period's references were
+  fixed there).  A period that starts more than
   T_S / 2 late is flagged (``STATUS_OVERRUN``); whole periods missed (the emulator's process
   stalled) are integrated and each sent at once, late, as the board's clock does not wait and a
   board samples every period. A period the plant model itself takes longer than T_S to compute
@@ -100,9 +102,13 @@ class BoardEmulator:
         self.calibration = config.calibration
         self.step_mode = bool(step_mode)
         self.t_s = model.sample_time_s
-        # the model's computation delay in both modes: the reference answering sample k acts
-        # from t_k+1 (module docstring)
-        self.plant = Plant(model, PlantOptions(seed=seed))
+        # The model's computation delay in both modes: the reference answering sample k acts
+        # from t_k+1 (module docstring). The board holds it (`_drive`, decided at an instant,
+        # drives the period after it), so that its plant can integrate that period right after
+        # the instant's sample went out, and the next instant sends at once.
+        self.plant = Plant(model, PlantOptions(seed=seed, command_delay_samples=0))
+        self._drive = (np.zeros(10), -1)   # what the plant's own queue held at reset
+        self._ahead = False                # the period to the next instant is integrated
         self.plant.reset(landed=landed)
         if landed and not step_mode:
             # at power-up the rotor has come to rest on its bearings (the magnets' pull takes it
@@ -246,7 +252,9 @@ class BoardEmulator:
 
     # -- the board's clock ----------------------------------------------------------------------
     def period(self) -> None:
-        """One period T_S: the watchdog, then the plant integrates with what drives the coils."""
+        """One instant: the watchdog and what drives the coils over the next period, then the
+        plant over the period that ends here (unless integrated ahead after the last instant),
+        driven as decided at the instant before."""
         self.counts["periods"] += 1
         if not self.step_mode and self.command_seq < self.seq:
             self.counts["command_missing"] += 1
@@ -269,9 +277,27 @@ class BoardEmulator:
             self.plant.hold()
             self.applied_seq = -2
         else:
-            self.plant.step(current, ref_seq=seq)
+            if not self._ahead:
+                self._integrate()
+            self._ahead = False
             self.applied_seq = self.plant.applied_seq
+            self._drive = (current, seq)         # over the next period (a held one keeps it)
         self.seq += 1
+
+    def _integrate(self) -> None:
+        """The plant over the period after the newest instant, driven as decided there (and
+        its sample)."""
+        current, seq = self._drive
+        self.plant.step(current, ref_seq=seq)
+        self.plant.sample()
+
+    def integrate_ahead(self) -> None:
+        """After an instant's sample went out: the period to the next instant, so that the next
+        sample goes out at once (free-running; the period's references were fixed at the
+        instant)."""
+        if not self.frozen and not self._ahead:
+            self._integrate()
+            self._ahead = True
 
     def run(self, stop: Callable[[], bool], clock: Callable[[], float] = time.monotonic,
             sleep: Callable[[float], None] = time.sleep) -> None:
@@ -292,8 +318,8 @@ class BoardEmulator:
             if wait > 0:
                 sleep(wait)
                 continue
-            while clock() < next_tick:   # bounded: at most SPIN_LEAD_S
-                pass
+            while clock() < next_tick:   # bounded: at most SPIN_LEAD_S; the references that
+                self.poll()              # arrive meanwhile handled before the instant
             now = clock()
             self.poll()
             late = now - next_tick
@@ -315,6 +341,7 @@ class BoardEmulator:
         start = clock()
         self.period()
         self.send_sample()
+        self.integrate_ahead()
         excess = clock() - start - self.t_s
         if excess <= 0.0:
             return 0.0
