@@ -204,11 +204,13 @@ def test_host_clock_watchdog_lands_a_levitating_sim_board():
         hw.tick()
         hw.read()
     assert hw.watchdog == "landing"
+    hw.tick()                   # queued at this tick, they drive the period after it
     hw.tick()
     assert_allclose(hw.driver.plant.i_applied, LANDING)
     for _ in range(hw.landing_samples):
         hw.tick()
         hw.read()
     assert hw.watchdog == "off"
+    hw.tick()
     hw.tick()
     assert not hw.driver.plant.i_applied.any()

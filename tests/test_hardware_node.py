@@ -254,7 +254,8 @@ def test_realtime_node_ticks_the_simulator_and_its_watchdog_lands_a_silent_graph
     in samples) drives the landing currents, then disables the amplifiers.  The measured
     currents go out with the seq of the reference that drove the coils, as the board says
     (`ref_seq`): none (-1) before a write, the watchdog's landing currents (written as the answer
-    to the sample it tripped at) from the next period on, none once disabled.  The test calls the
+    to the sample it tripped at) from the period after the next on, as the model's one sample of
+    computation delay has it, none once disabled.  The test calls the
     ticks itself: no wall-clock pacing."""
     context = rclpy.Context()
     rclpy.init(context=context, domain_id=int(os.environ["ROS_DOMAIN_ID"]),
@@ -296,7 +297,8 @@ def test_realtime_node_ticks_the_simulator_and_its_watchdog_lands_a_silent_graph
         assert gaps.seq == list(range(1, 41))
         assert node.hardware.fault_report().watchdog_trips == 1
         tripped, off = states.index("landing") + 1, states.index("off") + 1
-        assert applied == {k: tripped if tripped < k <= off else -1 for k in range(1, 41)}
+        assert applied == {k: tripped if tripped + 1 < k <= off + 1 else -1
+                           for k in range(1, 41)}
     finally:
         loop.destroy()
         node.destroy_node()

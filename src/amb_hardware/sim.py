@@ -7,8 +7,10 @@ describes (identity by default: raw values are SI, bit for bit).  Two clocks:
 
 - ``lockstep``: the board steps when the references answering its newest sample are written
   (the plant holds the one sample of computation delay, as ``plant_sim`` does in lockstep);
-- ``host``: the host drives the clock with ``tick`` at T_S; each period integrates with the newest
-  references written (no delay in the model: the graph's own latency is the delay).
+- ``host``: the host drives the clock with ``tick`` at T_S; the newest references written before
+  a tick are queued there to act over the period that starts there, and the sample of that tick
+  shows the period that ended there, as in lockstep and on the UDP board emulator (the model's
+  one sample of computation delay).
 
 Disabled amplifiers drive no current.  The simulation's extras (ground truth, disturbance force,
 workpiece) are attributes of this class only: a real board has none.
@@ -51,9 +53,7 @@ class SimulatedBoard(Driver):
         self._returned = -1
 
     def open(self, model: TableModel, config: HardwareConfig) -> None:
-        options = PlantOptions(seed=self.seed,
-                               command_delay_samples=None if self.clock == "lockstep" else 0)
-        self.plant = Plant(model, options)
+        self.plant = Plant(model, PlantOptions(seed=self.seed))
         self.plant.reset(landed=self.landed)
         self._calibration = config.calibration
         self._current = np.zeros(10) if self.landed else holding_currents(model)

@@ -7,8 +7,13 @@ A thin adapter over :class:`amb_plant_sim.plant.Plant`, in one of two timing mod
   delay).  It publishes ``/clock``; the other nodes run on sim time.  If no answer comes for
   ``resend_timeout_s`` of wall time (start-up, a lost message) sample k is published again;
   the nodes answer a repeated sample with their cached output, so nothing is integrated twice.
-- ``realtime``: paced by the wall clock at T_S; each period the plant integrates with the newest
-  current references that arrived (the graph's own latency is the computation delay).  Start-up
+- ``realtime``: paced by the wall clock at T_S; at each instant the newest current references
+  that arrived are queued to act over the period that starts there, and the sample published
+  then shows the period that ended there, as in lockstep (the model's one sample of
+  computation delay: the answer to sample k, arrived before t_k+1, acts over [t_k+1, t_k+2];
+  one that arrives later leaves the answer before it on the coils a period longer).  Until 2026-12-24 the realtime plant applied the references at once
+  and published the end of the period at its start: the graph then ran a sample faster than
+  the model, lockstep and the UDP board.  Start-up
   handshake, in two steps:
 
   1. the start gate (:class:`amb_ros.common.StartGate`, the same one that holds lockstep's
@@ -78,11 +83,9 @@ class PlantSimNode(params.RefusalsLogged, TableTopics, Node):
         shared.check_choices(values, NODE_PARAMETERS)
         self._timing = values["timing_mode"]
         lockstep = self._timing == "lockstep"
-        # In realtime the graph's latency is the computation delay; in lockstep the model holds it.
         options = PlantOptions(seed=int(values["seed"]),
                                **({} if values["sensor_noise"] else
-                                  {"noise_std_m": 0.0, "quantisation_m": 0.0}),
-                               command_delay_samples=None if lockstep else 0)
+                                  {"noise_std_m": 0.0, "quantisation_m": 0.0}))
         self._plant = Plant(self._model, options)
         self.get_logger().info(amb_kernel.status())   # C kernel or numpy for the plant's step
         self._plant.reset(landed=values["initial_state"] == "landed")
@@ -201,7 +204,7 @@ class PlantSimNode(params.RefusalsLogged, TableTopics, Node):
             return
         self._lateness[self._ticks % _LATENESS_KEPT] = self._count_period(deadline)
         self._ticks += 1
-        if self._command_seq < self._plant.k - 1:
+        if self._command_seq < self._plant.k:   # no answer to the newest sample yet
             self._stats.count("command_missing")
         self._advance(self._current_ref, self._command_seq)
 
@@ -221,9 +224,9 @@ class PlantSimNode(params.RefusalsLogged, TableTopics, Node):
 
     # -- common ---------------------------------------------------------------------------------
     def _advance(self, current_ref: np.ndarray, seq: int) -> None:
-        """One period with `current_ref`, the answer to sample `seq`: in lockstep it acts d =
-        command delay samples later, in realtime (no delay in the plant) at once; the plant
-        says which acted (`Plant.applied_seq`, in plant_sim/currents)."""
+        """One period with `current_ref`, the answer to sample `seq`, queued: it acts d =
+        command delay samples later; the plant says which acted (`Plant.applied_seq`, in
+        plant_sim/currents)."""
         t0 = time.perf_counter()
         self._plant.step(current_ref, self._f_dist, seq)
         self._stats.record_compute(time.perf_counter() - t0)
