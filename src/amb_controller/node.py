@@ -605,10 +605,11 @@ def _low_priority(parent_pid: int, niceness: int) -> None:  # in the worker befo
 
 class _Retunes:
     """A realtime controller's harmonic retunes (`plan_tuning` of `harmonic.pending`) in one
-    worker process 20 niceness steps below the node (`retune_niceness`), started on the first one: a retune takes tens to
-    hundreds of ms, which no sample may wait for. The result is installed between two samples
-    (`ControllerSide.install_harmonic`, logged at the next sample for the replay); a request
-    that a newer one replaced meanwhile is dropped, and the newer one is computed next."""
+    worker process 20 niceness steps below the node (`retune_niceness`), started on the first
+    one: a retune takes tens to hundreds of ms, which no sample may wait for. The result is
+    installed between two samples (`ControllerSide.install_harmonic`, logged at the next sample
+    for the replay); a request that a newer one replaced meanwhile is dropped, and the newer
+    one is computed next."""
 
     def __init__(self, side: ControllerSide, logger):
         self._side, self._logger = side, logger

@@ -11,9 +11,10 @@ A thin adapter over :class:`amb_plant_sim.plant.Plant`, in one of two timing mod
   that arrived are queued to act over the period that starts there, and the sample published
   then shows the period that ended there, as in lockstep (the model's one sample of
   computation delay: the answer to sample k, arrived before t_k+1, acts over [t_k+1, t_k+2];
-  one that arrives later leaves the answer before it on the coils a period longer).  Until 2026-12-24 the realtime plant applied the references at once
-  and published the end of the period at its start: the graph then ran a sample faster than
-  the model, lockstep and the UDP board.  Start-up
+  one that arrives later leaves the answer before it on the coils a period longer).  Until
+  2026-12-24 the realtime plant applied the references at once and published the end of the
+  period at its start: the graph then ran a sample faster than the model, lockstep and the UDP
+  board.  Start-up
   handshake, in two steps:
 
   1. the start gate (:class:`amb_ros.common.StartGate`, the same one that holds lockstep's
