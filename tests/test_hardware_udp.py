@@ -291,7 +291,9 @@ def test_free_running_board_acts_on_a_reference_from_the_next_sample_instant(fre
     one sample of computation delay, as the README's timing requirements say); a period
     without a new reference carries the previous one a period longer.  A table started
     levitating is held (its sensors still sampling noise) until the host has answered
-    `HOLD_ANSWERS` samples in time in a row; an older sample's answer starts the count again."""
+    `HOLD_ANSWERS` samples in time in a row; an older sample's answer starts the count again.
+    Integrated ahead (right after an instant's sample, as the free-running clock does) or at the
+    next instant, the samples are the same."""
     board = free_running
     reference = Plant(RTP1, PlantOptions(seed=5))
     held = holding_currents(RTP1)
@@ -318,6 +320,8 @@ def test_free_running_board_acts_on_a_reference_from_the_next_sample_instant(fre
         board.period()
         reference.step(current)
         assert_array_equal(board.plant.sample(), reference.sample())
+        if k % 2 == 0:                        # the next period integrated ahead
+            board.integrate_ahead()
     assert_array_equal(board.plant.x, reference.x)
 
 
