@@ -7,7 +7,7 @@ by the references the actuators sent, ``r_j = i_meas,j - i_model,j``. The model 
 the config, (9) (second order, T_f per pair) by default, discretised exactly once, with the
 plant's command delay d; the residual is taken against the model's output for whichever of
 d - s .. d + s samples of delay fits best (s = ``delay_spread``: 1 in lockstep, where the
-timing is exact; wider in realtime, where the graph's latency is the delay and varies), so
+timing is exact; wider in realtime, where an answer that comes late adds periods), so
 timing jitter within the spread is no fault.
 A pair whose |r| exceeds ``residual_fraction`` of its current limit for ``samples`` samples in a
 row has failed (latched): an open winding if its measured current stayed within

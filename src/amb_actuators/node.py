@@ -69,7 +69,7 @@ NODE_PARAMETERS = (
               default=4, min=1, max=1000),
     ParamSpec("coil_fault_realtime_spread_samples", "integer", "samples", "realtime only, "
               "for a board that does not say which reference its coils followed (ref_seq -2 "
-              "in plant_sim/currents): the graph's latency is the command delay and varies, so "
+              "in plant_sim/currents): an answer that comes late adds periods of delay, so "
               "the measured current is compared with the current-loop model over this many "
               "samples of delay either side of the nominal one (lockstep: 1)",
               default=20, min=1, max=200),
