@@ -4,6 +4,7 @@ tests/ros2cli_echo.py does what its Jazzy echo verb does, in a process of its ow
 import json
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -16,12 +17,28 @@ from amb_ros.common import flush_subnormals
 ECHO = Path(__file__).with_name("ros2cli_echo.py")
 
 
+def _at_table_rate(graph: Graph, done):
+    """`done`, evaluated once per pass of the lockstep loop, which it holds to the table's 2 kHz
+    (the rate the publishers' 1000 messages of history are sized for, 0.5 s; lockstep alone
+    runs at several kHz, where that history is 0.2 s and an echo process the suite's load held
+    up for longer reported lost messages)."""
+    start_k, start, t_s = graph.k, time.monotonic(), graph.plant_node.sample_time_s
+
+    def until() -> bool:
+        ahead = (graph.k - start_k) * t_s - (time.monotonic() - start)
+        if ahead > 0:
+            time.sleep(ahead)
+        return done()
+    return until
+
+
 def _echo(graph: Graph, topic: str, *args: str) -> dict:
-    """Run the echo emulation as a process while the graph runs; its JSON summary."""
+    """Run the echo emulation as a process while the graph runs at the table's rate; its JSON
+    summary."""
     proc = subprocess.Popen([sys.executable, str(ECHO), f"/{graph.namespace}/{topic}", *args],
                             stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
     try:
-        graph.run_until(lambda: proc.poll() is not None, 120)
+        graph.run_until(_at_table_rate(graph, lambda: proc.poll() is not None), 120)
         out, _ = proc.communicate(timeout=30)
     finally:
         if proc.poll() is None:
