@@ -11,7 +11,12 @@ from amb_analysis.offline import closed_loop_frf, compliance_frf, default_multis
 from amb_analysis.plot import plot_recording
 from amb_analysis.recording import read_recording
 from amb_bringup.graph_figures import composed_graph, graph_couplings
+from amb_controller.parameters import ControllerSettings
 from amb_loop import sim
+
+#: the nodes' default tuning (MARGIN_T_SIGMA_S); the offline tools default to the paper's 5 ms,
+#: so the offline side of every comparison is given the graph's
+NODES_T_SIGMA_S = ControllerSettings().t_sigma_s
 
 
 @pytest.fixture(scope="module")
@@ -24,10 +29,11 @@ def test_graph_step_summary_matches_amb_sim(graph, rtp1_config):
     context, namespace, nodes = graph
     summary = graph_step(context, namespace, config=rtp1_config, axis="dz", ref_step=40e-6,
                          duration_s=0.25, nodes=nodes)
-    offline = sim.run_scenario(config=rtp1_config, axis="dz", ref_step=40e-6, duration_s=0.25)
+    offline = sim.run_scenario(config=rtp1_config, axis="dz", ref_step=40e-6, duration_s=0.25,
+                               t_sigma_s=NODES_T_SIGMA_S)
     assert set(offline) - {"sim_s_per_wall_s"} <= set(summary)
     assert summary["plant"] == "graph" and summary["mode"] == "cascade"
-    assert summary["t_sigma_s"] == pytest.approx(5e-3)
+    assert summary["t_sigma_s"] == pytest.approx(NODES_T_SIGMA_S[2])   # the step's axis
     assert summary["stable"] and summary["truth_samples_missing"] == 0
     assert summary["overshoot"] == pytest.approx(offline["overshoot"], abs=0.05)
     assert summary["rise_time_s"] == pytest.approx(offline["rise_time_s"], abs=2e-3)
@@ -41,7 +47,7 @@ def test_graph_compliance_matches_offline_loop(graph, rtp1_config):
     ms = default_multisine(model, 0.02 * np.asarray(model.force_limit_q), period_s=0.25,
                            f_min_hz=4.0, f_max_hz=100.0, n_lines=8)
     on_graph = graph_frf(context, namespace, ms, "disturbance", inputs=[2], nodes=nodes)
-    offline = compliance_frf(ms, config=rtp1_config, model=model)
+    offline = compliance_frf(ms, config=rtp1_config, model=model, t_sigma_s=NODES_T_SIGMA_S)
     f, h_graph = on_graph.element(2, 0)
     _, h_off = offline.element(2, 2)
     assert f.size >= 7
@@ -94,7 +100,7 @@ def test_decoupling_in_the_graph_is_the_offline_loops_and_lowers_dz_couplings_by
     peaks = {}
     for mode, frf in on_graph.items():
         offline = closed_loop_frf(ms, n_periods=n_periods, config=rtp1_config, model=model,
-                                  mode=mode, noise=False)
+                                  mode=mode, noise=False, t_sigma_s=NODES_T_SIGMA_S)
         for i in (0, 1, 3, 4):
             _, h_graph = frf.element(i, 0)
             _, h_off = offline.element(i, 2)

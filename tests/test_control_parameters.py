@@ -51,13 +51,15 @@ def test_t_sigma_bound_is_per_dof(model):
             ControllerSettings(t_sigma_s=below.tolist()).validated(model)
 
 
-def test_default_is_the_papers_t_sigma_and_the_margin_tuning_is_valid(model):
-    """The default stays the paper's 5 ms on every DOF; MARGIN_T_SIGMA_S (3 ms on dz, 2.7 ms on
-    the tilts) is admissible on both tables."""
-    assert ControllerSettings().validated(model).t_sigma_s == (PAPER_T_SIGMA_S,) * 5 == (5e-3,) * 5
-    t = ControllerSettings(t_sigma_s=MARGIN_T_SIGMA_S).validated(model).t_sigma
+def test_default_is_the_margin_tuning_and_the_papers_t_sigma_is_valid(model):
+    """The default is MARGIN_T_SIGMA_S (3 ms on dz, 2.7 ms on the tilts: every axis in zone A,
+    issue 12); the paper's 5 ms on every DOF stays admissible on both tables."""
+    t = ControllerSettings().validated(model).t_sigma
+    np.testing.assert_array_equal(t, MARGIN_T_SIGMA_S)
     np.testing.assert_array_equal(t, [5e-3, 5e-3, 3e-3, 2.7e-3, 2.7e-3])
     assert np.all(t >= t_sigma_min_q_s(model))
+    paper = ControllerSettings(t_sigma_s=PAPER_T_SIGMA_S).validated(model)
+    assert paper.t_sigma_s == (PAPER_T_SIGMA_S,) * 5 == (5e-3,) * 5
 
 
 def test_t_sigma_below_bound_refused_with_reason(model):

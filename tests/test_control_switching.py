@@ -6,10 +6,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from amb_controller.core import Controller
-from amb_controller.parameters import MODES, ControllerSettings
+from amb_controller.core import MODEL_RAMP_SPACING, MODEL_RAMP_STEPS, Controller
+from amb_controller.parameters import MARGIN_T_SIGMA_S, MODES, ControllerSettings
 from amb_controller.reference_plant import LinearPlant
-from amb_model import load_table
+from amb_model import holding_force_q, load_table
 
 CONFIG = Path(__file__).resolve().parents[1] / "config"
 LOAD = np.array([300.0, -200.0, 2000.0, 150.0, -100.0])  # static disturbance force (N, N m)
@@ -81,4 +81,83 @@ def test_set_model_updates_the_decoupling_mass_matrix(model):
     c = Controller(model, ControllerSettings(mode="decoupled"))
     c.set_model(loaded)
     assert c.model is loaded
+    # in MODEL_RAMP_STEPS steps, MODEL_RAMP_SPACING samples apart: the first one at once
+    first = model.mass_matrix + (loaded.mass_matrix - model.mass_matrix) / MODEL_RAMP_STEPS
+    np.testing.assert_allclose(c._law.mass_matrix, first)
+    f_hold = holding_force_q(loaded)
+    for k in range(1, MODEL_RAMP_STEPS * MODEL_RAMP_SPACING + 1):
+        c.update(np.zeros(5), np.zeros(5), f_ref=f_hold)
+        step = 1 + k // MODEL_RAMP_SPACING
+        np.testing.assert_allclose(c._law.mass_matrix, model.mass_matrix + (
+            loaded.mass_matrix - model.mass_matrix) * (min(step, MODEL_RAMP_STEPS)
+                                                       / MODEL_RAMP_STEPS), err_msg=str(k))
     np.testing.assert_allclose(c._law.mass_matrix, loaded.mass_matrix)
+
+
+@pytest.mark.parametrize("after", MODES)
+def test_switch_to_a_quieter_observer_settled_is_exact(model, after):
+    """From MARGIN_T_SIGMA_S (fast disturbance state below 5 ms) to 9 ms (the fixed one): the
+    redesigned observer replays the recent samples (`KalmanObserver.replay`), and the switch
+    moves nothing either (< 1 nm)."""
+    n, at = 1200, 900
+    old = ControllerSettings(mode="cascade", t_sigma_s=MARGIN_T_SIGMA_S)
+    new = old.replace(mode=after, t_sigma_s=9e-3, stiffness_compensation="linear")
+    q_switch = run(model, old, n, lambda c: c.apply(new), at)
+    q_plain = run(model, old, n)
+    assert np.max(np.abs(q_switch - q_plain)) < 1e-9
+
+
+def test_replay_gives_the_state_of_the_design_run_all_along(model):
+    """`KalmanObserver.replay`: the sliding mode's observer (fixed disturbance random walk) run
+    over the last `settling_samples` of what the cascade's at MARGIN_T_SIGMA_S recorded ends
+    where the same design run from the start is, to its tolerance (1e-3) of the two designs'
+    difference; the Controller does that on a switch to the quieter disturbance state."""
+    from amb_controller.observer import KalmanObserver, ObserverHistory, ObserverTuning
+
+    base = ObserverTuning()
+    fast = KalmanObserver(model, tuning=base.for_loop(MARGIN_T_SIGMA_S, "cascade"))
+    quiet = KalmanObserver(model, tuning=base.for_loop(MARGIN_T_SIGMA_S, "sliding_mode"))
+    assert np.all(np.asarray(quiet.tuning.disturbance_accel)
+                  <= np.asarray(fast.tuning.disturbance_accel))
+    history = ObserverHistory(fast, 128)
+    rng = np.random.default_rng(0)
+    for _ in range(400):
+        y = rng.normal(size=5) * 1e-6
+        u = rng.normal(size=5) * 1e3
+        for obs in (fast, quiet):
+            obs.estimate(y)
+            obs.commit(u)
+        history.record()
+    replayed = KalmanObserver(model, tuning=quiet.tuning)
+    steps = replayed.replay(history)
+    assert steps == replayed.settling_samples() and 10 <= steps <= 100
+    for name, block in quiet.index.items():   # q, v, f, fdot, y, d: each block in its units
+        apart = np.abs(fast.x_pred[block] - quiet.x_pred[block]).max()
+        error = np.abs(replayed.x_pred[block] - quiet.x_pred[block]).max()
+        assert error <= 2e-3 * apart, (name, error, apart)     # measured: at most 4e-4
+        assert apart > 0.0 or name in ("f", "fdot")   # the coils' states follow the commands
+    np.testing.assert_array_equal(replayed._cmd_block, fast._cmd_block)   # the same commands
+
+
+def test_the_history_is_kept_only_where_a_switch_can_quiet_the_observer(model):
+    c = Controller(model, ControllerSettings(t_sigma_s=MARGIN_T_SIGMA_S))
+    assert c._history is not None and c._history.observer is c._estimator
+    c.apply(c.settings.replace(mode="sliding_mode"))     # the fixed random walk: nothing quieter
+    assert c._history is None
+    c.apply(c.settings.replace(mode="decoupled"))
+    assert c._history is not None
+    assert Controller(model, ControllerSettings(t_sigma_s=5e-3))._history is None
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_switch_into_the_sliding_mode_at_the_margin_tuning_is_bumpless(seed):
+    """Full plant with sensor noise, RTP1, cascade -> sliding mode at MARGIN_T_SIGMA_S: the
+    switch moves the table about as much as the two modes' different answers to the same noise
+    (`switch_noise_floor_q`). Seeds 0-5: 2.8-4.0 against a floor of 2.8-3.6 (um / urad); with
+    the observer redesigned at the switch from the fast disturbance state it was 6.4-33.8."""
+    from amb_loop.sim import run_scenario
+
+    r = run_scenario(mode="cascade", t_sigma_s=MARGIN_T_SIGMA_S, switch_mode="sliding_mode",
+                     switch_at_s=0.1, duration_s=0.3, seed=seed)
+    excursion, floor = np.array(r["switch_excursion_q"]), np.array(r["switch_noise_floor_q"])
+    assert excursion.max() < 2.0 * floor.max(), (excursion, floor)

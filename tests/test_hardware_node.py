@@ -236,8 +236,17 @@ def test_graph_levitates_the_board_emulator_over_udp_in_lockstep(rtp1_config):
         fb = graph.state.array()[-100:, _FB]     # the last 0.5 s (state every 10 samples)
         report = node.hardware.fault_report()
         why = f"{report}, resends {node.resends}, node counters {node.statistics.counters}"
-        assert np.sqrt(np.mean(fb[:, :3] ** 2)) < 3e-6, f"the estimate stays at the target: {why}"
-        assert np.abs(fb).max() < 20e-6, f"far from the 100 um clearance: {why}"
+        # The estimate fed back is the observer's prediction to the instant the command acts,
+        # and its noise is the tuning's (the true pose stays within 0.3-0.4 um RMS at either
+        # tuning, plant_sim graph). Measured here, the same with plant_sim in place of the
+        # board (lockstep, the same numbers every run): the default MARGIN_T_SIGMA_S 3.82 um
+        # RMS over the translations (d_z 5.82 um, the tilts 10.4 urad), max |fb| 13.4 um /
+        # 26.4 urad; at t_sigma 0.005 2.04 um RMS (d_z 1.71 um), max 7.7 um / 8.0 urad. The
+        # bounds were 3 um and 20 um / urad, sized for the 5 ms loop's noise; now the margin
+        # loop's with the same margin (x 1.45), and a fifth of each clearance.
+        clearance = node.model.clearance_q_m
+        assert np.sqrt(np.mean(fb[:, :3] ** 2)) < 5.5e-6, f"the estimate stays at the target: {why}"
+        assert np.all(np.abs(fb).max(axis=0) < 0.2 * clearance), f"far from the clearance: {why}"
         assert graph.machine_state == "ready", why
         assert (report.lost, report.out_of_order, report.corrupted) == (0, 0, 0), why
         # a resend (start-up: sample 0 before the other nodes listened) asks the board for its

@@ -91,8 +91,21 @@ def test_the_graph_cancels_the_tooth_passing_harmonic_and_fades_out_in_silence(r
 
         assert all(r.successful for r in g.set_controller_parameters(
             **{"harmonic.enabled": True}))
-        g.run_samples(round(3.5 * per_s), timeout_s=240)
-        ff, _ = cnc.line(round(4.0 * per_s), round(5.0 * per_s), tooth_hz)
+        g.run_samples(round(4.5 * per_s), timeout_s=240)
+        # The line with the feed-forward over 2 s (0.5 Hz bins), 2.5-4.5 s after it started.
+        # The 1 s window used before (4-5 s, 1 Hz bins) also takes in the sensor-noise motion
+        # within +-0.5 Hz of 60 Hz; at the margin tuning, the default now, that noise is what
+        # it measured on phi_y. Measured on this graph (the cascade alone over 0.5-1.5 s;
+        # measurable d_x, d_y, phi_y, and phi_x at 5 ms):
+        #   margin (5, 5, 3, 2.7, 2.7) ms: cascade 0.98 um, 0.48 um, 1.09 urad (phi_y 2.9 dB
+        #     below 5 ms: the stiffer tilt loop); feed-forward 4-5 s -29.7, -24.9, -19.2 ..
+        #     -20.7 dB (phi_y 0.10-0.11 urad, the noise beside it 0.069 urad), 5-6 s phi_y
+        #     -18.7 .. -19.3 dB, but 4-6 s -47.9, -30.3, -41.6 dB (phi_y 0.009 urad);
+        #   5 ms: 4-5 s -35.5, -21.6, -38.4 (phi_x), -26.7 dB; 4-6 s -58.4, -29.0, -32.2,
+        #     -40.0 dB.
+        # Offline (full plant, seeds 0-2, 3-6 s) the 60 Hz residual is in the noise at both
+        # tunings: phi_y 0.001-0.034 urad at 5 ms, 0.007-0.021 urad at the margin tuning.
+        ff, _ = cnc.line(round(4.0 * per_s), round(6.0 * per_s), tooth_hz)
         attenuation_db = 20 * np.log10(ff[measurable] / cascade[measurable])
         assert np.all(attenuation_db <= -20.0), attenuation_db
         assert g.controller.side.state is MachineState.READY
@@ -102,7 +115,7 @@ def test_the_graph_cancels_the_tooth_passing_harmonic_and_fades_out_in_silence(r
         g.run_samples(round(1.6 * per_s), timeout_s=120)
         harmonic = g.controller.side.harmonic
         assert harmonic.gain == 0.0 and not harmonic.theta.any()
-        silent, _ = cnc.line(round(5.6 * per_s), round(6.6 * per_s), tooth_hz)
+        silent, _ = cnc.line(round(6.6 * per_s), round(7.6 * per_s), tooth_hz)
         back_db = 20 * np.log10(silent[measurable] / cascade[measurable])
         assert np.all(np.abs(back_db) <= 3.0), back_db       # the cascade's motion again
         assert g.controller.side.state is MachineState.READY

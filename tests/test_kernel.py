@@ -25,7 +25,11 @@ from amb_actuators.core import ActuatorAllocator
 from amb_controller.core import Controller
 from amb_controller.laws import MagnetStiffness
 from amb_controller.observer import KalmanObserver
-from amb_controller.parameters import ControllerSettings
+from amb_controller.parameters import (
+    MARGIN_T_SIGMA_S,
+    PAPER_T_SIGMA_S,
+    ControllerSettings,
+)
 from amb_controller.vibration import VibrationMonitor
 from amb_loop.closed_loop import ClosedLoop
 from amb_model import holding_currents, load_table
@@ -185,13 +189,16 @@ def test_plant_step_agrees_from_random_states_with_and_without_contact(model, mo
     assert (contacts > 0) == contact, contacts
 
 
+#: the random poses below are sized for the paper's 5 ms gains (at the stiffer default every
+#: sample saturates); the switch halfway goes to the default, MARGIN_T_SIGMA_S, per DOF
+_PAPER = ControllerSettings(t_sigma_s=PAPER_T_SIGMA_S)
 CONTROLLER_SETTINGS = {
-    "cascade": ControllerSettings(),
-    "decoupled": ControllerSettings(mode="decoupled"),
-    "boundary layer": ControllerSettings(mode="sliding_mode"),
-    "sign law": ControllerSettings(mode="sliding_mode", sliding_law="sign"),
-    "linear stiffness": ControllerSettings(stiffness_compensation="linear"),
-    "predicted stiffness": ControllerSettings(stiffness_compensation="predicted"),
+    "cascade": _PAPER,
+    "decoupled": _PAPER.replace(mode="decoupled"),
+    "boundary layer": _PAPER.replace(mode="sliding_mode"),
+    "sign law": _PAPER.replace(mode="sliding_mode", sliding_law="sign"),
+    "linear stiffness": _PAPER.replace(stiffness_compensation="linear"),
+    "predicted stiffness": _PAPER.replace(stiffness_compensation="predicted"),
 }
 
 
@@ -202,10 +209,11 @@ def test_controller_update_agrees_with_limits_saturation_and_a_switch(model, mon
     """`Controller.update` in C against its Python lines: random poses and references beyond
     the position limit, pre-steering velocity and force now and then, a reference limit of
     its own now and then, forces beyond the output limit (saturation, the anti-windup hold),
-    and a T_sigma switch halfway (the handover's means and z go back to the Python lines and
-    the C kernel is bound to the new law). Each output against the force limit, `last`
-    against each field's scale: the integrator and the running means carry the rounding of
-    the observer's products (module docstring) over the run, measured below 1e-13."""
+    and a T_sigma switch halfway, from 5 ms to the per-DOF default (the handover's means and z
+    go back to the Python lines and the C kernel is bound to the new law). Each output against
+    the force limit, `last` against each field's scale: the integrator and the running means
+    carry the rounding of the observer's products (module docstring) over the run, measured
+    below 1e-13."""
     settings = CONTROLLER_SETTINGS[case]
     ref, comp = both(monkeypatch, lambda: Controller(model, settings))
     assert (ref.kernel, comp.kernel) == ("numpy", "c")
@@ -223,7 +231,7 @@ def test_controller_update_agrees_with_limits_saturation_and_a_switch(model, mon
         f_ref = rng.normal(size=5) * limit * 0.3 if k % 5 == 0 else None
         ref_limit = clearance * 0.05 if k % 7 == 0 else None
         if k == 600:
-            switched = dataclasses.replace(settings, t_sigma_s=(3e-3,) * 5)
+            switched = dataclasses.replace(settings, t_sigma_s=MARGIN_T_SIGMA_S)
             for c in (ref, comp):
                 c.apply(switched)
         out_ref = ref.update(q, q_ref, v_ref, f_ref, ref_limit)

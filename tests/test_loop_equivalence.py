@@ -57,7 +57,12 @@ def graph_run(rtp1_config, tmp_path):
         g.publish_disturbance([0.0] * 5)
         g.publish_reference([0.0] * 5)
         g.run_samples(400)
-        g.publish_disturbance([0.0, 0.0, -4000.0, 0.0, 0.0])  # a crash: displacement trip
+        # a crash: displacement trip (the force of `run_fault`'s case, (22) for the running
+        # d_z T_sigma: at the default tuning beyond the coils, a drop onto the bearings)
+        trip = side.supervisor.settings.trip_clearance_fraction * float(
+            side.model.clearance_q_m[2])
+        crash = 1.2 * trip * side.model.mass_kg / (1.62 * float(side.settings.t_sigma[2]) ** 2)
+        g.publish_disturbance([0.0, 0.0, -crash, 0.0, 0.0])
         g.run_until(lambda: side.supervisor.fault_landed, 60)
         g.publish_disturbance([0.0] * 5)
         g.run_samples(100)

@@ -14,18 +14,21 @@ import numpy as np
 import pytest
 
 from amb_actuators.landing import LandingCurrents
-from amb_controller.supervisor import MachineState
+from amb_controller.parameters import PAPER_T_SIGMA_S
+from amb_controller.supervisor import MachineState, SupervisorSettings
 from amb_loop.montecarlo import (
     CONTROLLED_TOUCHDOWN_BOUND_M_S as CONTROLLED_TOUCHDOWN_M_S,
 )
 from amb_loop.montecarlo import (
     DEFAULT_FAULTS,
+    DROP_FAULTS,
     LANDING_CURRENTS_FAULTS,
     landing_cases,
     landing_monte_carlo,
 )
 from amb_loop.operation import Payload, run_demo, run_fault
 from amb_model import load_table
+from amb_plant_sim.plant import PlantOptions
 
 #: Sensor-noise seeds of every landing case (docs/operation.md has 40 seeds).
 SEEDS = range(6)
@@ -66,13 +69,18 @@ def test_every_landing_is_soft_for_every_noise_seed(landings, tables, label):
     assert case["n"] == len(SEEDS)
     assert [r.get("error") for r in case["runs"]] == [None] * len(SEEDS)
     assert case["not_landed"] == [] and case["over_bound"] == []
-    assert 0.0 < case["touchdown_mm_s"]["min"] <= case["touchdown_mm_s"]["max"] < (
-        case["bound_mm_s"])
     table, kind = label.split()[0], label.split()[-1]
     model = tables[table]
+    drop = LandingCurrents(Payload().on(model)).touchdown_bound_m_s() * 1e3
+    assert case["drop_bound_mm_s"] == pytest.approx(drop)
+    # the default d_z loop reaches its trip only under a crash beyond the coils: every
+    # displacement run is a drop onto the bearings (the crashes the coils hold are ridden out
+    # without a trip: the test below); no other case may end as one
+    assert case["beyond_reserve"] == (list(SEEDS) if kind in DROP_FAULTS else [])
+    bound = drop if case["beyond_reserve"] else case["bound_mm_s"]
+    assert 0.0 < case["touchdown_mm_s"]["min"] <= case["touchdown_mm_s"]["max"] < bound
     if kind in LANDING_CURRENTS_FAULTS:
-        bound = LandingCurrents(Payload().on(model))
-        assert case["bound_mm_s"] == pytest.approx(bound.touchdown_bound_m_s() * 1e3)
+        assert case["bound_mm_s"] == pytest.approx(drop)
     else:
         assert case["bound_mm_s"] == CONTROLLED_TOUCHDOWN_M_S * 1e3
     reason = {"displacement": "displacement dz", "saturation": "force saturated in dz",
@@ -84,6 +92,28 @@ def test_every_landing_is_soft_for_every_noise_seed(landings, tables, label):
             assert np.all(overshoot < 0.05 * model.clearance_q_m)
         elif kind in reason:
             assert any(reason[kind] in f for f in run["faults"])
+
+
+@pytest.mark.parametrize("name", ["rtp1", "rtp2"])
+def test_the_default_loop_rides_out_the_crashes_that_trip_the_papers(tables, name):
+    """The crash force of the displacement case sized for the paper's 5 ms (its (22) peak 1.2
+    times the trip), which trips that loop and lands under control, and 1.5 times it: the
+    default tuning (3 ms on d_z) holds both below the trip, with no fault and no bearing
+    contact, for every seed of SEEDS[:3]."""
+    model = tables[name]
+    payload_model = Payload().on(model)
+    trip = SupervisorSettings().trip_clearance_fraction * float(model.clearance_q_m[2])
+    paper_force = 1.2 * trip * payload_model.mass_kg / (1.62 * PAPER_T_SIGMA_S**2)   # (22)
+    for share in (1.0, 1.5):
+        for seed in SEEDS[:3]:
+            r = run_fault("displacement", model, force_n=share * paper_force,
+                          plant_options=PlantOptions(seed=seed))
+            inject = r.marks["inject_at_s"]
+            peak = float(np.max(np.abs(r.q[r.t >= inject, 2])))
+            print(name, share, seed, "peak dz um", round(peak * 1e6, 1))
+            assert r.summary["faults"] == [] and r.summary["final_state"] == "ready", (
+                share, seed, r.summary["faults"])
+            assert peak < trip and not r.contact[r.t >= inject].any()
 
 
 def test_a_realtime_sensor_silence_lands_below_the_bound_for_every_seed():

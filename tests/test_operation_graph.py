@@ -169,14 +169,22 @@ def test_requests_in_the_wrong_state_are_refused_with_a_reason(landed):
 
 
 def test_displacement_trip_lands_and_records(levitating):
+    """A crash force sized as `run_fault`'s (its (22) peak 1.2 times the trip for the running
+    d_z T_sigma): beyond what the coils hold at the default tuning (`amb_loop.montecarlo`
+    DROP_FAULTS), so the table drops onto its bearings within the fall bound; the fault is
+    recorded and refuses a lift until reset."""
     g = levitating
+    side = g.controller.side
+    model = side.model
+    trip = side.supervisor.settings.trip_clearance_fraction * float(model.clearance_q_m[2])
+    force = 1.2 * trip * model.mass_kg / (1.62 * float(side.settings.t_sigma[2]) ** 2)  # (22)
     start = g.k
-    g.publish_disturbance([0, 0, -4000.0, 0, 0])  # pushes beyond 2/3 of the clearance
+    g.publish_disturbance([0, 0, -force, 0, 0])  # pushes beyond 2/3 of the clearance
     g.wait_state("fault")
-    g.run_until(lambda: g.controller.side.supervisor.fault_landed, 60)
+    g.run_until(lambda: side.supervisor.fault_landed, 60)
     g.publish_disturbance([0, 0, 0, 0, 0])
     speeds = g.touchdown_speeds(start)
-    assert np.nanmax(speeds) < CONTROLLED_TOUCHDOWN_M_S, speeds
+    assert np.nanmax(speeds) < landing_currents_bound(g), speeds
     response = g.trigger("levitate")
     assert not response.success and "fault" in response.message  # refused, says why
     events = _events(g)

@@ -14,7 +14,11 @@ import pytest
 from amb_analysis.frf import Multisine
 from amb_analysis.offline import closed_loop_frf, sensitivity_frf, sensitivity_peaks
 from amb_controller.laws import MagnetStiffness, bias_stiffness_q
-from amb_controller.parameters import MARGIN_T_SIGMA_S, ControllerSettings
+from amb_controller.parameters import (
+    MARGIN_T_SIGMA_S,
+    PAPER_T_SIGMA_S,
+    ControllerSettings,
+)
 from amb_model import load_table
 from amb_model.force_law import current_for_force_increment, hybrid_force
 from amb_model.holding import holding_force_q
@@ -75,14 +79,15 @@ def _peaks_db(model, t_sigma_s, seed, mode="cascade"):
 
 @pytest.mark.parametrize("mode", ["cascade", "decoupled"])
 def test_margin_tuning_puts_every_axis_in_zone_a(model, mode):
-    """Issue 12 part 2, full plant with noise, every seed: at the paper's 5 ms (the default) dz
-    and the tilts are in zone C/D (above 12 dB); MARGIN_T_SIGMA_S, with the observer's
+    """Issue 12 part 2, full plant with noise, every seed: at the paper's 5 ms dz and the tilts
+    are in zone C/D (above 12 dB); the default, MARGIN_T_SIGMA_S, with the observer's
     disturbance state following T_sigma, puts every axis in zone A (< 9.5 dB) with a dB to
     spare (measured worst 8.3 dB over four seeds, both tables) and lowers the supporting axes by
     more than 4 dB."""
+    assert ControllerSettings().t_sigma_s == MARGIN_T_SIGMA_S
     for seed in SEEDS:
-        paper = _peaks_db(model, ControllerSettings().t_sigma_s, seed, mode)
-        default = _peaks_db(model, MARGIN_T_SIGMA_S, seed, mode)
+        paper = _peaks_db(model, PAPER_T_SIGMA_S, seed, mode)
+        default = _peaks_db(model, ControllerSettings().t_sigma_s, seed, mode)
         assert np.all(paper[2:] > 12.0), (seed, paper)
         assert np.all(default < 8.8), (seed, default)
         assert np.all(paper[2:] - default[2:] > 4.0), (seed, paper, default)

@@ -11,14 +11,17 @@ import pytest
 from graph_harness import Graph
 from std_msgs.msg import Float64MultiArray
 
+from amb_controller.parameters import MARGIN_T_SIGMA_S, ControllerSettings
 from amb_controller.supervisor import MachineState
 from amb_controller.workpiece import (
+    COIL_SETTLE_SAMPLES,
+    CoilForceModel,
     WorkpieceEstimator,
     payload_cog_m,
     payload_inertia_kgm2,
 )
 from amb_loop.closed_loop import ClosedLoop
-from amb_model import holding_force_q, load_table
+from amb_model import force_law, holding_force_q, load_table
 from amb_model.configs import config_path
 from amb_model.identification import IdentificationError, payload_from_holding_force
 from amb_msgs_py import WORKPIECE
@@ -65,6 +68,34 @@ def test_an_estimate_the_table_cannot_carry_is_not_taken():
         estimator.model_for(estimate)
 
 
+def test_the_coil_model_gives_the_force_of_the_plants_coil_currents():
+    """`CoilForceModel` against the full plant: per sample, the force law (8) at the measured
+    gap with the plant's own coil currents (current loop (9), command delay), from
+    `COIL_SETTLE_SAMPLES` on; a constant command is delivered as it is. The noisy command's
+    mean is not the coils' force (the reason the estimator averages the model's): at the margin
+    tuning it exceeds it by 61-82 N in F_z (6-8 kg; RTP1 empty, seeds 0-2; -3 .. +6 N at 5 ms)."""
+    loop = ClosedLoop(RTP1, plant_options=PlantOptions(seed=0), initial_state="levitating",
+                      controller_settings=ControllerSettings(t_sigma_s=MARGIN_T_SIGMA_S))
+    loop.run(0.3)
+    record = loop.record()
+    coils = CoilForceModel(RTP1)
+    delivered = np.array([coils.push(f, q) for f, q in zip(record.f_q, record.q_meas)])
+    a_act = np.asarray(RTP1.A_actuators)
+    d = np.clip(RTP1.d_op_m + record.q_meas @ a_act.T, RTP1.d_lower_m, RTP1.d_upper_m)
+    i = record.coil_current
+    plant = (force_law.hybrid_force(i, d, RTP1.a, RTP1.h0, RTP1.k1, RTP1.k2)
+             - force_law.hybrid_force(0.0, d, RTP1.a, RTP1.h0, RTP1.k1, RTP1.k2)) @ a_act
+    settled = slice(COIL_SETTLE_SAMPLES, None)
+    np.testing.assert_allclose(delivered[settled], plant[settled], rtol=0, atol=1e-3)
+    bias = record.f_q[settled].mean(axis=0) - delivered[settled].mean(axis=0)
+    assert bias[2] > 20.0, bias                    # N: kilograms of a workpiece
+    coils.restart()
+    f_hold = holding_force_q(RTP1.with_payload(900.0, (0.05, -0.03, 0.15)))
+    for _ in range(5):
+        np.testing.assert_allclose(coils.push(f_hold, np.zeros(5)), f_hold, rtol=1e-12,
+                                   atol=1e-9)
+
+
 def _lift_with_estimation(known, seed, duration_s=2.0):
     true = RTP1.with_payload(*WORKPIECE_900)
     loop = ClosedLoop(known, plant_model=true, plant_options=PlantOptions(seed=seed),
@@ -102,6 +133,14 @@ def test_the_estimate_becomes_the_model_on_the_full_plant(announced):
         after = record.k > seq
         before = (record.k <= seq) & (record.k > seq - 400)
         assert not record.contact[after].any(), seed
+        # Measured, seeds 0-5 (none / 20 % light): mass -0.2 .. +0.1 / -0.0 .. +0.2 kg, cog
+        # <= 0.14 mm, growth <= 0.70 / 0.33 um at T_sigma = 5 ms; at the margin tuning (the
+        # default) -0.7 .. +1.0 / -0.4 .. +0.6 kg, <= 0.28 mm, growth <= 1.65 / 0.28 um (the mean
+        # command instead of the coils' force: +6.4 .. +7.5 / +10.0 .. +11.2 kg, 1.7 mm). The
+        # growth is the switch to the new model at the sample the block ends: at the margin
+        # tuning it depends on the sensor noise of the samples right after it (the switch to
+        # 900 kg at 6 instants over the 42 ms after the block's end, seeds 0-5: median 0.5 um,
+        # 2 of 36 above 2 um, up to 2.4 um; at 5 ms at most 1.0 um).
         assert (np.abs(record.q[after, :3]).max()
                 < np.abs(record.q[before, :3]).max() + 2e-6), seed
 

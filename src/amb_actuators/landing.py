@@ -32,8 +32,8 @@ beta m g h plus the magnets' k_s h^2 / 2 over the clearance h, so z reaches them
 
     v_fall = sqrt(2 W / m),  W = -integral of F_net(q) . dq from q = 0 to the landed pose
 
-(`fall_speed_m_s`, about sqrt(k_s / m) h ~ 25 mm/s on the configured tables). A rotor that
-tips about its first contact meets the bearings faster at the far side; the energy W in the
+(`fall_speed_m_s`, about sqrt(k_s / m) h, 28-29 mm/s on the configured tables with 900 kg). A
+rotor that tips about its first contact meets the bearings faster at the far side; the energy W in the
 one point that moves fastest bounds every contact (`touchdown_bound_m_s`, about 2 v_fall). A
 controlled landing by the supervisor touches at < 2 mm/s (docs/operation.md). After `fall_s`
 the currents ramp to zero over `release_s`; at zero current the rotor on the lower bearings is
@@ -51,7 +51,16 @@ from amb_model import TableModel, holding_force_q
 from amb_model import force_law as fl
 from amb_model.allocation import reduced_allocation
 
-__all__ = ["LandingCurrents", "landing_currents"]
+__all__ = ["DOWN_FORCE_FRACTION", "LandingCurrents", "landing_currents"]
+
+#: beta of the module docstring. The fall along z has to outrun the tilt that the rotor's own
+#: motion at the silence grows into (the counter-pulse takes out the held command, not the
+#: state): the z bias beta g / p^2 (cosh p t - 1) against the rim's R omega_0 / p sinh p t, so
+#: the tilt rate tolerated grows with beta. At 0.1 the margin tuning (`MARGIN_T_SIGMA_S`, whose
+#: loop follows the sensor noise 3-4x more) tipped seed 3 of 0-11 onto an upper bearing on both
+#: tables, wedged there; at 0.2 none of 0-11, at the paper's 5 ms none of 0-5 either, every
+#: touch below `touchdown_bound_m_s` (which the bias raises from 53 to 61 mm/s on RTP1).
+DOWN_FORCE_FRACTION = 0.2
 
 
 class LandingCurrents:
@@ -62,7 +71,8 @@ class LandingCurrents:
     model : TableModel
         With the payload the table carries (`TableModel.with_payload`).
     down_force_fraction : float
-        beta: downward acceleration at q = 0 as a fraction of g, in (0, 1].
+        beta: downward acceleration at q = 0 as a fraction of g, in (0, 1]; default
+        `DOWN_FORCE_FRACTION`.
     radial_force_fraction : float
         gamma: acceleration towards the -x and -y radial safety bearings, fraction of g, [0, 1].
     fall_s : float
@@ -87,7 +97,7 @@ class LandingCurrents:
         The coil force they make at q = 0 (N, N m).
     """
 
-    def __init__(self, model: TableModel, down_force_fraction: float = 0.1,
+    def __init__(self, model: TableModel, down_force_fraction: float = DOWN_FORCE_FRACTION,
                  radial_force_fraction: float = 0.02, fall_s: float = 0.3,
                  release_s: float = 0.2, hold_force_q=None, kick_q=None,
                  kick_s: float = 0.0, failed_pairs: tuple = ()) -> None:

@@ -6,7 +6,10 @@ the graph the topic controller/excitation).
 
 The controller knows only the table's config (the nominal model, no workpiece); the plant is
 the table as it really is (`real_table`: another force-law gain, a workpiece nobody announced).
-The procedure uses only what the controller side measures (the sensors' q and its own command):
+The procedure uses only what the controller side measures (the sensors' q and its own command).
+Steps 1 and 2 run at one stated tuning, `IDENTIFICATION_T_SIGMA_S` (the paper's 5 ms on every
+DOF), whatever tuning the controller runs otherwise: the fit's bias from the controller's answer
+to the sensor noise depends on the loop (`TABLE_EXCITATION`), the identified figures must not.
 
 1. table (empty, levitating): a random binary force command added at the controller output per
    DOF (the small current steps, ``i = F / k_i``) -> alpha (real / model current gain) and the
@@ -40,7 +43,12 @@ from typing import NamedTuple
 
 import numpy as np
 
-from amb_controller.parameters import ControllerSettings, t_sigma_min_q_s, t_sigma_min_s
+from amb_controller.parameters import (
+    PAPER_T_SIGMA_S,
+    ControllerSettings,
+    t_sigma_min_q_s,
+    t_sigma_min_s,
+)
 from amb_controller.supervisor import MachineState
 from amb_loop.closed_loop import ClosedLoop
 from amb_model import TableModel
@@ -57,6 +65,7 @@ from .frf import ISO_14839_3_ZONE_LIMITS, Multisine, SensitivityPeak, iso14839_z
 from .offline import AXES, sensitivity_frf, sensitivity_peaks
 
 __all__ = [
+    "IDENTIFICATION_T_SIGMA_S",
     "ZONES",
     "CommissionReport",
     "Identification",
@@ -72,14 +81,19 @@ __all__ = [
 ]
 
 ZONES = tuple(zone for zone, _ in ISO_14839_3_ZONE_LIMITS) + ("D",)
+#: T_sigma (s, per DOF) of steps 1 and 2: the paper's 5 ms on every DOF, not the controller's
+#: default. The bias of the k_i/k_s fit (`TABLE_EXCITATION`) grows with how hard the loop
+#: answers the sensor noise (the margin tuning's 2.7-3 ms: 3-4x more, k_s of z and the tilts
+#: 5-10 % low), so the procedure identifies at one stated tuning; step 3 then chooses the tuning.
+IDENTIFICATION_T_SIGMA_S = (PAPER_T_SIGMA_S,) * 5
 #: T_sigma scan (s) of step 3 (from the admissible bound up)
 T_SIGMA_SCAN_S = (2.5e-3, 3e-3, 4e-3, 5e-3, 6e-3, 8e-3)
 #: random binary force command of step 1 as a share of the force limit per DOF (x, y carry one
 #: radial sensor each: more excitation against the noise). In closed loop the command carries
 #: the controller's answer to the sensor noise, which the measured q'' carries too: a bias of
-#: k_i and k_s that falls with the square of the excitation (tilts, seeds 0-7 on RTP1: mean
-#: -1.0 % at 2 %, -0.35 % at 3 %). 3 % takes the tilts to 0.47 of the clearance (trip 0.667;
-#: 4 %: 0.63, and a trip on some seeds).
+#: k_i and k_s that falls with the square of the excitation (tilts, seeds 0-7 on RTP1 at
+#: `IDENTIFICATION_T_SIGMA_S`: mean -1.0 % at 2 %, -0.35 % at 3 %). 3 % takes the tilts to 0.47
+#: of the clearance (trip 0.667; 4 %: 0.63, and a trip on some seeds).
 TABLE_EXCITATION = (0.1, 0.1, 0.03, 0.03, 0.03)
 #: ... of step 2 (lateral and tilt)
 BODY_EXCITATION = (0.1, 0.1, 0.0, 0.02, 0.02)
@@ -241,13 +255,16 @@ def _lift(loop: ClosedLoop, settle_s: float, timeout_s: float = 3.0) -> None:
 
 class LoopTable:
     """The table the procedure works on, offline: a `ClosedLoop` from landed with `plant_model`
-    as the real table. `lift`, `rest` (mean command and pose) and `play` (an excitation through
-    the controller's input; returns what the controller side saw: q_meas, f_q (n, 5)) are what
-    the procedure needs of a table (`amb_analysis.commission_graph.GraphTable` in the graph)."""
+    as the real table, its controller at `t_sigma_s` (default `IDENTIFICATION_T_SIGMA_S`).
+    `lift`, `rest` (mean command and pose) and `play` (an excitation through the controller's
+    input; returns what the controller side saw: q_meas, f_q (n, 5)) are what the procedure
+    needs of a table (`amb_analysis.commission_graph.GraphTable` in the graph)."""
 
-    def __init__(self, base: TableModel, plant_model: TableModel, seed: int):
+    def __init__(self, base: TableModel, plant_model: TableModel, seed: int,
+                 t_sigma_s=IDENTIFICATION_T_SIGMA_S):
         self.loop = ClosedLoop(base, plant_model=plant_model,
-                               plant_options=PlantOptions(seed=seed), initial_state="landed")
+                               plant_options=PlantOptions(seed=seed), initial_state="landed",
+                               controller_settings=ControllerSettings(t_sigma_s=t_sigma_s))
 
     def lift(self, settle_s: float) -> None:
         _lift(self.loop, settle_s)
@@ -289,7 +306,8 @@ def identify_on(base: TableModel, empty, loaded, *, seed: int = 0,
                 progress=None) -> Identification:
     """Steps 1 and 2 on tables that offer `lift`, `rest` and `play` (`LoopTable`): `empty` the
     table without the workpiece, `loaded` a callable that returns it with the workpiece on
-    (called after step 1), or None (no workpiece step)."""
+    (called after step 1), or None (no workpiece step). The tables' controllers run at
+    `IDENTIFICATION_T_SIGMA_S` (`LoopTable`; in the graph `commission_graph` sets it)."""
     say = progress or (lambda text: None)
     rng = np.random.default_rng(1000 + seed)
     notes = []

@@ -43,7 +43,13 @@ from amb_msgs_py import (
 from amb_ros.common import CONTROL_QOS, LATCHED_QOS
 from amb_ros.executor import ControlLoop, FastPathGroup
 
-from .commission import T_SIGMA_SCAN_S, CommissionReport, identify_on, tune
+from .commission import (
+    IDENTIFICATION_T_SIGMA_S,
+    T_SIGMA_SCAN_S,
+    CommissionReport,
+    identify_on,
+    tune,
+)
 from .frf import Multisine, SensitivityPeak, measure_matrix, sensitivity_peak
 from .offline import AXES
 
@@ -321,7 +327,9 @@ def commission_graph(session: CommissionSession, model: TableModel, *,
     seed : int
         Seed of the random binary force levels.
 
-    The graph is left levitating with the chosen tuning, the identified workpiece and `mode`
+    Steps 1 and 2 run with the controller's ``t_sigma`` set to `IDENTIFICATION_T_SIGMA_S` (the
+    procedure's stated tuning, whatever the graph ran before); step 3 scans from there. The
+    graph is left levitating with the chosen tuning, the identified workpiece and `mode`
     set on the controller (live parameters); the identified force law (read-only ``table.*``
     parameters) takes effect when the nodes start with the written file.
     """
@@ -332,6 +340,7 @@ def commission_graph(session: CommissionSession, model: TableModel, *,
         load_workpiece()
         return GraphTable(session)
 
+    session.set_parameters(t_sigma=t_sigma_parameter(IDENTIFICATION_T_SIGMA_S))
     found = identify_on(base, GraphTable(session), loaded if load_workpiece else None,
                         seed=seed, progress=progress)
     session.set_parameters(**{"mode": mode, "workpiece.mass_kg": float(found.mass_kg),

@@ -34,6 +34,7 @@ from rclpy.parameter import Parameter
 from rclpy.signals import SignalHandlerOptions
 from std_msgs.msg import Float64MultiArray
 
+from amb_controller.parameters import t_sigma_text
 from amb_msgs_py import (
     DOF,
     MACHINE_STATE,
@@ -240,10 +241,11 @@ class Monitor(Node):
         rms = np.sqrt(self._err_sq / max(self._err_n, 1))
         self._err_sq[:], self._err_n = 0.0, 0
         mode = MODES[int(v[STATE.index("mode")])]
-        t_sigma = v[STATE.index("t_sigma_dz")]
+        start = STATE.index("t_sigma_dx")
+        t_sigma = t_sigma_text(v[start:start + 5])
         errors = " ".join(f"{n}={e * 1e6:5.2f}" for n, e in zip(DOF, rms))
         return (f"t={self.state.t_sample:8.3f} s  {self.machine_state:<10s} mode={mode:<12s} "
-                f"T_sigma={t_sigma * 1e3:5.2f} ms  error RMS [um|urad] {errors}  "
+                f"T_sigma={t_sigma}  error RMS [um|urad] {errors}  "
                 f"loop={self.loop_rate_hz:6.0f} Hz{self._plant_shares()}")
 
 

@@ -222,8 +222,8 @@ class ControllerSide:
         """The settings off the operating point (lifting, landing, fault landing, landed): these
         with T_sigma at least the paper's 5 ms on every DOF, taken bumplessly when the table
         leaves levitating / ready and given back when it is there again; the same object as
-        `settings` when T_sigma is 5 ms or more everywhere (the default: nothing switches). A
-        short T_sigma (the margin tuning, `MARGIN_T_SIGMA_S`) is for the operating point; in
+        `settings` when T_sigma is 5 ms or more everywhere (nothing switches). A short
+        T_sigma (the default, `MARGIN_T_SIGMA_S`) is for the operating point; in
         the contacts and bounces of a landing its stiffer loop and faster disturbance estimate
         feed more energy into the bounces (`amb landings` with it throughout: touchdowns up to
         5.6 mm/s, bound 2 mm/s; with this switch 0.7-1.0 mm/s; README "Stability margins per

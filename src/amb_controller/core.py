@@ -13,6 +13,20 @@ alone: the velocity estimate is noisy at the mm/s level, and one sample's noise,
 difference of the two laws' velocity gains, would be frozen into the incoming integrator as a
 lasting velocity-setpoint offset (tens of micrometres of drift after a T_sigma change). For the
 sign law, whose output is not affine, the running mean of its output is matched instead.
+
+The observer's disturbance state follows the loop (`ObserverTuning.for_loop`). Where the new
+settings' observer has the faster disturbance state (a lower T_sigma, the sliding mode back to
+the cascade) it is redesigned and continues from the running estimate: it forgets that start
+within a few milliseconds. The other way round (the cascade at `MARGIN_T_SIGMA_S` into the
+sliding mode, or to a longer T_sigma) the running estimate carries the fast state's noise, which
+a quiet design started from it keeps for its own settling time, and the sliding mode feeds the
+disturbance estimate forward: the table was kicked (RTP1, seeds 0-5, cascade -> sliding mode:
+up to 33.8 urad on a tilt against a noise floor of 3.6). There the redesigned observer replays
+the last `KalmanObserver.settling_samples` (32 on RTP1, 16 ms) of the measurements and commands
+from the state recorded before them (`ObserverHistory`, kept while such a switch is possible:
+a random walk above the fixed one on some DOF) and so continues from the state it would have
+had, had it run all along; then the law is handed over as above, in the same sample
+(cascade -> sliding mode at the margin tuning, the same seeds: at most 4.0 against 3.6).
 """
 
 from __future__ import annotations
@@ -25,10 +39,10 @@ import numpy as np
 import amb_kernel
 
 from .laws import CascadeLaw, MagnetStiffness, SlidingModeLaw
-from .observer import DirectEstimator, KalmanObserver, ObserverTuning
+from .observer import DirectEstimator, KalmanObserver, ObserverHistory, ObserverTuning
 from .parameters import N_DOF, ControllerSettings
 
-__all__ = ["HANDOVER_AVERAGE_S", "Controller", "ControllerState"]
+__all__ = ["HANDOVER_AVERAGE_S", "HANDOVER_REPLAY_SAMPLES", "Controller", "ControllerState"]
 
 _ZEROS = np.zeros(N_DOF)
 _ZEROS.flags.writeable = False
@@ -44,6 +58,14 @@ def _floats(values) -> list:
 
 #: Time constant (s) of the running means the bumpless handover matches on.
 HANDOVER_AVERAGE_S = 20e-3
+#: A new model's mass matrix reaches the cascade in this many steps, this many samples apart
+#: (16 ms; `set_model`). A 900 kg workpiece taken 0.5-0.54 s after ready at 6 instants x
+#: seeds 0-5, default tuning, RTP1: the growth of the largest |translation| over 0.2 s at most
+#: 1.57 um, median 0.37 (in one step: 2.53, median 0.73; the paper's 5 ms ramped: 0.62).
+MODEL_RAMP_STEPS, MODEL_RAMP_SPACING = 8, 4
+#: Samples of the observer's history kept for the handover to a quieter disturbance state
+#: (module docstring; it replays `KalmanObserver.settling_samples` of them, 32 on RTP1).
+HANDOVER_REPLAY_SAMPLES = 128
 
 
 class ControllerState(NamedTuple):
@@ -134,7 +156,11 @@ class Controller:
         self._estimator = self._make_estimator(model, settings)
         self._kernel = None            # `_KernelUpdate` of this law and observer design, or None
         self._in_kernel = False        # the state (q_filtered, z, means) lives in its buffers
+        self._history = None           # `ObserverHistory` for the handover, or None
+        self._mass_ramp: list = []     # the law's mass matrices still to come (`set_model`)
+        self._ramp_countdown = 0
         self._configure(model, settings)
+        self._keep_history()
         self.reset()
 
     # -- construction ---------------------------------------------------------------------------
@@ -207,6 +233,7 @@ class Controller:
         the integrators are set so that the output is f_hold_q at zero error, and the observer
         knows that force is holding the table."""
         self._in_kernel = False
+        self._mass_ramp = []
         zeros = np.zeros(N_DOF)
         f_hold = zeros.copy() if f_hold_q is None else np.array(f_hold_q, dtype=float)
         q0 = zeros.copy() if q is None else np.array(q, dtype=float)
@@ -215,6 +242,8 @@ class Controller:
         # a lift-off starts on the safety bearings, where f_s is ~11 kN on RTP1)
         d_hold = -(f_hold + self._law.stiffness(q0))
         self._estimator.reset(q0, f_hold, disturbance_q=d_hold)
+        if self._history is not None:
+            self._history.clear()
         self._q_filtered = q0.tolist()
         # the observer starts with the disturbance d_hold; the sliding mode's feed-forward of
         # it then already makes f_hold, and its integrator holds nothing
@@ -258,6 +287,8 @@ class Controller:
         `reference_limit_q` (5,), optional: the |q_ref| limit for this sample instead of
         position_limit_fraction x clearance (the supervisor's lift-off and landing paths run to
         the safety bearings)."""
+        if self._mass_ramp:
+            self._ramp_mass()
         kernel = self._kernel_for_sample()
         if kernel is not None:    # the lines below in one C call (amb_kernel)
             inputs = kernel.inputs
@@ -269,6 +300,8 @@ class Controller:
             self.saturated = (kernel.saturated.copy() if kernel.call()
                               else np.zeros(N_DOF, bool))
             self._last_kernel, self._last_lists = kernel, None
+            if self._history is not None:
+                self._history.record()
             return kernel.out.copy()
         if self._in_kernel:
             self._leave_kernel()
@@ -331,6 +364,8 @@ class Controller:
         self._last_lists = (q_filtered, q_hat, e, output, v_hat, z,
                             law.last_switch if self._sliding else None)
         self._last_kernel = None
+        if self._history is not None:
+            self._history.record()
         return output
 
     # -- the C kernel -----------------------------------------------------------------------------
@@ -391,11 +426,24 @@ class Controller:
         Raises `ControllerParameterError` (and keeps the old model) if the settings do not fit it.
         """
         self.settings.validated(model)
+        old_mass = self._law.mass_matrix if isinstance(self._law, CascadeLaw) else None
         self._switch(model, self.settings)
+        # the cascade's mass matrix (19), (32) reaches the new model's in MODEL_RAMP_STEPS steps
+        # (the observer has it at once): a step of it multiplies the velocity error's noise at
+        # once (+48 % with a 900 kg workpiece on RTP1: up to 3.9 um at the default tuning)
+        new_mass = self._law.mass_matrix if isinstance(self._law, CascadeLaw) else None
+        if old_mass is not None and new_mass is not None and not np.array_equal(old_mass,
+                                                                                new_mass):
+            steps = [old_mass + (new_mass - old_mass) * (k / MODEL_RAMP_STEPS)
+                     for k in range(1, MODEL_RAMP_STEPS + 1)]
+            self._retarget_law(steps[0])
+            self._mass_ramp = steps[1:]
+            self._ramp_countdown = MODEL_RAMP_SPACING
 
     def _switch(self, model, settings) -> None:
         old = self.settings
         self._leave_kernel()
+        self._mass_ramp = []           # a ramp under way ends at the new law (`set_model`)
         means = np.array(self._means, float).reshape(7, N_DOF)
         if settings.estimator != old.estimator:
             estimator = self._make_estimator(model, settings)
@@ -405,9 +453,14 @@ class Controller:
             self._estimator = estimator
         elif isinstance(self._estimator, KalmanObserver) and (
                 model is not self.model or self._estimator.tuning != self._tuning_for(settings)):
-            # a new model or loop (T_sigma, mode): redesigned, state and commands kept (bumpless)
-            self._estimator.tuning = self._tuning_for(settings)
+            # a new model or loop (T_sigma, mode): redesigned, state and commands kept (bumpless);
+            # to a quieter disturbance state, the state it would have had (module docstring)
+            tuning = self._tuning_for(settings)
+            quieter = self._quieter(tuning)
+            self._estimator.tuning = tuning
             self._estimator.design(model)
+            if quieter and self._history is not None:
+                self._estimator.replay(self._history)
         self.model = model
         self.settings = settings
         old_law, z, old_feedforward = self._law, np.array(self._z), self._disturbance_feedforward
@@ -419,3 +472,42 @@ class Controller:
         # the incoming law reproduces the outgoing output (running means, see module docstring)
         f_law = f_ref - d_hat if self._disturbance_feedforward else f_ref
         self._z = self._law.integrator_for(out_mean, e, q_hat, v_hat, v_ref, f_law).tolist()
+        self._keep_history()
+
+    def _retarget_law(self, mass_matrix) -> None:
+        """The cascade with another mass matrix, its integrator set so that its output at the
+        running means is the outgoing one's (bumpless, as `_switch`)."""
+        self._leave_kernel()
+        old = self._law
+        e, q_hat, v_hat, v_ref, f_ref = np.array(self._means, float).reshape(7, N_DOF)[:5]
+        out = old.output(e, np.array(self._z), q_hat, v_hat, v_ref, f_ref)[0]
+        self._law = CascadeLaw(mass_matrix, old.stiffness, old.t_sigma_s, old.velocity_limit)
+        self._z = self._law.integrator_for(out, e, q_hat, v_hat, v_ref, f_ref).tolist()
+
+    def _ramp_mass(self) -> None:
+        self._ramp_countdown -= 1
+        if self._ramp_countdown <= 0:
+            self._retarget_law(self._mass_ramp.pop(0))
+            self._ramp_countdown = MODEL_RAMP_SPACING
+
+    # -- the observer's handover to a quieter disturbance state ---------------------------------
+    def _quieter(self, tuning: ObserverTuning) -> bool:
+        """True if `tuning`'s disturbance random walk is lower than the running observer's on
+        any DOF."""
+        new = np.broadcast_to(np.asarray(tuning.disturbance_accel, dtype=float), (N_DOF,))
+        now = np.broadcast_to(np.asarray(self._estimator.tuning.disturbance_accel, dtype=float),
+                              (N_DOF,))
+        return bool(np.any(new < now))
+
+    def _keep_history(self) -> None:
+        """An `ObserverHistory` of the running observer where a switch could make its
+        disturbance state quieter (its random walk above the fixed one on some DOF: the cascade
+        modes below 5 ms), else none (nothing recorded per sample)."""
+        estimator = self._estimator
+        wanted = (isinstance(estimator, KalmanObserver) and estimator.replayable
+                  and self._quieter(self.observer_tuning.for_loop(self.settings.t_sigma,
+                                                                  "sliding_mode")))
+        if not wanted:
+            self._history = None
+        elif self._history is None or self._history.observer is not estimator:
+            self._history = ObserverHistory(estimator, HANDOVER_REPLAY_SAMPLES)

@@ -42,6 +42,7 @@ from amb_controller.parameters import (
     T_SIGMA,
     ControllerSettings,
     t_sigma_min_q_s,
+    t_sigma_text,
 )
 from amb_controller.records import FaultRecorder
 from amb_controller.supervisor import (
@@ -246,7 +247,7 @@ class ControllerNode(params.RefusalsLogged, Node):
                              mode=settings.mode, table=model.name)
         self.get_logger().info(
             f"{model.name}: {self._side.state.value}, mode {settings.mode}, "
-            f"T_sigma {settings.t_sigma_s[2] * 1e3:.2f} ms; {amb_kernel.status()}")
+            f"T_sigma {t_sigma_text(settings.t_sigma_s).strip()}; {amb_kernel.status()}")
 
     def destroy_node(self) -> None:
         self._recorder.flush()  # pre-fault buffers still being written

@@ -20,7 +20,9 @@ it passes). In the cascade and decoupled modes it follows the loop: per DOF it g
 does not wait for a disturbance estimate tuned for 5 ms; at T_sigma >= 5 ms and in the sliding
 mode (whose equivalent control takes the estimate in, and wants it quiet) it is the fixed
 `disturbance_accel`. This is what puts the supporting axes in ISO 14839-3 zone A at the default
-tuning (README "Stability margins per axis and decoupling").
+tuning (README "Stability margins per axis and decoupling"). A switch to a quieter disturbance
+state does not start the new design from the fast one's noisy estimate: it `replay`s the recent
+samples an `ObserverHistory` kept (`amb_controller.core`).
 
 discretised exactly (ZOH) at T_S with the command delay of the model: the command computed at
 sample k acts over [t_{k+D}, t_{k+D+1}]. A steady-state Kalman gain comes from
@@ -36,6 +38,7 @@ cutting force).
 from __future__ import annotations
 
 import dataclasses
+import math
 from dataclasses import dataclass
 from typing import NamedTuple
 
@@ -45,7 +48,7 @@ import scipy.linalg
 import amb_kernel
 
 __all__ = ["ChainModel", "DirectEstimator", "GapForce", "GapForceMap", "KalmanObserver",
-           "ObserverTuning", "chain_model", "discretise"]
+           "ObserverHistory", "ObserverTuning", "chain_model", "discretise"]
 
 N_DOF = 5
 
@@ -436,6 +439,47 @@ class KalmanObserver:
             out_max=o_max, extra=self._extra, size=self._buffer.size, rows1=self._m1.shape[0], rows2=self._m2.shape[0],
             n_g=n_g, i_g=i_g, n=self.n, n_o=n_o, i_o=self.n + 2 * N_DOF, rows_f=rows_f)
 
+    def settling_samples(self, tolerance: float = 1e-3, limit: int = 400) -> int:
+        """Samples after which two runs of this filter on the same measurements and commands,
+        started from different states, differ by at most `tolerance` of the initial
+        difference: the predicted state's error follows x_(k+1) = Ad (I - K C) x_k, so
+        ceil(ln(tolerance) / ln(rho)), rho its spectral radius (at most `limit`).
+
+        A state recorded under another design has become this design's own after that many
+        samples (`replay`; RTP1: 32 samples, 16 ms, with the fixed disturbance random walk of
+        20; 30 with the 154 / 235 of `MARGIN_T_SIGMA_S`)."""
+        rho = float(np.max(np.abs(np.linalg.eigvals(self.ad - self.ad @ self.gain @ self.c))))
+        if not rho < 1.0:
+            return int(limit)
+        if rho <= 0.0:
+            return 1
+        return int(min(limit, max(1, math.ceil(math.log(tolerance) / math.log(rho)))))
+
+    @property
+    def replayable(self) -> bool:
+        """True where the per-sample vector holds the measurement (the folded step, delay
+        D >= 1): what `ObserverHistory` records and `replay` runs again."""
+        return self._fast
+
+    def replay(self, history: ObserverHistory, samples: int | None = None) -> int:
+        """Continue from the state `history` recorded `samples` samples ago (default
+        `settling_samples`, at most what it holds) and run this design over the measurements
+        and commands since: the state this design would have now, had it run all along (to
+        `settling_samples`' tolerance of the difference to the recorded one). The same chain
+        and command delay as the recorded observer. Returns the samples run."""
+        rows = history.rows_since(self.settling_samples() if samples is None else samples)
+        if rows is None:
+            return 0
+        n, i_y = self.n, self.n + N_DOF * len(self._cmd_views)
+        if rows.shape[1] != i_y + N_DOF:
+            raise ValueError("replay: a different chain model or command delay")
+        self._x_pred[:] = rows[0, :n]
+        self._cmd_block[:] = rows[0, n:i_y]
+        for row in rows[1:]:
+            self.estimate(row[i_y:])
+            self.commit(row[i_y - N_DOF:i_y])
+        return len(rows) - 1
+
     @property
     def kernel(self) -> str:
         """"c" where `estimate` runs in the C kernel (amb_kernel), else "numpy"."""
@@ -545,6 +589,42 @@ class KalmanObserver:
         elif len(self._cmd_views) > 1:
             self._cmd_block[:-N_DOF] = self._cmd_block[N_DOF:]
         self._cmd_views[-1][:] = f_cmd
+
+
+class ObserverHistory:
+    """The last `size` samples of a `KalmanObserver` (its `replayable` per-sample vector after
+    each sample: the prediction for the next, the commands still to act and the measurement),
+    for `KalmanObserver.replay`. `record` after every sample (`Controller.update`), `clear`
+    where the observer's state was set anew."""
+
+    __slots__ = ("count", "index", "observer", "rows", "size", "width")
+
+    def __init__(self, observer: KalmanObserver, size: int):
+        self.observer = observer
+        self.size = int(size)
+        self.width = observer.n + N_DOF * (len(observer._cmd_views) + 1)
+        self.rows = np.zeros((self.size, self.width))
+        self.index = 0
+        self.count = 0
+
+    def record(self) -> None:
+        """The observer's state, commands and measurement after this sample."""
+        i = self.index
+        self.rows[i] = self.observer._buffer[:self.width]
+        self.index = i + 1 if i + 1 < self.size else 0
+        self.count += 1
+
+    def clear(self) -> None:
+        self.count = 0
+
+    def rows_since(self, samples: int):
+        """The rows of the last `samples` samples with the one before them (oldest first;
+        fewer where fewer were recorded), or None with fewer than two."""
+        take = min(int(samples) + 1, self.count, self.size)
+        if take < 2:
+            return None
+        order = (np.arange(self.index - take, self.index)) % self.size
+        return self.rows[order]
 
 
 class DirectEstimator:

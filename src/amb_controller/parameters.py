@@ -32,6 +32,7 @@ __all__ = [
     "ControllerSettings",
     "t_sigma_min_q_s",
     "t_sigma_min_s",
+    "t_sigma_text",
 ]
 
 N_DOF = 5
@@ -57,9 +58,9 @@ PAPER_T_SIGMA_S = 5e-3
 #: zone C/D (13.8-16.5 dB). 3 ms on dz and 2.7 ms on the tilts move the crossover towards the
 #: pole; with the observer's disturbance state following T_sigma (`ObserverTuning.for_loop`) the
 #: peaks are 7.5-8.3 dB (zone A) on both tables in the cascade and decoupled modes. The radial
-#: axes (pole 116 rad/s) keep the paper's 5 ms. Not the default (the paper's 5 ms): with it
-#: the landing Monte Carlo's touchdowns exceed 2 mm/s (README "Stability margins per axis and
-#: decoupling").
+#: axes (pole 116 rad/s) keep the paper's 5 ms. The default of `ControllerSettings` and of
+#: the `t_sigma` parameter (README "Stability margins per axis and decoupling"); lift-off and
+#: landings run at 5 ms (`ControllerSide.landing_settings`).
 MARGIN_T_SIGMA_S = (5e-3, 5e-3, 3e-3, 2.7e-3, 2.7e-3)
 
 #: ROS parameter of T_sigma: a plain double for all five DOF (the usual case, so that
@@ -83,6 +84,15 @@ def t_sigma_min_s(model) -> float:
     """Smallest T_sigma (s) admissible on every DOF, the bound of one value for all five: the
     largest of `t_sigma_min_q_s` (the slowest DOF's T_i)."""
     return float(np.max(t_sigma_min_q_s(model)))
+
+
+def t_sigma_text(t_sigma_s) -> str:
+    """T_sigma (s, one value or five) for a log or status line, in ms: "5.00 ms" where the five
+    DOF agree, else "5.0/5.0/3.0/2.7/2.7 ms" (dx/dy/dz/phi_x/phi_y)."""
+    t = np.broadcast_to(np.asarray(t_sigma_s, dtype=float) * 1e3, (N_DOF,))
+    if np.all(t == t[0]):
+        return f"{t[0]:5.2f} ms"
+    return "/".join(f"{v:.1f}" for v in t) + " ms"
 
 
 def _per_dof(value, name: str) -> tuple[float, ...]:
@@ -111,10 +121,10 @@ class ControllerSettings:
         cascade with the full mass matrix (32) in the velocity loop (section 3.3).
     t_sigma_s : float or sequence of 5 floats
         T_sigma per DOF (s); a scalar is used for all five, with the paper's meaning (symmetrical
-        optimum (20), closed loop (21)) on each. Default the paper's 5 ms (`PAPER_T_SIGMA_S`);
-        `MARGIN_T_SIGMA_S` (5 ms on dx, dy, 3 ms on dz, 2.7 ms on the tilts) puts every axis in
-        ISO 14839-3 zone A in the cascade and decoupled modes (README; not the default: the
-        landings get too hard with it).
+        optimum (20), closed loop (21)) on each. Default `MARGIN_T_SIGMA_S` (5 ms on dx, dy,
+        3 ms on dz, 2.7 ms on the tilts), which puts every axis in ISO 14839-3 zone A in the
+        cascade and decoupled modes (README); the paper's 5 ms (`PAPER_T_SIGMA_S`) leaves dz
+        and the tilts in zone C/D.
     estimator : {"observer", "direct"}
         "observer": steady-state Kalman filter of the whole signal chain with prediction to the
         instant the command acts; "direct": measured q and a backward-difference velocity (only
@@ -153,7 +163,7 @@ class ControllerSettings:
     """
 
     mode: str = "cascade"
-    t_sigma_s: tuple[float, ...] = (PAPER_T_SIGMA_S,) * N_DOF
+    t_sigma_s: tuple[float, ...] = MARGIN_T_SIGMA_S
     estimator: str = "observer"
     reference_prefilter: bool = True
     stiffness_compensation: str = "predicted"
@@ -276,7 +286,7 @@ CONTROLLER_PARAMETERS: tuple[ParamSpec, ...] = (
               read_only=False, source="paper section 3", choices=MODES),
     ParamSpec(T_SIGMA, "double_or_double_array", "s", "T_sigma: one value for all five DOF, or "
               "five (dx, dy, dz, phi_x, phi_y); sets the dynamic stiffness; at least "
-              "T_i + T_F + T_S of each DOF", default=_DEFAULT.t_sigma_s[2], min=0.0,
+              "T_i + T_F + T_S of each DOF", default=list(_DEFAULT.t_sigma_s), min=0.0,
               max=T_SIGMA_MAX_S,
               read_only=False, source="paper (19)-(20), section 3.1"),
     ParamSpec("estimator", "string", "", "state estimate for the laws: observer (Kalman filter of "

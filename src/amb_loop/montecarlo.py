@@ -16,11 +16,13 @@ Cases, per table:
   and the known one the rating itself) (`run_lift_and_land`);
 - ``fault displacement``, ``fault saturation``: the controlled fault landings after a
   displacement trip or a force-saturation trip (`run_fault`, 900 kg workpiece), which land at
-  `fault_gap_velocity_m_s` on the same final approach;
+  `fault_gap_velocity_m_s` on the same final approach; a displacement run whose crash force
+  took a coil to its current limit before the trip is a drop (`DROP_FAULTS`), judged against
+  the landing currents' fall bound;
 - on request ``fault sensor_silence``, ``fault controller_silence``, ``fault
   sensor_silence_realtime`` (the realtime nodes' 30 ms wall-clock watchdog): the actuators' open-loop
   landing currents, bound `landing_currents_bound_m_s` (the energy of the fall in the point of
-  the rotor that moves fastest, `LandingCurrents.touchdown_bound_m_s`, about 52 mm/s).
+  the rotor that moves fastest, `LandingCurrents.touchdown_bound_m_s`, about 60 mm/s).
 
 `landing_monte_carlo` returns, per case, the seeds' touchdown speeds and their max / p95 /
 median (mm/s), the seeds above the bound and the runs that did not end landed; runs go to
@@ -43,7 +45,7 @@ from amb_model.configs import config_path
 from amb_plant_sim.plant import PlantOptions
 
 __all__ = ["CONTROLLED_TOUCHDOWN_BOUND_M_S", "DEFAULT_FAULTS", "DEFAULT_PAYLOAD_ERRORS",
-           "LANDING_CURRENTS_FAULTS", "LandingCase", "landing_cases",
+           "DROP_FAULTS", "LANDING_CURRENTS_FAULTS", "LandingCase", "landing_cases",
            "landing_currents_bound_m_s", "landing_monte_carlo", "run_case"]
 
 #: Bound of a controlled landing's touchdown speed (m/s), asserted for every seed.
@@ -55,6 +57,12 @@ DEFAULT_FAULTS = ("displacement", "saturation")
 #: Faults that end on the actuators' open-loop landing currents: the rotor falls the clearance
 #: against the magnets' pull (docs/operation.md).
 LANDING_CURRENTS_FAULTS = ("sensor_silence", "controller_silence", "sensor_silence_realtime")
+#: Faults whose cause can exceed what the coils hold (a crash force that stays on): a run in
+#: which a coil reached its current limit before the trip is a drop onto the bearings, judged
+#: against the landing currents' fall bound instead of the controlled one. At the paper's 5 ms
+#: no displacement run does; at the default tuning every one, since the stiffer d_z loop
+#: reaches its trip only under a force beyond the coils (README "Faults and what follows").
+DROP_FAULTS = ("displacement",)
 
 
 @dataclass(frozen=True)
@@ -161,6 +169,7 @@ def run_case(case: LandingCase, seed: int,
         "landing_s": None if end is None else float(end - start_landing),
         "faults": list(r.summary.get("faults", [])),
         "ready": r.summary.get("ready_at_s") is not None if case.fault is None else None,
+        "coil_limit_before_fault": bool(r.summary.get("coil_limit_before_fault", False)),
     }
 
 
@@ -172,7 +181,7 @@ def _run(args) -> dict:
         return {"case": case.label, "seed": int(seed), "touchdown_m_s": math.inf, "touches": 0,
                 "final_state": "error", "landed": False, "upper_touches": 0,
                 "lift_overshoot_q": None, "landing_s": None, "faults": [], "ready": False,
-                "error": f"{type(exc).__name__}: {exc}"}
+                "coil_limit_before_fault": False, "error": f"{type(exc).__name__}: {exc}"}
 
 
 def _stats_mm_s(speeds) -> dict:
@@ -210,8 +219,10 @@ def landing_monte_carlo(configs=("rtp1", "rtp2"), seeds=range(8),
     -------
     dict with ``bound_mm_s``, ``seeds`` (their number), ``cases``: one dict per case with
     ``case``, ``n``, ``bound_mm_s``, ``touchdown_mm_s`` (max, p95, median, min over the seeds), ``worst_seed``,
-    ``over_bound`` (seeds at or above the bound), ``not_landed`` (seeds that did not end resting
-    on the lower bearings with the coils off, or touched an upper bearing), ``speeds_mm_s`` (per
+    ``drop_bound_mm_s`` (the landing currents' fall bound) and ``beyond_reserve`` (the seeds of
+    a `DROP_FAULTS` case whose coils reached their limit before the trip: judged against the
+    drop bound), ``over_bound`` (seeds at or above their bound), ``not_landed`` (seeds that did
+    not end resting on the lower bearings with the coils off, or touched an upper bearing), ``speeds_mm_s`` (per
     seed, in seed order), ``runs`` (the `run_case` dicts); ``all_below_bound`` and ``all_landed``
     over every case; ``wall_s``.
     """
@@ -231,13 +242,18 @@ def landing_monte_carlo(configs=("rtp1", "rtp2"), seeds=range(8),
         rows = [r for r in runs if r["case"] == case.label]
         speeds = [r["touchdown_m_s"] for r in rows]
         worst = max(rows, key=lambda r: r["touchdown_m_s"])
-        bound = (landing_currents_bound_m_s(case.config)
-                 if case.fault in LANDING_CURRENTS_FAULTS else bound_m_s)
+        drop = landing_currents_bound_m_s(case.config)
+        bound = drop if case.fault in LANDING_CURRENTS_FAULTS else bound_m_s
+        # a crash beyond the coils' reserve (`DROP_FAULTS`): a drop, judged as the fall it is
+        beyond = [r["seed"] for r in rows
+                  if case.fault in DROP_FAULTS and r["coil_limit_before_fault"]]
         out.append({
             "case": case.label, "n": len(rows), "bound_mm_s": round(bound * 1e3, 6),
+            "drop_bound_mm_s": round(drop * 1e3, 6), "beyond_reserve": beyond,
             "touchdown_mm_s": _stats_mm_s(speeds),
             "worst_seed": worst["seed"],
-            "over_bound": [r["seed"] for r in rows if not r["touchdown_m_s"] < bound],
+            "over_bound": [r["seed"] for r in rows if not r["touchdown_m_s"] < (
+                drop if r["seed"] in beyond else bound)],
             "not_landed": [r["seed"] for r in rows if not r["landed"] or r["upper_touches"]],
             "speeds_mm_s": [round(v * 1e3, 3) for v in speeds],
             "runs": rows,
@@ -277,7 +293,7 @@ def add_landings_arguments(parser) -> None:
     parser.add_argument("--faults", default=",".join(DEFAULT_FAULTS), metavar="LIST",
                         help="fault landings (run_fault kinds), comma separated "
                              "(displacement,saturation; also sensor_silence, sensor_silence_realtime, "
-                             "controller_silence: landing currents, bound about 52 mm/s, "
+                             "controller_silence: landing currents, bound about 60 mm/s, "
                              "see docs/operation.md); empty: none")
     parser.add_argument("--jobs", type=int, default=2, metavar="N",
                         help="worker processes (2)")

@@ -226,7 +226,11 @@ def run_fault(kind: str, config=DEFAULT_CONFIG, payload: Payload | None = Payloa
       "displacement": a downward force step in d_z that stays on (a tool crash, the feed still
           pressing), `force_n` by default sized so that the peak of the step response, about
           1.62 F T_sigma^2 / m by (22), is 1.2 times the trip displacement: the rotor is pushed
-          beyond the trip limit, not onto the bearing, and the trip lands it under control.
+          beyond the trip limit, not onto the bearing, and the trip lands it under control. At
+          the paper's 5 ms the coils hold that force; at the stiffer default tuning
+          (`MARGIN_T_SIGMA_S`, 3 ms on d_z) the force that reaches the trip is beyond what they
+          can hold (``coil_limit_before_fault`` in the summary): no landing law catches it,
+          and the table drops onto its bearings (`amb_loop.montecarlo`).
       "saturation": the lift-off starts against a table held down by `force_n` (default 1.2 of
           the z force limit, e.g. a clamp left on): the controller saturates on the bearings
           until the saturation trip lands it again.
@@ -291,10 +295,15 @@ def run_fault(kind: str, config=DEFAULT_CONFIG, payload: Payload | None = Payloa
             break
     loop.run(0.1, force=force)
     result = result_of(loop, {"lift_at_s": lift_at, "inject_at_s": inject_at})
+    trips = [t for t, e in loop.events if e.startswith("fault:") and t >= inject_at]
+    before = (result.t >= inject_at) & (result.t < (trips[0] if trips else np.inf))
     result.summary = {
         "kind": kind,
         "final_state": loop.state.value,
         "faults": list(loop.side.supervisor.fault_reasons),
+        # a coil at its current limit between the injection and the first fault: the coils had
+        # no reserve left when the fault landing began (a crash beyond what they can hold)
+        "coil_limit_before_fault": bool(result.saturated[before].any()),
         "touchdown_speed_m_s": max((x.speed_m_s for x in result.touches if x.t_s >= inject_at),
                                    default=None),
         "upper_bearing_touches": sum(1 for x in result.touches if x.side == "upper"),
