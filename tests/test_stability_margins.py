@@ -106,21 +106,36 @@ def test_for_loop_scales_the_disturbance_random_walk():
     assert base.for_loop(t, "sliding_mode").disturbance_accel == (20.0,) * 5
 
 
-def test_decoupling_lowers_every_coupling(model):
-    """Table offsets (RTP1: Table 2), T_sigma = 5 ms, no sensor noise (deterministic): with the
-    bias-current stiffness compensated at the predicted pose, decoupling lowers every one of the
-    20 off-diagonal peaks by more than 7 dB (RTP1: 10 dB). With the term left at the measured
-    pose the smallest reductions were 2.9 dB (RTP1) and 4.6 dB (RTP2) on this excitation."""
+#: couplings weaker than this in the cascade (dB) are not judged below: at this excitation
+#: (12 simultaneous lines, 2 um) they are near its distortion floor (at the default tuning the
+#: ones at -65 .. -101 dB moved by -2 .. +16 dB, d_x <-> d_y at -88 .. -101 dB by -2 .. +6;
+#: fig18's 30 lines at 5 % of the clearance lower every one of the 20 by 14.8 dB or more, in
+#: the graph as offline, README)
+RELEVANT_COUPLING_DB = -60.0
+
+
+@pytest.mark.parametrize("t_sigma", ["paper", "default"])
+def test_decoupling_lowers_every_coupling(model, t_sigma):
+    """Table offsets (RTP1: Table 2), no sensor noise (deterministic), at the paper's 5 ms and
+    at the default tuning: with the bias-current stiffness compensated at the predicted pose
+    and the decoupled law's lag matching (`laws.force_lag_q`), decoupling lowers every
+    off-diagonal peak above RELEVANT_COUPLING_DB by more than 10 dB (measured at least 11.6 dB:
+    RTP2 at 5 ms; RTP1 at the default 12.5; without the lag matching at the default RTP1 d_x / d_y, d_y /
+    phi_y fell short with fig18's excitation: 8.3, 9.8 dB). With the bias term left at the
+    measured pose the smallest reductions at 5 ms were 2.9 dB (RTP1) and 4.6 dB (RTP2)."""
     excitation = Multisine.log_spaced(model.sample_time_s, 0.5, 2.0, 200.0, n_lines=12,
                                       amplitude=(2e-6,) * 5, n_inputs=5, simultaneous=True)
+    t = PAPER_T_SIGMA_S if t_sigma == "paper" else ControllerSettings().t_sigma_s
     peaks = {mode: closed_loop_frf(excitation, model=model, noise=False, settings=ControllerSettings(
-                 mode=mode, t_sigma_s=5e-3, stiffness_compensation="predicted")
+                 mode=mode, t_sigma_s=t, stiffness_compensation="predicted")
              ).off_diagonal_peaks_db()
              for mode in ("cascade", "decoupled")}
     off = ~np.eye(5, dtype=bool)
     reduction = peaks["cascade"][off] - peaks["decoupled"][off]
     assert np.all(np.isfinite(reduction))
-    assert reduction.min() > (10.0 if model.name == "RTP1" else 7.0), np.round(reduction, 1)
+    relevant = peaks["cascade"][off] > RELEVANT_COUPLING_DB
+    assert relevant.sum() >= 10, np.round(peaks["cascade"], 1)
+    assert reduction[relevant].min() > 10.0, np.round(reduction, 1)
 
 
 def test_margin_tuning_lifts_off_and_lands_at_the_papers_t_sigma():

@@ -38,7 +38,7 @@ import numpy as np
 
 import amb_kernel
 
-from .laws import CascadeLaw, MagnetStiffness, SlidingModeLaw
+from .laws import CascadeLaw, MagnetStiffness, SlidingModeLaw, force_lag_q
 from .observer import DirectEstimator, KalmanObserver, ObserverHistory, ObserverTuning
 from .parameters import N_DOF, ControllerSettings
 
@@ -116,6 +116,16 @@ class _KernelUpdate:
              for v in (controller._prefilter_alpha, controller._force_limit, *gains)]))
         vgt = amb_kernel.column_major(velocity_gain)
         dkbt = amb_kernel.column_major(law.stiffness.bias_stiffness_q)
+        # the decoupled law's lag matching (laws.CascadeLaw): its gains, T_sigma and w_prev
+        lag = bool(getattr(law, "lag_matched", False))
+        zero_matrix = np.zeros((N_DOF, N_DOF))
+        lrt = amb_kernel.column_major(law.lag_rate_gain if lag else zero_matrix)
+        lvt = amb_kernel.column_major(law.lag_velocity_gain if lag else zero_matrix)
+        tsig = np.ascontiguousarray(np.broadcast_to(np.asarray(law.t_sigma_s, dtype=float),
+                                                    (N_DOF,)))
+        #: w_prev (5) and whether it is held (the law's `_w_prev` while the kernel runs)
+        self.w_prev = np.zeros(N_DOF + 1)
+        self.law = law
         h1, h2, x, n = observer._h1, observer._h2, observer._buffer, observer.n
         n_u = len(observer._cmd_views)
         f_s = observer._extra if observer._output_force is not None else h2[n + 2 * N_DOF:]
@@ -126,7 +136,8 @@ class _KernelUpdate:
             inputs=self.inputs, c=self.constants, vgt=vgt, dkbt=dkbt, q_hat=self.q_hat,
             v_hat=self.v_hat, f_s=f_s, d_hat=h1[observer._n_g:], qf=self.qf, z=self.z,
             z_used=self.z_used, means=self.means, out=self.out, e=self.e, s=self.s,
-            saturated=self.saturated, t_s=controller.sample_time_s,
+            saturated=self.saturated, t_s=controller.sample_time_s, lrt=lrt, lvt=lvt,
+            tsig=tsig, wp=self.w_prev, lag=int(lag),
             mean_keep=controller._average_keep, mean_new=controller._average_alpha, n_u=n_u,
             law=code, ff=int(controller._disturbance_feedforward),
             bias=int(controller._bias_correction))
@@ -207,7 +218,13 @@ class Controller:
                                        d_per_s=settings.sliding_d_per_s, law=settings.sliding_law)
         else:
             mass = model.mass_matrix if settings.mode == "decoupled" else model.mass_matrix_diagonal
-            self._law = CascadeLaw(mass, stiffness, t, settings.velocity_limit)
+            # lag matching of the decoupled law where the observer predicts to the force's
+            # instant over the model's current loops (laws.CascadeLaw)
+            lag = (force_lag_q(model) if settings.mode == "decoupled"
+                   and isinstance(self._estimator, KalmanObserver)
+                   and self._estimator.tuning.horizon == "force" else None)
+            self._law = CascadeLaw(mass, stiffness, t, settings.velocity_limit,
+                                   force_lag_q=lag, sample_time_s=self.sample_time_s)
         self._force_limit = settings.force_limit_fraction * np.asarray(model.force_limit_q,
                                                                        dtype=float)
         self._position_limit = settings.position_limit_fraction * np.asarray(model.clearance_q_m,
@@ -242,6 +259,8 @@ class Controller:
         # a lift-off starts on the safety bearings, where f_s is ~11 kN on RTP1)
         d_hold = -(f_hold + self._law.stiffness(q0))
         self._estimator.reset(q0, f_hold, disturbance_q=d_hold)
+        if isinstance(self._law, CascadeLaw):
+            self._law.reset_rate()
         if self._history is not None:
             self._history.clear()
         self._q_filtered = q0.tolist()
@@ -395,6 +414,10 @@ class Controller:
             kernel.qf[:] = self._q_filtered
             kernel.z[:] = self._z
             kernel.means[:] = self._means
+            w_prev = getattr(kernel.law, "_w_prev", None)
+            kernel.w_prev[:] = 0.0
+            if w_prev is not None:
+                kernel.w_prev[:N_DOF], kernel.w_prev[N_DOF] = w_prev, 1.0
             self._in_kernel = True
         return kernel
 
@@ -406,6 +429,9 @@ class Controller:
             self._q_filtered = kernel.qf.tolist()
             self._z = kernel.z.tolist()
             self._means = kernel.means.tolist()
+            if getattr(kernel.law, "lag_matched", False):
+                kernel.law._w_prev = (kernel.w_prev[:N_DOF].copy() if kernel.w_prev[N_DOF]
+                                      else None)
             if self._last_kernel is not None:
                 _ = self.last                  # built now, from buffers still valid
         self._in_kernel = False
@@ -481,7 +507,8 @@ class Controller:
         old = self._law
         e, q_hat, v_hat, v_ref, f_ref = np.array(self._means, float).reshape(7, N_DOF)[:5]
         out = old.output(e, np.array(self._z), q_hat, v_hat, v_ref, f_ref)[0]
-        self._law = CascadeLaw(mass_matrix, old.stiffness, old.t_sigma_s, old.velocity_limit)
+        self._law = CascadeLaw(mass_matrix, old.stiffness, old.t_sigma_s, old.velocity_limit,
+                               force_lag_q=old.force_lag_q, sample_time_s=old.sample_time_s)
         self._z = self._law.integrator_for(out, e, q_hat, v_hat, v_ref, f_ref).tolist()
 
     def _ramp_mass(self) -> None:

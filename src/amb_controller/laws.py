@@ -34,7 +34,7 @@ from amb_model.holding import holding_force_q
 from .observer import GapForce, GapForceMap
 from .parameters import STIFFNESS_COMPENSATIONS
 
-__all__ = ["CascadeLaw", "MagnetStiffness", "SlidingModeLaw", "bias_stiffness_q"]
+__all__ = ["CascadeLaw", "MagnetStiffness", "SlidingModeLaw", "bias_stiffness_q", "force_lag_q"]
 
 
 def _is_diagonal(matrix: np.ndarray) -> bool:
@@ -57,6 +57,17 @@ def bias_stiffness_q(model) -> np.ndarray:
     dk_s = force_gradients(i_op, d_op, *law)[1] - force_gradients(0.0, d_op, *law)[1]  # (14)
     a_act = np.asarray(model.A_actuators, dtype=float)
     return a_act.T @ (dk_s[:, None] * a_act)
+
+
+def force_lag_q(model) -> np.ndarray:
+    """T_q = A^T diag(T_i) J_BAF (5, 5), s: the first-order lag with which the coils realise a
+    generalised command F_q (each pair's current loop (10), T_i = 2 T_f, the command allocated
+    by J_BAF (3)). Its diagonal is `model.current_time_constant_q_s` (RTP1: 0.6 ms on d_x, d_y,
+    0.44 ms on d_z and the tilts); off the diagonal the radial pairs' moment arm, which the
+    supporting pairs make up (RTP1: 0.0096 ms between d_y and phi_x, d_x and phi_y)."""
+    a_act = np.asarray(model.A_actuators, dtype=float)
+    t_i = np.asarray(model.current_time_constant_s, dtype=float)
+    return a_act.T @ (t_i[:, None] * np.asarray(model.J_BAF, dtype=float))
 
 
 class MagnetStiffness:
@@ -155,6 +166,22 @@ class CascadeLaw:
     With Mc the diagonal mass matrix (18) this is the paper's cascade; with the full mass matrix
     (32) it is the decoupling control of section 3.3.
 
+    Lag matching (`force_lag_q` given, Mc non-diagonal): the coils realise the command with
+    the lag T_q (`force_lag_q`; RTP1: 0.6 ms for d_x, d_y, 0.44 ms for d_z and the tilts),
+    while the observer predicts q_hat, v_hat to one instant, T_S/2 + max T_i after the
+    command's hold starts (`KalmanObserver`, horizon "force"). With Mc non-diagonal that mixes
+    instants: (a) the cross terms Mc_ij w_j (w = diag(1/T_sigma)(v* - v_hat)) of a radial row
+    act 0.16 ms later than the tilt's own term, (b) the supporting rows' share of f_s(q_hat)
+    acts 0.16 ms before the pose it was computed for. Both leave couplings the mass matrix
+    does not remove (issue 12: d_x <-> d_y and d_y / phi_y lowered by 8.3-9.8 dB only at
+    `MARGIN_T_SIGMA_S`). The law adds, to first order in the lags,
+
+        (T_q Mc - Mc D) dw/dt                     D = diag(T_q), dw/dt = (w_k - w_k-1) / T_S
+        ((tau I - T_q) K_s - Mc diag(delta K_s,jj / Mc_jj)) v_hat   tau = max T_i, delta = tau - D
+
+    (the second part of the v_hat term keeps, decoupled, the damping each DOF's early f_s
+    gives it, so the loops' margins stay as they were).
+
     Parameters
     ----------
     mass_matrix : array_like (5, 5)
@@ -164,9 +191,15 @@ class CascadeLaw:
     t_sigma_s : array_like (5,)
     velocity_limit : array_like (5,)
         |v*| limit (m/s, rad/s).
+    force_lag_q : array_like (5, 5), optional
+        T_q (`force_lag_q`) for the lag matching of a non-diagonal Mc (class notes); None: none
+        (a plant without current loops, a direct estimate).
+    sample_time_s : float, optional
+        T_S of the controller (with `force_lag_q`).
     """
 
-    def __init__(self, mass_matrix, stiffness, t_sigma_s, velocity_limit):
+    def __init__(self, mass_matrix, stiffness, t_sigma_s, velocity_limit, force_lag_q=None,
+                 sample_time_s=None):
         t = np.asarray(t_sigma_s, dtype=float)
         self.t_sigma_s = t
         self.p_q = 1.0 / (2.0 * t)  # (20) symmetrical optimum
@@ -182,6 +215,19 @@ class CascadeLaw:
         self._vl = self.velocity_limit.tolist()
         self._diagonal = _is_diagonal(self.velocity_gain)
         self._vg = np.diag(self.velocity_gain).tolist()
+        self.force_lag_q, self.sample_time_s = force_lag_q, sample_time_s
+        #: lag matching (class notes): the gains on dw/dt and on v_hat, if on
+        self.lag_matched = force_lag_q is not None and not self._diagonal
+        if self.lag_matched:
+            lag = np.asarray(force_lag_q, dtype=float)
+            m, k_s = self.mass_matrix, np.asarray(stiffness.stiffness_q, dtype=float)
+            d = np.diag(lag)
+            tau = float(np.max(d))
+            delta = tau - d
+            self.lag_rate_gain = (lag @ m - m * d[None, :]) / float(sample_time_s)
+            self.lag_velocity_gain = ((tau * np.eye(len(d)) - lag) @ k_s
+                                      - m * (delta * np.diag(k_s) / np.diag(m))[None, :])
+        self._w_prev = None
 
     def forces(self, e, z, v_hat, v_ref, f_ref, f_s):
         """`output` on lists of the 5 DOF (floats), f_s = f_s(q_hat) given: (force, hold)."""
@@ -200,18 +246,34 @@ class CascadeLaw:
         if self._diagonal:                                            # (19) per DOF
             return [g * (vs - vh) - fs + fr for g, vs, vh, fs, fr in zip(
                 self._vg, v_sat, v_hat, f_s, f_ref)], hold
-        f_v = self.velocity_gain.dot([vs - vh for vs, vh in zip(v_sat, v_hat)])   # (32) coupled
+        dv = [vs - vh for vs, vh in zip(v_sat, v_hat)]
+        f_v = self.velocity_gain.dot(dv)                                  # (32) coupled
+        if self.lag_matched:                                              # class notes
+            w = np.divide(dv, self.t_sigma_s)
+            w_prev = w if self._w_prev is None else self._w_prev
+            f_v += self.lag_rate_gain.dot(w - w_prev) + self.lag_velocity_gain.dot(v_hat)
+            self._w_prev = w
         return [fv - fs + fr for fv, fs, fr in zip(f_v.tolist(), f_s, f_ref)], hold
+
+    def reset_rate(self) -> None:
+        """Forget the last sample's w (lag matching): the next sample adds no dw/dt term."""
+        self._w_prev = None
 
     def output(self, e, z, q_hat, v_hat, v_ref, f_ref):
         """Force (5,) before the output limit and the integrator-hold direction (5,) (+1: the
         velocity setpoint is at its upper limit, -1: lower, 0: free)."""
-        force, hold = self.forces(*_lists(e, z, v_hat, v_ref, f_ref),
-                                  self.stiffness(np.asarray(q_hat, dtype=float)).tolist())
+        w_prev, self._w_prev = self._w_prev, None   # a side computation: no dw/dt, state kept
+        try:
+            force, hold = self.forces(*_lists(e, z, v_hat, v_ref, f_ref),
+                                      self.stiffness(np.asarray(q_hat, dtype=float)).tolist())
+        finally:
+            self._w_prev = w_prev
         return np.array(force), np.array(hold)
 
     def integrator_for(self, force, e, q_hat, v_hat, v_ref, f_ref):
         """z (5,) for which `output` gives `force` (as near as the velocity limit allows)."""
+        if self.lag_matched:
+            force = force - self.lag_velocity_gain @ np.asarray(v_hat, dtype=float)
         v_star = self._velocity_gain_inv @ (force + self.stiffness(q_hat) - f_ref) + v_hat
         v_star = np.minimum(np.maximum(v_star, -self.velocity_limit), self.velocity_limit)
         return (v_star - self.p_q * e - v_ref) / self.i_q

@@ -86,7 +86,9 @@ class _Controller(ctypes.Structure):
                 ("obs", "y", "cmd", "inputs", "c", "vgt", "dkbt", "q_hat", "v_hat", "f_s",
                  "d_hat", "qf", "z", "z_used", "means", "out", "e", "s", "saturated")] + [
                (name, ctypes.c_double) for name in ("t_s", "mean_keep", "mean_new")] + [
-               (name, ctypes.c_long) for name in ("n_u", "law", "ff", "bias")]
+               (name, ctypes.c_long) for name in ("n_u", "law", "ff", "bias")] + [
+               (name, ctypes.c_void_p) for name in ("lrt", "lvt", "tsig", "wp")] + [
+               ("lag", ctypes.c_long)]
 
 
 class _Sensors(ctypes.Structure):

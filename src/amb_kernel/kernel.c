@@ -273,7 +273,9 @@ int amb_plant_try_block(const amb_plant_try *s)
  * mode with the boundary layer, 3: the sign law (24)-(30)); f_ref - d_hat for the sliding
  * mode's disturbance feed-forward (ff); + dK_b (q_meas - q_hat) (bias); the output limit,
  * the integrator with its anti-windup hold, the command into the observer's history (commit)
- * and the handover's 35 running means.  c = [alpha, force limit, P_q, I_q, velocity limit,
+ * and the handover's 35 running means.  lag (law 1 only): the decoupled law's lag matching
+ * (laws.CascadeLaw): + lrt (w - w_prev) + lvt v_hat with w = (v* - v_hat) / tsig, w_prev in
+ * wp[0..4] (wp[5] != 0: held, else w itself).  c = [alpha, force limit, P_q, I_q, velocity limit,
  * velocity gain, m, k_e, k_z, u_max, m d, phi] (5 each); z_used: the z this sample's law
  * used (`Controller.last`).  Returns 1 if any output saturated.
  * Every expression in the order of core.py and laws.py. */
@@ -286,6 +288,9 @@ typedef struct {
     unsigned char *saturated;
     double t_s, mean_keep, mean_new;
     long n_u, law, ff, bias;
+    const double *lrt, *lvt, *tsig;
+    double *wp;
+    long lag;
 } amb_controller;
 
 int amb_controller_update(const amb_controller *s)
@@ -328,6 +333,21 @@ int amb_controller_update(const amb_controller *s)
                 fv[j] = vg[j] * dv[j];
         else
             matvec(s->vgt, dv, fv, 5, 5);
+        if (s->lag) {                                    /* lag matching (laws.CascadeLaw) */
+            double w[5], dw[5], fa[5], fb[5];
+            double *wp = s->wp;
+            for (int j = 0; j < 5; j++) {
+                w[j] = dv[j] / s->tsig[j];
+                dw[j] = w[j] - (wp[5] != 0.0 ? wp[j] : w[j]);
+            }
+            matvec(s->lrt, dw, fa, 5, 5);
+            matvec(s->lvt, v_hat, fb, 5, 5);
+            for (int j = 0; j < 5; j++) {
+                fv[j] = fv[j] + (fa[j] + fb[j]);
+                wp[j] = w[j];
+            }
+            wp[5] = 1.0;
+        }
         for (int j = 0; j < 5; j++)
             force[j] = fv[j] - f_s[j] + f_law[j];
     } else {                                             /* sliding mode (24)-(30) */
