@@ -27,11 +27,11 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.linalg import expm
 
 import amb_kernel
 from amb_model import TableModel
 from amb_model.allocation import bounded_minimum_norm, controllable_dof
+from amb_model.current_loops import discrete_current_loops
 from amb_model.force_law import force_increment_range, hybrid_force
 
 __all__ = ["COIL_FAULT_KINDS", "CURRENT_LOOP_MODELS", "CoilFaultSettings", "CoilHealth",
@@ -112,27 +112,6 @@ class CoilHealth:
         return bool(self.failed)
 
 
-def _discrete_loops(model: TableModel, kind: str):
-    """(Phi, Gamma) of the ten current loops over T_S with a held reference (exact, expm):
-    state [i (10), di/dt (10)] for (9), [i (10)] for (10), None for the ideal loop (i = u)."""
-    tf = np.asarray(model.current_loop_tf_s, dtype=float)
-    n = tf.size
-    if kind == "ideal":
-        return None
-    if kind == "second_order":                                     # (9)
-        a = np.block([[np.zeros((n, n)), np.eye(n)],
-                      [np.diag(-1.0 / (2 * tf**2)), np.diag(-1.0 / tf)]])
-        b = np.vstack([np.zeros((n, n)), np.diag(1.0 / (2 * tf**2))])
-    else:                                                          # (10), T_i = 2 T_f
-        a = np.diag(-1.0 / (2 * tf))
-        b = np.diag(1.0 / (2 * tf))
-    m = a.shape[0]
-    block = np.zeros((m + n, m + n))
-    block[:m, :m], block[:m, m:] = a, b
-    e = expm(block * model.sample_time_s)
-    return e[:m, :m], e[:m, m:]
-
-
 class CoilMonitor:
     """Current residual per pair against the parallel current-loop model (module docstring).
 
@@ -153,7 +132,7 @@ class CoilMonitor:
         self._open = s.open_fraction * self._limit
         delay = model.command_delay_samples if s.delay_samples is None else s.delay_samples
         self.delays = tuple(range(max(delay - s.delay_spread, 0), delay + s.delay_spread + 1))
-        loops = _discrete_loops(model, s.current_loop)
+        loops = discrete_current_loops(model, s.current_loop)
         # the loop model's step as one product: [x; u] -> Phi x + Gamma u, in place
         self._step = None if loops is None else np.hstack(loops)
         self._xu = None if loops is None else np.zeros(self._step.shape[1])

@@ -25,9 +25,10 @@ of that force is the holding force (the same cases: -0.7 .. +1.0 kg, <= 0.28 mm 
 tuning; -0.2 .. +0.2 kg, <= 0.14 mm at 5 ms).  A block after a restart averages from its
 `COIL_SETTLE_SAMPLES`-th sample on (before that the coils' current is not yet known: starting
 the model settled on a noisy command and averaging from there put 1-3 kg into the mean).  The
-window stays 0.5 s: the bias is not noise a longer mean would remove.  Cost: about 16-21 us per
-sample at rest while the estimation is on (numpy, this 2-core machine under load), nothing
-while it is off.
+window stays 0.5 s: the bias is not noise a longer mean would remove.  Cost: `push` 32 us per
+sample (median, p99 47 us; numpy on `amb_model.force_law` and `amb_model.current_loops`, this
+2-core machine, quiet) while the estimation is on and the table at rest, nothing while it is
+off.
 
 A static process force (the thrust of a drill) reads as weight: the estimate follows it.
 """
@@ -37,10 +38,10 @@ from __future__ import annotations
 import collections
 
 import numpy as np
-import scipy.linalg
 
 from amb_model import TableModel, force_law
 from amb_model.config import ConfigError
+from amb_model.current_loops import discrete_current_loops
 from amb_model.identification import PayloadEstimate, payload_from_holding_force
 
 __all__ = ["BLOCK_SAMPLES", "COIL_SETTLE_SAMPLES", "CoilForceModel", "WorkpieceEstimator",
@@ -77,42 +78,35 @@ class CoilForceModel:
                          np.array(model.d_upper_m, dtype=float))
         self._limit = np.array(model.current_limit_a, dtype=float)
         self.delay_samples = int(model.command_delay_samples)
-        # (9) per coil, state (i, i'), input i_ref held over the sample: exact discretisation
-        t_s = float(model.sample_time_s)
-        phi = []
-        for tf in np.asarray(model.current_loop_tf_s, dtype=float):
-            aug = np.array([[0.0, 1.0, 0.0],
-                            [-1.0 / (2.0 * tf * tf), -1.0 / tf, 1.0 / (2.0 * tf * tf)],
-                            [0.0, 0.0, 0.0]])
-            phi.append(scipy.linalg.expm(aug * t_s)[:2])
-        self._phi = np.array(phi)            # (n, 2, 3): [i, i'] <- phi [i, i', i_ref]
+        # (9) per coil: [i, i'] <- Phi [i, i'] + Gamma i_ref, the reference held over the sample
+        self._phi, self._gamma = discrete_current_loops(model, "second_order")
         self.restart()
 
     def restart(self) -> None:
         """The next command finds the coils settled on it (the table was not at rest, or the
         model changed)."""
-        self._state = None                   # (n, 3): i, i', the reference held over the sample
+        self._state = None                   # (2 n,): i, i' of the coils
         self._queue: collections.deque = collections.deque()
 
     def push(self, f_q, q) -> np.ndarray:
         """The force (5,) (N, N m) the coils deliver at this sample, the command f_q (5,) of this
         sample at the measured pose q (5,) taking its place in the delay and the current loop."""
-        d = np.clip(self.model.actuator_gap(q), *self._d_range)
-        i_ref, _ = force_law.current_for_force_increment(self._j_baf @ np.asarray(f_q, float),
-                                                         d, *self._law)
-        np.clip(i_ref, -self._limit, self._limit, out=i_ref)
+        d = np.minimum(np.maximum(self.model.actuator_gap(q), self._d_range[0]),
+                       self._d_range[1])
+        alpha, beta = force_law.force_increment_coefficients(d, *self._law)
+        i_ref, _ = force_law.current_for_force_increment(
+            self._j_baf @ np.asarray(f_q, float), d, *self._law, coefficients=(alpha, beta))
+        np.minimum(np.maximum(i_ref, -self._limit, out=i_ref), self._limit, out=i_ref)
         if self._state is None:              # settled: i = i_ref of every sample before
-            self._state = np.column_stack([i_ref, np.zeros_like(i_ref), i_ref])
+            self._state = np.concatenate([i_ref, np.zeros_like(i_ref)])
             self._queue.extend([i_ref] * self.delay_samples)
-        i = self._state[:, 0]
-        delivered = self._a_t @ (force_law.hybrid_force(i, d, *self._law)
-                                 - force_law.hybrid_force(0.0, d, *self._law))
+        i = self._state[:i_ref.size]
+        delivered = self._a_t @ ((alpha * i + beta) * i)          # F_hyb(i, d) - F_hyb(0, d)
         # the reference the coils follow over the coming sample: the command of D samples ago
         if self.delay_samples:
             self._queue.append(i_ref)
             i_ref = self._queue.popleft()
-        self._state[:, 2] = i_ref
-        self._state[:, :2] = np.einsum("njk,nk->nj", self._phi, self._state)
+        self._state = self._phi @ self._state + self._gamma @ i_ref
         return delivered
 
 

@@ -77,7 +77,7 @@ def force_increment_range(d, limit, a, h0, k1, k2):
     return np.minimum(*ends), np.maximum(*ends)
 
 
-def current_for_force_increment(f, d, a, h0, k1, k2):
+def current_for_force_increment(f, d, a, h0, k1, k2, coefficients=None):
     """Current ``i`` with ``F_hyb(i, d) - F_hyb(0, d) = f``: closed-form inverse of (8).
 
     The increment is the quadratic ``alpha i^2 + beta i = f`` (see
@@ -95,6 +95,8 @@ def current_for_force_increment(f, d, a, h0, k1, k2):
         Rotor positions in the gap (m).
     a, h0, k1, k2 : array_like
         Force-law parameters of (8).
+    coefficients : (alpha, beta), optional
+        `force_increment_coefficients` of (d, a, h0, k1, k2), where the caller has them.
 
     Returns
     -------
@@ -104,7 +106,8 @@ def current_for_force_increment(f, d, a, h0, k1, k2):
         False where no current produces ``f``.
     """
     f = np.asarray(f, dtype=float)
-    alpha, beta = force_increment_coefficients(d, a, h0, k1, k2)
+    alpha, beta = (force_increment_coefficients(d, a, h0, k1, k2) if coefficients is None
+                   else coefficients)
     disc = beta * beta + 4.0 * alpha * f
     reachable = disc >= 0.0
     root = np.sqrt(np.maximum(disc, 0.0))
