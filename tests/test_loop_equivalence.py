@@ -16,6 +16,7 @@ from graph_harness import Graph, Recording
 from std_msgs.msg import Float64MultiArray
 
 from amb_loop.closed_loop import ClosedLoop
+from amb_loop.operation import crash_force_n
 from amb_msgs_py import COMMAND, CURRENT_REF
 from amb_plant_sim.drilling import DrillingProcess, drilling_force_q
 from amb_plant_sim.plant import PlantOptions
@@ -59,9 +60,8 @@ def graph_run(rtp1_config, tmp_path):
         g.run_samples(400)
         # a crash: displacement trip (the force of `run_fault`'s case, (22) for the running
         # d_z T_sigma: at the default tuning beyond the coils, a drop onto the bearings)
-        trip = side.supervisor.settings.trip_clearance_fraction * float(
-            side.model.clearance_q_m[2])
-        crash = 1.2 * trip * side.model.mass_kg / (1.62 * float(side.settings.t_sigma[2]) ** 2)
+        crash = crash_force_n(side.model, side.settings.t_sigma[2],
+                              side.supervisor.settings.trip_clearance_fraction)
         g.publish_disturbance([0.0, 0.0, -crash, 0.0, 0.0])
         g.run_until(lambda: side.supervisor.fault_landed, 60)
         g.publish_disturbance([0.0] * 5)

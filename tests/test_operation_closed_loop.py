@@ -26,7 +26,7 @@ from amb_loop.montecarlo import (
     landing_cases,
     landing_monte_carlo,
 )
-from amb_loop.operation import Payload, run_demo, run_fault
+from amb_loop.operation import Payload, crash_force_n, run_demo, run_fault
 from amb_model import load_table
 from amb_plant_sim.plant import PlantOptions
 
@@ -101,9 +101,9 @@ def test_the_default_loop_rides_out_the_crashes_that_trip_the_papers(tables, nam
     default tuning (3 ms on d_z) holds both below the trip, with no fault and no bearing
     contact, for every seed of SEEDS[:3]."""
     model = tables[name]
-    payload_model = Payload().on(model)
     trip = SupervisorSettings().trip_clearance_fraction * float(model.clearance_q_m[2])
-    paper_force = 1.2 * trip * payload_model.mass_kg / (1.62 * PAPER_T_SIGMA_S**2)   # (22)
+    paper_force = crash_force_n(Payload().on(model), PAPER_T_SIGMA_S,
+                                SupervisorSettings().trip_clearance_fraction)
     for share in (1.0, 1.5):
         for seed in SEEDS[:3]:
             r = run_fault("displacement", model, force_n=share * paper_force,

@@ -15,6 +15,7 @@ from std_msgs.msg import Float64MultiArray
 from amb_loop.montecarlo import (
     CONTROLLED_TOUCHDOWN_BOUND_M_S as CONTROLLED_TOUCHDOWN_M_S,
 )
+from amb_loop.operation import crash_force_n
 from amb_msgs_py import COMMAND, MACHINE_STATE, MACHINE_STATES, POSITION, WORKPIECE
 from amb_ros.common import CONTROL_QOS, LATCHED_QOS
 from amb_ros.executor import ControlLoop
@@ -175,9 +176,8 @@ def test_displacement_trip_lands_and_records(levitating):
     recorded and refuses a lift until reset."""
     g = levitating
     side = g.controller.side
-    model = side.model
-    trip = side.supervisor.settings.trip_clearance_fraction * float(model.clearance_q_m[2])
-    force = 1.2 * trip * model.mass_kg / (1.62 * float(side.settings.t_sigma[2]) ** 2)  # (22)
+    force = crash_force_n(side.model, side.settings.t_sigma[2],
+                          side.supervisor.settings.trip_clearance_fraction)
     start = g.k
     g.publish_disturbance([0, 0, -force, 0, 0])  # pushes beyond 2/3 of the clearance
     g.wait_state("fault")

@@ -120,8 +120,8 @@ def test_decoupling_lowers_every_coupling(model, t_sigma):
     at the default tuning: with the bias-current stiffness compensated at the predicted pose
     and the decoupled law's lag matching (`laws.force_lag_q`), decoupling lowers every
     off-diagonal peak above RELEVANT_COUPLING_DB by more than 10 dB (measured at least 11.6 dB:
-    RTP2 at 5 ms; RTP1 at the default 12.5; without the lag matching at the default RTP1 d_x / d_y, d_y /
-    phi_y fell short with fig18's excitation: 8.3, 9.8 dB). With the bias term left at the
+    RTP2 at 5 ms; RTP1 at the default 12.5; without the lag matching, at the default, RTP1's
+    d_x / d_y and d_y / phi_y fell short with fig18's excitation: 8.3, 9.8 dB). With the bias term left at the
     measured pose the smallest reductions at 5 ms were 2.9 dB (RTP1) and 4.6 dB (RTP2)."""
     excitation = Multisine.log_spaced(model.sample_time_s, 0.5, 2.0, 200.0, n_lines=12,
                                       amplitude=(2e-6,) * 5, n_inputs=5, simultaneous=True)

@@ -33,8 +33,8 @@ beta m g h plus the magnets' k_s h^2 / 2 over the clearance h, so z reaches them
     v_fall = sqrt(2 W / m),  W = -integral of F_net(q) . dq from q = 0 to the landed pose
 
 (`fall_speed_m_s`, about sqrt(k_s / m) h, 28-29 mm/s on the configured tables with 900 kg). A
-rotor that tips about its first contact meets the bearings faster at the far side; the energy W in the
-one point that moves fastest bounds every contact (`touchdown_bound_m_s`, about 2 v_fall). A
+rotor that tips about its first contact meets the bearings faster at the far side; the energy W
+in the one point that moves fastest bounds every contact (`touchdown_bound_m_s`, about 2 v_fall). A
 controlled landing by the supervisor touches at < 2 mm/s (docs/operation.md). After `fall_s`
 the currents ramp to zero over `release_s`; at zero current the rotor on the lower bearings is
 pressed down by its weight and the magnets (k_s h ~ 11 kN on RTP1), so it stays there.

@@ -222,8 +222,8 @@ def landing_monte_carlo(configs=("rtp1", "rtp2"), seeds=range(8),
     ``drop_bound_mm_s`` (the landing currents' fall bound) and ``beyond_reserve`` (the seeds of
     a `DROP_FAULTS` case whose coils reached their limit before the trip: judged against the
     drop bound), ``over_bound`` (seeds at or above their bound), ``not_landed`` (seeds that did
-    not end resting on the lower bearings with the coils off, or touched an upper bearing), ``speeds_mm_s`` (per
-    seed, in seed order), ``runs`` (the `run_case` dicts); ``all_below_bound`` and ``all_landed``
+    not end resting on the lower bearings with the coils off, or touched an upper bearing),
+    ``speeds_mm_s`` (per seed, in seed order), ``runs`` (the `run_case` dicts); ``all_below_bound`` and ``all_landed``
     over every case; ``wall_s``.
     """
     seeds = list(range(seeds)) if isinstance(seeds, int) else [int(s) for s in seeds]

@@ -34,8 +34,8 @@ from amb_plant_sim.plant import PlantOptions
 from .closed_loop import ClosedLoop, LoopRecord
 from .sim import load_model
 
-__all__ = ["FAULTS", "OperationResult", "Payload", "demo_program", "operation_loop", "result_of",
-           "run_demo", "run_fault", "run_lift_and_land"]
+__all__ = ["FAULTS", "OperationResult", "Payload", "crash_force_n", "demo_program",
+           "operation_loop", "result_of", "run_demo", "run_fault", "run_lift_and_land"]
 
 FAULTS = ("displacement", "saturation", "sensor_silence", "controller_silence",
           "sensor_silence_realtime")
@@ -215,6 +215,14 @@ def run_demo(config=DEFAULT_CONFIG, payload: Payload = Payload(), *,
     return result
 
 
+def crash_force_n(model: TableModel, t_sigma_s: float, trip_clearance_fraction: float) -> float:
+    """The downward step force (N) in d_z whose step response peaks, about 1.62 F T_sigma^2 / m
+    by (22), at 1.2 times the displacement trip: the "displacement" case of `run_fault`, on
+    `model` (with its workpiece) at that d_z T_sigma (s)."""
+    trip = float(trip_clearance_fraction) * float(model.clearance_q_m[2])
+    return 1.2 * trip * model.mass_kg / (1.62 * float(t_sigma_s) ** 2)   # (22)
+
+
 def run_fault(kind: str, config=DEFAULT_CONFIG, payload: Payload | None = Payload(), *,
               controller_settings: ControllerSettings | None = None,
               supervisor_settings: SupervisorSettings | None = None,
@@ -274,10 +282,8 @@ def run_fault(kind: str, config=DEFAULT_CONFIG, payload: Payload | None = Payloa
         if kind == "displacement":
             crash = np.zeros(5)
             if force_n is None:
-                t_sigma = float(loop.side.settings.t_sigma[2])
-                trip = loop.side.supervisor.settings.trip_clearance_fraction * float(
-                    loop.model.clearance_q_m[2])
-                force_n = 1.2 * trip * loop.model.mass_kg / (1.62 * t_sigma**2)   # (22)
+                force_n = crash_force_n(loop.model, loop.side.settings.t_sigma[2],
+                                        loop.side.supervisor.settings.trip_clearance_fraction)
             crash[2] = -force_n
             force = lambda t: crash
         elif kind in ("sensor_silence", "sensor_silence_realtime"):
