@@ -91,8 +91,9 @@ class HardwareGraph(Graph):
 
     def __init__(self, config: Path, hardware: str = "sim", autostart: bool = True,
                  initial_state: str = "levitating", driver_factory=None,
-                 timing: str = "lockstep"):
+                 timing: str = "lockstep", command_delay_samples: int | None = None):
         self.timing = timing
+        self.command_delay_samples = command_delay_samples
         self.namespace = f"amb_hw{os.getpid()}_{id(self) % 10000}"
         self.context = rclpy.Context()
         rclpy.init(context=self.context, domain_id=int(os.environ["ROS_DOMAIN_ID"]),
@@ -107,7 +108,8 @@ class HardwareGraph(Graph):
     def _build(self, config, hardware, autostart, initial_state, driver_factory):
         self.record_dir = Path(tempfile.mkdtemp(prefix="amb_records_"))
         options = RunOptions(config=config, namespace=self.namespace, timing=self.timing,
-                             initial_state=initial_state, record_dir=self.record_dir)
+                             initial_state=initial_state, record_dir=self.record_dir,
+                             command_delay_samples=self.command_delay_samples)
 
         def overrides(name, extra=None):
             values = {**node_overrides(name, options), **(extra or {})}
@@ -227,11 +229,16 @@ def test_lifecycle_configure_activate_deactivate_cleanup(rtp1_config):
         graph.close()
 
 
-def test_graph_levitates_the_board_emulator_over_udp_in_lockstep(rtp1_config):
-    graph = HardwareGraph(rtp1_config, hardware="udp")
+@pytest.mark.parametrize("delay", [None, 2])
+def test_graph_levitates_the_board_emulator_over_udp_in_lockstep(rtp1_config, delay):
+    """Across the transport to the emulator in its test mode, with the config's one sample of
+    delay and with `amb run --command-delay-samples 2` (every node's model and the board)."""
+    graph = HardwareGraph(rtp1_config, hardware="udp", command_delay_samples=delay)
     try:
         node = graph.plant_node
         assert node.plant is None, "no ground truth across the transport"
+        for member in graph.nodes:
+            assert member.get_parameter("table.command_delay_samples").value == (delay or 1)
         graph.run_samples(2000, timeout_s=120.0)
         fb = graph.state.array()[-100:, _FB]     # the last 0.5 s (state every 10 samples)
         report = node.hardware.fault_report()
@@ -243,10 +250,13 @@ def test_graph_levitates_the_board_emulator_over_udp_in_lockstep(rtp1_config):
         # RMS over the translations (d_z 5.82 um, the tilts 10.4 urad), max |fb| 13.4 um /
         # 26.4 urad; at t_sigma 0.005 2.04 um RMS (d_z 1.71 um), max 7.7 um / 8.0 urad. The
         # bounds were 3 um and 20 um / urad, sized for the 5 ms loop's noise; now the margin
-        # loop's with the same margin (x 1.45), and a fifth of each clearance.
+        # loop's with the same margin (x 1.45), and a fifth of each clearance. Two samples of
+        # delay: the prediction is over two samples, 5.53 um RMS (x 1.45: 8 um), max 19.8 um /
+        # 40.4 urad (a third of each clearance: 33 um / 60 urad).
         clearance = node.model.clearance_q_m
-        assert np.sqrt(np.mean(fb[:, :3] ** 2)) < 5.5e-6, f"the estimate stays at the target: {why}"
-        assert np.all(np.abs(fb).max(axis=0) < 0.2 * clearance), f"far from the clearance: {why}"
+        rms_bound, max_bound = (8e-6, clearance / 3) if delay == 2 else (5.5e-6, 0.2 * clearance)
+        assert np.sqrt(np.mean(fb[:, :3] ** 2)) < rms_bound, f"the estimate stays at the target: {why}"
+        assert np.all(np.abs(fb).max(axis=0) < max_bound), f"far from the clearance: {why}"
         assert graph.machine_state == "ready", why
         assert (report.lost, report.out_of_order, report.corrupted) == (0, 0, 0), why
         # a resend (start-up: sample 0 before the other nodes listened) asks the board for its

@@ -14,10 +14,12 @@ from numpy.testing import assert_allclose, assert_array_equal
 
 from amb_actuators.landing import landing_currents
 from amb_hardware import emulator, frames
+from amb_hardware import udp as udp_module
 from amb_hardware.emulator import BoardEmulator
 from amb_hardware.interface import Hardware, HardwareConfig
 from amb_hardware.udp import LOOPBACK, UdpBoard
-from amb_model import holding_currents, load_table
+from amb_model import TableModel, holding_currents, load_table
+from amb_model.config import TableConfig, load_parameters
 from amb_plant_sim import Plant, PlantOptions
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -26,6 +28,12 @@ LANDING = landing_currents(RTP1)
 T_S = RTP1.sample_time_s
 GAPS = np.array([1e-6, -2e-6, 3e-6, -4e-6, 5e-6, -6e-6])
 CURRENTS = np.linspace(-7.5, 7.5, 10)
+
+
+def rtp1_with_delay(delay):
+    """RTP1 with another ``table.command_delay_samples``."""
+    return TableModel(TableConfig.from_parameters(
+        {**load_parameters(ROOT / "config" / "rtp1.yaml"), "table.command_delay_samples": delay}))
 
 
 def _frame(seq, kind=frames.KIND_SAMPLE, status=0):
@@ -118,6 +126,22 @@ def test_late_frames_are_delivered_and_counted_against_the_board_clock(board_lin
         assert sample is not None and sample.seq == seq
     assert udp.transport_faults()["late"] == 1
     assert udp.transport_faults()["lost"] == 0
+
+
+def test_the_due_time_follows_a_step_of_the_board_clock_within_two_blocks(board_link):
+    """A board whose clock steps 3 ms later (the emulator's, stretched over its own computing)
+    is late against the old offset for at most 2 `OFFSET_FRAMES` frames; after that the due
+    time of the next sample is the new one, jitter below the earliest arrival not included."""
+    udp, n = board_link, udp_module.OFFSET_FRAMES
+    rng = np.random.default_rng(4)
+    for seq in range(4 * n):
+        step = 3e-3 if seq >= n // 2 else 0.0
+        udp.accept(_frame(seq), 10.0 + seq * T_S + 1e-4 + step + rng.uniform(0.0, 5e-5))
+        if seq == n // 2 - 1:
+            assert udp.sample_due_s(seq + 1) == pytest.approx(10.0 + (seq + 1) * T_S + 1e-4,
+                                                              abs=5e-5)
+    assert 0 < udp.transport_faults()["late"] <= 2 * n
+    assert udp.sample_due_s(4 * n) == pytest.approx(10.0 + 4 * n * T_S + 3.1e-3, abs=5e-5)
 
 
 def test_a_read_that_times_out_is_late(board_link):
@@ -290,27 +314,21 @@ def test_free_running_board_acts_on_a_reference_from_the_next_sample_instant(fre
     """The answer to sample k, received during period k, acts over [t_k+1, t_k+2] (the model's
     one sample of computation delay, as the README's timing requirements say); a period
     without a new reference carries the previous one a period longer.  A table started
-    levitating is held (its sensors still sampling noise) until the host has answered
-    `HOLD_ANSWERS` samples in time in a row; an older sample's answer starts the count again.
-    Integrated ahead (right after an instant's sample, as the free-running clock does) or at the
-    next instant, the samples are the same."""
+    levitating steps once per answer to its newest sample for its first `START_STEPS` answers
+    (a repeated answer steps nothing), then runs on its clock.  Integrated ahead (right after an
+    instant's sample, as the free-running clock does) or at the next instant, the samples are
+    the same."""
     board = free_running
     reference = Plant(RTP1, PlantOptions(seed=5))
     held = holding_currents(RTP1)
-    for _ in range(3):                        # held: no reference yet
-        board.period()
-        reference.hold()
-    assert_array_equal(board.plant.x, reference.x)
-    assert not np.array_equal(board.plant.sample(), Plant(RTP1, PlantOptions(seed=5)).sample())
-    for k in range(emulator.HOLD_ANSWERS + 1):
-        # the first answer is for an older sample: not in time
-        _command(board, board.seq - (3 if k == 0 else 0), held)
-        assert board.frozen == (k < emulator.HOLD_ANSWERS), k
-        board.period()
-        if board.frozen or k < emulator.HOLD_ANSWERS:
-            reference.hold()
-        else:
-            reference.step(held)
+    for k in range(emulator.START_STEPS):
+        assert board.stepping and board.seq == k
+        _command(board, board.seq, held)
+        if k == 2:
+            _command(board, board.seq - 1, held)     # repeated: its sample sent again
+        reference.step(held)
+        assert_array_equal(board.plant.sample(), reference.sample())
+    assert not board.stepping and board.seq == emulator.START_STEPS
     rng = np.random.default_rng(1)
     current = held
     for k in range(60):
@@ -325,35 +343,81 @@ def test_free_running_board_acts_on_a_reference_from_the_next_sample_instant(fre
     assert_array_equal(board.plant.x, reference.x)
 
 
+def test_a_two_sample_board_is_the_one_sample_board_answered_a_period_later():
+    """With ``table.command_delay_samples`` d = 2 the answer to sample k acts over
+    [t_k+2, t_k+3]: the board's samples are those of the one-sample board (same seed) that gets
+    each reference one period later, a period without a new one included.  An answer that
+    arrives after the instant it was due at is late, and that instant had none fresh."""
+    one = BoardEmulator(RTP1, HardwareConfig(), seed=5)
+    two = BoardEmulator(rtp1_with_delay(2), HardwareConfig(), seed=5)
+    try:
+        held = holding_currents(RTP1)
+        for _ in range(emulator.START_STEPS):           # their starts: a step per answer
+            for board in (one, two):
+                _command(board, board.seq, held)
+        assert not one.stepping and not two.stepping
+        rng = np.random.default_rng(2)
+        before = held
+        for k in range(60):
+            current = held + rng.normal(0.0, 0.3, 10)
+            if k % 7 != 3:                              # every 7th period without a new one
+                _command(two, two.seq, current)
+            if (k - 1) % 7 != 3:
+                _command(one, one.seq, before)
+            before = current if k % 7 != 3 else before
+            one.period()
+            two.period()
+            assert_array_equal(two.plant.sample(), one.plant.sample())
+        assert two.counts["late_commands"] == 0
+        seq = two.seq
+        two.send_sample()                               # (to the discard port) its send time
+        two.period()
+        missing = two.counts["command_missing"]
+        two.period()                                    # the answer to `seq` was due here
+        assert two.counts["command_missing"] == missing + 1
+        _command(two, seq, held)
+        assert two.counts["late_commands"] == 1
+        two.period()                                    # it acts from the next instant
+        assert two.drive_seq == seq
+    finally:
+        one.close()
+        two.close()
+
+
+def test_a_board_refuses_a_delay_below_one_sample():
+    with pytest.raises(ValueError, match="command_delay_samples must be >= 1"):
+        BoardEmulator(rtp1_with_delay(0), HardwareConfig())
+
+
 def test_a_free_running_board_says_which_reference_drove_each_period(free_running):
     """Each sample carries the seq of the command whose references drove the coils over the
     period before it (`ref_seq`), checked against what the plant integrated with: the answer
     to k - 2 at sample k while the answers come in time, the older one again after an answer
-    that came late, -2 while held and while the board's watchdog drives its landing currents,
-    -1 once it has disabled the amplifiers."""
+    that came late, -1 before the first one, -2 while the board's watchdog drives its landing
+    currents, -1 once it has disabled the amplifiers."""
     board = free_running
     held = holding_currents(RTP1)
     sent = {}
-    for _ in range(3):                        # held: no reference yet
-        board.period()
-        assert board.applied_seq == -2
     rng = np.random.default_rng(3)
     reports = []
-    for k in range(emulator.HOLD_ANSWERS + 60):
-        late = k > emulator.HOLD_ANSWERS and k % 4 == 0
+    for k in range(emulator.START_STEPS + 60):
+        stepping = board.stepping                 # its start: a step per answer
+        late = not stepping and k % 4 == 0
         seq = board.seq
         sent[seq] = held + rng.normal(0.0, 0.3, 10)
         if not late:
             _command(board, seq, sent[seq])
-        board.period()
+        if not stepping:
+            board.period()
         if late:                              # after the board's next period began
             _command(board, seq, sent[seq])
         reports.append((board.seq, board.applied_seq))
         if board.applied_seq >= 0:
             assert_allclose(board.plant.i_applied, sent[board.applied_seq], atol=1e-12)
         else:
-            assert board.frozen or k <= emulator.HOLD_ANSWERS + 1
-    tail = reports[emulator.HOLD_ANSWERS + 2:]
+            assert k == 0 and board.applied_seq == -1
+    assert all(r == k - 2 for k, r in reports[1:emulator.START_STEPS])
+    tail = reports[emulator.START_STEPS + 2:]
     assert sum(r == k - 2 for k, r in tail) > 30 and sum(r == k - 3 for k, r in tail) > 10
     assert all(r in (k - 2, k - 3) for k, r in tail)
     states = []
@@ -413,19 +477,21 @@ def test_a_free_running_board_stretches_its_clock_over_its_own_computing_only(fr
     elsewhere does not: the periods it missed are integrated and sent at once, late. On the
     test's own clock (`_Clock`): the model's 4 ms and the stall's 4 ms are steps of that clock."""
     board, clock = free_running, _Clock()
+    for _ in range(emulator.START_STEPS):     # its start: a step per answer, then the clock
+        _command(board, board.seq, holding_currents(RTP1))
     starts = []
-    period, hold, poll = board.period, board.plant.hold, board.poll
+    period, step, poll = board.period, board.plant.step, board.poll
 
     def timed_period():
         starts.append(clock.now)
         period()
 
-    def slow_hold():                          # the held table's period 10 takes 4 ms
+    def slow_step(*args, **kwargs):           # the plant's period after instant 10 takes 4 ms
         if len(starts) == 11:
             clock.sleep(0.004)
-        hold()
+        step(*args, **kwargs)
 
-    board.period, board.plant.hold = timed_period, slow_hold
+    board.period, board.plant.step = timed_period, slow_step
     board.run(lambda: len(starts) >= 30, clock, clock.sleep)
     gaps = np.diff(starts)
     assert gaps[10] == pytest.approx(0.004, abs=5e-5), gaps     # at the end of the slow one
@@ -441,7 +507,7 @@ def test_a_free_running_board_stretches_its_clock_over_its_own_computing_only(fr
             clock.sleep(0.004)
         poll()
 
-    board.plant.hold, board.poll = hold, stalled_poll
+    board.plant.step, board.poll = step, stalled_poll
     board.run(lambda: len(starts) >= 60, clock, clock.sleep)
     # (in the spin before instant 40) the instant 3.5 ms late: its 7 missed periods and its
     # own at once

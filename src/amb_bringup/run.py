@@ -35,6 +35,8 @@ from rclpy.signals import SignalHandlerOptions
 from std_msgs.msg import Float64MultiArray
 
 from amb_controller.parameters import t_sigma_text
+from amb_model.configs import DEFAULT_CONFIG
+from amb_model.schema import TABLE_PARAMETERS
 from amb_msgs_py import (
     DOF,
     MACHINE_STATE,
@@ -66,7 +68,8 @@ NODE_MODULES = {  # node name -> module with main()
 CONTROL_PATH_NODES = ("sensors", "controller", "actuators")
 #: the module that runs several nodes in one process (`python -m amb_bringup.group NAME...`)
 GROUP_MODULE = "amb_bringup.group"
-from amb_model.configs import DEFAULT_CONFIG
+#: the table parameter `--command-delay-samples` sets in every node (its range)
+DELAY_SPEC = next(s for s in TABLE_PARAMETERS if s.name == "table.command_delay_samples")
 
 
 @dataclass(frozen=True)
@@ -101,6 +104,9 @@ class RunOptions:
     sensor_noise: bool = True
     # the plant simulator's noise seed (its `seed` parameter); None: the config's
     seed: int | None = None
+    # every node's `table.command_delay_samples` (the answer to sample k acts from t_k+d; the
+    # plant or board holds it, the controller's model predicts it); None: the config's
+    command_delay_samples: int | None = None
 
 
 def node_overrides(name: str, options: RunOptions) -> dict[str, object]:
@@ -123,6 +129,8 @@ def node_overrides(name: str, options: RunOptions) -> dict[str, object]:
         overrides["initial_state"] = options.initial_state
     if name == "controller":
         overrides["record_dir"] = str(options.record_dir)
+    if options.command_delay_samples is not None:
+        overrides["table.command_delay_samples"] = int(options.command_delay_samples)
     return overrides
 
 
@@ -454,6 +462,11 @@ def run(options: RunOptions, extra_nodes=None, until=None) -> int:
     if not options.config.is_file():
         print(f"amb run: config file not found: {options.config}", file=sys.stderr)
         return 2
+    delay = options.command_delay_samples
+    if delay is not None and not DELAY_SPEC.min <= delay <= DELAY_SPEC.max:
+        print(f"amb run: --command-delay-samples: expected {DELAY_SPEC.min:g}..{DELAY_SPEC.max:g}"
+              f", got {delay}", file=sys.stderr)
+        return 2
     children: list[subprocess.Popen] = []
     rclpy.init(args=["--ros-args", "--params-file", str(options.config)],
                signal_handler_options=SignalHandlerOptions.NO)
@@ -615,10 +628,17 @@ def add_run_parser(subparsers) -> None:
                         "niceness N (-20..19; below 0 needs root or CAP_SYS_NICE, else a warning "
                         "and no change); -20 keeps a busy machine's other work from stalling the "
                         "loop; default: unchanged")
+    p.add_argument("--command-delay-samples", type=int, default=None, metavar="D",
+                   help="every node's table.command_delay_samples: the answer to sample k acts "
+                        "from t_k+D (the simulator or the board holds it, the controller's "
+                        "model predicts it); 2 gives the host a whole period more to answer a "
+                        "board over UDP (README \"Running on a real table\"); default: the "
+                        "config's")
     p.set_defaults(func=lambda a: run(RunOptions(
         config=a.config, namespace=a.namespace, timing=a.timing, composed=a.composed,
         duration_s=a.duration, status=not a.no_status,
         initial_state="landed" if a.landed else "levitating", record=a.record,
         record_dir=a.record_dir, executor=a.executor, hardware=a.hardware,
         fifo_priority=a.fifo_priority, nice=a.nice,
-        control_path_process=a.control_path_process)))
+        control_path_process=a.control_path_process,
+        command_delay_samples=a.command_delay_samples)))

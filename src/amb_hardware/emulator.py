@@ -8,38 +8,41 @@ and serves until SIGINT / SIGTERM, then prints one JSON line of timing figures.
 - Free-running (default): every T_S of wall time the board takes sample k (the plant's sensor
   signals, in board units by the config's calibration) and sends it to the host that spoke
   last, then integrates one period with the newest references received; a reference acts from
-  the sample instant after it arrived, as a board's outputs update on its clock (the model's
-  one sample of computation delay: the answer to sample k, received before t_k+1, acts over
-  [t_k+1, t_k+2]; one received later acts a period later, and the period is counted in
-  ``late_commands``).  It reads its socket in the last ``SPIN_LEAD_S`` before each instant and
-  at the instant (asleep between them: a wake-up on each reference took the host's core), timing
-  each frame by the kernel's receive time, so that at the instant it only decides and sends:
-  the sample was integrated right after the instant before (the period's references were
-  fixed there).  A period that starts more than
-  T_S / 2 late is flagged (``STATUS_OVERRUN``); whole periods missed (the emulator's process
+  its sample instant, as a board's outputs update on its clock: the answer to sample k acts
+  over [t_k+d, t_k+d+1], d = ``table.command_delay_samples`` (the model's computation delay,
+  the time the host has to answer: d = 1 on the shipped configs, 2 for a host whose path takes
+  most of a period); one received after t_k+d acts from the instant after its arrival, the
+  older one is held meanwhile, and the period is counted in ``late_commands``.  It reads its
+  socket in the last ``SPIN_LEAD_S`` before each instant and at the instant (asleep between
+  them: a wake-up on each reference took the host's core), timing each frame by the kernel's
+  receive time, so that at the instant it only decides and sends: the sample was integrated
+  right after the instant before (the period's references were fixed there).  A period that
+  starts more than T_S / 2 late is flagged (``STATUS_OVERRUN``); whole periods missed (the emulator's process
   stalled) are integrated and each sent at once, late, as the board's clock does not wait and a
   board samples every period. A period the plant model itself takes longer than T_S to compute
   (bearing contacts) stretches the clock by the excess instead: a real board has no plant to
   compute (``stretched_periods``, ``stretched_s``).
 - Every sample says which command's references drove the coils over the period before it
-  (``ref_seq``: normally the answer to k - 2 at sample k; the older one again after an answer
-  that came late; -2 while held or driving the watchdog's landing currents, -1 disabled).
+  (``ref_seq``: normally the answer to k - 1 - d at sample k; the older one again after an answer
+  that came late; -2 while driving the watchdog's landing currents, -1 disabled).
 - ``--step`` (test mode): no clock; the board integrates one period when the command answering
-  its newest sample arrives (the model holds the one sample of computation delay, as the
+  its newest sample arrives (the board holds the d samples of computation delay, as the
   simulator does in lockstep), or on a tick frame (a period without a new reference), and then
   sends the next sample.  A repeated command makes it send its newest sample again.
 - Its own watchdog, as real amplifiers have: no new reference for ``hardware.watchdog_s`` of
   board periods and it drives the landing currents, ``hardware.landing_s`` later it disables the
   amplifiers, latched until the host's enable bit rises again.  References beyond a current
-  limit are clamped (``STATUS_CLAMPED``).  A table started levitating is held as it is (its state
-  frozen, like a rotor held before the amplifiers come on, while the sensors sample it) until
-  the host answers in time (a reference for the newest sample or the one before), in the test
-  mode at once, free-running ``HOLD_ANSWERS`` times in a row.
+  limit are clamped (``STATUS_CLAMPED``).
+- A free-running table started levitating steps as the test mode does for its first
+  ``START_STEPS`` answers (a rotor held at its pose until the host answers, like the
+  simulator's realtime start), then its clock runs: the host's first answers are its slowest,
+  and the loop is closed from the first sample on.
 """
 
 from __future__ import annotations
 
 import argparse
+import collections
 import contextlib
 import ctypes
 import json
@@ -71,9 +74,13 @@ READY_PREFIX = "amb board emulator: listening on "
 SPIN_LEAD_S = 100e-6
 #: free-running and landed: the rotor settles on its bearings this long before the clock runs
 SETTLE_S = 0.5
-#: free-running, started levitating: the table is held until the host has answered this many
-#: samples in time in a row (its first samples, at its slowest, then act on a held table)
-HOLD_ANSWERS = 200
+#: free-running, started levitating: the board steps once per answer for this many answers
+#: before its clock runs (module docstring). It used to hold the table frozen on its clock until
+#: the host had answered 200 samples in time in a row: the controller then ran open loop
+#: against the held table through the start-up's backlog (10-640 ms), its disturbance estimate
+#: wound up, and with two samples of delay the default tuning's force saturated in d_z at the
+#: start of 3 of 4 runs
+START_STEPS = 20
 _RING = 4096
 #: Linux's SO_TIMESTAMPNS (not in Python's socket module): the kernel's receive time, a timespec
 _SO_TIMESTAMPNS = 35 if sys.platform.startswith("linux") else None
@@ -102,11 +109,18 @@ class BoardEmulator:
         self.calibration = config.calibration
         self.step_mode = bool(step_mode)
         self.t_s = model.sample_time_s
-        # The model's computation delay in both modes: the reference answering sample k acts
-        # from t_k+1 (module docstring). The board holds it (`_drive`, decided at an instant,
-        # drives the period after it), so that its plant can integrate that period right after
-        # the instant's sample went out, and the next instant sends at once.
+        # The model's computation delay d in both modes: the reference answering sample k acts
+        # from t_k+d (module docstring); until then it waits in `_due`. The board holds what
+        # drives the coils (`_drive`, decided at an instant, drives the period after it), so
+        # that its plant can integrate that period right after the instant's sample went out,
+        # and the next instant sends at once.
+        self.delay = int(model.command_delay_samples)
+        if self.delay < 1:
+            raise ValueError("board emulator: table.command_delay_samples must be >= 1 (an "
+                             "answer cannot act at the instant of the sample it answers), got "
+                             f"{self.delay}")
         self.plant = Plant(model, PlantOptions(seed=seed, command_delay_samples=0))
+        self._due: collections.deque = collections.deque()   # (seq, current), oldest first
         self._drive = (np.zeros(10), -1)   # what the plant's own queue held at reset
         self._ahead = False                # the period to the next instant is integrated
         self.plant.reset(landed=landed)
@@ -122,15 +136,15 @@ class BoardEmulator:
         self.landing_a = landing_currents(model)
         self.limit_a = np.asarray(model.current_limit_a, dtype=float)
         self.current_a = np.zeros(10) if landed else holding_currents(model)
-        self.frozen = not landed
-        self.in_time = 0                  # answers in time in a row while held
+        self._start_steps = 0 if landed or step_mode else START_STEPS
         self.enabled = False
         self.host_enable = False
         self.watchdog = "ok"
         self.since_command = 0
         self.landing_periods = 0
         self.seq = 0
-        self.command_seq = -1
+        self.command_seq = -1             # the newest reference received
+        self.drive_seq = -1               # the newest that was due (what drives when enabled)
         self.applied_seq = -1             # the command that drove the coils over the last period
         self.peer = None
         self.pending_status = 0
@@ -158,7 +172,7 @@ class BoardEmulator:
         status |= frames.STATUS_ENABLED if self.enabled else 0
         status |= {"landing": frames.STATUS_WATCHDOG_LANDING,
                    "off": frames.STATUS_WATCHDOG_OFF}.get(self.watchdog, 0)
-        status |= frames.STATUS_STEP_MODE if self.step_mode else 0
+        status |= frames.STATUS_STEP_MODE if self.stepping else 0   # no clock to time against
         data = frames.encode(frames.KIND_SAMPLE, self.seq, self.seq * self.t_s,
                              cal.gaps_raw(plant.sample()), cal.currents_raw(plant.coil_current),
                              status, self.applied_seq)
@@ -202,7 +216,7 @@ class BoardEmulator:
         if frame.kind in (frames.KIND_HELLO, frames.KIND_COMMAND, frames.KIND_ENABLE):
             self._enable_bit(bool(frame.status & frames.COMMAND_ENABLE))
         if frame.kind == frames.KIND_HELLO:
-            if self.step_mode:
+            if self.stepping:
                 self.send_sample()
         elif frame.kind == frames.KIND_TICK:
             if self.step_mode:
@@ -220,35 +234,41 @@ class BoardEmulator:
         elif not enable:
             self.enabled = False
 
+    @property
+    def stepping(self) -> bool:
+        """The board steps on request: the test mode, or a free-running start (module
+        docstring)."""
+        return self.step_mode or self._start_steps > 0
+
     def _command(self, frame: frames.Frame, arrival_s: float | None = None) -> None:
+        stepping = self.stepping
         if frame.seq <= self.command_seq:
             self.counts["stale_commands"] += 1
-            if self.step_mode and frame.seq == self.seq - 1:
+            if stepping and frame.seq == self.seq - 1:
                 self.send_sample()      # a repeated command: the answer was lost
             return
-        if self.step_mode and frame.seq != self.seq:
+        if stepping and frame.seq != self.seq:
             self.counts["stale_commands"] += 1
             return
         sent = self.sent_at[frame.seq % _RING]
         if np.isfinite(sent):
             self.round_trip_s.append((time.monotonic() if arrival_s is None else arrival_s)
                                      - sent)
-            if not self.step_mode and frame.seq < self.seq:
-                self.counts["late_commands"] += 1   # after the next period began
+            if not stepping and frame.seq + self.delay <= self.seq:
+                self.counts["late_commands"] += 1   # after the instant it was due at
         self.command_seq = frame.seq
         current = self.calibration.currents_a(frame.currents)
         if np.any(np.abs(current) > self.limit_a):
             current = np.clip(current, -self.limit_a, self.limit_a)
             self.counts["clamped"] += 1
             self.pending_status |= frames.STATUS_CLAMPED
-        self.current_a = current
+        self._due.append((frame.seq, current))
         self.since_command = 0
-        if self.frozen:                   # held until the host answers in time, in a row
-            self.in_time = self.in_time + 1 if frame.seq >= self.seq - 1 else 0
-            self.frozen = self.in_time < (1 if self.step_mode else HOLD_ANSWERS)
-        if self.step_mode:
+        if stepping:
             self.period()
             self.send_sample()
+            if not self.step_mode:
+                self._start_steps -= 1
 
     # -- the board's clock ----------------------------------------------------------------------
     def period(self) -> None:
@@ -256,7 +276,10 @@ class BoardEmulator:
         plant over the period that ends here (unless integrated ahead after the last instant),
         driven as decided at the instant before."""
         self.counts["periods"] += 1
-        if not self.step_mode and self.command_seq < self.seq:
+        due = self.seq + 1 - self.delay    # the sample whose answer acts from this instant
+        while self._due and self._due[0][0] <= due:
+            self.drive_seq, self.current_a = self._due.popleft()
+        if not self.stepping and self.drive_seq < due:
             self.counts["command_missing"] += 1
         if self.enabled:   # periods since the newest reference arrived, this one excluded
             if self.watchdog == "ok" and self.since_command > self.watchdog_samples:
@@ -270,18 +293,14 @@ class BoardEmulator:
         if self.watchdog == "landing" and self.enabled:
             current, seq = self.landing_a, -2
         elif self.enabled:
-            current, seq = self.current_a, self.command_seq
+            current, seq = self.current_a, self.drive_seq
         else:
             current, seq = np.zeros(10), -1
-        if self.frozen:
-            self.plant.hold()
-            self.applied_seq = -2
-        else:
-            if not self._ahead:
-                self._integrate()
-            self._ahead = False
-            self.applied_seq = self.plant.applied_seq
-            self._drive = (current, seq)         # over the next period (a held one keeps it)
+        if not self._ahead:
+            self._integrate()
+        self._ahead = False
+        self.applied_seq = self.plant.applied_seq
+        self._drive = (current, seq)             # over the next period
         self.seq += 1
 
     def _integrate(self) -> None:
@@ -295,7 +314,7 @@ class BoardEmulator:
         """After an instant's sample went out: the period to the next instant, so that the next
         sample goes out at once (free-running; the period's references were fixed at the
         instant)."""
-        if not self.frozen and not self._ahead:
+        if not self._ahead:
             self._integrate()
             self._ahead = True
 
@@ -303,11 +322,9 @@ class BoardEmulator:
             sleep: Callable[[float], None] = time.sleep) -> None:
         """Serve until ``stop()``: free-running on `clock` (s; `sleep` waits on it: the wall
         clock, a test's own), or stepping on request."""
-        if self.step_mode:
-            while not stop():
-                select.select([self.sock], [], [], 0.05)
-                self.poll()
-            return
+        while self.stepping and not stop():   # the test mode, or a free-running start
+            select.select([self.sock], [], [], 0.05)
+            self.poll()
         # Free-running: asleep between its sample instants, not waiting on its socket: a
         # reference that arrives acts from the next instant anyway, and a wake-up on each one
         # (a sync wake-up: the scheduler puts the board on the sender's core) preempted the
@@ -358,7 +375,7 @@ class BoardEmulator:
             return {"p50_us": round(float(p50), 1), "p99_us": round(float(p99), 1),
                     "max_us": round(float(top), 1)}
         periods = max(self.counts["periods"], 1)
-        return {"step_mode": self.step_mode, **self.counts,
+        return {"step_mode": self.step_mode, "command_delay_samples": self.delay, **self.counts,
                 "command_missing_share": self.counts["command_missing"] / periods,
                 "late_command_share": self.counts["late_commands"] / periods,
                 "period_lateness": percentiles(self.lateness_s),

@@ -47,7 +47,7 @@ STATUS_WATCHDOG_OFF = 1 << 2       # the board's watchdog disabled the amplifier
 STATUS_CLAMPED = 1 << 3            # the last reference was beyond a current limit (clamped)
 STATUS_COMMAND_CORRUPTED = 1 << 4  # a corrupted host frame arrived since the last sample
 STATUS_OVERRUN = 1 << 5            # this period started late (board clock overrun)
-STATUS_STEP_MODE = 1 << 6          # test mode: the board steps on request, not on its clock
+STATUS_STEP_MODE = 1 << 6          # the board steps on request, not on its clock (test mode, start)
 STATUS_NAMES = {STATUS_ENABLED: "enabled", STATUS_WATCHDOG_LANDING: "watchdog_landing",
                 STATUS_WATCHDOG_OFF: "watchdog_off", STATUS_CLAMPED: "clamped",
                 STATUS_COMMAND_CORRUPTED: "command_corrupted", STATUS_OVERRUN: "overrun",

@@ -284,6 +284,11 @@ class Driver(abc.ABC):
         board's clock runs by itself: False, nothing happens."""
         return False
 
+    def sample_due_s(self, seq: int) -> float | None:
+        """When sample `seq` of a board on its own clock is due at the host (``time.monotonic``
+        s), as far as the driver can tell from the samples so far; None: not known."""
+        return None
+
     def transport_faults(self) -> dict[str, int]:
         """Counters of :data:`TRANSPORT_FAULTS` (those the transport can see)."""
         return {}

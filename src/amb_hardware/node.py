@@ -69,8 +69,13 @@ from .udp import UdpBoard
 
 HARDWARE_KINDS = ("sim", "udp")
 #: realtime, a board on its own clock: a sample already there at the tick moves the next tick
-#: this much earlier (a wait for it moves it later by the wait)
+#: this much earlier (a wait for it moves it later by the wait), where the driver cannot tell
+#: when the next sample is due (`Driver.sample_due_s`)
 PHASE_CREEP_S = 10e-6
+#: realtime, a board on its own clock that the driver can tell the sample times of: the next
+#: tick comes this long before the next sample is due (the tick's own wake-up is late by a few
+#: tens of us; a sample not there yet is waited for)
+TICK_LEAD_S = 20e-6
 #: realtime: the most samples of a start-up's backlog taken in order (1 s at 2 kHz)
 START_BACKLOG = 2000
 NODE_PARAMETERS = (
@@ -384,6 +389,9 @@ class HardwareNode(params.RefusalsLogged, TableTopics, LifecycleNode):
         if not self._waiting:
             self._stats.count("no_sample")
             return shift
+        due = hardware.driver.sample_due_s(self._waiting[-1].seq + 1)
+        if due is not None:                      # the next tick TICK_LEAD_S before it is due
+            shift = due - TICK_LEAD_S - (deadline + self.sample_time_s)
         self._publish_waiting()
         self._stats.record_compute(time.perf_counter() - t0)
         return shift

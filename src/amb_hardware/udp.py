@@ -12,13 +12,16 @@ missing sample (a sequence gap), which they handle as they handle any missing se
 - out of order (older than the newest sample): dropped, ``out_of_order``;
 - lost (a gap in the sequence numbers): ``lost`` by the size of the gap;
 - late: a frame that arrives more than ``late_after_s`` after the board's clock says it was due
-  (arrival time minus k T_S, against the smallest such offset seen, which follows a slow drift
-  of the two clocks) is still delivered (it is the newest), and counted ``late``; so is a read
-  that waited its whole time-out for nothing.
+  (arrival time minus k T_S, against the smallest such offset of the last `OFFSET_FRAMES` to
+  2 `OFFSET_FRAMES` frames: it follows a drift of the two clocks, and a step of the board's,
+  within them) is still delivered (it is the newest), and counted ``late``; so is a read that
+  waited its whole time-out for nothing.  The same offset says when the next sample is due
+  (`UdpBoard.sample_due_s`: the hardware node's ticks come just before it).
 """
 
 from __future__ import annotations
 
+import math
 import select
 import socket
 import time
@@ -32,8 +35,9 @@ from . import frames
 from .interface import TRANSPORT_FAULTS, Driver, HardwareConfig, RawSample
 
 LOOPBACK = "127.0.0.1"
-#: the offset estimate may rise this much per frame (a 50 ppm drift is 25 ns per 0.5 ms sample)
-DRIFT_PER_FRAME_S = 5e-8
+#: the due-time offset is the smallest of a block of this many frames (0.1 s at 2 kHz), the
+#: block before's until one is complete (an earlier arrival lowers it at once)
+OFFSET_FRAMES = 200
 
 
 class UdpBoard(Driver):
@@ -75,6 +79,7 @@ class UdpBoard(Driver):
         self.counts = dict.fromkeys(TRANSPORT_FAULTS, 0)
         self._last_seq: int | None = None
         self._offset: float | None = None
+        self._block: list = [math.inf, 0]      # the block's smallest offset, its frames
         self._enabled = False
         self._command_seq = 0
         self._command = np.zeros(10)
@@ -144,14 +149,20 @@ class UdpBoard(Driver):
             return RawSample(frame.seq, frame.t_sample_s, frame.gaps, frame.currents,
                              frame.status, frame.ref_seq)
         offset = arrival_s - frame.seq * self._t_s
-        if self._offset is None or offset < self._offset + DRIFT_PER_FRAME_S:
+        if self._offset is None or offset < self._offset:
             self._offset = offset
-        else:
-            self._offset += DRIFT_PER_FRAME_S
-            if offset - self._offset > self.late_after_s:
-                self.counts["late"] += 1
+        elif offset - self._offset > self.late_after_s:
+            self.counts["late"] += 1
+        block = self._block
+        block[0], block[1] = min(block[0], offset), block[1] + 1
+        if block[1] >= OFFSET_FRAMES:           # a drift or a step of the board's clock
+            self._offset, block[0], block[1] = block[0], math.inf, 0
         return RawSample(frame.seq, frame.t_sample_s, frame.gaps, frame.currents, frame.status,
                          frame.ref_seq)
+
+    def sample_due_s(self, seq: int) -> float | None:
+        """The earliest arrival seen, carried to `seq`: ``offset + seq T_S`` (module docstring)."""
+        return None if self._offset is None else self._offset + seq * self._t_s
 
     def _corrupted(self, reason: str) -> None:
         self.counts["corrupted"] += 1
