@@ -301,3 +301,27 @@ def test_a_node_dying_before_the_tables_clock_runs_says_so(context):
         loop.destroy()
         plant.destroy_node()
         monitor.destroy_node()
+
+
+def test_command_delay_samples_reaches_every_node_and_is_range_checked(rtp1_config, capsys):
+    """`amb run --command-delay-samples D` sets every node's `table.command_delay_samples`
+    (the plant or board holds it, the controller predicts over it); out of the parameter's
+    range it is refused before anything starts."""
+    from amb_bringup.run import (
+        DELAY_SPEC,
+        NODE_MODULES,
+        RunOptions,
+        node_overrides,
+        run,
+    )
+
+    options = RunOptions(config=rtp1_config, command_delay_samples=2, hardware="udp")
+    for name in NODE_MODULES:
+        assert node_overrides(name, options)["table.command_delay_samples"] == 2
+    assert "table.command_delay_samples" not in node_overrides("controller",
+                                                              RunOptions(config=rtp1_config))
+    for bad in (DELAY_SPEC.min - 1, DELAY_SPEC.max + 1):
+        assert run(RunOptions(config=rtp1_config, command_delay_samples=bad)) == 2
+        assert "--command-delay-samples: expected 0..10, got" in capsys.readouterr().err
+    assert run(RunOptions(config=rtp1_config, command_delay_samples=0, hardware="udp")) == 2
+    assert "expected 1..10 with --hardware udp, got 0" in capsys.readouterr().err

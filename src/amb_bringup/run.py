@@ -463,9 +463,10 @@ def run(options: RunOptions, extra_nodes=None, until=None) -> int:
         print(f"amb run: config file not found: {options.config}", file=sys.stderr)
         return 2
     delay = options.command_delay_samples
-    if delay is not None and not DELAY_SPEC.min <= delay <= DELAY_SPEC.max:
-        print(f"amb run: --command-delay-samples: expected {DELAY_SPEC.min:g}..{DELAY_SPEC.max:g}"
-              f", got {delay}", file=sys.stderr)
+    low = 1 if options.hardware == "udp" else DELAY_SPEC.min   # a board answers a sample later
+    if delay is not None and not low <= delay <= DELAY_SPEC.max:
+        print(f"amb run: --command-delay-samples: expected {low:g}..{DELAY_SPEC.max:g}"
+              f"{' with --hardware udp' if low else ''}, got {delay}", file=sys.stderr)
         return 2
     children: list[subprocess.Popen] = []
     rclpy.init(args=["--ros-args", "--params-file", str(options.config)],
