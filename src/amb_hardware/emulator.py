@@ -75,12 +75,13 @@ SPIN_LEAD_S = 100e-6
 #: free-running and landed: the rotor settles on its bearings this long before the clock runs
 SETTLE_S = 0.5
 #: free-running, started levitating: the board steps once per answer for this many answers
-#: before its clock runs (module docstring). It used to hold the table frozen on its clock until
-#: the host had answered 200 samples in time in a row: the controller then ran open loop
-#: against the held table through the start-up's backlog (10-640 ms), its disturbance estimate
-#: wound up, and with two samples of delay the default tuning's force saturated in d_z at the
-#: start of 3 of 4 runs
-START_STEPS = 20
+#: (0.5 s of table time) before its clock runs (module docstring): the graph's first ~100
+#: answers took up to 1 ms each here, its start-up handshake ends after 20. The board used to
+#: hold the table frozen on its clock until the host had answered 200 samples in time in a row:
+#: the controller then ran open loop against the held table through the start-up's backlog
+#: (10-640 ms), its disturbance estimate wound up, and with two samples of delay the default
+#: tuning's force saturated in d_z at the start of 3 of 4 runs
+START_STEPS = 1000
 _RING = 4096
 #: Linux's SO_TIMESTAMPNS (not in Python's socket module): the kernel's receive time, a timespec
 _SO_TIMESTAMPNS = 35 if sys.platform.startswith("linux") else None

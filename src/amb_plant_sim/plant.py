@@ -779,12 +779,6 @@ class Plant:
         return xs.copy()
 
     # -- integration ----------------------------------------------------------------------------
-    def hold(self) -> None:
-        """One period with the rotor held as it is (nothing integrated, the commands queue
-        untouched): the sample index advances, so the next `sample` reads new sensor noise (a
-        board emulator's table held until the host answers in time)."""
-        self.k += 1
-
     def step(self, i_ref, f_disturbance_q=None, ref_seq: int = -2) -> None:
         """Advance exactly one sample period T_S.
 
