@@ -36,7 +36,7 @@ from std_msgs.msg import Float64MultiArray
 
 from amb_controller.parameters import t_sigma_text
 from amb_model.configs import DEFAULT_CONFIG
-from amb_model.schema import TABLE_PARAMETERS
+from amb_model.schema import TABLE_PARAMETERS_BY_NAME
 from amb_msgs_py import (
     DOF,
     MACHINE_STATE,
@@ -69,7 +69,7 @@ CONTROL_PATH_NODES = ("sensors", "controller", "actuators")
 #: the module that runs several nodes in one process (`python -m amb_bringup.group NAME...`)
 GROUP_MODULE = "amb_bringup.group"
 #: the table parameter `--command-delay-samples` sets in every node (its range)
-DELAY_SPEC = next(s for s in TABLE_PARAMETERS if s.name == "table.command_delay_samples")
+DELAY_SPEC = TABLE_PARAMETERS_BY_NAME["table.command_delay_samples"]
 
 
 @dataclass(frozen=True)

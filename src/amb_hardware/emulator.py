@@ -326,6 +326,8 @@ class BoardEmulator:
         while self.stepping and not stop():   # the test mode, or a free-running start
             select.select([self.sock], [], [], 0.05)
             self.poll()
+        if self.step_mode:
+            return
         # Free-running: asleep between its sample instants, not waiting on its socket: a
         # reference that arrives acts from the next instant anyway, and a wake-up on each one
         # (a sync wake-up: the scheduler puts the board on the sender's core) preempted the

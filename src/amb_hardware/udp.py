@@ -79,7 +79,7 @@ class UdpBoard(Driver):
         self.counts = dict.fromkeys(TRANSPORT_FAULTS, 0)
         self._last_seq: int | None = None
         self._offset: float | None = None
-        self._block: list = [math.inf, 0]      # the block's smallest offset, its frames
+        self._block_min, self._block_frames = math.inf, 0   # the block's smallest offset
         self._enabled = False
         self._command_seq = 0
         self._command = np.zeros(10)
@@ -153,10 +153,10 @@ class UdpBoard(Driver):
             self._offset = offset
         elif offset - self._offset > self.late_after_s:
             self.counts["late"] += 1
-        block = self._block
-        block[0], block[1] = min(block[0], offset), block[1] + 1
-        if block[1] >= OFFSET_FRAMES:           # a drift or a step of the board's clock
-            self._offset, block[0], block[1] = block[0], math.inf, 0
+        self._block_min = min(self._block_min, offset)
+        self._block_frames += 1
+        if self._block_frames >= OFFSET_FRAMES:     # a drift or a step of the board's clock
+            self._offset, self._block_min, self._block_frames = self._block_min, math.inf, 0
         return RawSample(frame.seq, frame.t_sample_s, frame.gaps, frame.currents, frame.status,
                          frame.ref_seq)
 
