@@ -210,7 +210,8 @@ def test_controller_update_agrees_with_limits_saturation_and_a_switch(model, mon
     the position limit, pre-steering velocity and force now and then, a reference limit of
     its own now and then, forces beyond the output limit (saturation, the anti-windup hold),
     and a T_sigma switch halfway, from 5 ms to the per-DOF default (the handover's means and z
-    go back to the Python lines and the C kernel is bound to the new law). Each output against
+    go back to the Python lines and the C kernel is bound to the new law), and gaps of 1-3
+    samples now and then (`coast`: the sample after runs the Python lines, then C again). Each output against
     the force limit, `last` against each field's scale: the integrator and the running means
     carry the rounding of the observer's products (module docstring) over the run, measured
     below 1e-13."""
@@ -234,6 +235,9 @@ def test_controller_update_agrees_with_limits_saturation_and_a_switch(model, mon
             switched = dataclasses.replace(settings, t_sigma_s=MARGIN_T_SIGMA_S)
             for c in (ref, comp):
                 c.apply(switched)
+        if k % 97 == 13:
+            for c in (ref, comp):
+                c.coast(1 + k % 3)
         out_ref = ref.update(q, q_ref, v_ref, f_ref, ref_limit)
         out_c = comp.update(q, q_ref, v_ref, f_ref, ref_limit)
         assert_close(out_c, out_ref, limit, f"output, sample {k}")

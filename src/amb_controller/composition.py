@@ -476,9 +476,13 @@ class ControllerSide:
         if arrival is Arrival.OUT_OF_ORDER:  # older than one already used: stale
             self.distrust(f"sensor watchdog: stale sample {seq} after {previous}")
             return SampleOutcome(None, False, arrival, None, False, False)
-        if arrival is Arrival.GAP and seq - previous - 1 >= self.max_missed_samples:
-            self.distrust(f"sensor watchdog: {seq - previous - 1} position samples missed "
-                           f"before seq {seq}")
+        if arrival is Arrival.GAP:
+            missed = seq - previous - 1
+            if missed >= self.max_missed_samples:
+                self.distrust(f"sensor watchdog: {missed} position samples missed "
+                              f"before seq {seq}")
+            else:   # the observer steps over them, the held command acting (amplifiers hold)
+                self.controller.coast(missed)
         self._take_pending()
         if self._excitation_ahead:
             self._take_excitation(int(seq))

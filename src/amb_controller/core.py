@@ -323,7 +323,7 @@ class Controller:
                 self._history.record()
             return kernel.out.copy()
         if self._in_kernel:
-            self._leave_kernel()
+            self._leave_kernel(keep_binding=True)   # (bound again at the next sample)
         limit = (self._position_limit_list if reference_limit_q is None
                  else _floats(reference_limit_q))
         v_ref = _ZERO_LIST if v_ref is None else _floats(v_ref)
@@ -387,6 +387,16 @@ class Controller:
             self._history.record()
         return output
 
+    def coast(self, samples: int) -> None:
+        """`samples` samples that did not come before the next one (a gap in the sequence):
+        the observer predicts over them with the last command held, as the amplifiers held
+        it, and filters the next with the gap's gain (`KalmanObserver.coast`; that sample
+        runs the Python lines). The law's states stay."""
+        if samples > 0:
+            self._estimator.coast(samples)
+            if self._history is not None:   # no measurement to replay over the gap
+                self._history.clear()
+
     # -- the C kernel -----------------------------------------------------------------------------
     @property
     def kernel(self) -> str:
@@ -398,7 +408,7 @@ class Controller:
         """The observer's folded step in C (its `_kernel_step`), or None."""
         estimator = self._estimator
         step = getattr(estimator, "_kernel_step", None)
-        return step if step is not None and estimator._fast else None
+        return step if step is not None and estimator._fast and not estimator.missed else None
 
     def _kernel_for_sample(self):
         """The `_KernelUpdate` for this sample, bound to the observer's present design and
@@ -421,9 +431,10 @@ class Controller:
             self._in_kernel = True
         return kernel
 
-    def _leave_kernel(self) -> None:
+    def _leave_kernel(self, keep_binding: bool = False) -> None:
         """The state back from the kernel's buffers into the lists of the Python lines (before
-        a reset, a switch or a new design), and the binding dropped."""
+        a reset, a switch or a new design, or for one sample of them), and the binding dropped
+        unless `keep_binding`."""
         kernel = self._kernel
         if self._in_kernel and kernel is not None:
             self._q_filtered = kernel.qf.tolist()
@@ -435,7 +446,8 @@ class Controller:
             if self._last_kernel is not None:
                 _ = self.last                  # built now, from buffers still valid
         self._in_kernel = False
-        self._kernel = None
+        if not keep_binding:
+            self._kernel = None
 
     # -- switching ------------------------------------------------------------------------------
     def apply(self, settings: ControllerSettings) -> None:

@@ -342,6 +342,9 @@ class KalmanObserver:
         p = scipy.linalg.solve_discrete_are(ad_s.T, c_s.T, q_s, r_s)
         k_s = p @ c_s.T @ np.linalg.inv(c_s @ p @ c_s.T + r_s)
         self.gain = k_s * s[:, None] / s_y  # (n, 5): x_filt = x_pred + gain (y - C x_pred)
+        # for the samples after a gap (`coast`): the prediction's covariance P, Q_d and R
+        self._noise = (p * s[:, None] * s[None, :], q_d, r)
+        self._gap_gains = {0: self.gain}
         self.ad, self.bd, self.c = ad, bd, chain.c
         self.index = idx
         self._q, self._v, self._d = idx["q"], idx["v"], idx["d"]
@@ -361,6 +364,21 @@ class KalmanObserver:
         self._out_u = bd_h[qv]
         self.n = n
         self._build_per_sample()
+
+    def gap_gain(self, missed: int) -> np.ndarray:
+        """The Kalman gain (n, 5) for the sample after `missed` samples without a measurement:
+        the prediction's covariance grows from the steady state's P over them without an
+        update, P_m = A P_(m-1) A^T + Q_d, and K_m = P_m C^T (C P_m C^T + R)^-1 (K_0 the
+        steady gain). Computed once per design and gap length."""
+        missed = int(missed)
+        gain = self._gap_gains.get(missed)
+        if gain is None:
+            p, q_d, r = self._noise
+            for _ in range(missed):
+                p = self.ad @ p @ self.ad.T + q_d
+            gain = self._gap_gains[missed] = p @ self.c.T @ np.linalg.inv(
+                self.c @ p @ self.c.T + r)
+        return gain
 
     def _build_per_sample(self) -> None:
         """The state vector X and, where they apply, the folded per-sample matrices M1, M2
@@ -513,6 +531,7 @@ class KalmanObserver:
             view[:] = f_hold
         self._x_filt, self._kf = x.copy(), 0.0
         self.disturbance = d_hold.copy()
+        self.missed = 0          # samples `coast`ed over since the last `estimate`
 
     def set_output_map(self, matrix, offset, force: GapForceMap | None = None) -> None:
         """Also give ``matrix @ [q_hat, v_hat] + offset`` at every `estimate` (as `extra`),
@@ -532,11 +551,31 @@ class KalmanObserver:
         self._known_force = known_force
         self._build_per_sample()
 
+    def coast(self, samples: int = 1) -> None:
+        """`samples` samples that did not come (a gap in the sequence: the host skipped to a
+        newer one): predict over them without a measurement, the newest command held as the
+        amplifiers hold their last reference, x_pred <- A x_pred + B u_1 (+ the known force
+        at the predicted pose), the commands moving on. The next `estimate` filters with the
+        gap's gain (`gap_gain`): after the gap the prediction is less certain than the
+        steady gain assumes, and the steady gain would carry its error (the velocity's
+        above all) into the samples after."""
+        x, cmds = self._x_pred, self._cmd_views
+        for _ in range(int(samples)):
+            kf = (self._bd_known @ self._known_force(x[self._q] + (0.5 * self.sample_time_s)
+                                                     * x[self._v])
+                  if self._known_force else 0.0)
+            x[:] = self.ad @ x + self.bd @ cmds[0] + kf
+            if len(cmds) > 1:
+                self._cmd_block[:-N_DOF] = self._cmd_block[N_DOF:]
+            self.missed += 1
+
     def estimate(self, q_meas) -> tuple[np.ndarray, np.ndarray]:
         """Filter the measurement of this sample and predict (q, dq) to the instant the command
         computed now acts. Call `commit` with that command afterwards."""
-        if not self._fast:
-            return self._estimate_stepwise(np.asarray(q_meas, dtype=float))
+        if not self._fast or self.missed:
+            missed, self.missed = self.missed, 0
+            return self._estimate_stepwise(np.asarray(q_meas, dtype=float),
+                                           self.gap_gain(missed))
         x = self._buffer
         self._y_view[:] = q_meas
         n_g, n = self._n_g, self.n
@@ -561,9 +600,9 @@ class KalmanObserver:
                       h2[n + 2 * N_DOF:] if force is None else extra)
         return h2[n:n + N_DOF], h2[n + N_DOF:n + 2 * N_DOF]
 
-    def _estimate_stepwise(self, q_meas) -> tuple[np.ndarray, np.ndarray]:
+    def _estimate_stepwise(self, q_meas, gain) -> tuple[np.ndarray, np.ndarray]:
         x_pred = self._x_pred
-        x = x_pred + self.gain @ (q_meas - x_pred[self._y])  # C selects y (or q)
+        x = x_pred + gain @ (q_meas - x_pred[self._y])  # C selects y (or q)
         self.disturbance = x[self._d]
         cmds = self._cmd_views
         # known force over the prediction, held at its value at the filtered pose
@@ -579,6 +618,8 @@ class KalmanObserver:
         out = self._out_x @ x + self._out_u @ cmds[-1]
         if self._output_map is not None:
             self.extra = self._output_map[0] @ out + self._output_map[1]
+            if self._output_force is not None:   # the gaps to their force, as in `estimate`
+                self.extra = self._output_force(self.extra)
         return out[:N_DOF], out[N_DOF:]
 
     def commit(self, f_cmd) -> None:
@@ -642,13 +683,19 @@ class DirectEstimator:
 
     def reset(self, q=None, f_hold_q=None, disturbance_q=None) -> None:
         self._q_prev = None if q is None else np.array(q, dtype=float)
+        self._periods = 1          # sample periods since `_q_prev`
         self.disturbance = np.zeros(N_DOF)
 
     def estimate(self, q_meas) -> tuple[np.ndarray, np.ndarray]:
         q = np.array(q_meas, dtype=float)
-        dq = np.zeros(N_DOF) if self._q_prev is None else (q - self._q_prev) / self.sample_time_s
-        self._q_prev = q
+        dq = (np.zeros(N_DOF) if self._q_prev is None
+              else (q - self._q_prev) / (self._periods * self.sample_time_s))
+        self._q_prev, self._periods = q, 1
         return q, dq
+
+    def coast(self, samples: int = 1) -> None:
+        """`samples` samples that did not come: the next difference spans them too."""
+        self._periods += int(samples)
 
     def commit(self, f_cmd) -> None:
         """Nothing to record."""
