@@ -19,6 +19,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+import amb_kernel
 from amb_controller.observer import KalmanObserver
 from amb_loop.closed_loop import ClosedLoop
 from amb_model import load_table
@@ -84,6 +85,8 @@ def test_the_coasting_observer_predicts_its_own_chain_exactly_through_gaps(rtp1,
     prediction after each sample that came is the truth to rounding, gaps of 1-3 samples
     included, if the observer steps over the gap with the held command. Fed only the samples
     that came (no coast), it is off by the motion over each gap."""
+    if kernel == "c" and amb_kernel.library() is None:
+        pytest.skip(f"no C kernel here: {amb_kernel.status()}")
     monkeypatch.setenv("AMB_KERNEL", kernel)
     rng = np.random.default_rng(delay)
     lost = gap_pattern(rng, 2000, 0.05, 3)
