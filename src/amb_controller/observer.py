@@ -574,6 +574,8 @@ class KalmanObserver:
         computed now acts. Call `commit` with that command afterwards."""
         if not self._fast or self.missed:
             missed, self.missed = self.missed, 0
+            if self._fast:
+                self._y_view[:] = q_meas     # the measurement in X, as `ObserverHistory` reads
             return self._estimate_stepwise(np.asarray(q_meas, dtype=float),
                                            self.gap_gain(missed))
         x = self._buffer
