@@ -75,3 +75,22 @@ def test_the_only_centering_pair_of_an_axis_lost_lands_the_table_controlled(read
     d = model.d_op_m + truth[-50:, :5] @ model.A_actuators.T
     assert np.any(d <= model.d_lower_m + 1e-7)                       # on its bearings
     assert np.abs(truth[-50:, 5:10] @ model.A_actuators.T).max() < 1e-4   # and still
+
+
+def test_a_second_coil_fault_that_the_others_cannot_carry_lands_the_table(ready_graph):
+    """M5 opens first (the other nine hold the table: a warning), then M9, the only pair along
+    x (an error). The actuators log both and land the table on the second. (rclpy refuses a
+    second severity at one logging call site: the node's callback raised there and the second
+    failure was never reported.)"""
+    g = ready_graph
+    t_s = g.plant_node.model.sample_time_s
+    k_first = g.k + 20
+    g.plant_node.plant.inject_coil_fault(CoilFault(4, "open", start_s=k_first * t_s))
+    g.run_until(lambda: g.controller.side.failed_pairs == (4,), 30)
+    assert g.controller.side.state is MachineState.READY
+    k_second = g.k + 20
+    g.plant_node.plant.inject_coil_fault(CoilFault(8, "open", start_s=k_second * t_s))
+    g.run_until(lambda: g.controller.side.state is MachineState.FAULT, 30)
+    assert not g.actuators.coil_health.levitation_possible
+    reasons = g.controller.side.supervisor.fault_reasons
+    assert any("M9 open" in r for r in reasons), reasons

@@ -126,3 +126,24 @@ def test_a_repaired_sensor_is_taken_back_with_the_table_down(ready_graph):
     g.run_until(lambda: g.controller.side.state is MachineState.READY, 60)
     g.run_until(lambda: states[-1]["ready"] == 1.0, 10)    # the CNC's copy of it
     assert not g.sensors.health.degraded and states[-1]["degraded"] == 0.0
+
+
+def test_a_second_sensor_fault_that_leaves_the_pose_unobservable_is_reported(ready_graph):
+    """S2 fails first (the pose stays observable: a warning), then S5, the only sensor of
+    d_x (unobservable: an error). The sensors node logs both and says the second on
+    sensors/health, and the controller lands on it. (rclpy refuses a second severity at one
+    logging call site: the node's callback raised there and the health was never published.)"""
+    g = ready_graph
+    t_s = g.plant_node.model.sample_time_s
+    k_first = g.k + 20
+    g.plant_node.plant.inject_sensor_fault(SensorFault(1, "dropout", start_s=k_first * t_s,
+                                                       magnitude=-5e-4))
+    g.run_until(lambda: g.sensors.health.excluded == (1,), 30)
+    assert g.controller.side.state is MachineState.READY
+    k_second = g.k + 20
+    g.plant_node.plant.inject_sensor_fault(SensorFault(4, "dropout", start_s=k_second * t_s,
+                                                       magnitude=-5e-4))
+    g.run_until(lambda: g.controller.side.state is MachineState.FAULT, 30)
+    assert not g.sensors.health.observable
+    reasons = g.controller.side.supervisor.fault_reasons
+    assert any("sensors: pose unobservable" in r and "S5" in r for r in reasons), reasons

@@ -212,9 +212,11 @@ class ActuatorsNode(params.RefusalsLogged, Node):
         values = sample.values
         health = self._side.on_currents(sample.seq, values[:10], int(values[10]))
         if health is not None:
-            log = (self.get_logger().warning if health.levitation_possible
-                   else self.get_logger().error)
-            log(f"seq {sample.seq}: {health.reason}")
+            # one call site per severity: rclpy refuses another severity at the same one
+            if health.levitation_possible:
+                self.get_logger().warning(f"seq {sample.seq}: {health.reason}")
+            else:
+                self.get_logger().error(f"seq {sample.seq}: {health.reason}")
             self._sync_counts()
             self._publish_health(sample.seq, sample.t_sample, sample.t_origin_wall)
 

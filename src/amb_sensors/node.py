@@ -148,8 +148,11 @@ class SensorsNode(params.RefusalsLogged, Node):
     def _health_changed(self, sample) -> None:
         health = self._health = self._core.health
         self._stats.count("sensor_health_changes")
-        log = self.get_logger().error if not health.observable else self.get_logger().warning
-        log(f"seq {sample.seq}: {health.reason}")
+        # one call site per severity: rclpy refuses another severity at the same one
+        if health.observable:
+            self.get_logger().warning(f"seq {sample.seq}: {health.reason}")
+        else:
+            self.get_logger().error(f"seq {sample.seq}: {health.reason}")
         self._publish_health(sample.seq, sample.t_sample, sample.t_origin_wall)
 
     def _publish_health(self, seq: int, t_sample: float, t_origin_wall: float) -> None:
