@@ -170,3 +170,38 @@ def test_realtime_latency_is_no_fault_when_the_plant_says_which_reference_it_fol
         assert flagged == [2], (seed, flagged)
         assert exact.detected_seq[2] <= 100 + 40                # 20 ms
         assert set(guessed.failed) - {2}, seed          # false ones without the seq
+
+
+@pytest.mark.parametrize("delay", [1, 2])
+def test_lost_samples_are_no_fault_when_the_board_says_which_reference_it_followed(model,
+                                                                                 delay):
+    """A host that skips samples under load (5 % lost, bursts of 1-3): it neither measures nor
+    answers them, and the board applies the answer to sample k over [t_(k+d), t_(k+d+1)],
+    holding the last one where it is missing. With the seq the board reports for the samples
+    that came, the residual's model steps over each gap with the references the board held
+    at the nominal delay: its residual stays at rounding (the plant's own loop) and nothing is
+    flagged over 3 seeds of references that vary by 10 % of the limit every sample. (Stepped
+    with the reference of the sample before, as without delay, the residual after a gap was
+    15-16 % of the limit, five times the threshold.)"""
+    plant = Plant(model, PlantOptions(noise_std_m=0.0, command_delay_samples=0))
+    limit = np.array(model.current_limit_a)
+    for seed in range(3):
+        rng = np.random.default_rng(seed)
+        plant.reset(landed=True)
+        monitor = CoilMonitor(model, CoilFaultSettings(delay_samples=delay))
+        lost = rng.random(400) < 0.05
+        for k in np.flatnonzero(lost):
+            lost[k:k + int(rng.integers(1, 4))] = True
+        answers, applied, flagged, worst = {}, -1, [], 0.0
+        for k in range(400):
+            if not lost[k]:
+                flagged += monitor.measured(k, plant.coil_current, applied)
+                worst = max(worst, float(np.max(np.abs(monitor.residual_a) / limit)))
+                answers[k] = limit * (0.1 * rng.standard_normal(10) + 0.1)
+                monitor.sent(k, answers[k])
+            if k - delay in answers:               # else the coils hold the one they had
+                applied = k - delay
+            plant.step(answers[applied] if applied >= 0 else np.zeros(10))
+        assert lost.sum() > 20
+        assert worst <= 1e-9, (seed, worst)
+        assert flagged == [], (seed, flagged)

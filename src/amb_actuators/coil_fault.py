@@ -131,6 +131,7 @@ class CoilMonitor:
         self._threshold = s.residual_fraction * self._limit
         self._open = s.open_fraction * self._limit
         delay = model.command_delay_samples if s.delay_samples is None else s.delay_samples
+        self.delay = int(delay)
         self.delays = tuple(range(max(delay - s.delay_spread, 0), delay + s.delay_spread + 1))
         loops = discrete_current_loops(model, s.current_loop)
         # the loop model's step as one product: [x; u] -> Phi x + Gamma u, in place
@@ -226,7 +227,10 @@ class CoilMonitor:
         start = 1 if self._seq is None else self._seq + 1
         kernel = self._kernel if start == seq else None   # one period: the C kernel's step
         for k in range(max(start, seq - 64), seq + 1):   # a long gap: the last 64 samples
-            self._advance(k, None if ref_seq is None or k < seq else int(ref_seq), kernel)
+            # exact: over the samples of a gap, which the board did not report, the reference
+            # of the nominal delay d (or the one held before it), as the board applies them
+            self._advance(k, None if ref_seq is None else
+                          int(ref_seq) if k == seq else k - 1 - self.delay, kernel)
         self._seq = seq
         if len(self._sent) > 128:                    # references no longer needed
             for old in [k for k in self._sent if k < seq - 64]:
