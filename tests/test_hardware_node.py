@@ -3,6 +3,7 @@ real rclpy nodes in one process: the simulator behind the contract is the plant 
 sample for sample; lifecycle transitions through the standard ~/change_state service; the graph
 levitates the board emulator (its own process, stepping on request) across UDP."""
 
+import itertools
 import os
 import tempfile
 import time
@@ -86,13 +87,32 @@ class AheadBoard(SimulatedBoard):
         return False
 
 
+class BurstBoard(AheadBoard):
+    """An `AheadBoard` whose samples k with k % 50 in (0, 1) are held back and come with the
+    next one, three at once (a host that took two periods too long, every 50)."""
+
+    def __init__(self, period_s: float, **options):
+        super().__init__(0, period_s, **options)
+        self._held = []
+
+    def _produce(self):
+        super()._produce()
+        if self._ready and self._ready[-1].seq % 50 in (0, 1):
+            self._held.append(self._ready.pop())
+        elif self._ready and self._held:
+            self._ready[-1:-1] = self._held
+            self._held = []
+
+
 class HardwareGraph(Graph):
     """The test graph of graph_harness with the hardware node in place of plant_sim."""
 
     def __init__(self, config: Path, hardware: str = "sim", autostart: bool = True,
                  initial_state: str = "levitating", driver_factory=None,
-                 timing: str = "lockstep", command_delay_samples: int | None = None):
+                 timing: str = "lockstep", command_delay_samples: int | None = None,
+                 parameters: dict | None = None):
         self.timing = timing
+        self.parameters = parameters or {}     # node name -> overrides
         self.command_delay_samples = command_delay_samples
         self.namespace = f"amb_hw{os.getpid()}_{id(self) % 10000}"
         self.context = rclpy.Context()
@@ -118,12 +138,14 @@ class HardwareGraph(Graph):
         self.plant_node = HardwareNode(
             context=self.context, namespace=self.namespace, driver_factory=driver_factory,
             parameter_overrides=overrides("plant_sim", {"hardware": hardware,
-                                                        "autostart": autostart}))
+                                                        "autostart": autostart,
+                                                        **self.parameters.get("plant_sim", {})}))
         self.nodes.append(self.plant_node)
         for name, cls in (("sensors", SensorsNode), ("controller", ControllerNode),
                           ("actuators", ActuatorsNode)):
             self.nodes.append(cls(context=self.context, namespace=self.namespace,
-                                  parameter_overrides=overrides(name)))
+                                  parameter_overrides=overrides(name,
+                                                                self.parameters.get(name))))
         _, self.sensors, self.controller, self.actuators = self.nodes
         self.probe = rclpy.create_node("probe", namespace=self.namespace, context=self.context)
         self.truth, self.state, self.gaps = Recording(), Recording(), Recording()
@@ -388,5 +410,43 @@ def test_realtime_start_up_takes_a_board_s_backlog_in_order_without_a_gap(rtp1_c
         # the start-up's publications: the held sample, then each answered one's successor
         seq = np.array(graph.gaps.seq[:answered + 1])
         assert len(seq) == answered + 1 and np.all(np.diff(seq) == 1), seq
+    finally:
+        graph.close()
+
+
+def test_skipped_samples_still_give_the_coil_residual_their_currents(rtp1_config):
+    """Realtime, `catch_up_samples` 1: where three samples wait at once (every 50 here), the
+    host publishes the gaps of the newest only (a gap the controller coasts over), and the
+    currents of all three, with the seq of the reference the board applied, so the actuators'
+    coil-fault residual follows every period (without them it stepped over the gap on a
+    guess, which flagged healthy pairs under load). The board's clock (500 Hz of wall time)
+    runs slower than the graph; a stall of the test process may skip more, which the checks
+    allow (the watchdogs are widened so that the stream runs on through one)."""
+    graph = HardwareGraph(rtp1_config, initial_state="landed", timing="realtime",
+                          driver_factory=lambda node: BurstBoard(0.002, landed=True),
+                          parameters={"plant_sim": {"catch_up_samples": 1},
+                                      "controller": {"max_missed_samples": 10000},
+                                      "actuators": {"command_timeout_samples": 10000}})
+    currents = Recording()
+    graph.probe.create_subscription(
+        Float64MultiArray, "plant_sim/currents",
+        lambda m: graph._record(currents, CURRENTS, m), CONTROL_QOS,
+        callback_group=FastPathGroup(), raw=True)
+    try:
+        counters = graph.plant_node.statistics.counters
+        graph.run_until(lambda: counters.get("started", 0) >= 1, 60.0)
+        start = graph.k
+        graph.run_until(lambda: graph.k > start + 600, 60.0)
+        assert counters.get("samples_skipped", 0) >= 2 * 10, counters
+        gaps = np.array(graph.gaps.seq)
+        gaps = gaps[gaps > start + 50]
+        measured = set(currents.seq)
+        # runs of samples whose gaps were not published; a longer one than the subscribers'
+        # queue (CONTROL_QOS: 5) may lose currents at the subscriber, as any burst would
+        runs = [range(a + 1, b) for a, b in itertools.pairwise(gaps) if 1 < b - a <= 5]
+        assert len(runs) >= 8, runs
+        missing = [k for run in runs for k in run if k not in measured]
+        assert not missing, missing
+        assert np.all(np.array(currents.values)[:, -1] >= -1)      # the board said which
     finally:
         graph.close()

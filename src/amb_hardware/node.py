@@ -292,14 +292,16 @@ class HardwareNode(params.RefusalsLogged, TableTopics, LifecycleNode):
         return super().destroy_node()
 
     # -- per sample -----------------------------------------------------------------------------
+    def _currents_of(self, reading: Reading):
+        """The measured currents to publish (the actuators' coil-fault residual, with the seq of
+        the reference they followed), or None: in realtime only where the board says which (the
+        board's latency and its own watchdog put currents on the coils that the residual cannot
+        tell from a fault without it)."""
+        return reading.currents_a if self.lockstep or reading.ref_seq >= -1 else None
+
     def _publish(self, reading: Reading) -> None:
-        # the measured currents (the actuators' coil-fault residual) with the seq of the
-        # reference they followed: in realtime only where the board says which (the board's
-        # latency and its own watchdog put currents on the coils that the residual cannot
-        # tell from a fault without it)
-        known = self.lockstep or reading.ref_seq >= -1
         self._publish_table_sample(reading.gaps_m, reading.seq, reading.t_sample_s, self.plant,
-                                   reading.currents_a if known else None, reading.ref_seq)
+                                   self._currents_of(reading), reading.ref_seq)
         self._last_published = reading
         self._last_progress = time.monotonic()
 
@@ -408,8 +410,13 @@ class HardwareNode(params.RefusalsLogged, TableTopics, LifecycleNode):
         limit = START_BACKLOG if self._starting else max(self._values["catch_up_samples"], 1)
         if len(waiting) > limit:
             for _ in range(len(waiting) - 1):
-                waiting.popleft()
+                skipped = waiting.popleft()
                 self._stats.count("samples_skipped")
+                # its currents still: the coil-fault residual follows every reported period
+                currents = self._currents_of(skipped)
+                if currents is not None:
+                    self._publish_currents(currents, skipped.seq, skipped.t_sample_s,
+                                           skipped.ref_seq)
         return arrived
 
     def _publish_waiting(self) -> None:

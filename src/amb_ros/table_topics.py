@@ -145,10 +145,7 @@ class TableTopics:
         clock_period_s in lockstep."""
         wall = time.time()
         if currents_a is not None:
-            values = self._currents_payload
-            values[:-1] = currents_a
-            values[-1] = ref_seq
-            self._currents_pub.publish(CURRENTS.serialize(values, k, t, wall))
+            self._publish_currents(currents_a, k, t, ref_seq, wall)
         self._gaps_pub.publish(GAPS.serialize(gaps_m, k, t, wall))
         if plant is not None:
             if k and k % _SUBSCRIBER_CHECK == 0:  # ground truth is for analysis: none unless wanted
@@ -161,6 +158,17 @@ class TableTopics:
             msg.clock.sec = int(t)
             msg.clock.nanosec = round((t - int(t)) * 1e9)
             self._clock_pub.publish(msg)
+
+    def _publish_currents(self, currents_a: np.ndarray, k: int, t: float, ref_seq: int,
+                          wall: float | None = None) -> None:
+        """``plant_sim/currents`` of sample k alone: the measured coil currents and the seq of
+        the reference they followed (also for a sample whose gaps are not published, so that
+        the coil-fault residual follows every period the board reported)."""
+        values = self._currents_payload
+        values[:-1] = currents_a
+        values[-1] = ref_seq
+        self._currents_pub.publish(CURRENTS.serialize(values, k, t,
+                                                      time.time() if wall is None else wall))
 
     def _current_ref_sample(self, msg: bytes, info: dict):
         """The `CURRENT_REF` sample of a message, or None: from a publisher the pin refuses, or
