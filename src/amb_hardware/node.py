@@ -40,7 +40,9 @@ that is not there yet is waited for up to T_S / 2, and the host's next tick move
 wait (or `PHASE_CREEP_S` earlier when it was there already), so that the ticks come just
 before the samples.  Each reference is written the moment it arrives, and the next waiting
 sample published at once; more than ``catch_up_samples`` waiting (the host fell behind): only
-the newest (counted as skipped, a gap to the nodes above, which the controller judges).
+the newest (counted as skipped, a gap to the nodes above, which the controller coasts over or
+judges), with the currents of the skipped ones still published, so that the actuators'
+coil-fault residual follows every period the board reported.
 """
 
 from __future__ import annotations
@@ -96,7 +98,8 @@ NODE_PARAMETERS = (
     ParamSpec("catch_up_samples", "integer", "samples", "realtime, behind a board on its own "
               "clock (a host stall, a late tick): up to this many of its samples waiting are "
               "published in order, each as soon as the one before is answered (a short stall "
-              "costs delay, not samples); more: the newest, a gap the controller judges "
+              "costs delay, not samples); more: the newest, a gap the controller coasts over "
+              "or judges "
               "(max_missed_samples: after a longer stall the rotor has drifted too far for late "
               "samples to help); the start-up's backlog is always taken in order", default=10,
               min=0, max=1000),
