@@ -11,7 +11,8 @@ realtime graph misses samples under load: the controller side sees a gap in the 
 - the gap's gain: on the observer's own stochastic model, the prediction error after a gap has
   the covariance the Riccati recursion gives, and the steady gain's is larger;
 - the closed loop: RTP1 and RTP2 on the full plant with noise, 5 % of the samples lost in
-  bursts of 1-3, over seeds: levitating throughout, within a budget of the clearance.
+  bursts of 1-3, over seeds: levitating throughout, within a budget of the clearance;
+- the direct estimator's difference spans the gap.
 """
 
 from __future__ import annotations
@@ -20,7 +21,7 @@ import numpy as np
 import pytest
 
 import amb_kernel
-from amb_controller.observer import KalmanObserver
+from amb_controller.observer import DirectEstimator, KalmanObserver
 from amb_loop.closed_loop import ClosedLoop
 from amb_model import load_table
 from amb_model.configs import config_path
@@ -189,3 +190,16 @@ def test_the_table_levitates_through_lost_samples_over_seeds(table):
         assert not any("fault" in text for _, text in loop.events), (seed, loop.events)
         worst.append(float(np.max(np.abs(record.q[200:]) / clearance)))
     assert max(worst) <= 0.6, worst
+
+
+def test_the_direct_estimate_differences_over_the_gap(rtp1):
+    """The direct estimator's backward difference after a gap of m samples spans m + 1
+    periods: a ramp of 1 mm/s reads 1 mm/s after it (it read (m + 1) mm/s before)."""
+    est = DirectEstimator(rtp1)
+    t_s = rtp1.sample_time_s
+    v = np.full(5, 1e-3)
+    est.estimate(0 * v)
+    est.estimate(v * t_s)
+    est.coast(2)
+    _, dq = est.estimate(v * 4 * t_s)
+    np.testing.assert_allclose(dq, v, rtol=1e-12)
