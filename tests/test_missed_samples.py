@@ -25,6 +25,7 @@ from amb_controller.observer import DirectEstimator, KalmanObserver
 from amb_loop.closed_loop import ClosedLoop
 from amb_model import load_table
 from amb_model.configs import config_path
+from amb_model.model import TableModel
 from amb_plant_sim.plant import PlantOptions
 
 
@@ -168,15 +169,19 @@ def test_after_a_gap_the_gap_gain_gives_the_riccati_covariance_and_beats_the_ste
     assert results["gap"] < results["steady"], results     # the same noise draws in both
 
 
+@pytest.mark.parametrize("delay, budget", [(1, 0.6), (2, 0.8)])
 @pytest.mark.parametrize("table", ["rtp1", "rtp2"])
-def test_the_table_levitates_through_lost_samples_over_seeds(table):
+def test_the_table_levitates_through_lost_samples_over_seeds(table, delay, budget):
     """5 % of the samples lost in bursts of 1-3 (a host skipping to the newest sample under
     load), the amplifiers holding their reference, the full plant with the shipped noise and
-    quantisation, a 2 kN force step in d_z halfway: over 8 seeds the table levitates
-    throughout, its largest displacement per DOF within 0.6 of the clearance (measured
-    0.26-0.45 / 0.26-0.46 of it, RTP1 / RTP2; without the coast and the gap's gain, 6 seeds:
-    medians 0.74 / 0.96 and faults)."""
+    quantisation, a 2 kN force step in d_z halfway, at a command delay d of 1 and 2: over 8
+    seeds the table levitates throughout, its largest displacement per DOF within `budget` of
+    the clearance. Measured, RTP1 / RTP2: d = 1 0.26-0.45 / 0.26-0.46, d = 2 0.35-0.57 /
+    0.39-0.65; without the coast and the gap's gain (6 seeds) medians 0.74 / 0.96 at d = 1
+    with faults, and every seed of RTP1 at d = 2 faulted."""
     model = load_table(config_path(table))
+    if delay != model.command_delay_samples:
+        model = TableModel(model.config.replace({"command_delay_samples": delay}))
     clearance = np.asarray(model.clearance_q_m, float)
     worst = []
     for seed in range(8):
@@ -189,7 +194,7 @@ def test_the_table_levitates_through_lost_samples_over_seeds(table):
         record = loop.record()
         assert not any("fault" in text for _, text in loop.events), (seed, loop.events)
         worst.append(float(np.max(np.abs(record.q[200:]) / clearance)))
-    assert max(worst) <= 0.6, worst
+    assert max(worst) <= budget, worst
 
 
 def test_the_direct_estimate_differences_over_the_gap(rtp1):
