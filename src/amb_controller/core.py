@@ -405,7 +405,8 @@ class Controller:
         return "numpy" if self._observer_step() is None else "c"
 
     def _observer_step(self):
-        """The observer's folded step in C (its `_kernel_step`), or None."""
+        """The observer's folded step in C (its `_kernel_step`), or None (also for the sample
+        after a gap, which the observer filters with the gap's gain in its Python lines)."""
         estimator = self._estimator
         step = getattr(estimator, "_kernel_step", None)
         return step if step is not None and estimator._fast and not estimator.missed else None

@@ -561,10 +561,7 @@ class KalmanObserver:
         above all) into the samples after."""
         x, cmds = self._x_pred, self._cmd_views
         for _ in range(int(samples)):
-            kf = (self._bd_known @ self._known_force(x[self._q] + (0.5 * self.sample_time_s)
-                                                     * x[self._v])
-                  if self._known_force else 0.0)
-            x[:] = self.ad @ x + self.bd @ cmds[0] + kf
+            x[:] = self.ad @ x + self.bd @ cmds[0] + self._known_input(x)
             if len(cmds) > 1:
                 self._cmd_block[:-N_DOF] = self._cmd_block[N_DOF:]
             self.missed += 1
@@ -602,14 +599,20 @@ class KalmanObserver:
                       h2[n + 2 * N_DOF:] if force is None else extra)
         return h2[n:n + N_DOF], h2[n + N_DOF:n + 2 * N_DOF]
 
+    def _known_input(self, x):
+        """The known force's input over one sample, held at its value at the pose of state x
+        half a sample on (0.0 without a known force)."""
+        if not self._known_force:
+            return 0.0
+        return self._bd_known @ self._known_force(x[self._q] + (0.5 * self.sample_time_s)
+                                                  * x[self._v])
+
     def _estimate_stepwise(self, q_meas, gain) -> tuple[np.ndarray, np.ndarray]:
         x_pred = self._x_pred
         x = x_pred + gain @ (q_meas - x_pred[self._y])  # C selects y (or q)
         self.disturbance = x[self._d]
         cmds = self._cmd_views
-        # known force over the prediction, held at its value at the filtered pose
-        kf = (self._bd_known @ self._known_force(x[self._q] + (0.5 * self.sample_time_s) * x[self._v])
-              if self._known_force else 0.0)
+        kf = self._known_input(x)   # held at its value at the filtered pose
         if self.delay_samples == 0:
             self._x_filt, self._kf = x, kf  # propagated in commit with the command
         else:
