@@ -154,3 +154,66 @@ def test_an_inactive_lifecycle_publisher_delivers_nothing(context):
         loop.destroy()
         for node in (source, sink):
             node.destroy_node()
+
+
+def test_other_processes_messages_arrive_while_the_loop_never_waits(context):
+    """A ring within the process that always has a message queued (composed lockstep's case:
+    the loop never waits, so no wait says where a DDS message is): the messages of a publisher
+    outside the loop still arrive, all of them in order, on a topic it alone publishes, and a
+    stray publisher's on a topic delivered within the process are still taken and refused."""
+    namespace = f"amb_local_busy_{os.getpid()}"
+    ping = rclpy.create_node("ping", namespace=namespace, context=context)
+    pong = rclpy.create_node("pong", namespace=namespace, context=context)
+    outside = rclpy.create_node("outside", namespace=namespace, context=context)  # not in it
+    ping_pub = ping.create_publisher(Float64MultiArray, "sensors/position",
+                                     CONTROL_PUBLISHER_QOS)
+    pong_pub = pong.create_publisher(Float64MultiArray, "controller/command",
+                                     CONTROL_PUBLISHER_QOS)
+    ring = []
+
+    def on_ping(msg: bytes, info: dict) -> None:
+        seq = POSITION.unpack_serialized(msg).seq
+        ring.append(seq)
+        _send(pong_pub, seq)
+
+    def on_pong(msg: bytes) -> None:
+        _send(ping_pub, POSITION.unpack_serialized(msg).seq + 1)
+
+    stats = LoopStatistics()
+    pin = PublisherPin(pong, "sensors/position", stats, "foreign")
+    pong.create_subscription(Float64MultiArray, "sensors/position",
+                             lambda m, i: None if pin.refused(i) else on_ping(m, i),
+                             CONTROL_QOS, callback_group=FastPathGroup(), raw=True)
+    ping.create_subscription(Float64MultiArray, "controller/command", on_pong, CONTROL_QOS,
+                             callback_group=FastPathGroup(), raw=True)
+    receiver = _Receiver(ping, "controller/reference")
+    reference_pub = outside.create_publisher(Float64MultiArray, "controller/reference",
+                                             CONTROL_PUBLISHER_QOS)
+    stray_pub = outside.create_publisher(Float64MultiArray, "sensors/position", CONTROL_QOS)
+    loop = ControlLoop([ping, pong], context, backend="fast")
+    try:
+        assert _spin(loop, lambda: reference_pub.get_subscription_count() >= 1
+                     and stray_pub.get_subscription_count() >= 1), "no match within 20 s"
+        _send(ping_pub, 0)                        # the ring runs from here on, never idle
+        assert _spin(loop, lambda: len(ring) >= 5, 5.0)   # (and the pin follows ping_pub)
+        sent = []
+        deadline = time.monotonic() + 20.0
+
+        def send_next() -> bool:                  # in one spin: a new spin rebuilds the loop
+            if len(receiver.seqs) == len(sent) < 100:
+                seq = len(sent)
+                _send(reference_pub, seq)
+                if seq % 10 == 5:
+                    _send(stray_pub, 10_000 + seq)
+                sent.append(seq)
+            return (len(receiver.seqs) == 100 and stats.counters.get("foreign", 0) == 10
+                    or time.monotonic() > deadline)
+        loop.spin(until=send_next)
+        assert stats.counters.get("foreign", 0) == 10, stats.counters
+        assert receiver.seqs == list(range(100))
+        assert len(ring) > 100 and ring == list(range(len(ring))), "the ring lost a message"
+        assert max(ring) < 10_000, "a stray message went round the ring"
+    finally:
+        loop.destroy()
+        for node in (ping, pong, outside):
+            node.destroy_node()

@@ -69,6 +69,9 @@ _LOGGER = get_logger("amb_control_loop")
 #: 2-core machine (84 / 108 us with the default slack), so 60 us of spinning per period is
 #: enough; every us spun is a us of CPU the other node processes do not get.
 PACING_LEAD_S = 60e-6
+#: Turns of the control path without a wait (a message of this process queued at each one:
+#: composed lockstep) after which every control subscription is tried for a DDS message once.
+UNWAITED_POLL = 4
 #: Messages taken from one other subscription per turn of the other entities (in lockstep
 #: every node's /clock brings several per turn).
 SLOW_TAKES = 64
@@ -227,27 +230,38 @@ class PublisherTap:
             return info
         return marked
 
-    def takers(self, subscription, take) -> tuple[Callable, Callable]:
-        """``take`` of one of the subscriptions it delivers to, for the first pass of a loop's
-        turn and for its later passes: a DDS message before a queued one (it is older), on
-        the first pass (another participant's message) and on later passes while this
-        publisher has sent over DDS since that subscription's last empty DDS take."""
+    def taker(self, subscription, take, dds_ready: set) -> Callable:
+        """``take`` of one of the subscriptions it delivers to: a DDS message before a queued
+        one (it is older) while this publisher has sent over DDS since that subscription's last
+        empty DDS take, or while the loop's `dds_ready` holds the subscription (its wait saw a
+        message there: another participant's); else the queue alone (an empty DDS take costs
+        2-3 us here, once per subscription and pass)."""
         ptr = rclpy_private.pointer(subscription)
         queue, dds_sent, marked = self.queues[ptr], self._dds_sent[ptr], self.marker(take)
         local = self.info
 
-        def first(msg_type, raw):
-            taken = marked(msg_type, raw)
-            if taken is not None:
-                return taken
-            dds_sent[0] = False
+        def taker(msg_type, raw):
+            if dds_sent[0] or ptr in dds_ready:
+                taken = marked(msg_type, raw)
+                if taken is not None:
+                    return taken
+                dds_sent[0] = False
+                dds_ready.discard(ptr)
             return (queue.popleft(), local) if queue else None
+        return taker
 
-        def later(msg_type, raw):
-            if dds_sent[0]:
-                return first(msg_type, raw)
-            return (queue.popleft(), local) if queue else None
-        return first, later
+
+def _dds_gated(take: Callable, ptr: int, dds_ready: set) -> Callable:
+    """``take`` of a subscription fed from other processes only: tried while `dds_ready` holds
+    it (the loop's wait saw a message, or the loop ran `UNWAITED_POLL` passes without a wait)."""
+    def gated(msg_type, raw):
+        if ptr not in dds_ready:
+            return None
+        info = take(msg_type, raw)
+        if info is None:
+            dds_ready.discard(ptr)
+        return info
+    return gated
 
 
 def _rotated(ready: set, turn: int) -> list:
@@ -302,6 +316,10 @@ class ControlLoop:
         self._direct_timers: dict = {}
         self._fast: list = []
         self._ring: list = []
+        # the control subscriptions where a DDS take may find a message: the ones the last
+        # wait saw ready, all of them after `UNWAITED_POLL` passes without a wait
+        self._dds_ready: set[int] = set()
+        self._dds_pointers: list[int] = []
         self._periodic: tuple[float, Callable[[], None]] | None = None
         self.iterations = 0
         self.slow_spins = 0
@@ -344,17 +362,17 @@ class ControlLoop:
             clients.extend(node.clients)
             guards.extend(node.guards)
         self._fast = self._waits.build(fast, slow_subs, guards, timers, clients, services)
+        self._dds_pointers[:] = [rclpy_private.pointer(sub) for sub in fast]
         publishers = collections.defaultdict(list)
         for node in self._nodes:
             for pub in node.publishers:
                 publishers[pub.topic_name].append(pub)
-        later = self._tap_publishers(fast, publishers)
+        self._tap_publishers(publishers)
         # The control subscriptions whose topic a node of this loop publishes get a message
         # during a pass (a publish in one process is delivered at once) and are taken on every
         # pass; the others (CNC references, excitation, ...) only come from other processes:
         # they are taken on the first pass of each turn (after its wait, if it waited).
-        self._ring = [(later[i], *entry[1:]) if i in later else entry
-                      for i, entry in enumerate(self._fast) if entry[4].topic_name in publishers]
+        self._ring = [entry for entry in self._fast if entry[4].topic_name in publishers]
         # The other subscriptions and the timers with plain callbacks (every node's /clock in
         # lockstep, operator and CNC inputs; the silence watches' 2 ms timers in realtime) are
         # run here as the executor would, without its wait-set rebuild per spin (about 0.45 ms
@@ -367,15 +385,15 @@ class ControlLoop:
                                if not inspect.iscoroutinefunction(t.callback)}
         self._signature = _entity_signature(self._nodes)
 
-    def _tap_publishers(self, fast: list, publishers: dict) -> dict:
+    def _tap_publishers(self, publishers: dict) -> None:
         """In-process delivery (`PublisherTap`): a tap on every publisher of a topic that the
-        control subscriptions `fast` take; it queues for them where it is the topic's one
-        publisher here and they are raw, and marks its DDS messages for all of them. Sets
-        the entries of `_fast` to take through the taps; returns the takes for the later
-        passes ``{index in _fast: take}``."""
+        control subscriptions take; it queues for them where it is the topic's one publisher
+        here and they are raw, and marks its DDS messages for all of them. Sets the entries of
+        `_fast` to take through the taps, a DDS take only where a message may be there
+        (`_dds_ready`); a topic published here over DDS alone is taken on every pass."""
         by_topic = collections.defaultdict(list)
-        for sub in fast:
-            by_topic[sub.topic_name].append(sub)
+        for entry in self._fast:
+            by_topic[entry[4].topic_name].append(entry[4])
         before = self._local
         self._taps, self._local = [], []
         if self.local_delivery:
@@ -388,17 +406,17 @@ class ControlLoop:
         for tap in before:
             if tap not in self._local:
                 tap.deliver_to(())
-        later = {}
+        dds_ready = self._dds_ready
+        dds_ready.update(self._dds_pointers)
         for i, (take, msg_type, raw, callback, sub, with_info) in enumerate(self._fast):
-            for tap in self._taps:
-                if tap.topic_name != sub.topic_name:
-                    continue
-                if rclpy_private.pointer(sub) in tap.queues:
-                    take, later[i] = tap.takers(sub, take)
-                else:
-                    take = tap.marker(take)
+            ptr = rclpy_private.pointer(sub)
+            taps = [tap for tap in self._taps if tap.topic_name == sub.topic_name]
+            if not taps:
+                take = _dds_gated(take, ptr, dds_ready)
+            for tap in taps:
+                take = (tap.taker(sub, take, dds_ready) if ptr in tap.queues
+                        else tap.marker(take))
             self._fast[i] = (take, msg_type, raw, callback, sub, with_info)
-        return later
 
     def _service_slow(self, deadline: float | None = None) -> None:
         """The other entities' turn: a poll, each ready timer and each ready subscription's
@@ -471,6 +489,7 @@ class ControlLoop:
         next_slow = now + self._slow_period
         next_check = now + rebuild_check_period_s
         next_tick = now + (self._periodic[0] if self._periodic else 0.0)
+        dds_ready, dds_pointers, unwaited = self._dds_ready, self._dds_pointers, 0
         while not self._stopping and self._context.ok():
             now = time.monotonic()
             timeout = next_slow - now
@@ -487,7 +506,15 @@ class ControlLoop:
             # wait that finds nothing costs about 70 us here even with a zero timeout); the
             # first pass takes the subscriptions that other processes feed anyway.
             if not any(topic.pending() for topic in self._local):
-                wait(max(0, int(timeout * 1e9)))
+                ready = wait(max(0, int(timeout * 1e9)))
+                dds_ready.clear()
+                dds_ready.update(ready)
+                unwaited = 0
+            else:   # another process's message waits for the next wait, or this many passes
+                unwaited += 1
+                if unwaited >= UNWAITED_POLL:
+                    dds_ready.update(dds_pointers)
+                    unwaited = 0
             self.iterations += 1
             if not self._context.ok():
                 break

@@ -236,8 +236,9 @@ class FastWaitSets:
                         tuple(s.handle for s in services))
         return takers(control)
 
-    def wait_control(self, timeout_ns: int) -> None:
-        """Wait until a control subscription has a message, stop/SIGINT, or the timeout."""
+    def wait_control(self, timeout_ns: int) -> list[int]:
+        """Wait until a control subscription has a message, stop/SIGINT, or the timeout;
+        returns the pointers of the subscriptions that have one (:func:`pointer`)."""
         ws = self._control_ws
         ws.clear_entities()
         for handle in self._control_handles:
@@ -245,6 +246,7 @@ class FastWaitSets:
         for handle in self._guard_handles:
             ws.add_guard_condition(handle)
         ws.wait(timeout_ns)
+        return ws.get_ready_entities("subscription")
 
     def others_ready(self) -> tuple[set, set, bool]:
         """Poll the other entities: ``(pointers of the ready other subscriptions, pointers of
