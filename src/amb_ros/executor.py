@@ -503,8 +503,8 @@ class ControlLoop:
                 else:
                     timeout = min(timeout, to_tick)
             # No wait while a message of this process is queued (it cannot wake one, and a
-            # wait that finds nothing costs about 70 us here even with a zero timeout); the
-            # first pass takes the subscriptions that other processes feed anyway.
+            # wait that finds nothing costs about 70 us here even with a zero timeout); a DDS
+            # take only where the wait saw a message (`_dds_ready`), or every `UNWAITED_POLL`.
             if not any(topic.pending() for topic in self._local):
                 ready = wait(max(0, int(timeout * 1e9)))
                 dds_ready.clear()
