@@ -250,10 +250,10 @@ class CoilMonitor:
             self._residuals = residuals = i_meas - self._history[rows]
             self._abs_residuals = magnitude = np.abs(residuals)
             over = magnitude.min(axis=0) > self._threshold
-            if not self._counting and not over.any():   # the usual case
+            if not self._counting and not np.count_nonzero(over):   # the usual case
                 return []
         self._count = np.where(over, self._count + 1, 0)
-        self._counting = bool(self._count.any())
+        self._counting = bool(np.count_nonzero(self._count))
         self._all_open = np.where(self._count == 1, True, self._all_open)
         self._all_open &= (np.abs(i_meas) < self._open) | ~over
         new = [int(j) for j in np.flatnonzero(self._count >= self.settings.samples)

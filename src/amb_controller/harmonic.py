@@ -365,7 +365,7 @@ class HarmonicFeedforward:
 
     def stop(self) -> None:
         """Off at once (the controller is not levitating: lifting, landing, fault)."""
-        if self.gain == 0.0 and not self.theta.any():
+        if self.gain == 0.0 and not np.count_nonzero(self.theta):
             return
         self.gain = 0.0
         self.theta[:] = 0.0
@@ -390,7 +390,7 @@ class HarmonicFeedforward:
         self._since += 1
         live = self.live
         if not live and self.gain == 0.0:
-            if self._filled or self.theta.any():
+            if self._filled or np.count_nonzero(self.theta):  # (.any() costs 3 us)
                 self.theta[:] = 0.0           # faded out: forget
                 self._clear_mean()
             return None

@@ -894,7 +894,7 @@ class Supervisor:
         # a DOF saturates or a counter is above zero)
         self._saturated_s = np.where(sat, self._saturated_s + t_s,
                                      np.maximum(self._saturated_s - t_s, 0.0))
-        self._saturation_counting = bool(self._saturated_s.any())
+        self._saturation_counting = bool(np.count_nonzero(self._saturated_s))
         over = np.flatnonzero(self._saturated_s > self.settings.saturation_time_s)
         if over.size:
             j = int(over[0])

@@ -86,11 +86,16 @@ _ZERO_GAPS = (0.0,) * 6
 _ZERO_CURRENTS = (0.0,) * 10
 
 
+def _floats(values) -> list[float]:
+    return (values.tolist() if type(values) is np.ndarray and values.dtype == np.float64
+            else [float(v) for v in values])
+
+
 def encode(kind: int, seq: int, t_sample_s: float, gaps=None, currents=None,
            status: int = 0, ref_seq: int = -1) -> bytes:
     """The 168 bytes of one frame (gaps (6,), currents (10,) in board units; None: zeros)."""
-    gaps = _ZERO_GAPS if gaps is None else tuple(float(g) for g in gaps)
-    currents = _ZERO_CURRENTS if currents is None else tuple(float(i) for i in currents)
+    gaps = _ZERO_GAPS if gaps is None else _floats(gaps)
+    currents = _ZERO_CURRENTS if currents is None else _floats(currents)
     if len(gaps) != 6 or len(currents) != 10:
         raise ValueError(f"frames.encode: expected 6 gaps and 10 currents, got {len(gaps)} and "
                          f"{len(currents)}")

@@ -326,6 +326,7 @@ class Hardware:
         self.config = config
         self.calibration = config.calibration
         self._limit = np.asarray(model.current_limit_a, dtype=float)
+        self._limit_list = self._limit.tolist()
         self._landing = np.clip(landing, -self._limit, self._limit)
         t_s = model.sample_time_s
         self.watchdog_samples = config.samples(config.watchdog_s, t_s)
@@ -420,16 +421,18 @@ class Hardware:
         watchdog holds the coils (landing currents or disabled: re-``enable`` first)."""
         self._require_configured("write")
         current = np.asarray(i_ref, dtype=float)
-        if current.shape != (N_ACTUATORS,) or not math.isfinite(sum(current.tolist())):
+        values = current.tolist()     # the checks on floats: numpy's reductions cost more here
+        if current.shape != (N_ACTUATORS,) or not math.isfinite(sum(values)):
             raise ValueError(f"Hardware.write: expected {N_ACTUATORS} finite currents (A), "
                              f"got {i_ref!r}")
         if self._report.watchdog != "ok":
             self._report.ignored_writes += 1
             return None
-        limit = self._limit
-        if np.any(np.abs(current) > limit):
-            current = np.clip(current, -limit, limit)
-            self._report.clamped += 1
+        for i, limit in zip(values, self._limit_list):
+            if i > limit or i < -limit:
+                current = np.clip(current, -self._limit, self._limit)
+                self._report.clamped += 1
+                break
         if seq is None:
             seq = self.last.seq if self.last is not None else 0
         self._last_write_seq = seq if self._last_write_seq is None else max(seq,

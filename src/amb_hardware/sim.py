@@ -94,7 +94,7 @@ class SimulatedBoard(Driver):
         return True
 
     def _step(self, current: np.ndarray, seq: int) -> None:
-        force = self.disturbance_q if self.disturbance_q.any() else None
+        force = self.disturbance_q if np.count_nonzero(self.disturbance_q) else None
         if self._enabled:
             self.plant.step(current, force, seq)
         else:

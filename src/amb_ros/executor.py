@@ -47,6 +47,7 @@ from collections.abc import Callable, Iterable
 
 from rclpy.callback_groups import CallbackGroup
 from rclpy.context import Context
+from rclpy.exceptions import InvalidHandle
 from rclpy.executors import (
     ConditionReachedException,
     ExternalShutdownException,
@@ -157,9 +158,13 @@ class PublisherTap:
 
     While a loop has given it its subscriptions' queues (:meth:`deliver_to`: the topic's one
     publisher in that loop, raw subscriptions only), a message goes into those queues
-    (keep-last, each subscription's depth), and over DDS instead whenever the publisher has more
+    (keep-last, each subscription's depth), and over DDS instead while the publisher has more
     matched subscriptions than the loop's own (``ros2 topic echo``, a recorder, a node in
-    another process): each message one way, the same CDR bytes either way. What went over DDS
+    another process): each message one way, the same CDR bytes either way. The loop counts the
+    matched subscriptions at each turn of its other entities and at each spin's start
+    (:meth:`recount`; a count costs 1-4 us, once per publish was 5 % of a realtime period), so
+    a subscriber gets the messages from the next such turn after it matched (10 ms; 50 ms at
+    most while the loop overruns). What went over DDS
     lately is kept, so that a subscription in this process can tell this publisher's DDS
     messages from another participant's (:meth:`marker`). Its messages, queued or over DDS,
     carry the tap in their message info as ``local_publisher`` (a publisher identity, which
@@ -172,6 +177,7 @@ class PublisherTap:
         self._queues: tuple = ()
         self._dds_sent: dict[int, list] = {}
         self._local_count = 0
+        self._others = False        # more matched subscriptions than the loop's: over DDS
         # what went over DDS lately (a subscription holds at most its depth of them)
         self.sent: collections.deque = collections.deque(maxlen=16)
         self._count = publisher.get_subscription_count
@@ -201,13 +207,22 @@ class PublisherTap:
         self._queues = tuple(self.queues.values())
         self._dds_sent = {ptr: [True] for ptr in self.queues}
         self._local_count = len(self._queues)
+        self.recount()
+
+    def recount(self) -> None:
+        """Count the publisher's matched subscriptions again (see the class); a publisher
+        destroyed meanwhile (a lifecycle node's cleanup) has none until the loop rebuilds."""
+        try:
+            self._others = self._count() > self._local_count
+        except InvalidHandle:
+            self._others = False
 
     def publish(self, msg) -> None:
         data = msg if type(msg) is bytes else serialize_message(msg)
         if self._managed is not None and not self._managed.is_activated:
             self._publish_dds(data)               # which drops it, as rclpy does
             return
-        if not self._queues or self._count() > self._local_count:
+        if not self._queues or self._others:
             self.sent.append(data)
             for flag in self._dds_sent.values():
                 flag[0] = True
@@ -490,7 +505,8 @@ class ControlLoop:
         next_check = now + rebuild_check_period_s
         next_tick = now + (self._periodic[0] if self._periodic else 0.0)
         dds_ready, dds_pointers, unwaited = self._dds_ready, self._dds_pointers, 0
-        while not self._stopping and self._context.ok():
+        running = self._context.ok()   # then once a turn, after its wait (2 us a call)
+        while running and not self._stopping:
             now = time.monotonic()
             timeout = next_slow - now
             if self._periodic:  # wake a little early: waits overshoot by about 100 us
@@ -516,7 +532,8 @@ class ControlLoop:
                     dds_ready.update(dds_pointers)
                     unwaited = 0
             self.iterations += 1
-            if not self._context.ok():
+            running = self._context.ok()
+            if not running:
                 break
             # One message per subscription per pass, until a pass finds nothing (bounded, so the
             # slow path and the pacing get their turn): in one process a publish is delivered at
@@ -561,6 +578,8 @@ class ControlLoop:
                 else:                 # from now: the tick since `now` may have taken long
                     deadline = time.monotonic() + FORCED_TURN_PERIODS * self._periodic[0]
                 self._service_slow(deadline)
+                for tap in self._local:
+                    tap.recount()
                 if now >= next_check:
                     next_check = now + rebuild_check_period_s
                     # Waitables (QoS events) are not in either set: give them a turn here.
