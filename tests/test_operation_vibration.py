@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 from numpy.testing import assert_allclose
 
-from amb_controller.vibration import VibrationMonitor, zone_of
+from amb_controller.vibration import ZONES, VibrationMonitor, zone_of
 
 T_S = 0.5e-3
 CLEARANCE = np.array([100e-6, 100e-6, 100e-6, 180e-6, 180e-6])
@@ -66,3 +66,34 @@ def test_invalid_input_is_refused():
     mon = VibrationMonitor(T_S, 0.1, CLEARANCE)
     with pytest.raises(ValueError, match="finite"):
         mon.update([0, 0, np.nan, 0, 0])
+
+
+def test_the_graph_publishes_the_window_every_vibration_decimation_samples(ready_graph):
+    """`controller/vibration` in the levitating graph: every `vibration_decimation` (20)
+    samples, never on a sample that also carries `controller/state` (each costs about 100 us
+    of that sample), with statistics a CNC can use: a quiet table in zone A everywhere, each
+    peak at least its RMS, each zone the one of its peak over the clearance."""
+    from graph_harness import Recording
+    from std_msgs.msg import Float64MultiArray
+
+    from amb_msgs_py.layouts import VIBRATION
+    from amb_ros.common import MONITOR_QOS
+    from amb_ros.executor import FastPathGroup
+
+    g = ready_graph
+    vibration = Recording()
+    g.probe.create_subscription(Float64MultiArray, "controller/vibration",
+                                lambda m: g._record(vibration, VIBRATION, m), MONITOR_QOS,
+                                callback_group=FastPathGroup(), raw=True)
+    g.run_until(lambda: len(vibration.seq) >= 3, 30)
+    first_state = len(g.state.seq)
+    g.run_samples(400)
+    seqs = vibration.seq[1:]
+    assert len(seqs) >= 18 and set(np.diff(seqs)) == {20}, seqs
+    assert not set(seqs) & set(g.state.seq[first_state:]), "vibration and state on one sample"
+    values = vibration.array()[1:]
+    rms, peak, zones = values[:, :5], values[:, 5:10], values[:, 10:]
+    clearance = np.asarray(g.controller.side.model.clearance_q_m)
+    assert np.all(rms > 0.0) and np.all(peak >= rms)
+    assert np.all(zones == 0), "a levitating table at rest is in zone A"
+    assert_allclose(zones, [[ZONES.index(zone_of(r)) for r in row] for row in peak / clearance])

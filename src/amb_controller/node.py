@@ -312,7 +312,9 @@ class ControllerNode(params.RefusalsLogged, Node):
             self._publish_workpiece_estimate(sample)
         if sample.seq % self._state_decimation == 0:
             self._publish_state(sample)
-        if sample.seq % self._vibration_decimation == 0:
+        # half a state period later: the two publications (about 100 us each here) not on
+        # one sample (at the defaults 10 and 20 they coincided every 20th)
+        if (sample.seq + self._state_decimation // 2) % self._vibration_decimation == 0:
             vibration = self._side.vibration.state
             zones = [ZONES.index(z) for z in vibration.zones]
             self._vibration_pub.publish(VIBRATION.serialize(
