@@ -53,7 +53,7 @@ from amb_ros.common import (
     STEADY,
     stop_on_signals,
 )
-from amb_ros.executor import BACKEND_ENV, BACKENDS, ControlLoop
+from amb_ros.executor import BACKEND_ENV, BACKENDS, ControlLoop, FastPathGroup
 
 #: the clock owner's diagnostics counters the status line reads (realtime: all but the first)
 _PLANT_COUNTS = ("samples", "late_samples", "command_missing", "overruns")
@@ -143,10 +143,12 @@ class Monitor(Node):
         self.state = None
         self.machine_state = "unknown"
         self._seq0 = None
-        # 200 Hz, taken from its bytes in the loop's turns of the other entities, shallow: a
-        # status line shows the newest state (a deep queue fell seconds behind a busy loop)
+        # 200 Hz, from its bytes, shallow (a status line shows the newest state; a deep queue
+        # fell seconds behind a busy loop), on the control path: composed, the controller's
+        # publisher hands it over within the process (over DDS it cost the controller about
+        # 100 us every 10th sample)
         self.create_subscription(Float64MultiArray, "controller/state", self._on_state,
-                                 CONTROL_QOS, raw=True)
+                                 CONTROL_QOS, callback_group=FastPathGroup(), raw=True)
         self.create_subscription(Float64MultiArray, "controller/machine_state",
                                  self._on_machine_state, LATCHED_QOS)
         # the node that owns the table's clock: the plant simulator or the hardware node
