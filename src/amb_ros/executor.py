@@ -563,8 +563,13 @@ class ControlLoop:
             # and the next period (a parameter answer waits, a sample does not).
             # ... but never less than once per `max_slow_wait_s`: an overrunning loop still
             # answers parameters, services and the status (the forced turns are counted).
+            # A forced turn waits for the turn after a tick (the sample the tick published has
+            # gone round the control path by then, its answer is out): one right after the tick
+            # held that sample's answer up by the turn (up to 1 ms, every 50 ms, realtime
+            # across UDP: a burst of late references each time); only a loop that ticks in
+            # every turn (overrunning) gets one after a tick, at twice the wait.
             idle = not ticked and self._idle(now, next_tick)
-            forced = now - next_slow >= self.max_slow_wait_s
+            forced = now - next_slow >= self.max_slow_wait_s * (2.0 if ticked else 1.0)
             if now >= next_slow and (idle or forced):
                 self.slow_forced += forced and not idle
                 next_slow = now + self._slow_period
