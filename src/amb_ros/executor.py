@@ -426,7 +426,7 @@ class ControlLoop:
         for i, (take, msg_type, raw, callback, sub, with_info) in enumerate(self._fast):
             ptr = rclpy_private.pointer(sub)
             taps = [tap for tap in self._taps if tap.topic_name == sub.topic_name]
-            if not taps:
+            if sub.topic_name not in publishers:   # fed from other processes only
                 take = _dds_gated(take, ptr, dds_ready)
             for tap in taps:
                 take = (tap.taker(sub, take, dds_ready) if ptr in tap.queues
