@@ -499,7 +499,7 @@ class ControlLoop:
             self._spin_fast(until, rebuild_check_period_s)
 
     def _spin_fast(self, until: Callable[[], bool] | None, rebuild_check_period_s: float) -> None:
-        wait = self._waits.wait_control
+        wait, ready = self._waits.wait_control, self._waits.control_ready
         now = time.monotonic()
         next_slow = now + self._slow_period
         next_check = now + rebuild_check_period_s
@@ -522,9 +522,9 @@ class ControlLoop:
             # wait that finds nothing costs about 70 us here even with a zero timeout); a DDS
             # take only where the wait saw a message (`_dds_ready`), or every `UNWAITED_POLL`.
             if not any(topic.pending() for topic in self._local):
-                ready = wait(max(0, int(timeout * 1e9)))
+                wait(max(0, int(timeout * 1e9)))
                 dds_ready.clear()
-                dds_ready.update(ready)
+                dds_ready.update(ready())
                 unwaited = 0
             else:   # another process's message waits for the next wait, or this many passes
                 unwaited += 1

@@ -236,9 +236,8 @@ class FastWaitSets:
                         tuple(s.handle for s in services))
         return takers(control)
 
-    def wait_control(self, timeout_ns: int) -> list[int]:
-        """Wait until a control subscription has a message, stop/SIGINT, or the timeout;
-        returns the pointers of the subscriptions that have one (:func:`pointer`)."""
+    def wait_control(self, timeout_ns: int) -> None:
+        """Wait until a control subscription has a message, stop/SIGINT, or the timeout."""
         ws = self._control_ws
         ws.clear_entities()
         for handle in self._control_handles:
@@ -246,7 +245,11 @@ class FastWaitSets:
         for handle in self._guard_handles:
             ws.add_guard_condition(handle)
         ws.wait(timeout_ns)
-        return ws.get_ready_entities("subscription")
+
+    def control_ready(self) -> list[int]:
+        """The pointers (:func:`pointer`) of the control subscriptions the last
+        :meth:`wait_control` found with a message."""
+        return self._control_ws.get_ready_entities("subscription")
 
     def others_ready(self) -> tuple[set, set, bool]:
         """Poll the other entities: ``(pointers of the ready other subscriptions, pointers of
