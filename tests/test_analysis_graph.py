@@ -31,7 +31,7 @@ def test_graph_step_summary_matches_amb_sim(graph, rtp1_config):
                          duration_s=0.25, nodes=nodes)
     offline = sim.run_scenario(config=rtp1_config, axis="dz", ref_step=40e-6, duration_s=0.25,
                                t_sigma_s=NODES_T_SIGMA_S)
-    assert set(offline) - {"sim_s_per_wall_s"} <= set(summary)
+    assert set(offline) - {"sim_s_per_wall_s", "simulated_s"} <= set(summary)
     assert summary["plant"] == "graph" and summary["mode"] == "cascade"
     assert summary["t_sigma_s"] == pytest.approx(NODES_T_SIGMA_S[2])   # the step's axis
     assert summary["stable"] and summary["truth_samples_missing"] == 0

@@ -7,6 +7,8 @@ import numpy as np
 import pytest
 
 from amb_bringup import cli
+from amb_loop import sim
+from amb_loop.parallel import parallel_map
 from amb_loop.sim import simulate, step_metrics
 
 
@@ -118,3 +120,28 @@ def test_amb_landings_prints_the_touchdown_distribution_per_case(capsys):
 def test_amb_landings_refuses_bad_arguments_with_the_reason(args, reason, capsys):
     assert cli.main(["landings", *args]) == 2
     assert reason in capsys.readouterr().err
+
+
+def _without_wall(summary: dict) -> dict:
+    return {k: v for k, v in summary.items() if k not in ("wall_s", "sim_s_per_wall_s")}
+
+
+def test_scenarios_on_worker_processes_give_what_each_gives_alone():
+    """`run_scenarios` (the scans' and the Monte-Carlo's pool): the same summaries, in order, as
+    `run_scenario` of each in this process (same seeds, same noise), and the simulated seconds
+    of all of them."""
+    scenarios = [sim.Scenario(ref_step=20e-6, duration_s=0.06, seed=seed, t_sigma_s=t_sigma)
+                 for seed, t_sigma in ((0, 5e-3), (1, 5e-3), (0, 4e-3))]
+    alone = [sim.run_scenario(s) for s in scenarios]
+    pooled = sim.run_scenarios(scenarios, jobs=2)
+    assert pooled["jobs"] == 2
+    assert [_without_wall(s) for s in pooled["summaries"]] == [_without_wall(s) for s in alone]
+    assert pooled["simulated_s"] == pytest.approx(sum(s["simulated_s"] for s in alone))
+    assert pooled["sim_s_per_wall_s"] == pytest.approx(pooled["simulated_s"] / pooled["wall_s"])
+    # the seeds differ: their noise does, so their runs do
+    assert pooled["summaries"][0]["overshoot"] != pooled["summaries"][1]["overshoot"]
+
+
+def test_parallel_map_refuses_fewer_than_one_job():
+    with pytest.raises(ValueError, match="jobs must be at least 1"):
+        parallel_map(abs, [1, 2], jobs=0)

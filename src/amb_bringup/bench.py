@@ -21,7 +21,9 @@ max:
   composed graph (publish included);
 - realtime, composed, paced at T_S: late samples, samples without a fresh command, the samples
   per second (missed periods are skipped) and the lateness of the sample instants (jitter);
-- `amb sim`'s speed for one scenario on the full plant;
+- `amb sim`'s speed for one scenario on the full plant, and for many together (`SCAN`, one
+  worker process per core: `amb_loop.sim.run_scenarios`);
+- a fixed pure-Python loop before each round (`python_speed_probe`): the speed the round ran at;
 - the example UDP transport to the board emulator (`amb_hardware.probe`, no ROS): the round
   trip sample -> current reference and the lateness of the board's sample instants (its
   jitter), p50 / p99, and the shares of samples the host got late or never and of periods
@@ -67,6 +69,7 @@ from amb_bringup.run import (
 from amb_controller.composition import ControllerSide
 from amb_controller.parameters import ControllerSettings
 from amb_hardware import probe
+from amb_loop.parallel import default_jobs
 from amb_model import load_table
 from amb_model.configs import DEFAULT_CONFIG, config_path
 from amb_msgs_py import COMMAND, CURRENT_REF, GAPS, POSITION, STATE
@@ -477,6 +480,42 @@ def sim_rate(model, duration_s: float) -> float:
                               model=model)["sim_s_per_wall_s"])
 
 
+#: The scenarios of `scenarios_rate`: seeds x T_sigma x workpiece, a 40 um step in d_z each.
+SCAN = {"seed": (0, 1), "t_sigma_s": (5e-3, 3.5e-3), "added_mass_kg": (0.0, 500.0)}
+
+
+def scenarios_rate(config: Path, duration_s: float, jobs: int | None = None) -> float:
+    """Many scenarios together (`amb_loop.sim.run_scenarios` over `SCAN`, one worker process per
+    core, their start included): simulated s of all of them per wall s."""
+    from amb_loop.sim import Scenario, run_scenarios
+    scenarios = [Scenario(config=config, ref_step=40e-6, duration_s=duration_s, seed=seed,
+                          t_sigma_s=t_sigma, added_mass_kg=mass)
+                 for seed in SCAN["seed"] for t_sigma in SCAN["t_sigma_s"]
+                 for mass in SCAN["added_mass_kg"]]
+    return float(run_scenarios(scenarios, jobs)["sim_s_per_wall_s"])
+
+
+def python_speed_probe(calls: int = 2000) -> dict:
+    """A fixed pure-Python loop (600 float additions), timed `calls` times: p10 / p50 / p90 (us).
+
+    The figures above are pure-Python work, and its speed is a property of the moment as much as
+    of the machine: on the 2-core virtual machines here the same loop took 30 or 60 us, in
+    episodes of seconds (both kinds within one run of `amb bench`). The probe, taken before each
+    round, says which speed the round's figures were measured at."""
+    def work() -> float:
+        s = 0.0
+        for i in range(600):
+            s += i * 0.5
+        return s
+    ns = np.empty(calls)
+    for k in range(calls):
+        t0 = _ns()
+        work()
+        ns[k] = _ns() - t0
+    p10, p50, p90 = np.percentile(ns * 1e-3, [10, 50, 90])
+    return {"p10_us": float(p10), "p50_us": float(p50), "p90_us": float(p90)}
+
+
 # -- the targets ----------------------------------------------------------------------------------
 def targets(report: dict) -> list[dict]:
     """Each target of the issue with the figure reached (medians of the repeats, the worst run
@@ -548,14 +587,21 @@ def targets(report: dict) -> list[dict]:
     sim = report.get("sim_s_per_wall_s")
     add("amb sim, one scenario, full plant", sim["median"] if sim else None, 20.0,
         "x real time", False)
-    add("many scenarios together", None, 200.0, "sim s / wall s", False,
-        "no vectorised multi-scenario run in amb bench")
+    many = report.get("scenarios_sim_s_per_wall_s")
+    add("many scenarios together", many["median"] if many else None, 200.0, "sim s / wall s",
+        False, f"{len(SCAN['seed']) * len(SCAN['t_sigma_s']) * len(SCAN['added_mass_kg'])} "
+        f"scenarios on {default_jobs()} worker processes, their start included")
     return out
 
 
 def _format_targets(report: dict) -> str:
     head = (f"{report['cpu_model']}, {report['cpu_count']} cores, load "
             f"{report['load_average'][0]:.1f} at the start; medians of {report['repeats']} runs")
+    probe_us = report.get("python_speed_probe")
+    if probe_us:
+        runs = ", ".join(f"{r['p10_us']:.0f}/{r['p50_us']:.0f}/{r['p90_us']:.0f}"
+                         for r in probe_us["runs"])
+        head += f"; Python speed probe p10/p50/p90 per round: {runs} us"
     lines = [head, "| target | reached | goal | ratio | met | note |",
              "| --- | --- | --- | --- | --- | --- |"]
     for t in report["targets"]:
@@ -606,6 +652,7 @@ def main(config: Path, seconds: float = 5.0, realtime_seconds: float = 10.0,
             print(f"amb bench: {name} failed: {err}", file=sys.stderr)
 
     for _ in range(repeats):
+        measure("python_speed_probe", python_speed_probe)
         for kind in RING_KINDS:
             measure(f"ring_{kind}", lambda kind=kind: ring_inprocess(seconds, kind))
         if with_processes:
@@ -622,13 +669,15 @@ def main(config: Path, seconds: float = 5.0, realtime_seconds: float = 10.0,
         measure("control_path_compute", lambda: _emulated(model, samples))
         measure("udp_transport", lambda: udp_transport(config, realtime_seconds))
         measure("sim_s_per_wall_s", lambda: sim_rate(model, sim_seconds))
+        measure("scenarios_sim_s_per_wall_s",
+                lambda: scenarios_rate(config, sim_seconds))
     for name in (*(f"ring_{kind}" for kind in RING_KINDS), "ring_processes",
-                 "sim_s_per_wall_s"):
+                 "sim_s_per_wall_s", "scenarios_sim_s_per_wall_s"):
         if rounds.get(name):
             report[name] = spread(rounds[name])
     for name in ("lockstep_composed", "lockstep_composed_default_executor",
                  "lockstep_composed_public_backend", "lockstep_processes",
-                 "control_path_compute", "udp_transport"):
+                 "control_path_compute", "udp_transport", "python_speed_probe"):
         if rounds.get(name):
             report[name] = _merge(rounds[name])
     if rounds.get("realtime_composed"):

@@ -34,15 +34,15 @@ from __future__ import annotations
 import math
 import os
 import time
-from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
-from multiprocessing import get_context
 
 import numpy as np
 
 from amb_controller.supervisor import SupervisorSettings
 from amb_model.configs import config_path
 from amb_plant_sim.plant import PlantOptions
+
+from .parallel import parallel_map
 
 __all__ = ["CONTROLLED_TOUCHDOWN_BOUND_M_S", "DEFAULT_FAULTS", "DEFAULT_PAYLOAD_ERRORS",
            "DROP_FAULTS", "LANDING_CURRENTS_FAULTS", "LandingCase", "landing_cases",
@@ -230,13 +230,7 @@ def landing_monte_carlo(configs=("rtp1", "rtp2"), seeds=range(8),
     cases = landing_cases(configs, payload_errors, faults)
     work = [(case, seed, supervisor_settings) for case in cases for seed in seeds]
     t0 = time.perf_counter()
-    jobs = max(1, min(int(jobs), len(work)))
-    if jobs == 1:
-        runs = [_run(w) for w in work]
-    else:
-        # spawned workers: the caller may hold threads (rclpy, executors) that fork would copy
-        with ProcessPoolExecutor(max_workers=jobs, mp_context=get_context("spawn")) as pool:
-            runs = list(pool.map(_run, work, chunksize=max(1, len(work) // (4 * jobs))))
+    runs = parallel_map(_run, work, max(1, int(jobs)))
     out = []
     for case in cases:
         rows = [r for r in runs if r["case"] == case.label]

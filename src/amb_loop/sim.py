@@ -42,9 +42,10 @@ from amb_plant_sim.plant import (
 )
 
 from .closed_loop import PLANTS, ClosedLoop, LoopRecord
+from .parallel import default_jobs, parallel_map
 
 __all__ = ["AXES", "DEFAULT_CONFIG", "EXIT_CODES", "OUTCOMES", "PLANTS", "Scenario", "SimResult",
-           "is_stable", "load_model", "parse_coil_fault", "parse_sensor_fault", "run_scenario", "run_signals", "signal_array", "simulate",
+           "is_stable", "load_model", "parse_coil_fault", "parse_sensor_fault", "run_scenario", "run_scenarios", "run_signals", "signal_array", "simulate",
            "stable_t_sigma_range", "step_metrics", "summarise"]
 
 AXES = ("dx", "dy", "dz", "phi_x", "phi_y")
@@ -527,6 +528,7 @@ def summarise(result: SimResult, *, k_ref: int, k_force: int, k_switch: int,
         summary["switch_at_s"] = sc.switch_at_s
         summary["switch_to"] = {"mode": sc.switch_mode, "t_sigma_s": sc.t_sigma_change}
     summary["wall_s"] = result.wall_s
+    summary["simulated_s"] = simulated_s   # the settling start included
     summary["sim_s_per_wall_s"] = simulated_s / result.wall_s if result.wall_s > 0 else math.inf
     return summary
 
@@ -588,6 +590,34 @@ def run_scenario(scenario: Scenario | None = None, *, model=None, csv_path=None,
         result.to_csv(csv_path)
         summary["csv"] = str(csv_path)
     return summary
+
+
+_MODELS: dict = {}   # a worker's models, by config: loaded once, not once per scenario
+
+
+def _scenario_summary(scenario: Scenario) -> dict:   # a worker's task (module level: pickled)
+    key = str(scenario.config)
+    if key not in _MODELS:
+        _MODELS[key] = load_model(scenario.config)
+    return run_scenario(scenario, model=_MODELS[key])
+
+
+def run_scenarios(scenarios, jobs: int | None = None) -> dict:
+    """`run_scenario` of each scenario (seeds, T_sigma values, payloads, ...), on `jobs` worker
+    processes (`parallel_map`; None: one per core). Returns ``summaries`` (in order), their
+    simulated seconds (``simulated_s``: the settling starts included, the reference runs of a
+    switch or fault scenario not) per second of this call's wall time (the workers' start
+    included: what a Monte-Carlo or a scan gets) as ``sim_s_per_wall_s``, ``wall_s`` and
+    ``jobs``."""
+    scenarios = list(scenarios)
+    jobs = default_jobs() if jobs is None else int(jobs)
+    t0 = time.perf_counter()
+    summaries = parallel_map(_scenario_summary, scenarios, jobs)
+    wall = time.perf_counter() - t0
+    simulated = sum(s["simulated_s"] for s in summaries)
+    return {"summaries": summaries, "simulated_s": simulated,
+            "sim_s_per_wall_s": simulated / wall if wall > 0 else math.inf, "wall_s": wall,
+            "jobs": min(jobs, len(scenarios))}
 
 
 def is_stable(t_sigma_s: float, *, model, mode: str = "cascade", duration_s: float | None = None,
