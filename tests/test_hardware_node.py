@@ -273,10 +273,11 @@ def test_graph_levitates_the_board_emulator_over_udp_in_lockstep(rtp1_config, de
         # 26.4 urad; at t_sigma 0.005 2.04 um RMS (d_z 1.71 um), max 7.7 um / 8.0 urad. The
         # bounds were 3 um and 20 um / urad, sized for the 5 ms loop's noise; now the margin
         # loop's with the same margin (x 1.45), and a fifth of each clearance. Two samples of
-        # delay: the prediction is over two samples, 5.53 um RMS (x 1.45: 8 um), max 19.8 um /
-        # 40.4 urad (a third of each clearance: 33 um / 60 urad).
+        # delay: the default is then the paper's 5 ms on every axis (`default_t_sigma_s`), the
+        # prediction over two samples: 2.68 um RMS (d_z 2.34 um, the tilts 3.9 urad), max 10.6
+        # um / 9.9 urad; at the margin tuning it was 5.53 um RMS, max 19.8 um / 40.4 urad.
         clearance = node.model.clearance_q_m
-        rms_bound, max_bound = (8e-6, clearance / 3) if delay == 2 else (5.5e-6, 0.2 * clearance)
+        rms_bound, max_bound = (4e-6, 0.2 * clearance) if delay == 2 else (5.5e-6, 0.2 * clearance)
         assert np.sqrt(np.mean(fb[:, :3] ** 2)) < rms_bound, f"the estimate stays at the target: {why}"
         assert np.all(np.abs(fb).max(axis=0) < max_bound), f"far from the clearance: {why}"
         assert graph.machine_state == "ready", why

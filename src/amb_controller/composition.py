@@ -55,7 +55,7 @@ from amb_msgs_py.sequence import Arrival, SequenceMonitor
 
 from .core import Controller
 from .harmonic import HarmonicFeedforward, HarmonicSettings, HarmonicTuning
-from .parameters import PAPER_T_SIGMA_S, ControllerSettings
+from .parameters import PAPER_T_SIGMA_S, ControllerSettings, default_t_sigma_s
 from .supervisor import MachineState, Supervisor, SupervisorOutput, SupervisorSettings
 from .trajectory import SetpointError
 from .vibration import ZONES, VibrationMonitor
@@ -114,7 +114,8 @@ class ControllerSide:
     model : TableModel
         The model with the workpiece the controller knows.
     settings : ControllerSettings, optional
-        Validated against `model` here.
+        Validated against `model` here. None: the defaults, with the T_sigma of the model's
+        command delay (`default_t_sigma_s`), as the controller node's parameters have them.
     supervisor_settings : SupervisorSettings, optional
     initial_state : {"landed", "levitating"}
         "levitating": in equilibrium at the operating point (the plant starts there): the
@@ -173,7 +174,8 @@ class ControllerSide:
         if int(max_missed_samples) < 1:
             raise ValueError(f"max_missed_samples: expected >= 1, got {max_missed_samples!r}")
         self.model = model
-        self.settings = (settings or ControllerSettings()).validated(model)
+        self.settings = (settings or ControllerSettings(t_sigma_s=default_t_sigma_s(model))
+                         ).validated(model)
         self.controller = Controller(model, self.settings, sample_time_s=sample_time_s)
         self.supervisor = Supervisor(model, supervisor_settings, trips=trips)
         self.harmonic = HarmonicFeedforward(model, self.settings, harmonic_settings,

@@ -41,6 +41,7 @@ from amb_controller.parameters import (
     MODES,
     T_SIGMA,
     ControllerSettings,
+    default_t_sigma_s,
     t_sigma_min_q_s,
     t_sigma_text,
 )
@@ -154,12 +155,19 @@ class ControllerNode(params.RefusalsLogged, Node):
         super().__init__("controller", **kwargs)
         self._table = params.declare_table(self)
         # the descriptor shows the real lower bounds of T_sigma on this table (per DOF; the
-        # range is the smallest, ControllerSettings.validated checks each DOF's own)
+        # range is the smallest, ControllerSettings.validated checks each DOF's own), and the
+        # default for its command delay (`default_t_sigma_s`)
         t_min = t_sigma_min_q_s(self._table)
         bounds = ", ".join(f"{t * 1e3:.2f}" for t in t_min)
-        specs = tuple(dataclasses.replace(spec, min=float(t_min.min()), description=(
-            spec.description + f" (this table: {bounds} ms)")) if spec.name == T_SIGMA else spec
-            for spec in CONTROLLER_PARAMETERS + NODE_PARAMETERS)
+        delay = self._table.command_delay_samples
+        default = default_t_sigma_s(self._table)
+        t_sigma_spec = next(spec for spec in CONTROLLER_PARAMETERS if spec.name == T_SIGMA)
+        t_sigma_spec = dataclasses.replace(
+            t_sigma_spec, min=float(t_min.min()), default=list(default),
+            description=f"{t_sigma_spec.description} (this table: {bounds} ms; the default at "
+                        f"a command delay of {delay}: {t_sigma_text(default).strip()})")
+        specs = tuple(t_sigma_spec if spec.name == T_SIGMA else spec
+                      for spec in CONTROLLER_PARAMETERS + NODE_PARAMETERS)
         values = params.declare(self, specs)
         supervision = params.declare(self, SUPERVISOR_PARAMETERS)
         harmonic = params.declare(self, HARMONIC_PARAMETERS)

@@ -19,6 +19,7 @@ from amb_model.schema import ParamSpec
 
 __all__ = [
     "CONTROLLER_PARAMETERS",
+    "DELAYED_T_SIGMA_S",
     "ESTIMATORS",
     "MARGIN_T_SIGMA_S",
     "MODES",
@@ -30,6 +31,7 @@ __all__ = [
     "T_SIGMA_MAX_S",
     "ControllerParameterError",
     "ControllerSettings",
+    "default_t_sigma_s",
     "t_sigma_min_q_s",
     "t_sigma_min_s",
     "t_sigma_text",
@@ -62,6 +64,30 @@ PAPER_T_SIGMA_S = 5e-3
 #: the `t_sigma` parameter (README "Stability margins per axis and decoupling"); lift-off and
 #: landings run at 5 ms (`ControllerSide.landing_settings`).
 MARGIN_T_SIGMA_S = (5e-3, 5e-3, 3e-3, 2.7e-3, 2.7e-3)
+
+#: The default T_sigma (s) for a command delay of two samples or more (`default_t_sigma_s`).
+DELAYED_T_SIGMA_S = (PAPER_T_SIGMA_S,) * 5
+
+
+def default_t_sigma_s(model) -> tuple[float, ...]:
+    """The default T_sigma per DOF (s) for the table's command delay d
+    (`table.command_delay_samples`): `MARGIN_T_SIGMA_S` at d = 1, `DELAYED_T_SIGMA_S` (the
+    paper's 5 ms on every axis) from d = 2 on.
+
+    A host given two periods to answer (d = 2: the board emulator across UDP, a slow machine) is
+    one that can be late, and a late answer acts one or more samples after the instant the
+    observer predicted for: a delay the controller does not know. The margin tuning has no
+    sample of that to spare at d = 2 (the full plant with noise, the plant's delay d + 1
+    sustained: d_z 82-86 um and the tilts 137-171 urad within 0.3 s, seeds 0 and 1, beyond the
+    displacement trip), while at d = 1 it holds d + 1 (7.6 urad at most, seeds 0-2). At d = 2 the
+    paper's 5 ms holds d + 2 in the cascade and decoupled modes (4.4 urad at most) and d + 1 in
+    sliding mode, and its errors at rest are half the margin tuning's (the noise less
+    amplified), at the price of the sensitivity peak (README "Timing requirements": the tilts'
+    15.9 / 17.1 dB at d = 2, ISO 14839-3 zone D). Across UDP in realtime on the 2-core machines
+    here the margin tuning faulted 0.6-6 s after the clock ran in 15 of 17 runs, each time at a
+    burst of references 2-4 samples late; 5 ms held (README "Running on a real table")."""
+    return MARGIN_T_SIGMA_S if int(model.command_delay_samples) <= 1 else DELAYED_T_SIGMA_S
+
 
 #: ROS parameter of T_sigma: a plain double for all five DOF (the usual case, so that
 #: `ros2 param set /amb/controller t_sigma 0.006` works) or five values, one per DOF.
@@ -124,7 +150,8 @@ class ControllerSettings:
         optimum (20), closed loop (21)) on each. Default `MARGIN_T_SIGMA_S` (5 ms on dx, dy,
         3 ms on dz, 2.7 ms on the tilts), which puts every axis in ISO 14839-3 zone A in the
         cascade and decoupled modes (README); the paper's 5 ms (`PAPER_T_SIGMA_S`) leaves dz
-        and the tilts in zone C/D.
+        and the tilts in zone C/D. The controller's own default follows the table's command
+        delay (`default_t_sigma_s`: 5 ms from d = 2 on).
     estimator : {"observer", "direct"}
         "observer": steady-state Kalman filter of the whole signal chain with prediction to the
         instant the command acts; "direct": measured q and a backward-difference velocity (only
