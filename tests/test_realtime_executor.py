@@ -200,3 +200,94 @@ def test_a_periodic_callback_moves_its_next_deadline_by_the_shift_it_returns(con
     periods = (steps - applied) / PERIOD_S
     assert np.allclose(periods, np.round(periods), atol=1e-6), periods
     assert np.all(np.round(periods) >= 1)
+
+
+def test_requests_from_outside_are_answered_by_the_loop_without_an_executor_spin(context):
+    """A parameter set and a Trigger request from another participant, while the loop is paced
+    at T_S: the loop answers both itself (the services' plain callbacks), with no executor spin
+    (1-1.7 ms each on the 2-core machines, a request took two to four: that many periods)."""
+    import threading
+
+    from rclpy.executors import SingleThreadedExecutor
+    from std_srvs.srv import Trigger
+
+    namespace = f"amb_rtsrv_{os.getpid()}"
+    server = rclpy.create_node("server", namespace=namespace, context=context)
+    server.declare_parameter("gain", 1.0)
+    calls = []
+
+    def trigger(request, response):
+        calls.append(time.monotonic())
+        response.success, response.message = True, "done"
+        return response
+
+    server.create_service(Trigger, "~/levitate", trigger)
+    outside = rclpy.Context()
+    rclpy.init(context=outside, domain_id=int(os.environ["ROS_DOMAIN_ID"]))
+    client_node = rclpy.create_node("cnc", namespace=namespace, context=outside)
+    set_params = client_node.create_client(SetParameters, f"/{namespace}/server/set_parameters")
+    levitate = client_node.create_client(Trigger, f"/{namespace}/server/levitate")
+    client_exec = SingleThreadedExecutor(context=outside)
+    client_exec.add_node(client_node)
+    client_thread = threading.Thread(target=client_exec.spin, daemon=True)
+    client_thread.start()
+    loop = ControlLoop([server], context, backend="fast")
+    loop.set_periodic(PERIOD_S, lambda deadline: None)
+    try:
+        deadline = time.monotonic() + 30.0
+        loop.spin(until=lambda: (set_params.service_is_ready() and levitate.service_is_ready())
+                  or time.monotonic() > deadline)
+        assert set_params.service_is_ready() and levitate.service_is_ready(), "discovery"
+        spins = loop.slow_spins
+        answers = [set_params.call_async(SetParameters.Request(
+            parameters=[Parameter("gain", value=2.0).to_parameter_msg()])),
+            levitate.call_async(Trigger.Request())]
+        deadline = time.monotonic() + 10.0
+        loop.spin(until=lambda: all(f.done() for f in answers) or time.monotonic() > deadline)
+        assert all(f.done() for f in answers), "a request was not answered within 10 s"
+        assert answers[0].result().results[0].successful and server.get_parameter(
+            "gain").value == 2.0
+        assert answers[1].result().success and len(calls) == 1
+        assert loop.slow_spins == spins, f"{loop.slow_spins - spins} executor spins"
+    finally:
+        loop.destroy()
+        server.destroy_node()
+        client_exec.shutdown()
+        client_thread.join(timeout=5.0)
+        client_node.destroy_node()
+        rclpy.shutdown(context=outside)
+
+
+def test_deferred_work_waits_for_the_turn_in_realtime_and_not_in_lockstep(context):
+    """`DeferredWork`: a per-sample callback's log lines and records. Realtime: queued, done in
+    order by the node's steady timer, a few a turn, the oldest dropped beyond the limit, all
+    of it before the node goes; lockstep: at once."""
+    from amb_ros.common import DeferredWork
+
+    node = rclpy.create_node("deferred", namespace=f"amb_defer_{os.getpid()}",
+                             context=context)
+    try:
+        timers = len(list(node.timers))
+        done = []
+        at_once = DeferredWork(node, realtime=False)
+        at_once.call(lambda: done.append("lockstep"))
+        assert done == ["lockstep"] and len(list(node.timers)) == timers
+        work = DeferredWork(node, realtime=True, per_turn=3, limit=5)
+        assert len(list(node.timers)) == timers + 1          # its turn: a steady timer
+        for i in range(7):
+            work.call(lambda i=i: done.append(i))
+        assert done == ["lockstep"] and work.dropped == 2    # 0 and 1 dropped: the oldest
+        work.run()
+        assert done == ["lockstep", 2, 3, 4]
+        loop = ControlLoop([node], context, backend="fast")
+        try:
+            t0 = time.monotonic()
+            loop.spin(until=lambda: len(done) == 6 or time.monotonic() > t0 + 10.0)
+        finally:
+            loop.destroy()
+        assert done == ["lockstep", 2, 3, 4, 5, 6], "the timer did not run the rest"
+        work.call(lambda: done.append("last"))
+        work.run_all()
+        assert done[-1] == "last"
+    finally:
+        node.destroy_node()

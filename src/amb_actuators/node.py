@@ -45,6 +45,7 @@ from amb_ros.common import (
     CONTROL_QOS,
     DEFAULT_NAMESPACE,
     LATCHED_QOS,
+    DeferredWork,
     Diagnostics,
     LoopStatistics,
     PublisherPin,
@@ -91,6 +92,8 @@ class ActuatorsNode(params.RefusalsLogged, Node):
                                   coil_fault_settings=coil)
         self.get_logger().info(amb_kernel.status())   # C kernel or numpy for the allocator
         self._stats = LoopStatistics()
+        # realtime: the log lines of a per-sample callback after the sample, not in it
+        self._deferred = DeferredWork(self, realtime=not self.get_parameter("use_sim_time").value)
         self._counted: dict[str, int] = {}
         group = FastPathGroup() if fast_path else None
         self._pub = self.create_publisher(Float64MultiArray, "actuators/current_ref",
@@ -116,6 +119,11 @@ class ActuatorsNode(params.RefusalsLogged, Node):
         self._positions = StreamWatch(self, "sensors/position", self._table.sample_time_s,
                                       values["position_silence_s"], self._on_position_silence,
                                       self._on_stream_lost)
+
+    def destroy_node(self) -> None:
+        if hasattr(self, "_deferred"):
+            self._deferred.run_all()   # no log line left behind
+        super().destroy_node()
 
     @property
     def statistics(self) -> LoopStatistics:
@@ -193,9 +201,10 @@ class ActuatorsNode(params.RefusalsLogged, Node):
             self._publish(currents, sample)
         self._stats.record_compute(time.perf_counter() - t0)
         if note == BACK:
-            self.get_logger().warning(note)
+            self._deferred.call(lambda: self.get_logger().warning(note))
         elif note:
-            self.get_logger().error(f"driving the landing currents: {note}")
+            self._deferred.call(lambda: self.get_logger().error(
+                f"driving the landing currents: {note}"))
         self._sync_counts()
 
     @property
@@ -213,10 +222,11 @@ class ActuatorsNode(params.RefusalsLogged, Node):
         health = self._side.on_currents(sample.seq, values[:10], int(values[10]))
         if health is not None:
             # one call site per severity: rclpy refuses another severity at the same one
+            seq, reason = sample.seq, health.reason
             if health.levitation_possible:
-                self.get_logger().warning(f"seq {sample.seq}: {health.reason}")
+                self._deferred.call(lambda: self.get_logger().warning(f"seq {seq}: {reason}"))
             else:
-                self.get_logger().error(f"seq {sample.seq}: {health.reason}")
+                self._deferred.call(lambda: self.get_logger().error(f"seq {seq}: {reason}"))
             self._sync_counts()
             self._publish_health(sample.seq, sample.t_sample, sample.t_origin_wall)
 

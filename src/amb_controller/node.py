@@ -85,6 +85,7 @@ from amb_ros.common import (
     LATCHED_QOS,
     MONITOR_QOS,
     STEADY,
+    DeferredWork,
     Diagnostics,
     LoopStatistics,
     PublisherPin,
@@ -194,6 +195,8 @@ class ControllerNode(params.RefusalsLogged, Node):
         self._recorder = FaultRecorder(values["record_dir"], model.sample_time_s,
                                        values["pre_fault_s"], _RECORD_COLUMNS)
         self._stats = LoopStatistics()
+        # realtime: a state change's log lines and event records after the sample, not in it
+        self._deferred = DeferredWork(self, realtime=not self.get_parameter("use_sim_time").value)
         self._last_command = None
         self._command_payload = np.zeros(COMMAND.size)
         self._record_row = np.zeros(len(_RECORD_COLUMNS))
@@ -258,6 +261,8 @@ class ControllerNode(params.RefusalsLogged, Node):
             f"T_sigma {t_sigma_text(settings.t_sigma_s).strip()}; {amb_kernel.status()}")
 
     def destroy_node(self) -> None:
+        if hasattr(self, "_deferred"):
+            self._deferred.run_all()   # nothing logged or recorded is left behind
         self._recorder.flush()  # pre-fault buffers still being written
         if hasattr(self, "_retunes"):
             self._retunes.close()
@@ -330,15 +335,22 @@ class ControllerNode(params.RefusalsLogged, Node):
                 sample.t_sample, sample.t_origin_wall))
 
     def _on_events(self, out, sample, entered_fault: bool) -> None:
+        """A state change at this sample: the CNC told at once (machine_state), the pre-fault
+        buffer taken at once; the log lines and event records deferred (`DeferredWork`)."""
+        seq, t_s = sample.seq, sample.t_sample
         for text in out.events:
-            self.get_logger().info(text)
-            self._recorder.event(text, seq=sample.seq, t_s=sample.t_sample)
+            self._deferred.call(lambda text=text: self._log_event(text, seq, t_s))
         if entered_fault:
             self._stats.count("faults")
             reasons = "; ".join(self._side.supervisor.fault_reasons)
-            path = self._recorder.dump(reasons, sample.seq)
-            self.get_logger().error(f"fault ({reasons}): pre-fault buffer written to {path}")
+            path = self._recorder.dump(reasons, seq)
+            self._deferred.call(lambda: self.get_logger().error(
+                f"fault ({reasons}): pre-fault buffer written to {path}"))
         self._publish_machine_state()
+
+    def _log_event(self, text: str, seq: int, t_s: float) -> None:
+        self.get_logger().info(text)
+        self._recorder.event(text, seq=seq, t_s=t_s)
 
     def _publish_workpiece_estimate(self, sample) -> None:
         """The workpiece estimate the controller took as its model (latched, on change)."""

@@ -3,6 +3,7 @@ entry-point main."""
 
 from __future__ import annotations
 
+import collections
 import contextlib
 import signal
 import sys
@@ -53,6 +54,48 @@ def flush_subnormals(values: np.ndarray) -> np.ndarray:
     """
     values[np.abs(values) < _SMALLEST_NORMAL] = 0.0
     return values
+
+
+class DeferredWork:
+    """Work of a realtime node that must not hold up its control path: log lines (rclpy's
+    logger took 0.38 ms p50 per line and up to 19 ms here, console and /rosout) and event-log
+    records (a file append), asked for by a per-sample callback at a state change. Queued and
+    done in the loop's next turn of the other entities (a timer every `period_s` on the steady
+    clock, at most `per_turn` items a turn, so the turn stays short); done at once in lockstep
+    (`realtime` False), where a sample waits for its answer anyway.
+
+    Each item is a callable without arguments: a log call in a lambda keeps its own call site
+    (rclpy refuses a second severity at one call site). At most `limit` items wait; beyond,
+    the oldest are dropped and counted (`dropped`). :meth:`run_all` (before the node goes)
+    leaves nothing behind."""
+
+    def __init__(self, node: Node, realtime: bool, period_s: float = 0.01, per_turn: int = 8,
+                 limit: int = 1000):
+        self.realtime = bool(realtime)
+        self.dropped = 0
+        self._queue: collections.deque = collections.deque(maxlen=limit)
+        self._per_turn = per_turn
+        if self.realtime:
+            node.create_timer(period_s, self.run, clock=STEADY)
+
+    def call(self, work: Callable[[], object]) -> None:
+        if not self.realtime:
+            work()
+            return
+        if len(self._queue) == self._queue.maxlen:
+            self.dropped += 1
+        self._queue.append(work)
+
+    def run(self, items: int | None = None) -> None:
+        """Up to `items` (default `per_turn`) of the waiting work, oldest first."""
+        queue = self._queue
+        for _ in range(self._per_turn if items is None else items):
+            if not queue:
+                return
+            queue.popleft()()
+
+    def run_all(self) -> None:
+        self.run(len(self._queue))
 
 
 class LoopStatistics:

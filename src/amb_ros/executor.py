@@ -329,6 +329,7 @@ class ControlLoop:
         self._signature = None
         self._direct: dict = {}
         self._direct_timers: dict = {}
+        self._direct_services: dict = {}
         self._fast: list = []
         self._ring: list = []
         # the control subscriptions where a DDS take may find a message: the ones the last
@@ -398,6 +399,13 @@ class ControlLoop:
                         for s, entry in zip(direct, rclpy_private.takers(direct))}
         self._direct_timers = {rclpy_private.pointer(t): t for t in timers
                                if not inspect.iscoroutinefunction(t.callback)}
+        # ... and the services (parameters, the nodes' commands): an executor spin costs 1-1.7
+        # ms here (its wait set rebuilt, one entity run per spin, its own timers first), a
+        # request took two to four of them, and the realtime graph missed that many periods
+        # (a `levitate` across UDP: 13 samples, a sensor-watchdog fault); answered here, a
+        # request costs its callback
+        self._direct_services = {rclpy_private.pointer(srv): srv for srv in services
+                                 if not inspect.iscoroutinefunction(srv.callback)}
         self._signature = _entity_signature(self._nodes)
 
     def _tap_publishers(self, publishers: dict) -> None:
@@ -434,9 +442,9 @@ class ControlLoop:
             self._fast[i] = (take, msg_type, raw, callback, sub, with_info)
 
     def _service_slow(self, deadline: float | None = None) -> None:
-        """The other entities' turn: a poll, each ready timer and each ready subscription's
-        messages (at most `SLOW_TAKES` each), then, if a service, client or guard condition is
-        ready, a timer or subscription the loop does not run itself (a coroutine callback), or
+        """The other entities' turn: a poll, each ready service's request, each ready timer and
+        each ready subscription's messages (at most `SLOW_TAKES` each), then, if a client or
+        guard condition is ready, an entity the loop does not run itself (a coroutine callback), or
         the executor has a task of its own (a service answer's done callback), one executor
         spin and the next poll, at most `SLOW_POLLS` times. Bounded, so a flood cannot hold the
         control path up. With a `deadline` (monotonic s: the next period's, or a forced turn's
@@ -445,10 +453,17 @@ class ControlLoop:
         turn); the executor's work does not wait for the next turn: a parameter or service
         request is answered at once whatever the timers cost."""
         direct, direct_timers = self._direct, self._direct_timers
+        direct_services = self._direct_services
         clock = time.monotonic
         self._slow_turns += 1
         for _ in range(SLOW_POLLS):
-            ready_subs, ready_timers, others = self._waits.others_ready()
+            ready_subs, ready_timers, ready_services, others = self._waits.others_ready()
+            for ptr in ready_services:    # answered at once, whatever the deadline
+                srv = direct_services.get(ptr)
+                if srv is None:
+                    others = True
+                else:
+                    rclpy_private.call_service(srv)
             if deadline is not None:      # bounded: each turn starts one entity further on,
                 ready_subs = _rotated(ready_subs, self._slow_turns)     # so none starves
                 ready_timers = _rotated(ready_timers, self._slow_turns)

@@ -132,6 +132,9 @@ def _missing_attributes() -> list[str]:
     if subscription is not None:
         missing += [f"_rclpy.Subscription.{m}" for m in ("take_message", "pointer")
                     if not hasattr(subscription, m)]
+    service = getattr(_rclpy, "Service", None)
+    missing += [f"_rclpy.Service.{m}" for m in ("service_take_request", "pointer")
+                if not hasattr(service, m)]
     from rclpy.context import Context
     from rclpy.guard_condition import GuardCondition
     from rclpy.subscription import Subscription
@@ -197,6 +200,20 @@ def call_timer(timer) -> None:
     timer.callback()
 
 
+def call_service(service) -> None:
+    """Answer a ready `service` as an executor does (take the request, run the callback, send
+    its response); nothing if the request was taken or the service destroyed since the wait
+    saw it ready. For a plain (not coroutine) callback."""
+    try:
+        with service.handle:
+            request, header = service.handle.service_take_request(service.srv_type.Request)
+    except InvalidHandle:
+        return
+    if header is None:
+        return
+    service.send_response(service.callback(request, service.srv_type.Response()), header)
+
+
 class FastWaitSets:
     """The fast backend's two static wait sets.
 
@@ -251,9 +268,9 @@ class FastWaitSets:
         :meth:`wait_control` found with a message."""
         return self._control_ws.get_ready_entities("subscription")
 
-    def others_ready(self) -> tuple[set, set, bool]:
-        """Poll the other entities: ``(pointers of the ready other subscriptions, pointers of
-        the ready timers, whether a client, service or guard condition is ready)``.
+    def others_ready(self) -> tuple[set, set, set, bool]:
+        """Poll the other entities: ``(pointers of the ready other subscriptions, of the ready
+        timers, of the ready services, whether a client or guard condition is ready)``.
 
         A guard condition is consumed by the wait that saw it, so a ready one is triggered again
         for the executor.
@@ -277,8 +294,8 @@ class FastWaitSets:
             if guard.handle.pointer in ready_guards:
                 guard.trigger()
         return (set(ws.get_ready_entities("subscription")), set(ws.get_ready_entities("timer")),
-                bool(ready_guards or ws.get_ready_entities("client")
-                     or ws.get_ready_entities("service")))
+                set(ws.get_ready_entities("service")),
+                bool(ready_guards or ws.get_ready_entities("client")))
 
     def destroy(self) -> None:
         self._sigint.destroy()
