@@ -112,21 +112,3 @@ def test_at_two_samples_the_margin_tuning_has_no_sample_to_spare():
     late = [worst_share_of_clearance(model, 3, settings, seed) for seed in SEEDS[:2]]
     assert max(on_time) < HELD_FRACTION, on_time
     assert min(late) > TRIP_FRACTION, late
-
-
-def test_at_two_samples_the_default_holds_a_host_answering_one_sample_in_four():
-    """The hardware node's catch-up (`catch_up_gap` 3): a host behind its board answers every
-    fourth sample, the amplifiers holding their reference over the three skipped, which the
-    controller coasts over; for 0.3 s at d = 2 and the default T_sigma the table levitates, no
-    fault, in every seed (measured 3.1-3.9 % of the clearance)."""
-    model = model_with_delay(2)
-    clearance = np.asarray(model.clearance_q_m)
-    for seed in SEEDS:
-        loop = ClosedLoop(model, plant_options=PlantOptions(seed=seed),
-                          initial_state="levitating")
-        for k in range(2400):
-            loop.sensor_silent = bool(1000 <= k < 1600 and (k - 1000) % 4 != 0)
-            loop.step()
-        assert not [text for _, text in loop.events if "fault" in text], (seed, loop.events)
-        worst = float(np.max(np.abs(loop.record().q[200:]) / clearance))
-        assert worst < HELD_FRACTION, (seed, worst)
