@@ -88,17 +88,16 @@ class AheadBoard(SimulatedBoard):
 
 
 class BurstBoard(AheadBoard):
-    """An `AheadBoard` whose samples k with k % 50 < `held` (2) are held back and come with
-    the next one, `held` + 1 at once (a host that took `held` periods too long, every 50)."""
+    """An `AheadBoard` whose samples k with k % 50 in (0, 1) are held back and come with the
+    next one, three at once (a host that took two periods too long, every 50)."""
 
-    def __init__(self, period_s: float, held: int = 2, **options):
+    def __init__(self, period_s: float, **options):
         super().__init__(0, period_s, **options)
         self._held = []
-        self._holds = held
 
     def _produce(self):
         super()._produce()
-        if self._ready and self._ready[-1].seq % 50 < self._holds:
+        if self._ready and self._ready[-1].seq % 50 in (0, 1):
             self._held.append(self._ready.pop())
         elif self._ready and self._held:
             self._ready[-1:-1] = self._held
@@ -450,36 +449,5 @@ def test_skipped_samples_still_give_the_coil_residual_their_currents(rtp1_config
         missing = [k for run in runs for k in run if k not in measured]
         assert not missing, missing
         assert np.all(np.array(currents.values)[:, -1] >= -1)      # the board said which
-    finally:
-        graph.close()
-
-
-@pytest.mark.parametrize("gap", [3, 0])
-def test_a_host_behind_catches_up_on_every_fourth_sample(rtp1_config, gap):
-    """Realtime, `catch_up_samples` 3: where eight samples wait at once (every 50 here), the
-    host publishes every fourth of them up to the newest (`catch_up_gap` 3: gaps of 3 that the
-    controller coasts over, below its `max_missed_samples` of 4) instead of the newest alone (0:
-    a gap of 7, a sensor-watchdog fault when levitating). A stall of the test process may make
-    more wait at once, which the checks allow."""
-    graph = HardwareGraph(rtp1_config, initial_state="landed", timing="realtime",
-                          driver_factory=lambda node: BurstBoard(0.002, held=7, landed=True),
-                          parameters={"plant_sim": {"catch_up_samples": 3, "catch_up_gap": gap},
-                                      "controller": {"max_missed_samples": 10000},
-                                      "actuators": {"command_timeout_samples": 10000}})
-    try:
-        counters = graph.plant_node.statistics.counters
-        graph.run_until(lambda: counters.get("started", 0) >= 1, 60.0)
-        start = graph.k
-        graph.run_until(lambda: graph.k > start + 600, 60.0)
-        seq = np.array(graph.gaps.seq)
-        steps = np.diff(seq[seq > start + 50])
-        bursts = steps[steps > 1]
-        assert len(bursts) >= 8, steps
-        if gap:   # 8 waiting: the 4th and the 8th published, 3 skipped before each
-            assert np.count_nonzero(bursts == 4) >= 2 * 8 - 2, bursts
-            assert np.median(bursts) == 4, bursts
-        else:     # the 8th alone
-            assert np.median(bursts) == 8, bursts
-            assert not np.any(bursts == 4), bursts
     finally:
         graph.close()

@@ -39,12 +39,10 @@ its clock is the host's) the node publishes the oldest sample that waits; a boar
 that is not there yet is waited for up to T_S / 2, and the host's next tick moves by that
 wait (or `PHASE_CREEP_S` earlier when it was there already), so that the ticks come just
 before the samples.  Each reference is written the moment it arrives, and the next waiting
-sample published at once; more than ``catch_up_samples`` waiting (the host fell behind): every
-(``catch_up_gap`` + 1)-th of them up to the newest, while at most that many times
-``catch_up_samples`` wait, else the newest alone (the others counted as skipped, gaps to the
-nodes above, which the controller coasts over or judges), with the currents of the skipped
-ones still published, so that the actuators' coil-fault residual follows every period the
-board reported.
+sample published at once; more than ``catch_up_samples`` waiting (the host fell behind): only
+the newest (counted as skipped, a gap to the nodes above, which the controller coasts over or
+judges), with the currents of the skipped ones still published, so that the actuators'
+coil-fault residual follows every period the board reported.
 """
 
 from __future__ import annotations
@@ -105,12 +103,6 @@ NODE_PARAMETERS = (
               "(max_missed_samples: after a longer stall the rotor has drifted too far for late "
               "samples to help); the start-up's backlog is always taken in order", default=10,
               min=0, max=1000),
-    ParamSpec("catch_up_gap", "integer", "samples", "realtime, more than catch_up_samples "
-              "waiting: of them every (gap + 1)-th is published, in order, up to the newest, "
-              "the others skipped (gaps of this many samples, which the controller coasts "
-              "over: below its max_missed_samples, 4), while at most (gap + 1) x "
-              "catch_up_samples wait (the host fell behind by up to that: it catches up "
-              "without a fault); more, or 0: the newest alone", default=3, min=0, max=100),
     ParamSpec("udp.board_port", "integer", "", "UDP port of the board on 127.0.0.1; 0: start "
               "the board emulator (in its test mode in lockstep)", default=0, min=0, max=65535),
     ParamSpec("udp.emulator_fifo_priority", "integer", "", "the started emulator runs under "
@@ -411,35 +403,23 @@ class HardwareNode(params.RefusalsLogged, TableTopics, LifecycleNode):
 
     def _take_arrived(self) -> bool:
         """Queue the samples that arrived (in order); more than ``catch_up_samples`` waiting
-        (`START_BACKLOG` until the start-up's backlog was caught up): every
-        (``catch_up_gap`` + 1)-th stays, counted back from the newest, while no more than
-        that many times the limit wait, else only the newest (the others counted as
-        skipped).  True if any arrived."""
+        (`START_BACKLOG` until the start-up's backlog was caught up): only the newest stays (the
+        others counted as skipped).  True if any arrived."""
         hardware, waiting = self.hardware, self._waiting
         arrived = False
         while (reading := hardware.read(0.0)) is not None:
             waiting.append(reading)
             arrived = True
         limit = START_BACKLOG if self._starting else max(self._values["catch_up_samples"], 1)
-        n = len(waiting)
-        if n > limit:
-            # behind by a few periods (a turn of the other entities, a slower stretch of this
-            # machine): every 4th sample catches up 4x faster with gaps of 3, which the
-            # controller coasts over (a gap of 10 or more was a sensor-watchdog fault)
-            every = 1 + (0 if self._starting else self._values["catch_up_gap"])
-            if every == 1 or n > every * limit:
-                every = n                        # far behind: the newest alone
-            for i in range(n):
-                reading = waiting.popleft()
-                if (n - 1 - i) % every == 0:
-                    waiting.append(reading)
-                    continue
+        if len(waiting) > limit:
+            for _ in range(len(waiting) - 1):
+                skipped = waiting.popleft()
                 self._stats.count("samples_skipped")
                 # its currents still: the coil-fault residual follows every reported period
-                currents = self._currents_of(reading)
+                currents = self._currents_of(skipped)
                 if currents is not None:
-                    self._publish_currents(currents, reading.seq, reading.t_sample_s,
-                                           reading.ref_seq)
+                    self._publish_currents(currents, skipped.seq, skipped.t_sample_s,
+                                           skipped.ref_seq)
         return arrived
 
     def _publish_waiting(self) -> None:
