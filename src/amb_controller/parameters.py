@@ -84,8 +84,8 @@ def default_t_sigma_s(model) -> tuple[float, ...]:
     sliding mode, and its errors at rest are half the margin tuning's (the noise less
     amplified), at the price of the sensitivity peak (README "Timing requirements": the tilts'
     15.9 / 17.1 dB at d = 2, ISO 14839-3 zone D). Across UDP in realtime on the 2-core machines
-    here the margin tuning faulted 0.6-6 s after the clock ran in 15 of 17 runs, each time at a
-    burst of references 2-4 samples late; 5 ms held (README "Running on a real table")."""
+    here the margin tuning faulted 1-11 s after the clock ran in 6 of 6 runs, each at a burst
+    of references 1-4 samples late; at 5 ms most runs held (README "Timing requirements")."""
     return MARGIN_T_SIGMA_S if int(model.command_delay_samples) <= 1 else DELAYED_T_SIGMA_S
 
 
