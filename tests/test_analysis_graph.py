@@ -46,8 +46,12 @@ def test_graph_compliance_matches_offline_loop(graph, rtp1_config):
     model = sim.load_model(rtp1_config)
     ms = default_multisine(model, 0.02 * np.asarray(model.force_limit_q), period_s=0.25,
                            f_min_hz=4.0, f_max_hz=100.0, n_lines=8)
-    on_graph = graph_frf(context, namespace, ms, "disturbance", inputs=[2], nodes=nodes)
-    offline = compliance_frf(ms, config=rtp1_config, model=model, t_sigma_s=NODES_T_SIGMA_S)
+    # four periods: with two, the graph's and the offline run's noise alone moved the 100 Hz
+    # line (the smallest response, -174 dB) by 1.7 dB, depending on what ran on the graph before
+    on_graph = graph_frf(context, namespace, ms, "disturbance", inputs=[2], nodes=nodes,
+                         n_periods=4)
+    offline = compliance_frf(ms, n_periods=4, config=rtp1_config, model=model,
+                             t_sigma_s=NODES_T_SIGMA_S)
     f, h_graph = on_graph.element(2, 0)
     _, h_off = offline.element(2, 2)
     assert f.size >= 7

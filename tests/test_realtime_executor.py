@@ -286,8 +286,11 @@ def test_deferred_work_waits_for_the_turn_in_realtime_and_not_in_lockstep(contex
         finally:
             loop.destroy()
         assert done == ["lockstep", 2, 3, 4, 5, 6], "the timer did not run the rest"
+        timer = list(node.timers)[-1]
+        assert timer.is_canceled(), "an idle queue's timer stays armed"
         work.call(lambda: done.append("last"))
+        assert not timer.is_canceled()                       # armed while work waits
         work.run_all()
-        assert done[-1] == "last"
+        assert done[-1] == "last" and timer.is_canceled()
     finally:
         node.destroy_node()

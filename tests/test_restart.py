@@ -60,9 +60,13 @@ def test_a_controller_restarted_in_realtime_finds_the_rotor_landed(rtp1_config, 
         side = g.controller.side
         g.run_until(lambda: side.sequence.last is not None, 10)
         assert side.state is MachineState.LANDED, side.state
-        events = "".join(f.read_text() for f in tmp_path.rglob("events.jsonl"))
-        assert "started landed: the first sample finds the rotor off its operating point" \
-            in events, events[-2000:]
+        # realtime: the event record is written in the loop's next idle turn (DeferredWork)
+        said = "started landed: the first sample finds the rotor off its operating point"
+
+        def events() -> str:
+            return "".join(f.read_text() for f in tmp_path.rglob("events.jsonl"))
+        g.run_until(lambda: said in events(), 10)
+        assert said in events(), events()[-2000:]
         assert g.controller.statistics.counters.get("faults", 0) == 0
         assert g.trigger("levitate").success
         g.run_until(lambda: side.state in (MachineState.READY, MachineState.FAULT), 60)

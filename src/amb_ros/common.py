@@ -75,8 +75,11 @@ class DeferredWork:
         self.dropped = 0
         self._queue: collections.deque = collections.deque(maxlen=limit)
         self._per_turn = per_turn
-        if self.realtime:
-            node.create_timer(period_s, self.run, clock=STEADY)
+        self._timer = None
+        if self.realtime:   # armed only while work waits: an idle one would take a timer's
+            # place in every bounded turn (the status line's 1 s timer came 3.8 s late)
+            self._timer = node.create_timer(period_s, self.run, clock=STEADY)
+            self._timer.cancel()
 
     def call(self, work: Callable[[], object]) -> None:
         if not self.realtime:
@@ -85,14 +88,18 @@ class DeferredWork:
         if len(self._queue) == self._queue.maxlen:
             self.dropped += 1
         self._queue.append(work)
+        if self._timer.is_canceled():
+            self._timer.reset()
 
     def run(self, items: int | None = None) -> None:
         """Up to `items` (default `per_turn`) of the waiting work, oldest first."""
         queue = self._queue
         for _ in range(self._per_turn if items is None else items):
             if not queue:
-                return
+                break
             queue.popleft()()
+        if not queue and self._timer is not None:
+            self._timer.cancel()
 
     def run_all(self) -> None:
         self.run(len(self._queue))
