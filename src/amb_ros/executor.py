@@ -401,9 +401,9 @@ class ControlLoop:
                                if not inspect.iscoroutinefunction(t.callback)}
         # ... and the services (parameters, the nodes' commands): an executor spin costs 1-1.7
         # ms here (its wait set rebuilt, one entity run per spin, its own timers first), a
-        # request took two to four of them, and the realtime graph missed that many periods
-        # (a `levitate` across UDP: 13 samples, a sensor-watchdog fault); answered here, a
-        # request costs its callback
+        # request took two of them, and the realtime graph missed that many periods (a
+        # `levitate` across UDP: a 3.9 ms turn, 10-13 samples, a sensor-watchdog fault);
+        # answered here, a request costs its callback
         self._direct_services = {rclpy_private.pointer(srv): srv for srv in services
                                  if not inspect.iscoroutinefunction(srv.callback)}
         self._signature = _entity_signature(self._nodes)
