@@ -294,3 +294,49 @@ def test_deferred_work_waits_for_the_turn_in_realtime_and_not_in_lockstep(contex
         assert done[-1] == "last" and timer.is_canceled()
     finally:
         node.destroy_node()
+
+
+def test_qos_events_reach_their_callbacks_without_an_executor_spin(context):
+    """A publisher whose QoS a subscription cannot take (best effort offered, reliable
+    requested): both QoS events reach their callbacks from the paced loop itself, and rclpy's
+    default warnings of every other entity are polled too, with no executor spin (0.15-1.7 ms
+    each on the 2-core machines, one every 0.5 s before: six periods at the machine's slow
+    speed)."""
+    from rclpy.event_handler import PublisherEventCallbacks, SubscriptionEventCallbacks
+    from rclpy.qos import QoSProfile, ReliabilityPolicy
+    from std_msgs.msg import Float64MultiArray
+
+    node = rclpy.create_node("qos_events", namespace=f"amb_rtqos_{os.getpid()}",
+                             context=context)
+    seen = {"requested": [], "offered": []}
+    node.create_subscription(
+        Float64MultiArray, "~/topic", lambda msg: None,
+        QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE),
+        event_callbacks=SubscriptionEventCallbacks(
+            incompatible_qos=lambda info: seen["requested"].append(info.last_policy_kind)))
+    node.create_publisher(
+        Float64MultiArray, "~/topic",
+        QoSProfile(depth=1, reliability=ReliabilityPolicy.BEST_EFFORT),
+        event_callbacks=PublisherEventCallbacks(
+            incompatible_qos=lambda info: seen["offered"].append(info.last_policy_kind)))
+    for k in range(10):   # more handlers than one poll takes: the chunks go round
+        node.create_publisher(Float64MultiArray, f"~/other_{k}", 1)
+    loop = ControlLoop([node], context, backend="fast")
+    loop.set_periodic(PERIOD_S, lambda deadline: None)
+    spins, spin_once = [], loop._slow.spin_once
+
+    def counted(timeout_sec=None):    # the real executor's spin, counted
+        spins.append(timeout_sec)
+        return spin_once(timeout_sec=timeout_sec)
+
+    loop._slow.spin_once = counted
+    try:
+        deadline = time.monotonic() + 20.0
+        loop.spin(until=lambda: (seen["requested"] and seen["offered"])
+                  or time.monotonic() > deadline)
+        assert seen["requested"] and seen["offered"], f"QoS events within 20 s: {seen}"
+        assert len(list(node.waitables)) > rclpy_private.EVENT_CHUNK
+        assert not spins and loop.slow_spins == 0, f"{len(spins)} executor spins"
+    finally:
+        loop.destroy()
+        node.destroy_node()

@@ -47,6 +47,7 @@ from collections.abc import Callable, Iterable
 
 from rclpy.callback_groups import CallbackGroup
 from rclpy.context import Context
+from rclpy.event_handler import EventHandler
 from rclpy.exceptions import InvalidHandle
 from rclpy.executors import (
     ConditionReachedException,
@@ -148,7 +149,8 @@ def precise_timeouts() -> bool:
 
 def _entity_signature(nodes: Iterable[Node]) -> tuple:
     return tuple((len(list(n.subscriptions)), len(list(n.services)), len(list(n.timers)),
-                  len(list(n.clients)), len(list(n.guards))) for n in nodes)
+                  len(list(n.clients)), len(list(n.guards)), len(list(n.waitables)))
+                 for n in nodes)
 
 
 class PublisherTap:
@@ -331,6 +333,7 @@ class ControlLoop:
         self._direct_timers: dict = {}
         self._direct_services: dict = {}
         self._fast: list = []
+        self._executor_waitables = False   # a waitable only the executor runs (`_build`)
         self._ring: list = []
         # the control subscriptions where a DDS take may find a message: the ones the last
         # wait saw ready, all of them after `UNWAITED_POLL` passes without a wait
@@ -370,6 +373,7 @@ class ControlLoop:
 
     def _build(self) -> None:
         fast, slow_subs, services, timers, clients, guards = [], [], [], [], [], []
+        waitables = []
         for node in self._nodes:
             for sub in node.subscriptions:
                 (fast if isinstance(sub.callback_group, FastPathGroup) else slow_subs).append(sub)
@@ -377,7 +381,17 @@ class ControlLoop:
             timers.extend(node.timers)
             clients.extend(node.clients)
             guards.extend(node.guards)
-        self._fast = self._waits.build(fast, slow_subs, guards, timers, clients, services)
+            waitables.extend(node.waitables)
+        # The QoS event handlers (two per publisher and subscription: rclpy's incompatible-QoS
+        # and -type warnings) are polled by the loop, a chunk at each rebuild check; an executor
+        # spin for them cost 0.15-1.7 ms (its wait set of every entity rebuilt in Python), one
+        # every 0.5 s, and 3 ms at this machine's slow speed, six periods: a sensor-watchdog
+        # fault across UDP. Only another kind of waitable still needs the executor's spin.
+        events = [w for w in waitables if isinstance(w, EventHandler)
+                  and not inspect.iscoroutinefunction(w.callback)]
+        self._executor_waitables = len(events) < len(waitables)
+        self._fast = self._waits.build(fast, slow_subs, guards, timers, clients, services,
+                                       events)
         self._dds_pointers[:] = [rclpy_private.pointer(sub) for sub in fast]
         publishers = collections.defaultdict(list)
         for node in self._nodes:
@@ -602,14 +616,26 @@ class ControlLoop:
                     tap.recount()
                 if now >= next_check:
                     next_check = now + rebuild_check_period_s
-                    # Waitables (QoS events) are not in either set: give them a turn here.
-                    self._slow.spin_once(timeout_sec=0.0)
+                    self._serve_events()
+                    if self._executor_waitables:   # not in the loop's sets: the executor's
+                        self._slow.spin_once(timeout_sec=0.0)
+                        self.slow_spins += 1
                     if _entity_signature(self._nodes) != self._signature:
                         self._build()
             if until is not None and until():
                 return
         if not self._context.ok() and not self._stopping:
             raise ExternalShutdownException()
+
+    def _serve_events(self) -> None:
+        """The next chunk of QoS event handlers: each one with an event runs its callback (what
+        its ``execute`` does for a plain callback)."""
+        for handler, data in self._waits.poll_events():
+            try:
+                handler.callback(data)
+            except Exception:  # noqa: BLE001 - last resort, the loop must go on
+                self._callback_failed(f"QoS event {handler.event_type!r}",
+                                      traceback.format_exc())
 
     def _idle(self, now: float, next_tick: float) -> bool:
         """Enough of the period is left before the next tick for the other entities."""

@@ -17,6 +17,8 @@ What is private here (none of it is in rclpy's documented API):
   ``Subscription._callback_type`` (whether the callback takes the message info too);
 - ``Timer.handle.call_timer`` and ``is_timer_canceled`` (run a ready timer without an executor,
   as the executor's ``_take_timer`` does);
+- the Waitable methods an executor calls on a QoS event handler (``add_to_wait_set``,
+  ``is_ready``, ``take_data``: documented for executors, not for users) on that ``WaitSet``;
 - ``Executor._tasks`` (the tasks an executor has to run: a future's done callback, a coroutine
   to resume, and the handlers of the entities it ran itself, until it next waits);
 - ``rclpy.signals.SignalHandlerGuardCondition`` (undocumented; wakes the wait on rclpy's SIGINT).
@@ -54,7 +56,11 @@ CHECKED_ON = "7.1.5"
 
 # The WaitSet methods this module calls (checked by available()).
 _WAIT_SET_METHODS = ("clear_entities", "add_subscription", "add_guard_condition", "add_timer",
-                     "add_client", "add_service", "wait", "get_ready_entities")
+                     "add_client", "add_service", "add_event", "is_ready", "wait",
+                     "get_ready_entities")
+#: QoS event handlers polled per `FastWaitSets.poll_events` (RTP1's composed graph has 76,
+#: two per publisher and subscription, rclpy's default incompatible-QoS and -type warnings)
+EVENT_CHUNK = 16
 
 
 def _range_text() -> str:
@@ -238,15 +244,20 @@ class FastWaitSets:
         self._others: tuple = ((), (), (), (), ())
 
     def build(self, control: Sequence, slow_subs: Sequence, guards: Sequence,
-              timers: Sequence, clients: Sequence, services: Sequence
+              timers: Sequence, clients: Sequence, services: Sequence, events: Sequence = ()
               ) -> list[tuple[Callable, type, bool, Callable, object]]:
-        """(Re)build both sets; returns one ``(take, msg_type, raw, callback, subscription,
-        with_info)`` per control subscription (:func:`takers`)."""
+        """(Re)build the sets; returns one ``(take, msg_type, raw, callback, subscription,
+        with_info)`` per control subscription (:func:`takers`). `events`: the QoS event
+        handlers (`rclpy.event_handler.EventHandler`) that :meth:`poll_events` polls."""
         with self._context.handle:
             self._control_ws = _rclpy.WaitSet(len(control), len(self._guard_handles), 0, 0, 0, 0,
                                               self._context.handle)
             self._others_ws = _rclpy.WaitSet(len(slow_subs), len(guards), len(timers),
                                              len(clients), len(services), 0, self._context.handle)
+            self._events_ws = _rclpy.WaitSet(0, 0, 0, 0, 0, min(len(events), EVENT_CHUNK),
+                                             self._context.handle)
+        self._events = tuple(events)
+        self._next_event = 0
         self._control_handles = tuple(s.handle for s in control)
         self._others = (tuple(s.handle for s in slow_subs), tuple(guards),
                         tuple(t.handle for t in timers), tuple(c.handle for c in clients),
@@ -296,6 +307,30 @@ class FastWaitSets:
         return (set(ws.get_ready_entities("subscription")), set(ws.get_ready_entities("timer")),
                 set(ws.get_ready_entities("service")),
                 bool(ready_guards or ws.get_ready_entities("client")))
+
+    def poll_events(self) -> list[tuple[object, object]]:
+        """Poll the next `EVENT_CHUNK` QoS event handlers (in turn: each is polled once every
+        ``len(events) / EVENT_CHUNK`` calls; an event stays ready until it is taken):
+        ``[(handler, its event's data)]`` for those that had one, the data taken, as an
+        executor does before it runs ``handler.execute(data)``."""
+        events = self._events
+        if not events:
+            return []
+        first = self._next_event % len(events)
+        chunk = [events[(first + i) % len(events)] for i in range(min(EVENT_CHUNK, len(events)))]
+        self._next_event = first + len(chunk)
+        ws = self._events_ws
+        ws.clear_entities()
+        for handler in chunk:
+            handler.add_to_wait_set(ws)
+        ws.wait(0)
+        taken = []
+        for handler in chunk:
+            if handler.is_ready(ws):
+                data = handler.take_data()
+                if data:
+                    taken.append((handler, data))
+        return taken
 
     def destroy(self) -> None:
         self._sigint.destroy()
