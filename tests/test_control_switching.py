@@ -161,3 +161,31 @@ def test_switch_into_the_sliding_mode_at_the_margin_tuning_is_bumpless(seed):
                      switch_at_s=0.1, duration_s=0.3, seed=seed)
     excursion, floor = np.array(r["switch_excursion_q"]), np.array(r["switch_noise_floor_q"])
     assert excursion.max() < 2.0 * floor.max(), (excursion, floor)
+
+
+def test_a_switch_to_settings_given_ahead_solves_no_design_in_the_sample(model, monkeypatch):
+    """The observer designs of settings given to the controller side (a parameter or service
+    callback) and of their landing settings (the paper's 5 ms off the operating point) are
+    solved where they are given, and at construction for the first ones: the sample that
+    switches to them, in the per-sample path, only folds them (the Riccati equation took 7-11
+    ms a switch there, 14-22 periods of a realtime loop). The prepared design is the one
+    solved afresh, to the bit."""
+    from amb_controller import observer
+    from amb_controller.composition import ControllerSide
+
+    side = ControllerSide(model, ControllerSettings(t_sigma_s=MARGIN_T_SIGMA_S),
+                          initial_state="levitating")
+    for k in range(20):
+        side.step(k, np.zeros(5), np.zeros(5))
+    side.apply(side.settings.replace(t_sigma_s=0.004))
+    solved = []
+    solve = observer.KalmanObserver._solve
+    monkeypatch.setattr(observer.KalmanObserver, "_solve",
+                        lambda self, *args: solved.append(args) or solve(self, *args))
+    side.step(20, np.zeros(5), np.zeros(5))
+    assert np.allclose(side.controller.settings.t_sigma, 0.004)
+    side.controller.apply(side.landing_settings)       # and the landing settings of these
+    side.controller.apply(side.settings)
+    assert solved == [], f"{len(solved)} designs solved in the per-sample path"
+    running = side.controller._estimator
+    np.testing.assert_array_equal(solve(running, model, running.tuning).gain, running.gain)

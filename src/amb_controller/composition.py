@@ -177,6 +177,7 @@ class ControllerSide:
         self.settings = (settings or ControllerSettings(t_sigma_s=default_t_sigma_s(model))
                          ).validated(model)
         self.controller = Controller(model, self.settings, sample_time_s=sample_time_s)
+        self._prepare(self.settings, model)
         self.supervisor = Supervisor(model, supervisor_settings, trips=trips)
         self.harmonic = HarmonicFeedforward(model, self.settings, harmonic_settings,
                                             deferred=harmonic_deferred)
@@ -232,11 +233,22 @@ class ControllerSide:
         axis and decoupling")."""
         cached = self._landing_cache
         if cached is None or cached[0] is not self.settings:
-            t = np.maximum(self.settings.t_sigma, PAPER_T_SIGMA_S)
-            landing = (self.settings if np.array_equal(t, self.settings.t_sigma) else
-                       self.settings.replace(t_sigma_s=tuple(t.tolist())).validated(self.model))
-            cached = self._landing_cache = (self.settings, landing)
+            cached = self._landing_cache = (self.settings,
+                                            self._landing_for(self.settings, self.model))
         return cached[1]
+
+    @staticmethod
+    def _landing_for(settings: ControllerSettings, model: TableModel) -> ControllerSettings:
+        t = np.maximum(settings.t_sigma, PAPER_T_SIGMA_S)
+        return (settings if np.array_equal(t, settings.t_sigma) else
+                settings.replace(t_sigma_s=tuple(t.tolist())).validated(model))
+
+    def _prepare(self, settings: ControllerSettings, model: TableModel) -> None:
+        """The observer designs of `settings` and of their landing settings solved now, where
+        the caller is (construction, a parameter or service callback), not in the sample that
+        switches to them (7-11 ms each on the 2-core machines: 14-22 periods)."""
+        self.controller.prepare(settings, model)
+        self.controller.prepare(self._landing_for(settings, model), model)
 
     @property
     def state(self) -> MachineState:
@@ -291,7 +303,9 @@ class ControllerSide:
 
     def apply(self, settings: ControllerSettings) -> None:
         """New controller settings (validated here), taken bumplessly at the next sample."""
-        self._pending_settings = settings.validated(self._pending_model or self.model)
+        model = self._pending_model or self.model
+        self._pending_settings = settings.validated(model)
+        self._prepare(self._pending_settings, model)
         self._log("settings", self._pending_settings)
 
     def set_model(self, model: TableModel) -> None:

@@ -459,6 +459,13 @@ class Controller:
         settings = settings.validated(self.model)
         self._switch(self.model, settings)
 
+    def prepare(self, settings: ControllerSettings, model=None) -> None:
+        """Solve the observer's design for `settings` (and `model`, default the present one)
+        ahead, so that switching to them in the per-sample path (`apply`, `set_model`) does
+        not solve it there. Nothing else changes."""
+        if isinstance(self._estimator, KalmanObserver) and settings.estimator == "observer":
+            self._estimator.prepare(model or self.model, self._tuning_for(settings))
+
     def set_model(self, model) -> None:
         """Use a new nominal model (e.g. a workpiece loaded: mass matrix, gravity), bumpless.
 

@@ -37,6 +37,7 @@ cutting force).
 
 from __future__ import annotations
 
+import collections
 import dataclasses
 import math
 from dataclasses import dataclass
@@ -196,6 +197,31 @@ class ObserverTuning:
         return dataclasses.replace(self, disturbance_accel=tuple(base.tolist()))
 
 
+class _Design(NamedTuple):
+    """The solved part of a `KalmanObserver` design (`KalmanObserver._solve`)."""
+
+    model: object           # the model it was solved for (kept: the cache's key holds its id)
+    gain: np.ndarray        # steady Kalman gain (n, 5)
+    noise: tuple            # P, Q_d, R of the prediction, for the gains after a gap
+    gap_gains: dict         # missed samples -> gain (`gap_gain`), filled as gaps come
+    ad: np.ndarray
+    bd: np.ndarray
+    c: np.ndarray
+    index: dict
+    bd_known: np.ndarray
+    out_x: np.ndarray
+    out_u: np.ndarray
+    n: int
+
+
+#: Solved designs by (model, tuning, noise, T_S, current order), the newest `DESIGNS_KEPT`: a
+#: switch between two loops (lift-off and landing at d = 1 take the paper's 5 ms, `ros2 param
+#: set t_sigma` and back) solves each once, and `prepare` solves one outside the per-sample
+#: path (7-11 ms a switch before, 14-22 samples of a realtime loop)
+_DESIGNS: collections.OrderedDict = collections.OrderedDict()
+DESIGNS_KEPT = 16
+
+
 class GapForce(NamedTuple):
     """A force (5,) known as a function of q through the magnetic gaps (the permanent magnets'
     force (8) at zero current, `laws.MagnetStiffness`):
@@ -300,8 +326,38 @@ class KalmanObserver:
     def design(self, model) -> None:
         """(Re)compute the discrete model, the Kalman gain and the prediction matrices.
 
-        The state estimate and the command history are kept, so a redesign is bumpless.
+        The state estimate and the command history are kept, so a redesign is bumpless.  The
+        solved part (the Riccati equation, 3-10 ms) comes from `_DESIGNS` where this model and
+        tuning were solved before or `prepare`d.
         """
+        found = self._solved(model, self.tuning)
+        self.gain, self._noise, self._gap_gains = found.gain, found.noise, found.gap_gains
+        self.ad, self.bd, self.c = found.ad, found.bd, found.c
+        idx = self.index = found.index
+        self._q, self._v, self._d = idx["q"], idx["v"], idx["d"]
+        self._y = idx.get("y", idx["q"])
+        self._bd_known, self._out_x, self._out_u = found.bd_known, found.out_x, found.out_u
+        self.n = found.n
+        self._build_per_sample()
+
+    def prepare(self, model, tuning: ObserverTuning) -> None:
+        """Solve the design of (model, tuning) ahead, for a later `design` (this observer's
+        state and design untouched): a switch of loop in the per-sample path then costs its
+        folding, not the Riccati equation."""
+        self._solved(model, tuning)
+
+    def _solved(self, model, tuning: ObserverTuning) -> _Design:
+        key = (id(model), tuning, self._noise_std_m, self.sample_time_s, self.current_order)
+        found = _DESIGNS.get(key)
+        if found is not None and found.model is model:
+            _DESIGNS.move_to_end(key)
+            return found
+        found = _DESIGNS[key] = self._solve(model, tuning)
+        while len(_DESIGNS) > DESIGNS_KEPT:
+            _DESIGNS.popitem(last=False)
+        return found
+
+    def _solve(self, model, tuning: ObserverTuning) -> _Design:
         t_s = self.sample_time_s
         t_i = np.asarray(model.current_time_constant_q_s, dtype=float)
         chain = chain_model(model.mass_matrix, model.stiffness_q, t_i, float(model.sensor_filter_s),
@@ -312,8 +368,8 @@ class KalmanObserver:
         scale_mass = np.abs(np.diag(np.asarray(model.mass_matrix, dtype=float)))
         # process noise: force noise on the body, random walk of the disturbance (per DOF ~ mass)
         q_c = np.zeros((n, n))
-        w_f = (self.tuning.force_accel * scale_mass) ** 2
-        w_d = (np.asarray(self.tuning.disturbance_accel, dtype=float) * scale_mass) ** 2
+        w_f = (tuning.force_accel * scale_mass) ** 2
+        w_d = (np.asarray(tuning.disturbance_accel, dtype=float) * scale_mass) ** 2
         d = idx["d"]
         q_c[d, d] = np.diag(w_d)
         # force noise enters like the disturbance (through M^-1), as white noise
@@ -323,7 +379,7 @@ class KalmanObserver:
         noise = self._noise_std_m
         if noise is None:
             noise = _model_noise_std(model)
-        noise = max(float(noise), self.tuning.min_noise_std_m)
+        noise = max(float(noise), tuning.min_noise_std_m)
         j_sb = getattr(model, "J_SB", None)
         if j_sb is not None:
             r = noise**2 * np.asarray(j_sb, dtype=float) @ np.asarray(j_sb, dtype=float).T
@@ -341,29 +397,22 @@ class KalmanObserver:
         r_s = r / s_y**2
         p = scipy.linalg.solve_discrete_are(ad_s.T, c_s.T, q_s, r_s)
         k_s = p @ c_s.T @ np.linalg.inv(c_s @ p @ c_s.T + r_s)
-        self.gain = k_s * s[:, None] / s_y  # (n, 5): x_filt = x_pred + gain (y - C x_pred)
-        # for the samples after a gap (`coast`): the prediction's covariance P, Q_d and R
-        self._noise = (p * s[:, None] * s[None, :], q_d, r)
-        self._gap_gains = {0: self.gain}
-        self.ad, self.bd, self.c = ad, bd, chain.c
-        self.index = idx
-        self._q, self._v, self._d = idx["q"], idx["v"], idx["d"]
-        self._y = idx.get("y", idx["q"])
+        gain = k_s * s[:, None] / s_y  # (n, 5): x_filt = x_pred + gain (y - C x_pred)
         # a known force enters like the disturbance (through M^-1), held over the sample
-        self._bd_known = discretise(chain.a, chain.a[:, d], t_s)[1]
+        bd_known = discretise(chain.a, chain.a[:, d], t_s)[1]
         # prediction beyond the start of the hold interval, with the last command held
-        if self.tuning.horizon == "force":
+        if tuning.horizon == "force":
             h = 0.5 * t_s + float(np.max(t_i)) * (self.current_order > 0)
-        elif self.tuning.horizon in ("command", "none"):
+        elif tuning.horizon in ("command", "none"):
             h = 0.0
         else:
-            raise ValueError(f"horizon: expected force, command or none, got {self.tuning.horizon!r}")
+            raise ValueError(f"horizon: expected force, command or none, got {tuning.horizon!r}")
         ad_h, bd_h = discretise(chain.a, chain.b, h) if h > 0 else (np.eye(n), np.zeros_like(bd))
         qv = np.r_[np.arange(n)[idx["q"]], np.arange(n)[idx["v"]]]
-        self._out_x = ad_h[qv]
-        self._out_u = bd_h[qv]
-        self.n = n
-        self._build_per_sample()
+        # for the samples after a gap (`coast`): the prediction's covariance P, Q_d and R
+        noise_model = (p * s[:, None] * s[None, :], q_d, r)
+        return _Design(model, gain, noise_model, {0: gain}, ad, bd, chain.c, idx, bd_known,
+                       ad_h[qv], bd_h[qv], n)
 
     def gap_gain(self, missed: int) -> np.ndarray:
         """The Kalman gain (n, 5) for the sample after `missed` samples without a measurement:
