@@ -1,6 +1,7 @@
 """Bumpless handover inside the Controller: equilibrium start, set_model, mode/T_sigma changes on
 the linear model of the whole chain (current loop (9), sensor filter, one-sample delay)."""
 
+import time
 from pathlib import Path
 
 import numpy as np
@@ -189,3 +190,43 @@ def test_a_switch_to_settings_given_ahead_solves_no_design_in_the_sample(model, 
     assert solved == [], f"{len(solved)} designs solved in the per-sample path"
     running = side.controller._estimator
     np.testing.assert_array_equal(solve(running, model, running.tuning).gain, running.gain)
+
+
+def test_realtime_settings_wait_for_their_designs_from_the_solver_process(model, monkeypatch):
+    """With a `DesignSolver` (a realtime controller): new settings' observer designs are solved
+    in its process, none in this one; the settings are taken at the first sample after the
+    designs came, logged at that sample for the replay, and the design is the one solved here,
+    to the bit. The solver's process ends with `close`."""
+    from amb_controller import observer
+    from amb_controller.composition import ControllerSide
+    from amb_controller.design_solver import DesignSolver
+
+    solver = DesignSolver()
+    try:
+        side = ControllerSide(model, ControllerSettings(t_sigma_s=0.005),
+                              initial_state="levitating", design_solver=solver)
+        solved_here = []
+        solve = observer.solve_design
+        monkeypatch.setattr(observer, "solve_design",
+                            lambda *args: solved_here.append(args) or solve(*args))
+        seq = 0
+        for seq in range(5):
+            side.step(seq, np.zeros(5), np.zeros(5))
+        side.apply(side.settings.replace(t_sigma_s=0.0042))
+        taken = None
+        deadline = time.monotonic() + 60.0     # the process's imports: about a second
+        while taken is None and time.monotonic() < deadline:
+            seq += 1
+            side.step(seq, np.zeros(5), np.zeros(5))
+            if np.allclose(side.controller.settings.t_sigma, 0.0042):
+                taken = seq
+            time.sleep(0.001)
+        assert taken is not None, "the settings were not taken within 60 s"
+        assert solved_here == [], "a design was solved in this process"
+        assert [(s, kind) for s, kind, _ in side.input_log] == [(taken, "settings")]
+        running = side.controller._estimator
+        np.testing.assert_array_equal(
+            solve(*running.design_arguments(model, running.tuning)).gain, running.gain)
+    finally:
+        solver.close()
+    assert not solver.alive

@@ -140,13 +140,15 @@ def test_in_realtime_a_retune_is_computed_in_a_worker_and_installed_between_samp
         spindle = g.probe.create_publisher(Float64MultiArray, "controller/spindle", CONTROL_QOS)
         g.run_until(lambda: spindle.get_subscription_count() > 0, 10)
         before = _children()
+        before.pop(side.design_solver.pid)     # the observer designs' process (realtime)
         assert not any("spawn_main" in command for command in before.values()), \
             "a retune worker before the first retune with orders"
         spindle.publish(SPINDLE.serialize(np.array([600.0, 6.0]), g.k, 0.0, 0.0))
-        g.run_until(lambda: _children().keys() - before.keys(), 10)
+        g.run_until(lambda: _children().keys() - before.keys() - {side.design_solver.pid}, 10)
         # 20 niceness steps below the node from its start (its imports take a second before
         # the initializer runs): 0 at the node's -20, 19 where -20 is not allowed
-        started = {pid: nice for pid, nice in _niceness(_children().keys() - before.keys())}
+        started = {pid: nice for pid, nice in _niceness(
+            _children().keys() - before.keys() - {side.design_solver.pid})}
         assert (retune_niceness(-20), retune_niceness(-5), retune_niceness(0)) == (0, 15, 19)
         expected = retune_niceness(os.getpriority(os.PRIO_PROCESS, 0))
         assert set(started.values()) == {expected}, started
@@ -184,9 +186,9 @@ def _niceness(pids) -> list[tuple[int, int]]:
 _ORPHAN_SCRIPT = """
 import multiprocessing, os, signal, sys
 from concurrent.futures import ProcessPoolExecutor
-from amb_controller.node import _low_priority
+from amb_controller.design_solver import worker_low_priority
 pool = ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn"),
-                           initializer=_low_priority, initargs=(os.getpid(), 19))
+                           initializer=worker_low_priority, initargs=(os.getpid(), 19))
 pool.submit(os.getpid)
 print(*pool._processes, flush=True)
 os.kill(os.getpid(), signal.SIGKILL)   # before the worker has started: no death signal set yet

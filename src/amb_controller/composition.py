@@ -151,6 +151,10 @@ class ControllerSide:
         Excitations at the output are accepted (`set_excitation`, `set_commissioning`).
     max_excitation_fraction : float
         Largest excitation per DOF as a share of the table's force limit (0, 0.5].
+    design_solver : DesignSolver, optional
+        Realtime: new settings' observer designs are solved in its process, and the settings
+        taken at the first sample after they came (`amb_controller.design_solver`); None
+        (lockstep, offline): solved where they are given, taken at the next sample.
     """
 
     def __init__(self, model: TableModel, settings: ControllerSettings | None = None,
@@ -161,7 +165,8 @@ class ControllerSide:
                  degraded_ready_zone: str = "A",
                  harmonic_settings: HarmonicSettings | None = None,
                  harmonic_deferred: bool = False, workpiece_estimation: bool = False,
-                 commissioning: bool = False, max_excitation_fraction: float = 0.2):
+                 commissioning: bool = False, max_excitation_fraction: float = 0.2,
+                 design_solver=None):
         if initial_state not in INITIAL_STATES:
             raise ValueError(f"initial_state: expected one of {', '.join(INITIAL_STATES)}, "
                              f"got {initial_state!r}")
@@ -177,7 +182,10 @@ class ControllerSide:
         self.settings = (settings or ControllerSettings(t_sigma_s=default_t_sigma_s(model))
                          ).validated(model)
         self.controller = Controller(model, self.settings, sample_time_s=sample_time_s)
-        self._prepare(self.settings, model)
+        self.design_solver = None
+        self._prepare(self.settings, model)       # here, whatever solver comes later
+        #: a `DesignSolver` (realtime: new settings' designs solved in its process), or None
+        self.design_solver = design_solver
         self.supervisor = Supervisor(model, supervisor_settings, trips=trips)
         self.harmonic = HarmonicFeedforward(model, self.settings, harmonic_settings,
                                             deferred=harmonic_deferred)
@@ -246,9 +254,21 @@ class ControllerSide:
     def _prepare(self, settings: ControllerSettings, model: TableModel) -> None:
         """The observer designs of `settings` and of their landing settings solved now, where
         the caller is (construction, a parameter or service callback), not in the sample that
-        switches to them (7-11 ms each on the 2-core machines: 14-22 periods)."""
-        self.controller.prepare(settings, model)
-        self.controller.prepare(self._landing_for(settings, model), model)
+        switches to them (7-11 ms each on the 2-core machines: 14-22 periods); with a
+        `design_solver`, asked of it (the settings are taken once they are there)."""
+        for wanted in (settings, self._landing_for(settings, model)):
+            self.controller.prepare(wanted, model, self.design_solver)
+
+    def _designs_ready(self, settings: ControllerSettings) -> bool:
+        """Without a design solver, or with one that ended: True. Else whether the designs of
+        `settings` and of their landing settings have come from it (looked for first)."""
+        solver = self.design_solver
+        if solver is None or not solver.alive:
+            return True
+        solver.poll()
+        controller = self.controller
+        return (controller.prepared(settings, self.model)
+                and controller.prepared(self._landing_for(settings, self.model), self.model))
 
     @property
     def state(self) -> MachineState:
@@ -302,11 +322,14 @@ class ControllerSide:
             self._log("target", target.copy())
 
     def apply(self, settings: ControllerSettings) -> None:
-        """New controller settings (validated here), taken bumplessly at the next sample."""
+        """New controller settings (validated here), taken bumplessly at the next sample
+        (with a `design_solver`: at the first sample after their designs came from it, and
+        logged as given then)."""
         model = self._pending_model or self.model
         self._pending_settings = settings.validated(model)
         self._prepare(self._pending_settings, model)
-        self._log("settings", self._pending_settings)
+        if self.design_solver is None:
+            self._log("settings", self._pending_settings)
 
     def set_model(self, model: TableModel) -> None:
         """The workpiece the controller knows changed (taken at the next sample)."""
@@ -681,9 +704,12 @@ class ControllerSide:
             self.controller.set_model(model)
             self.supervisor.set_model(model)
             self._coil_limits(model)
-        if self._pending_settings is not None:  # the controller takes them in `step`, as these
-            # or as their `landing_settings`, after the supervisor's update
+        if self._pending_settings is not None and self._designs_ready(self._pending_settings):
+            # the controller takes them in `step`, as these or as their `landing_settings`,
+            # after the supervisor's update
             self.settings, self._pending_settings = self._pending_settings, None
+            if self.design_solver is not None:   # the sample that takes them, for a replay
+                self.input_log.append((self.sequence.last, "settings", self.settings))
             self.harmonic.set_loop(self.model, self.settings)
         elif model_changed:
             self.harmonic.set_loop(self.model, self.settings)

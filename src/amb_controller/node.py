@@ -11,11 +11,9 @@ the start of the next sample, so every sample works from one consistent set of p
 from __future__ import annotations
 
 import contextlib
-import ctypes
 import dataclasses
 import multiprocessing
 import os
-import signal
 import threading
 import time
 from concurrent.futures import ProcessPoolExecutor
@@ -30,6 +28,11 @@ from std_srvs.srv import Trigger
 
 import amb_kernel
 from amb_controller.composition import INITIAL_STATES, ControllerSide, ExcitationError
+from amb_controller.design_solver import (
+    DesignSolver,
+    retune_niceness,
+    worker_low_priority,
+)
 from amb_controller.harmonic import (
     HARMONIC_PARAMETERS,
     HarmonicSettings,
@@ -176,6 +179,9 @@ class ControllerNode(params.RefusalsLogged, Node):
             raise ValueError(f"initial_state: expected one of {', '.join(INITIAL_STATES)}, "
                              f"got {values['initial_state']!r}")
         model = self._with_workpiece(values)
+        realtime = not self.get_parameter("use_sim_time").value
+        # realtime: the observer designs of new settings solved in a process of their own
+        self._designs = DesignSolver() if realtime else None
         self._side = ControllerSide(
             model, ControllerSettings.from_parameters(values),
             SupervisorSettings(**{k.split(".", 1)[1]: v for k, v in supervision.items()}),
@@ -186,17 +192,18 @@ class ControllerNode(params.RefusalsLogged, Node):
             degraded_ready_zone=values["degraded_ready_zone"],
             harmonic_settings=HarmonicSettings.from_parameters(harmonic),
             # realtime: no sample may wait for a retune (tens to hundreds of ms)
-            harmonic_deferred=not self.get_parameter("use_sim_time").value,
+            harmonic_deferred=realtime,
             workpiece_estimation=bool(values["workpiece_estimation"]),
             commissioning=bool(values["commissioning"]),
-            max_excitation_fraction=float(values["max_excitation_fraction"]))
+            max_excitation_fraction=float(values["max_excitation_fraction"]),
+            design_solver=self._designs)
         self._state_decimation = int(values["state_decimation"])
         self._vibration_decimation = int(values["vibration_decimation"])
         self._recorder = FaultRecorder(values["record_dir"], model.sample_time_s,
                                        values["pre_fault_s"], _RECORD_COLUMNS)
         self._stats = LoopStatistics()
         # realtime: a state change's log lines and event records after the sample, not in it
-        self._deferred = DeferredWork(self, realtime=not self.get_parameter("use_sim_time").value)
+        self._deferred = DeferredWork(self, realtime=realtime)
         self._last_command = None
         self._command_payload = np.zeros(COMMAND.size)
         self._record_row = np.zeros(len(_RECORD_COLUMNS))
@@ -266,6 +273,8 @@ class ControllerNode(params.RefusalsLogged, Node):
         self._recorder.flush()  # pre-fault buffers still being written
         if hasattr(self, "_retunes"):
             self._retunes.close()
+        if getattr(self, "_designs", None) is not None:
+            self._designs.close()
         super().destroy_node()
 
     @property
@@ -605,27 +614,6 @@ class ControllerNode(params.RefusalsLogged, Node):
 
 #: how often a realtime controller looks for a finished retune of the harmonic feed-forward (s)
 _RETUNE_POLL_S = 0.01
-#: the lowest niceness there is
-LOWEST_NICE = 19
-#: niceness steps between a realtime node and its retune worker: 20 below the node, at most 19
-#: (at the realtime -20 the worker runs as an ordinary process, at 0 as the lowest; at an
-#: absolute 19 behind ordinary busy processes its second of imports took minutes)
-RETUNE_NICE_STEPS = 20
-
-
-def retune_niceness(node_niceness: int) -> int:
-    return min(LOWEST_NICE, node_niceness + RETUNE_NICE_STEPS)
-
-
-def _low_priority(parent_pid: int, niceness: int) -> None:  # in the worker before its first task
-    os.setpriority(os.PRIO_PROCESS, 0, niceness)
-    # and it ends with the node's process, however that ends (PR_SET_PDEATHSIG = 1) ...
-    with contextlib.suppress(OSError, AttributeError):
-        ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGTERM)
-    if os.getppid() != parent_pid:   # ... also when that ended while this one started
-        os._exit(0)
-
-
 class _Retunes:
     """A realtime controller's harmonic retunes (`plan_tuning` of `harmonic.pending`) in one
     worker process 20 niceness steps below the node (`retune_niceness`), started on the first
@@ -683,7 +671,7 @@ class _Retunes:
             os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), niceness)
         try:
             self._pool = ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn"),
-                                             initializer=_low_priority,
+                                             initializer=worker_low_priority,
                                              initargs=(os.getpid(), niceness))
             self._future = self._pool.submit(plan_tuning, *pending)
         except Exception as err:  # noqa: BLE001 - logged; asked again on the next poll

@@ -222,6 +222,78 @@ _DESIGNS: collections.OrderedDict = collections.OrderedDict()
 DESIGNS_KEPT = 16
 
 
+def store_design(key: tuple, design: _Design) -> _Design:
+    """Keep `design` under `key` (`KalmanObserver.design_key`), the oldest beyond
+    `DESIGNS_KEPT` dropped."""
+    _DESIGNS[key] = design
+    _DESIGNS.move_to_end(key)
+    while len(_DESIGNS) > DESIGNS_KEPT:
+        _DESIGNS.popitem(last=False)
+    return design
+
+
+def solve_design(model, tuning: ObserverTuning, noise_std_m, sample_time_s: float,
+                 current_order: int) -> _Design:
+    """The solved part of a `KalmanObserver` design (what `KalmanObserver.design` folds);
+    a function of its arguments alone, so that another process can solve it
+    (`amb_controller.design_solver`)."""
+    t_s = sample_time_s
+    t_i = np.asarray(model.current_time_constant_q_s, dtype=float)
+    chain = chain_model(model.mass_matrix, model.stiffness_q, t_i, float(model.sensor_filter_s),
+                        current_order=current_order)
+    ad, bd = discretise(chain.a, chain.b, t_s)
+    idx = chain.index
+    n = chain.n
+    scale_mass = np.abs(np.diag(np.asarray(model.mass_matrix, dtype=float)))
+    # process noise: force noise on the body, random walk of the disturbance (per DOF ~ mass)
+    q_c = np.zeros((n, n))
+    w_f = (tuning.force_accel * scale_mass) ** 2
+    w_d = (np.asarray(tuning.disturbance_accel, dtype=float) * scale_mass) ** 2
+    d = idx["d"]
+    q_c[d, d] = np.diag(w_d)
+    # force noise enters like the disturbance (through M^-1), as white noise
+    g_f = chain.a[:, d]  # (n, 5): M^-1 in the v rows
+    q_c += g_f @ np.diag(w_f) @ g_f.T
+    q_d = _discrete_noise(chain.a, q_c, t_s)
+    noise = noise_std_m
+    if noise is None:
+        noise = _model_noise_std(model)
+    noise = max(float(noise), tuning.min_noise_std_m)
+    j_sb = getattr(model, "J_SB", None)
+    if j_sb is not None:
+        r = noise**2 * np.asarray(j_sb, dtype=float) @ np.asarray(j_sb, dtype=float).T
+    else:
+        r = noise**2 * np.eye(N_DOF)
+    # state scaling keeps the Riccati equation well conditioned (m next to N)
+    s = np.ones(n)
+    unit = {"q": 1e-5, "v": 1e-3, "f": 1e3, "fdot": 1e6, "y": 1e-5, "d": 1e3}
+    for name, sl in idx.items():
+        s[sl] = unit[name] * (scale_mass / scale_mass[2] if name in ("f", "fdot", "d") else 1.0)
+    s_y = 1e-5
+    ad_s = ad / s[:, None] * s[None, :]
+    c_s = chain.c * s[None, :] / s_y
+    q_s = q_d / s[:, None] / s[None, :]
+    r_s = r / s_y**2
+    p = scipy.linalg.solve_discrete_are(ad_s.T, c_s.T, q_s, r_s)
+    k_s = p @ c_s.T @ np.linalg.inv(c_s @ p @ c_s.T + r_s)
+    gain = k_s * s[:, None] / s_y  # (n, 5): x_filt = x_pred + gain (y - C x_pred)
+    # a known force enters like the disturbance (through M^-1), held over the sample
+    bd_known = discretise(chain.a, chain.a[:, d], t_s)[1]
+    # prediction beyond the start of the hold interval, with the last command held
+    if tuning.horizon == "force":
+        h = 0.5 * t_s + float(np.max(t_i)) * (current_order > 0)
+    elif tuning.horizon in ("command", "none"):
+        h = 0.0
+    else:
+        raise ValueError(f"horizon: expected force, command or none, got {tuning.horizon!r}")
+    ad_h, bd_h = discretise(chain.a, chain.b, h) if h > 0 else (np.eye(n), np.zeros_like(bd))
+    qv = np.r_[np.arange(n)[idx["q"]], np.arange(n)[idx["v"]]]
+    # for the samples after a gap (`coast`): the prediction's covariance P, Q_d and R
+    noise_model = (p * s[:, None] * s[None, :], q_d, r)
+    return _Design(model, gain, noise_model, {0: gain}, ad, bd, chain.c, idx, bd_known,
+                   ad_h[qv], bd_h[qv], n)
+
+
 class GapForce(NamedTuple):
     """A force (5,) known as a function of q through the magnetic gaps (the permanent magnets'
     force (8) at zero current, `laws.MagnetStiffness`):
@@ -346,73 +418,30 @@ class KalmanObserver:
         folding, not the Riccati equation."""
         self._solved(model, tuning)
 
+    def design_key(self, model, tuning: ObserverTuning) -> tuple:
+        """What a solved design depends on (`_DESIGNS`' key; the model by identity)."""
+        return (id(model), tuning, self._noise_std_m, self.sample_time_s, self.current_order)
+
+    def design_arguments(self, model, tuning: ObserverTuning) -> tuple:
+        """`solve_design`'s arguments for (model, tuning)."""
+        return (model, tuning, self._noise_std_m, self.sample_time_s, self.current_order)
+
+    def prepared(self, model, tuning: ObserverTuning) -> bool:
+        """Whether the design of (model, tuning) is solved (`design` will not solve it)."""
+        found = _DESIGNS.get(self.design_key(model, tuning))
+        return found is not None and found.model is model
+
     def _solved(self, model, tuning: ObserverTuning) -> _Design:
-        key = (id(model), tuning, self._noise_std_m, self.sample_time_s, self.current_order)
+        key = self.design_key(model, tuning)
         found = _DESIGNS.get(key)
         if found is not None and found.model is model:
             _DESIGNS.move_to_end(key)
             return found
-        found = _DESIGNS[key] = self._solve(model, tuning)
-        while len(_DESIGNS) > DESIGNS_KEPT:
-            _DESIGNS.popitem(last=False)
-        return found
+        return store_design(key, self._solve(model, tuning))
 
     def _solve(self, model, tuning: ObserverTuning) -> _Design:
-        t_s = self.sample_time_s
-        t_i = np.asarray(model.current_time_constant_q_s, dtype=float)
-        chain = chain_model(model.mass_matrix, model.stiffness_q, t_i, float(model.sensor_filter_s),
-                            current_order=self.current_order)
-        ad, bd = discretise(chain.a, chain.b, t_s)
-        idx = chain.index
-        n = chain.n
-        scale_mass = np.abs(np.diag(np.asarray(model.mass_matrix, dtype=float)))
-        # process noise: force noise on the body, random walk of the disturbance (per DOF ~ mass)
-        q_c = np.zeros((n, n))
-        w_f = (tuning.force_accel * scale_mass) ** 2
-        w_d = (np.asarray(tuning.disturbance_accel, dtype=float) * scale_mass) ** 2
-        d = idx["d"]
-        q_c[d, d] = np.diag(w_d)
-        # force noise enters like the disturbance (through M^-1), as white noise
-        g_f = chain.a[:, d]  # (n, 5): M^-1 in the v rows
-        q_c += g_f @ np.diag(w_f) @ g_f.T
-        q_d = _discrete_noise(chain.a, q_c, t_s)
-        noise = self._noise_std_m
-        if noise is None:
-            noise = _model_noise_std(model)
-        noise = max(float(noise), tuning.min_noise_std_m)
-        j_sb = getattr(model, "J_SB", None)
-        if j_sb is not None:
-            r = noise**2 * np.asarray(j_sb, dtype=float) @ np.asarray(j_sb, dtype=float).T
-        else:
-            r = noise**2 * np.eye(N_DOF)
-        # state scaling keeps the Riccati equation well conditioned (m next to N)
-        s = np.ones(n)
-        unit = {"q": 1e-5, "v": 1e-3, "f": 1e3, "fdot": 1e6, "y": 1e-5, "d": 1e3}
-        for name, sl in idx.items():
-            s[sl] = unit[name] * (scale_mass / scale_mass[2] if name in ("f", "fdot", "d") else 1.0)
-        s_y = 1e-5
-        ad_s = ad / s[:, None] * s[None, :]
-        c_s = chain.c * s[None, :] / s_y
-        q_s = q_d / s[:, None] / s[None, :]
-        r_s = r / s_y**2
-        p = scipy.linalg.solve_discrete_are(ad_s.T, c_s.T, q_s, r_s)
-        k_s = p @ c_s.T @ np.linalg.inv(c_s @ p @ c_s.T + r_s)
-        gain = k_s * s[:, None] / s_y  # (n, 5): x_filt = x_pred + gain (y - C x_pred)
-        # a known force enters like the disturbance (through M^-1), held over the sample
-        bd_known = discretise(chain.a, chain.a[:, d], t_s)[1]
-        # prediction beyond the start of the hold interval, with the last command held
-        if tuning.horizon == "force":
-            h = 0.5 * t_s + float(np.max(t_i)) * (self.current_order > 0)
-        elif tuning.horizon in ("command", "none"):
-            h = 0.0
-        else:
-            raise ValueError(f"horizon: expected force, command or none, got {tuning.horizon!r}")
-        ad_h, bd_h = discretise(chain.a, chain.b, h) if h > 0 else (np.eye(n), np.zeros_like(bd))
-        qv = np.r_[np.arange(n)[idx["q"]], np.arange(n)[idx["v"]]]
-        # for the samples after a gap (`coast`): the prediction's covariance P, Q_d and R
-        noise_model = (p * s[:, None] * s[None, :], q_d, r)
-        return _Design(model, gain, noise_model, {0: gain}, ad, bd, chain.c, idx, bd_known,
-                       ad_h[qv], bd_h[qv], n)
+        return solve_design(model, tuning, self._noise_std_m, self.sample_time_s,
+                            self.current_order)
 
     def gap_gain(self, missed: int) -> np.ndarray:
         """The Kalman gain (n, 5) for the sample after `missed` samples without a measurement:
