@@ -260,15 +260,20 @@ class ControllerSide:
             self.controller.prepare(wanted, model, self.design_solver)
 
     def _designs_ready(self, settings: ControllerSettings) -> bool:
-        """Without a design solver, or with one that ended: True. Else whether the designs of
-        `settings` and of their landing settings have come from it (looked for first)."""
+        """Without a design solver, with one that ended or failed: True (the switch solves what
+        is missing). Else whether the designs of `settings` and of their landing settings for
+        the present model have come from it; those not asked for yet (a workpiece taken since)
+        are asked for."""
         solver = self.design_solver
-        if solver is None or not solver.alive:
+        if solver is None or not solver.alive or solver.errors:
             return True
         solver.poll()
         controller = self.controller
-        return (controller.prepared(settings, self.model)
-                and controller.prepared(self._landing_for(settings, self.model), self.model))
+        if (controller.prepared(settings, self.model)
+                and controller.prepared(self._landing_for(settings, self.model), self.model)):
+            return True
+        self._prepare(settings, self.model)
+        return False
 
     @property
     def state(self) -> MachineState:
