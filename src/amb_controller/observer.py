@@ -203,7 +203,6 @@ class _Design(NamedTuple):
     model: object           # the model it was solved for (kept: the cache's key holds its id)
     gain: np.ndarray        # steady Kalman gain (n, 5)
     noise: tuple            # P, Q_d, R of the prediction, for the gains after a gap
-    gap_gains: dict         # missed samples -> gain (`gap_gain`), filled as gaps come
     ad: np.ndarray
     bd: np.ndarray
     c: np.ndarray
@@ -290,7 +289,7 @@ def solve_design(model, tuning: ObserverTuning, noise_std_m, sample_time_s: floa
     qv = np.r_[np.arange(n)[idx["q"]], np.arange(n)[idx["v"]]]
     # for the samples after a gap (`coast`): the prediction's covariance P, Q_d and R
     noise_model = (p * s[:, None] * s[None, :], q_d, r)
-    return _Design(model, gain, noise_model, {0: gain}, ad, bd, chain.c, idx, bd_known,
+    return _Design(model, gain, noise_model, ad, bd, chain.c, idx, bd_known,
                    ad_h[qv], bd_h[qv], n)
 
 
@@ -403,7 +402,8 @@ class KalmanObserver:
         tuning were solved before or `prepare`d.
         """
         found = self._solved(model, self.tuning)
-        self.gain, self._noise, self._gap_gains = found.gain, found.noise, found.gap_gains
+        self.gain, self._noise = found.gain, found.noise
+        self._gap_gains = {0: found.gain}     # this observer's own (`gap_gain` fills it)
         self.ad, self.bd, self.c = found.ad, found.bd, found.c
         idx = self.index = found.index
         self._q, self._v, self._d = idx["q"], idx["v"], idx["d"]
