@@ -182,10 +182,10 @@ class ControllerSide:
         self.settings = (settings or ControllerSettings(t_sigma_s=default_t_sigma_s(model))
                          ).validated(model)
         self.controller = Controller(model, self.settings, sample_time_s=sample_time_s)
-        self.design_solver = None
-        self._prepare(self.settings, model)       # here, whatever solver comes later
+        self._prepare(self.settings, model, None)   # here, whatever the solver
         #: a `DesignSolver` (realtime: new settings' designs solved in its process), or None
         self.design_solver = design_solver
+        self._pending_for: TableModel | None = None   # the model pending settings were asked for
         self.supervisor = Supervisor(model, supervisor_settings, trips=trips)
         self.harmonic = HarmonicFeedforward(model, self.settings, harmonic_settings,
                                             deferred=harmonic_deferred)
@@ -251,29 +251,26 @@ class ControllerSide:
         return (settings if np.array_equal(t, settings.t_sigma) else
                 settings.replace(t_sigma_s=tuple(t.tolist())).validated(model))
 
-    def _prepare(self, settings: ControllerSettings, model: TableModel) -> None:
+    def _prepare(self, settings: ControllerSettings, model: TableModel, solver) -> None:
         """The observer designs of `settings` and of their landing settings solved now, where
         the caller is (construction, a parameter or service callback), not in the sample that
         switches to them (7-11 ms each on the 2-core machines: 14-22 periods); with a
-        `design_solver`, asked of it (the settings are taken once they are there)."""
+        `solver` (a `DesignSolver`), asked of it (the settings are taken once they are there)."""
         for wanted in (settings, self._landing_for(settings, model)):
-            self.controller.prepare(wanted, model, self.design_solver)
+            self.controller.prepare(wanted, model, solver)
 
-    def _designs_ready(self, settings: ControllerSettings) -> bool:
+    def _designs_ready(self) -> bool:
         """Without a design solver, with one that ended or failed: True (the switch solves what
-        is missing). Else whether the designs of `settings` and of their landing settings for
-        the present model have come from it; those not asked for yet (a workpiece taken since)
-        are asked for."""
+        is missing). Else whether it has answered every request (those of a workpiece taken
+        since the settings came are asked for first)."""
         solver = self.design_solver
         if solver is None or not solver.alive or solver.errors:
             return True
+        if self._pending_for is not self.model:
+            self._pending_for = self.model
+            self._prepare(self._pending_settings, self.model, solver)
         solver.poll()
-        controller = self.controller
-        if (controller.prepared(settings, self.model)
-                and controller.prepared(self._landing_for(settings, self.model), self.model)):
-            return True
-        self._prepare(settings, self.model)
-        return False
+        return not solver.waiting
 
     @property
     def state(self) -> MachineState:
@@ -332,7 +329,8 @@ class ControllerSide:
         logged as given then)."""
         model = self._pending_model or self.model
         self._pending_settings = settings.validated(model)
-        self._prepare(self._pending_settings, model)
+        self._prepare(self._pending_settings, model, self.design_solver)
+        self._pending_for = model
         if self.design_solver is None:
             self._log("settings", self._pending_settings)
 
@@ -709,7 +707,7 @@ class ControllerSide:
             self.controller.set_model(model)
             self.supervisor.set_model(model)
             self._coil_limits(model)
-        if self._pending_settings is not None and self._designs_ready(self._pending_settings):
+        if self._pending_settings is not None and self._designs_ready():
             # the controller takes them in `step`, as these or as their `landing_settings`,
             # after the supervisor's update
             self.settings, self._pending_settings = self._pending_settings, None

@@ -462,20 +462,14 @@ class Controller:
     def prepare(self, settings: ControllerSettings, model=None, solver=None) -> None:
         """Solve the observer's design for `settings` (and `model`, default the present one)
         ahead, so that switching to them in the per-sample path (`apply`, `set_model`) does
-        not solve it there; with a `DesignSolver`, have it solved there (`prepared` says when
-        it is). Nothing else changes."""
+        not solve it there; with a `DesignSolver`, have it solved there (`DesignSolver.waiting`
+        says until when). Nothing else changes."""
         if isinstance(self._estimator, KalmanObserver) and settings.estimator == "observer":
             model, tuning = model or self.model, self._tuning_for(settings)
             if solver is None:
                 self._estimator.prepare(model, tuning)
             else:
                 solver.request(self._estimator, model, tuning)
-
-    def prepared(self, settings: ControllerSettings, model=None) -> bool:
-        """Whether switching to `settings` (and `model`) would solve no observer design."""
-        if not (isinstance(self._estimator, KalmanObserver) and settings.estimator == "observer"):
-            return True
-        return self._estimator.prepared(model or self.model, self._tuning_for(settings))
 
     def set_model(self, model) -> None:
         """Use a new nominal model (e.g. a workpiece loaded: mass matrix, gravity), bumpless.

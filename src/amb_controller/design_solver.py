@@ -85,6 +85,11 @@ class DesignSolver:
             self._waiting.clear()
 
     @property
+    def waiting(self) -> bool:
+        """Whether a requested design has not come back yet (`poll` takes those that did)."""
+        return bool(self._waiting)
+
+    @property
     def pid(self) -> int | None:
         """The solver process's pid."""
         return self._process.pid
