@@ -95,6 +95,45 @@ def test_set_model_updates_the_decoupling_mass_matrix(model):
     np.testing.assert_allclose(c._law.mass_matrix, loaded.mass_matrix)
 
 
+@pytest.mark.parametrize("mode", ["cascade", "decoupled"])
+def test_the_mass_ramp_rewrites_the_kernels_gains_without_binding_it_again(model, monkeypatch,
+                                                                           mode):
+    """Each step of the mass ramp after `set_model` writes the law's gains into the C kernel's
+    bound arrays (`_KernelUpdate.retarget`) instead of binding the kernel anew (0.5-0.8 ms a
+    step on the 2-core machines, a period and more, seven times): the commands are those of
+    a binding anew, to the bit."""
+    from amb_controller import core
+
+    loaded = model.with_payload(800.0, cog_m=(0.1, 0.0, 0.05))
+    rng = np.random.default_rng(3)
+    q_meas = rng.normal(0.0, 2e-6, (20 + MODEL_RAMP_STEPS * MODEL_RAMP_SPACING + 10, 5))
+    bindings = []
+    init = core._KernelUpdate.__init__
+    monkeypatch.setattr(core._KernelUpdate, "__init__",
+                        lambda self, *args: bindings.append(1) or init(self, *args))
+
+    def commands():
+        c = Controller(model, ControllerSettings(mode=mode))
+        c.reset(f_hold_q=holding_force_q(model))
+        out = []
+        for k, q in enumerate(q_meas):
+            if k == 20:
+                c.set_model(loaded)
+                del bindings[:]
+            out.append(c.update(q, np.zeros(5), f_ref=holding_force_q(loaded)).copy())
+        assert c.kernel == "c"
+        np.testing.assert_allclose(c._law.mass_matrix, loaded.mass_matrix if mode ==
+                                   "decoupled" else loaded.mass_matrix_diagonal)
+        return np.array(out), len(bindings)
+
+    in_place, bound_in_place = commands()
+    monkeypatch.setattr(core._KernelUpdate, "retarget", lambda self, *args: False)
+    anew, bound_anew = commands()
+    assert bound_in_place == 1           # the new model's own, at the sample that takes it
+    assert bound_anew == MODEL_RAMP_STEPS
+    np.testing.assert_array_equal(in_place, anew)
+
+
 @pytest.mark.parametrize("after", MODES)
 def test_switch_to_a_quieter_observer_settled_is_exact(model, after):
     """From MARGIN_T_SIGMA_S (fast disturbance state below 5 ms) to 9 ms (the fixed one): the
@@ -164,13 +203,29 @@ def test_switch_into_the_sliding_mode_at_the_margin_tuning_is_bumpless(seed):
     assert excursion.max() < 2.0 * floor.max(), (excursion, floor)
 
 
-def test_a_switch_to_settings_given_ahead_solves_no_design_in_the_sample(model, monkeypatch):
-    """The observer designs of settings given to the controller side (a parameter or service
-    callback) and of their landing settings (the paper's 5 ms off the operating point) are
-    solved where they are given, and at construction for the first ones: the sample that
-    switches to them, in the per-sample path, only folds them (the Riccati equation took 7-11
-    ms a switch there, 14-22 periods of a realtime loop). The prepared design is the one
-    solved afresh, to the bit."""
+WORKPIECE = (600.0, (0.01, 0.0, 0.2), (120.0, 120.0, 0.0))   # kg, cog (m), J (kg m^2)
+
+
+def _give(side, what: str, model):
+    """New settings, a workpiece or both to `side`; returns (settings, model) expected."""
+    settings, new_model = side.settings, side.model
+    if what in ("settings", "both"):
+        settings = side.settings.replace(t_sigma_s=0.004)
+        side.apply(settings)
+    if what in ("workpiece", "both"):
+        new_model = model.with_payload(*WORKPIECE)
+        side.set_model(new_model)
+    return settings, new_model
+
+
+@pytest.mark.parametrize("what", ["settings", "workpiece", "both"])
+def test_a_switch_given_ahead_solves_no_design_in_the_sample(model, monkeypatch, what):
+    """The observer designs of settings or a workpiece given to the controller side (a
+    parameter or service callback) and of their landing settings (the paper's 5 ms off the
+    operating point) are solved where they are given, and at construction for the first
+    ones: the sample that switches to them, in the per-sample path, only folds them (the
+    Riccati equation took 7-11 ms a switch there, 14-22 periods of a realtime loop). The
+    prepared design is the one solved afresh, to the bit."""
     from amb_controller import observer
     from amb_controller.composition import ControllerSide
 
@@ -178,25 +233,28 @@ def test_a_switch_to_settings_given_ahead_solves_no_design_in_the_sample(model, 
                           initial_state="levitating")
     for k in range(20):
         side.step(k, np.zeros(5), np.zeros(5))
-    side.apply(side.settings.replace(t_sigma_s=0.004))
+    settings, new_model = _give(side, what, model)
     solved = []
     solve = observer.KalmanObserver._solve
     monkeypatch.setattr(observer.KalmanObserver, "_solve",
                         lambda self, *args: solved.append(args) or solve(self, *args))
     side.step(20, np.zeros(5), np.zeros(5))
-    assert np.allclose(side.controller.settings.t_sigma, 0.004)
+    assert side.model is new_model and side.controller.settings is settings
     side.controller.apply(side.landing_settings)       # and the landing settings of these
     side.controller.apply(side.settings)
     assert solved == [], f"{len(solved)} designs solved in the per-sample path"
     running = side.controller._estimator
-    np.testing.assert_array_equal(solve(running, model, running.tuning).gain, running.gain)
+    np.testing.assert_array_equal(solve(running, new_model, running.tuning).gain, running.gain)
 
 
-def test_realtime_settings_wait_for_their_designs_from_the_solver_process(model, monkeypatch):
-    """With a `DesignSolver` (a realtime controller): new settings' observer designs are solved
-    in its process, none in this one; the settings are taken at the first sample after the
-    designs came, logged at that sample for the replay, and the design is the one solved here,
-    to the bit. The solver's process ends with `close`."""
+@pytest.mark.parametrize("what", ["settings", "workpiece", "both"])
+def test_realtime_switches_wait_for_their_designs_from_the_solver_process(model, monkeypatch,
+                                                                          what):
+    """With a `DesignSolver` (a realtime controller): the observer designs of new settings, of
+    a workpiece announced, or of both, are solved in its process, none in this one; they are
+    taken together at the first sample after the designs came, logged at that sample for the
+    replay, and the design is the one solved here, to the bit. The solver's process ends with
+    `close`."""
     from amb_controller import observer
     from amb_controller.composition import ControllerSide
     from amb_controller.design_solver import DesignSolver
@@ -212,21 +270,25 @@ def test_realtime_settings_wait_for_their_designs_from_the_solver_process(model,
         seq = 0
         for seq in range(5):
             side.step(seq, np.zeros(5), np.zeros(5))
-        side.apply(side.settings.replace(t_sigma_s=0.0042))
+        settings, new_model = _give(side, what, model)
         taken = None
         deadline = time.monotonic() + 60.0     # the process's imports: about a second
         while taken is None and time.monotonic() < deadline:
             seq += 1
             side.step(seq, np.zeros(5), np.zeros(5))
-            if np.allclose(side.controller.settings.t_sigma, 0.0042):
+            if side.model is new_model and side.controller.settings is settings:
                 taken = seq
+            else:   # nothing of it before all of it
+                assert side.model is model
+                assert what == "workpiece" or side.settings is not settings
             time.sleep(0.001)
-        assert taken is not None, "the settings were not taken within 60 s"
+        assert taken is not None, "not taken within 60 s"
         assert solved_here == [], "a design was solved in this process"
-        assert [(s, kind) for s, kind, _ in side.input_log] == [(taken, "settings")]
+        kinds = {"settings": ["settings"], "workpiece": ["model"], "both": ["model", "settings"]}
+        assert [(s, kind) for s, kind, _ in side.input_log] == [(taken, k) for k in kinds[what]]
         running = side.controller._estimator
         np.testing.assert_array_equal(
-            solve(*running.design_arguments(model, running.tuning)).gain, running.gain)
+            solve(*running.design_arguments(new_model, running.tuning)).gain, running.gain)
     finally:
         solver.close()
     assert not solver.alive

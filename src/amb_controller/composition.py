@@ -152,9 +152,10 @@ class ControllerSide:
     max_excitation_fraction : float
         Largest excitation per DOF as a share of the table's force limit (0, 0.5].
     design_solver : DesignSolver, optional
-        Realtime: new settings' observer designs are solved in its process, and the settings
-        taken at the first sample after they came (`amb_controller.design_solver`); None
-        (lockstep, offline): solved where they are given, taken at the next sample.
+        Realtime: the observer designs of new settings and of a new workpiece (announced or
+        estimated) are solved in its process, and the settings or model taken at the first
+        sample after they came (`amb_controller.design_solver`); None (lockstep, offline):
+        solved where they are given, taken at the next sample.
     """
 
     def __init__(self, model: TableModel, settings: ControllerSettings | None = None,
@@ -183,9 +184,9 @@ class ControllerSide:
                          ).validated(model)
         self.controller = Controller(model, self.settings, sample_time_s=sample_time_s)
         self._prepare(self.settings, model, None)   # here, whatever the solver
-        #: a `DesignSolver` (realtime: new settings' designs solved in its process), or None
+        #: a `DesignSolver` (realtime: new settings' and models' designs solved in its
+        #: process), or None
         self.design_solver = design_solver
-        self._pending_for: TableModel | None = None   # the model pending settings were asked for
         self.supervisor = Supervisor(model, supervisor_settings, trips=trips)
         self.harmonic = HarmonicFeedforward(model, self.settings, harmonic_settings,
                                             deferred=harmonic_deferred)
@@ -207,6 +208,7 @@ class ControllerSide:
         self._saturated = np.zeros(5, bool)
         self._pending_settings: ControllerSettings | None = None
         self._pending_model: TableModel | None = None
+        self._announced: TableModel | None = None   # the last model given by `set_model`
         self._landing_cache: tuple | None = None
         self.failed_pairs: tuple[int, ...] = ()   # coil pairs the actuators left out
         self._coil_limits(model)
@@ -252,23 +254,30 @@ class ControllerSide:
                 settings.replace(t_sigma_s=tuple(t.tolist())).validated(model))
 
     def _prepare(self, settings: ControllerSettings, model: TableModel, solver) -> None:
-        """The observer designs of `settings` and of their landing settings solved now, where
-        the caller is (construction, a parameter or service callback), not in the sample that
-        switches to them (7-11 ms each on the 2-core machines: 14-22 periods); with a
-        `solver` (a `DesignSolver`), asked of it (the settings are taken once they are there)."""
+        """The observer designs of `settings` and of their landing settings on `model` solved
+        now, where the caller is (construction, a parameter or service callback), not in the
+        sample that switches to them (7-11 ms each on the 2-core machines: 14-22 periods);
+        with a `solver` (a `DesignSolver`), asked of it (what waits for them is taken once
+        they are there, `_designs_ready`)."""
         for wanted in (settings, self._landing_for(settings, model)):
             self.controller.prepare(wanted, model, solver)
 
+    def _prepare_pending(self) -> None:
+        """The designs of what the next samples will use (`pending_settings` on
+        `pending_model`, and the running settings on a pending model, which the controller
+        meets first): asked for at each settings or model given, so that whatever of the two
+        is pending finds its designs there."""
+        model, solver = self.pending_model, self.design_solver
+        self._prepare(self.pending_settings, model, solver)
+        if self._pending_settings is not None and model is not self.model:
+            self._prepare(self.settings, model, solver)
+
     def _designs_ready(self) -> bool:
         """Without a design solver, with one that ended or failed: True (the switch solves what
-        is missing). Else whether it has answered every request (those of a workpiece taken
-        since the settings came are asked for first)."""
+        is missing). Else whether it has answered every request."""
         solver = self.design_solver
         if solver is None or not solver.alive or solver.errors:
             return True
-        if self._pending_for is not self.model:
-            self._pending_for = self.model
-            self._prepare(self._pending_settings, self.model, solver)
         solver.poll()
         return not solver.waiting
 
@@ -327,18 +336,19 @@ class ControllerSide:
         """New controller settings (validated here), taken bumplessly at the next sample
         (with a `design_solver`: at the first sample after their designs came from it, and
         logged as given then)."""
-        model = self._pending_model or self.model
-        self._pending_settings = settings.validated(model)
-        self._prepare(self._pending_settings, model, self.design_solver)
-        self._pending_for = model
+        self._pending_settings = settings.validated(self.pending_model)
+        self._prepare_pending()
         if self.design_solver is None:
             self._log("settings", self._pending_settings)
 
     def set_model(self, model: TableModel) -> None:
-        """The workpiece the controller knows changed (taken at the next sample)."""
+        """The workpiece the controller knows changed, taken bumplessly at the next sample
+        (with a `design_solver`: at the first sample after its designs came, logged then)."""
         self.pending_settings.validated(model)
-        self._pending_model = model
-        self._log("model", model)
+        self._pending_model = self._announced = model
+        self._prepare_pending()
+        if self.design_solver is None:
+            self._log("model", model)
 
     def set_spindle(self, speed_rpm: float, teeth: int) -> None:
         """The CNC's spindle speed (rpm) and cutting edges per revolution; raises
@@ -644,6 +654,7 @@ class ControllerSide:
         except ValueError as err:
             return f"workpiece estimate not taken: {err}"
         self._pending_model = new
+        self._prepare_pending()
         self.workpiece_updates.append((seq, estimate))
         return (f"workpiece estimated: {estimate.mass_kg:.1f} kg at cog "
                 f"({estimate.cog_m[0]:.4f}, {estimate.cog_m[1]:.4f}) m; taken as the "
@@ -697,25 +708,29 @@ class ControllerSide:
         return (over @ self._sat_pattern) > 0
 
     def _take_pending(self) -> None:
-        """Swap in what was accepted since the last sample."""
-        model_changed = self._pending_model is not None
-        if model_changed:
-            model, self._pending_model = self._pending_model, None
+        """Swap in what was accepted since the last sample (with a design solver: once the
+        designs of both came, `_designs_ready`, each logged at the sample that takes it)."""
+        model, settings = self._pending_model, self._pending_settings
+        if (model is None and settings is None) or not self._designs_ready():
+            return
+        self._pending_model = self._pending_settings = None
+        logged = self.design_solver is not None       # the sample that takes them, for a replay
+        if model is not None:
             if self.estimator is not None:
                 self.estimator.restart()
             self.model = model
             self.controller.set_model(model)
             self.supervisor.set_model(model)
             self._coil_limits(model)
-        if self._pending_settings is not None and self._designs_ready():
+            if logged and model is self._announced:   # an estimate: the replay finds it
+                self.input_log.append((self.sequence.last, "model", model))
+        if settings is not None:
             # the controller takes them in `step`, as these or as their `landing_settings`,
             # after the supervisor's update
-            self.settings, self._pending_settings = self._pending_settings, None
-            if self.design_solver is not None:   # the sample that takes them, for a replay
-                self.input_log.append((self.sequence.last, "settings", self.settings))
-            self.harmonic.set_loop(self.model, self.settings)
-        elif model_changed:
-            self.harmonic.set_loop(self.model, self.settings)
+            self.settings = settings
+            if logged:
+                self.input_log.append((self.sequence.last, "settings", settings))
+        self.harmonic.set_loop(self.model, self.settings)
 
 
 def _fmt(values) -> str:

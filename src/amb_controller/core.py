@@ -100,6 +100,35 @@ class _KernelUpdate:
         self.means = np.zeros(7 * N_DOF)
         self.out, self.e, self.s = np.zeros(N_DOF), np.zeros(N_DOF), np.zeros(N_DOF)
         self.saturated = np.zeros(N_DOF, bool)
+        code, self.constants, self.vgt, self.lrt, self.lvt, lag = self._law_arrays(controller,
+                                                                                   law)
+        dkbt = amb_kernel.column_major(law.stiffness.bias_stiffness_q)
+        tsig = np.ascontiguousarray(np.broadcast_to(np.asarray(law.t_sigma_s, dtype=float),
+                                                    (N_DOF,)))
+        #: w_prev (5) and whether it is held (the law's `_w_prev` while the kernel runs)
+        self.w_prev = np.zeros(N_DOF + 1)
+        self.law, self._code = law, code
+        h1, h2, x, n = observer._h1, observer._h2, observer._buffer, observer.n
+        n_u = len(observer._cmd_views)
+        f_s = observer._extra if observer._output_force is not None else h2[n + 2 * N_DOF:]
+        #: (q_hat, v_hat) of the last call: views of the observer's output
+        self.q_hat, self.v_hat = h2[n:n + N_DOF], h2[n + N_DOF:n + 2 * N_DOF]
+        self.call = observer._kernel.bind(
+            "amb_controller_update", obs=step, y=x[n + N_DOF * n_u:], cmd=x[n:],
+            inputs=self.inputs, c=self.constants, vgt=self.vgt, dkbt=dkbt, q_hat=self.q_hat,
+            v_hat=self.v_hat, f_s=f_s, d_hat=h1[observer._n_g:], qf=self.qf, z=self.z,
+            z_used=self.z_used, means=self.means, out=self.out, e=self.e, s=self.s,
+            saturated=self.saturated, t_s=controller.sample_time_s, lrt=self.lrt,
+            lvt=self.lvt, tsig=tsig, wp=self.w_prev, lag=int(lag),
+            mean_keep=controller._average_keep, mean_new=controller._average_alpha, n_u=n_u,
+            law=code, ff=int(controller._disturbance_feedforward),
+            bias=int(controller._bias_correction))
+
+    @staticmethod
+    def _law_arrays(controller: Controller, law) -> tuple:
+        """What the kernel takes of `law`: (its code, the constants (12, 5) [prefilter alpha,
+        force limit, the law's gains], Mc / T_sigma, the lag matching's two gains, both
+        column-major, whether lag matched)."""
         zeros = np.zeros(N_DOF)
         if isinstance(law, SlidingModeLaw):
             code = 3 if law.law == "sign" else 2
@@ -111,36 +140,27 @@ class _KernelUpdate:
             gains = (law.p_q, law.i_q, law.velocity_limit, np.diag(law.velocity_gain),
                      zeros, zeros, zeros, zeros, zeros, zeros)
             velocity_gain = law.velocity_gain
-        self.constants = np.ascontiguousarray(np.concatenate(
+        constants = np.ascontiguousarray(np.concatenate(
             [np.broadcast_to(np.asarray(v, dtype=float), (N_DOF,))
              for v in (controller._prefilter_alpha, controller._force_limit, *gains)]))
-        vgt = amb_kernel.column_major(velocity_gain)
-        dkbt = amb_kernel.column_major(law.stiffness.bias_stiffness_q)
         # the decoupled law's lag matching (laws.CascadeLaw): its gains, T_sigma and w_prev
         lag = bool(getattr(law, "lag_matched", False))
         zero_matrix = np.zeros((N_DOF, N_DOF))
-        lrt = amb_kernel.column_major(law.lag_rate_gain if lag else zero_matrix)
-        lvt = amb_kernel.column_major(law.lag_velocity_gain if lag else zero_matrix)
-        tsig = np.ascontiguousarray(np.broadcast_to(np.asarray(law.t_sigma_s, dtype=float),
-                                                    (N_DOF,)))
-        #: w_prev (5) and whether it is held (the law's `_w_prev` while the kernel runs)
-        self.w_prev = np.zeros(N_DOF + 1)
+        return (code, constants, amb_kernel.column_major(velocity_gain),
+                amb_kernel.column_major(law.lag_rate_gain if lag else zero_matrix),
+                amb_kernel.column_major(law.lag_velocity_gain if lag else zero_matrix), lag)
+
+    def retarget(self, controller: Controller, law) -> bool:
+        """Bind `law`, a cascade of the bound one's kind with another mass matrix (the ramp of
+        `Controller.set_model`), by writing its gains into the bound arrays (a binding anew
+        costs 0.5-0.8 ms here, a period and more); False where its kind differs."""
+        code, constants, vgt, lrt, lvt, lag = self._law_arrays(controller, law)
+        if code != self._code or lag != bool(getattr(self.law, "lag_matched", False)) or \
+                not np.array_equal(law.t_sigma_s, self.law.t_sigma_s):
+            return False
+        self.constants[:], self.vgt[:], self.lrt[:], self.lvt[:] = constants, vgt, lrt, lvt
         self.law = law
-        h1, h2, x, n = observer._h1, observer._h2, observer._buffer, observer.n
-        n_u = len(observer._cmd_views)
-        f_s = observer._extra if observer._output_force is not None else h2[n + 2 * N_DOF:]
-        #: (q_hat, v_hat) of the last call: views of the observer's output
-        self.q_hat, self.v_hat = h2[n:n + N_DOF], h2[n + N_DOF:n + 2 * N_DOF]
-        self.call = observer._kernel.bind(
-            "amb_controller_update", obs=step, y=x[n + N_DOF * n_u:], cmd=x[n:],
-            inputs=self.inputs, c=self.constants, vgt=vgt, dkbt=dkbt, q_hat=self.q_hat,
-            v_hat=self.v_hat, f_s=f_s, d_hat=h1[observer._n_g:], qf=self.qf, z=self.z,
-            z_used=self.z_used, means=self.means, out=self.out, e=self.e, s=self.s,
-            saturated=self.saturated, t_s=controller.sample_time_s, lrt=lrt, lvt=lvt,
-            tsig=tsig, wp=self.w_prev, lag=int(lag),
-            mean_keep=controller._average_keep, mean_new=controller._average_alpha, n_u=n_u,
-            law=code, ff=int(controller._disturbance_feedforward),
-            bias=int(controller._bias_correction))
+        return True
 
 
 class Controller:
@@ -191,11 +211,13 @@ class Controller:
         self._leave_kernel()           # bound again at the next update, to this law
         t = settings.t_sigma
         stiffness = MagnetStiffness(model, settings.stiffness_compensation)
-        # f_s(q) - K_s q: None for the linear kind, else folded into the observer's matrices
-        self._estimator.set_known_force(stiffness.known_force())
         # the law's f_s(q_hat) from the observer's output: from the gaps at q_hat (the clip,
         # the power and one product in the observer's step) or K_s q_hat itself
         self._f_s_from_observer = isinstance(self._estimator, KalmanObserver)
+        # f_s(q) - K_s q: None for the linear kind, else folded into the observer's matrices
+        # (with the output map below, in one folding)
+        self._estimator.set_known_force(stiffness.known_force(),
+                                        build=not self._f_s_from_observer)
         if self._f_s_from_observer:
             rest = np.zeros((N_DOF, N_DOF))
             if stiffness.gap_force is not None:
@@ -509,8 +531,9 @@ class Controller:
             tuning = self._tuning_for(settings)
             quieter = self._quieter(tuning)
             self._estimator.tuning = tuning
-            self._estimator.design(model)
-            if quieter and self._history is not None:
+            replay = quieter and self._history is not None
+            self._estimator.design(model, build=replay)   # else folded in `_configure`
+            if replay:
                 self._estimator.replay(self._history)
         self.model = model
         self.settings = settings
@@ -527,14 +550,17 @@ class Controller:
 
     def _retarget_law(self, mass_matrix) -> None:
         """The cascade with another mass matrix, its integrator set so that its output at the
-        running means is the outgoing one's (bumpless, as `_switch`)."""
-        self._leave_kernel()
+        running means is the outgoing one's (bumpless, as `_switch`); the kernel's binding
+        kept, its gains rewritten (`_KernelUpdate.retarget`)."""
+        self._leave_kernel(keep_binding=True)
         old = self._law
         e, q_hat, v_hat, v_ref, f_ref = np.array(self._means, float).reshape(7, N_DOF)[:5]
         out = old.output(e, np.array(self._z), q_hat, v_hat, v_ref, f_ref)[0]
         self._law = CascadeLaw(mass_matrix, old.stiffness, old.t_sigma_s, old.velocity_limit,
                                force_lag_q=old.force_lag_q, sample_time_s=old.sample_time_s)
         self._z = self._law.integrator_for(out, e, q_hat, v_hat, v_ref, f_ref).tolist()
+        if self._kernel is not None and not self._kernel.retarget(self, self._law):
+            self._kernel = None
 
     def _ramp_mass(self) -> None:
         self._ramp_countdown -= 1

@@ -158,6 +158,7 @@ class ControllerNode(params.RefusalsLogged, Node):
         kwargs.setdefault("namespace", DEFAULT_NAMESPACE)
         super().__init__("controller", **kwargs)
         self._table = params.declare_table(self)
+        self._candidate_cache: tuple | None = None   # (workpiece values, model): `_candidate_model`
         # the descriptor shows the real lower bounds of T_sigma on this table (per DOF; the
         # range is the smallest, ControllerSettings.validated checks each DOF's own), and the
         # default for its command delay (`default_t_sigma_s`)
@@ -516,16 +517,23 @@ class ControllerNode(params.RefusalsLogged, Node):
         return ControllerSettings.from_parameters(values).validated(self._side.model)
 
     def _candidate_model(self, parameters: list[Parameter]) -> TableModel:
+        """The model with the workpiece of the parameters (validated); the one validated last
+        again for the same values (a model takes about 1 ms to build, in the loop's turn)."""
         values = self._current(_WORKPIECE_NAMES, parameters)
         for name in ("workpiece.cog_m", "workpiece.inertia_kgm2"):
             if len(values[name]) != 3:
                 raise ValueError(f"{name}: expected 3 values, got {values[name]!r}")
+        key = tuple(float(v) for name in _WORKPIECE_NAMES for v in np.ravel(values[name]))
+        if self._candidate_cache is not None and self._candidate_cache[0] == key:
+            return self._candidate_cache[1]
         limit = self._table.payload_cog_limit_m
         if np.any(np.abs(values["workpiece.cog_m"]) > limit):  # checked with or without mass
             raise ValueError(f"workpiece.cog_m: expected |x|, |y|, |z| within "
                              f"table.payload.cog_limit_m = {limit.tolist()} m, got "
                              f"{list(values['workpiece.cog_m'])}")
-        return self._with_workpiece(values)
+        model = self._with_workpiece(values)
+        self._candidate_cache = (key, model)
+        return model
 
     def _candidate_harmonic(self, parameters: list[Parameter]) -> HarmonicSettings:
         """The harmonic feed-forward's settings with ``parameters`` applied (validated)."""
@@ -568,8 +576,8 @@ class ControllerNode(params.RefusalsLogged, Node):
             self._side.apply_harmonic(self._candidate_harmonic(parameters))
         values = params.values_of(parameters)  # plain JSON values, not array('d', ...)
         text = ", ".join(f"{name}={value}" for name, value in values.items())
-        self.get_logger().info(f"parameters accepted: {text}")
-        self._recorder.event("parameters set", parameters=values)
+        self._deferred.call(lambda: self.get_logger().info(f"parameters accepted: {text}"))
+        self._deferred.call(lambda: self._recorder.event("parameters set", parameters=values))
 
     def _parameter_refused(self, parameter_list, reason: str) -> None:
         super()._parameter_refused(parameter_list, reason)

@@ -394,12 +394,14 @@ class KalmanObserver:
         self.reset()
 
     # -- design (once per model change) ---------------------------------------------------------
-    def design(self, model) -> None:
+    def design(self, model, build: bool = True) -> None:
         """(Re)compute the discrete model, the Kalman gain and the prediction matrices.
 
         The state estimate and the command history are kept, so a redesign is bumpless.  The
         solved part (the Riccati equation, 3-10 ms) comes from `_DESIGNS` where this model and
-        tuning were solved before or `prepare`d.
+        tuning were solved before or `prepare`d. Without `build`, the per-sample matrices wait
+        for the caller's next `set_known_force` or `set_output_map` (one folding a switch,
+        about 0.3 ms each).
         """
         found = self._solved(model, self.tuning)
         self.gain, self._noise = found.gain, found.noise
@@ -410,7 +412,8 @@ class KalmanObserver:
         self._y = idx.get("y", idx["q"])
         self._bd_known, self._out_x, self._out_u = found.bd_known, found.out_x, found.out_u
         self.n = found.n
-        self._build_per_sample()
+        if build:
+            self._build_per_sample()
 
     def prepare(self, model, tuning: ObserverTuning) -> None:
         """Solve the design of (model, tuning) ahead, for a later `design` (this observer's
@@ -622,12 +625,14 @@ class KalmanObserver:
         self._output_force = None if matrix is None else force
         self._build_per_sample()
 
-    def set_known_force(self, known_force) -> None:
+    def set_known_force(self, known_force, build: bool = True) -> None:
         """Force outside the linear model that the body feels and the controller knows, as a
         function of q (5,) -> (5,) (the permanent magnets' force beyond K_s q), or None. A
-        `GapForce` is folded into the per-sample matrices; any other function is called."""
+        `GapForce` is folded into the per-sample matrices (without `build`: at the caller's
+        next `set_output_map`); any other function is called."""
         self._known_force = known_force
-        self._build_per_sample()
+        if build:
+            self._build_per_sample()
 
     def coast(self, samples: int = 1) -> None:
         """`samples` samples that did not come (a gap in the sequence: the host skipped to a
@@ -761,7 +766,7 @@ class DirectEstimator:
     def design(self, model) -> None:
         """Nothing to design; kept for the common interface."""
 
-    def set_known_force(self, known_force) -> None:
+    def set_known_force(self, known_force, build: bool = True) -> None:
         """Not used by a direct estimate."""
 
     def reset(self, q=None, f_hold_q=None, disturbance_q=None) -> None:
