@@ -95,6 +95,61 @@ def test_set_model_updates_the_decoupling_mass_matrix(model):
     np.testing.assert_allclose(c._law.mass_matrix, loaded.mass_matrix)
 
 
+class _UnsolvableDesign:
+    """The part of a `KalmanObserver` `DesignSolver.request` asks, for a design no process can
+    solve (no model)."""
+
+    def design_key(self, model, tuning):
+        return ("unsolvable",)
+
+    def prepared(self, model, tuning):
+        return False
+
+    def design_arguments(self, model, tuning):
+        return (None, tuning, 0.0, 5e-4, 1)
+
+
+def test_a_design_the_solver_process_cannot_solve_is_logged_once_and_counted(tmp_path):
+    """A realtime controller node (its `DesignSolver`): a design that fails in the solver's
+    process is recorded in events.jsonl once, whatever the number of /diagnostics turns, and
+    counted there (`design_errors`)."""
+    import json
+    import os
+
+    import rclpy
+
+    from amb_controller.node import ControllerNode
+    from amb_model.configs import config_path
+
+    ctx = rclpy.Context()
+    rclpy.init(context=ctx, domain_id=int(os.environ["ROS_DOMAIN_ID"]),
+               args=["--ros-args", "--params-file", str(config_path("rtp1")),
+                     "-p", f"record_dir:={tmp_path}"])
+    try:
+        node = ControllerNode(context=ctx)
+        try:
+            solver = node.side.design_solver
+            assert solver is not None, "a realtime node has a design solver"
+            solver.request(_UnsolvableDesign(), node.side.model, None)
+            deadline = time.monotonic() + 60.0     # the process's imports: about a second
+            while solver.waiting and time.monotonic() < deadline:
+                solver.poll()
+                time.sleep(0.01)
+            assert len(solver.errors) == 1 and "AttributeError" in solver.errors[0]
+            for _ in range(3):
+                extra = {kv.key: kv.value for kv in node._diagnostic_status()[2]}
+                assert extra["design_errors"] == "1"
+            node._deferred.run_all()
+            events = [json.loads(line) for line in (tmp_path / "events.jsonl").read_text()
+                      .splitlines()]
+            failed = [e for e in events if e["event"] == "observer design failed"]
+            assert [e["error"] for e in failed] == solver.errors
+        finally:
+            node.destroy_node()
+    finally:
+        rclpy.shutdown(context=ctx)
+
+
 @pytest.mark.parametrize("mode", ["cascade", "decoupled"])
 def test_the_mass_ramp_rewrites_the_kernels_gains_without_binding_it_again(model, monkeypatch,
                                                                            mode):
@@ -102,19 +157,25 @@ def test_the_mass_ramp_rewrites_the_kernels_gains_without_binding_it_again(model
     bound arrays (`_KernelUpdate.retarget`) instead of binding the kernel anew (0.5-0.8 ms a
     step on the 2-core machines, a period and more, seven times): the commands are those of
     a binding anew, to the bit."""
-    from amb_controller import core
-
     loaded = model.with_payload(800.0, cog_m=(0.1, 0.0, 0.05))
     rng = np.random.default_rng(3)
     q_meas = rng.normal(0.0, 2e-6, (20 + MODEL_RAMP_STEPS * MODEL_RAMP_SPACING + 10, 5))
+
+    def controller():
+        c = Controller(model, ControllerSettings(mode=mode))
+        c.reset(f_hold_q=holding_force_q(model))
+        return c
+
+    probe = controller()
+    probe.update(np.zeros(5), np.zeros(5), f_ref=holding_force_q(model))
+    binding = type(probe._kernel)                   # the class of a kernel binding
     bindings = []
-    init = core._KernelUpdate.__init__
-    monkeypatch.setattr(core._KernelUpdate, "__init__",
+    init = binding.__init__
+    monkeypatch.setattr(binding, "__init__",
                         lambda self, *args: bindings.append(1) or init(self, *args))
 
     def commands():
-        c = Controller(model, ControllerSettings(mode=mode))
-        c.reset(f_hold_q=holding_force_q(model))
+        c = controller()
         out = []
         for k, q in enumerate(q_meas):
             if k == 20:
@@ -127,7 +188,7 @@ def test_the_mass_ramp_rewrites_the_kernels_gains_without_binding_it_again(model
         return np.array(out), len(bindings)
 
     in_place, bound_in_place = commands()
-    monkeypatch.setattr(core._KernelUpdate, "retarget", lambda self, *args: False)
+    monkeypatch.setattr(binding, "retarget", lambda self, *args: False)
     anew, bound_anew = commands()
     assert bound_in_place == 1           # the new model's own, at the sample that takes it
     assert bound_anew == MODEL_RAMP_STEPS

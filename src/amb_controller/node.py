@@ -205,6 +205,7 @@ class ControllerNode(params.RefusalsLogged, Node):
         self._stats = LoopStatistics()
         # realtime: a state change's log lines and event records after the sample, not in it
         self._deferred = DeferredWork(self, realtime=realtime)
+        self._design_errors_logged = 0
         self._last_command = None
         self._command_payload = np.zeros(COMMAND.size)
         self._record_row = np.zeros(len(_RECORD_COLUMNS))
@@ -601,6 +602,20 @@ class ControllerNode(params.RefusalsLogged, Node):
         self._publish_machine_state()
         return response
 
+    def _report_design_errors(self) -> str:
+        """Designs the solver process could not solve, logged once each (from then on a switch
+        solves what it needs in its own sample, `ControllerSide._designs_ready`); their count."""
+        errors = [] if self._designs is None else self._designs.errors
+        for text in errors[self._design_errors_logged:]:
+            self._deferred.call(lambda text=text: self._log_design_error(text))
+        self._design_errors_logged = len(errors)
+        return str(len(errors))
+
+    def _log_design_error(self, text: str) -> None:
+        self.get_logger().error(f"observer design failed in the solver process: {text}; "
+                                "switches now solve their designs in the sample that takes them")
+        self._recorder.event("observer design failed", error=text)
+
     def _diagnostic_status(self):
         side = self._side
         sup, settings, monitor = side.supervisor, side.settings, side.sequence
@@ -610,7 +625,8 @@ class ControllerNode(params.RefusalsLogged, Node):
                      f"{t * 1e3:.2f}" for t in settings.t_sigma_s)),
                  KeyValue(key="position_missed", value=str(monitor.missed)),
                  KeyValue(key="position_repeated", value=str(monitor.repeated)),
-                 KeyValue(key="degraded", value="; ".join(side.degraded.values()))]
+                 KeyValue(key="degraded", value="; ".join(side.degraded.values())),
+                 KeyValue(key="design_errors", value=self._report_design_errors())]
         if sup.state is MachineState.FAULT:
             return (DiagnosticStatus.ERROR, "fault: " + "; ".join(sup.fault_reasons), extra)
         if side.degraded:
