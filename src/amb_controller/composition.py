@@ -265,12 +265,14 @@ class ControllerSide:
     def _prepare_pending(self) -> None:
         """The designs of what the next samples will use (`pending_settings` on
         `pending_model`, and the running settings on a pending model, which the controller
-        meets first): asked for at each settings or model given, so that whatever of the two
-        is pending finds its designs there."""
+        meets first), and a pending model's supervisor limits: asked for at each settings or
+        model given, so that whatever of the two is pending finds them there."""
         model, solver = self.pending_model, self.design_solver
         self._prepare(self.pending_settings, model, solver)
-        if self._pending_settings is not None and model is not self.model:
-            self._prepare(self.settings, model, solver)
+        if model is not self.model:
+            self.supervisor.prepare_model(model)
+            if self._pending_settings is not None:
+                self._prepare(self.settings, model, solver)
 
     def _designs_ready(self) -> bool:
         """Without a design solver, with one that ended or failed: True (the switch solves what

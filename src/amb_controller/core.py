@@ -66,6 +66,8 @@ MODEL_RAMP_STEPS, MODEL_RAMP_SPACING = 8, 4
 #: Samples of the observer's history kept for the handover to a quieter disturbance state
 #: (module docstring; it replays `KalmanObserver.settling_samples` of them, 32 on RTP1).
 HANDOVER_REPLAY_SAMPLES = 128
+#: f_s kept per (model, compensation): the running one, one announced ahead, one going back
+_STIFFNESSES_KEPT = 4
 
 
 class ControllerState(NamedTuple):
@@ -190,6 +192,8 @@ class Controller:
         self._history = None           # `ObserverHistory` for the handover, or None
         self._mass_ramp: list = []     # the law's mass matrices still to come (`set_model`)
         self._ramp_countdown = 0
+        #: (id(model), kind) -> (model, MagnetStiffness), built ahead by `prepare`
+        self._stiffnesses: dict = {}
         self._configure(model, settings)
         self._keep_history()
         self.reset()
@@ -206,11 +210,12 @@ class Controller:
                                   tuning=self._tuning_for(settings))
         return DirectEstimator(model, sample_time_s=self.sample_time_s)
 
-    def _configure(self, model, settings) -> None:
-        """Law, limits and prefilter coefficient for (model, settings); no state touched."""
+    def _configure(self, model, settings, mass_matrix=None) -> None:
+        """Law, limits and prefilter coefficient for (model, settings); no state touched. A
+        cascade's `mass_matrix`, if given, instead of the model's (the ramp of `set_model`)."""
         self._leave_kernel()           # bound again at the next update, to this law
         t = settings.t_sigma
-        stiffness = MagnetStiffness(model, settings.stiffness_compensation)
+        stiffness = self._stiffness(model, settings.stiffness_compensation)
         # the law's f_s(q_hat) from the observer's output: from the gaps at q_hat (the clip,
         # the power and one product in the observer's step) or K_s q_hat itself
         self._f_s_from_observer = isinstance(self._estimator, KalmanObserver)
@@ -239,7 +244,7 @@ class Controller:
                                        layer_gain=settings.sliding_layer_gain,
                                        d_per_s=settings.sliding_d_per_s, law=settings.sliding_law)
         else:
-            mass = model.mass_matrix if settings.mode == "decoupled" else model.mass_matrix_diagonal
+            mass = self._law_mass(model, settings) if mass_matrix is None else mass_matrix
             # lag matching of the decoupled law where the observer predicts to the force's
             # instant over the model's current loops (laws.CascadeLaw)
             lag = (force_lag_q(model) if settings.mode == "decoupled"
@@ -265,6 +270,17 @@ class Controller:
         self._alpha_list = np.broadcast_to(self._prefilter_alpha, (N_DOF,)).tolist()
         self._position_limit_list = self._position_limit.tolist()
         self._force_limit_list = self._force_limit.tolist()
+
+    def _stiffness(self, model, kind: str) -> MagnetStiffness:
+        """f_s of `model` (0.1-0.3 ms to build here), kept for the newest few (a model, or a
+        compensation, switched to is built ahead by `prepare`, not in the switching sample)."""
+        key = (id(model), kind)
+        found = self._stiffnesses.get(key)
+        if found is None or found[0] is not model:
+            found = self._stiffnesses[key] = (model, MagnetStiffness(model, kind))
+            while len(self._stiffnesses) > _STIFFNESSES_KEPT:
+                del self._stiffnesses[next(iter(self._stiffnesses))]
+        return found[1]
 
     # -- run time -------------------------------------------------------------------------------
     def reset(self, f_hold_q=None, q=None) -> None:
@@ -485,9 +501,11 @@ class Controller:
         """Solve the observer's design for `settings` (and `model`, default the present one)
         ahead, so that switching to them in the per-sample path (`apply`, `set_model`) does
         not solve it there; with a `DesignSolver`, have it solved there (`DesignSolver.waiting`
-        says until when). Nothing else changes."""
+        says until when). Its f_s is built here too. Nothing else changes."""
+        model = model or self.model
+        self._stiffness(model, settings.stiffness_compensation)
         if isinstance(self._estimator, KalmanObserver) and settings.estimator == "observer":
-            model, tuning = model or self.model, self._tuning_for(settings)
+            tuning = self._tuning_for(settings)
             if solver is None:
                 self._estimator.prepare(model, tuning)
             else:
@@ -499,21 +517,28 @@ class Controller:
         Raises `ControllerParameterError` (and keeps the old model) if the settings do not fit it.
         """
         self.settings.validated(model)
-        old_mass = self._law.mass_matrix if isinstance(self._law, CascadeLaw) else None
-        self._switch(model, self.settings)
         # the cascade's mass matrix (19), (32) reaches the new model's in MODEL_RAMP_STEPS steps
         # (the observer has it at once): a step of it multiplies the velocity error's noise at
         # once (+48 % with a 900 kg workpiece on RTP1: up to 3.9 um at the default tuning)
-        new_mass = self._law.mass_matrix if isinstance(self._law, CascadeLaw) else None
-        if old_mass is not None and new_mass is not None and not np.array_equal(old_mass,
-                                                                                new_mass):
-            steps = [old_mass + (new_mass - old_mass) * (k / MODEL_RAMP_STEPS)
-                     for k in range(1, MODEL_RAMP_STEPS + 1)]
-            self._retarget_law(steps[0])
+        steps = []
+        if isinstance(self._law, CascadeLaw) and self.settings.mode != "sliding_mode":
+            old_mass = self._law.mass_matrix
+            new_mass = np.asarray(self._law_mass(model, self.settings), dtype=float)
+            if not np.array_equal(old_mass, new_mass):
+                steps = [old_mass + (new_mass - old_mass) * (k / MODEL_RAMP_STEPS)
+                         for k in range(1, MODEL_RAMP_STEPS + 1)]
+        self._switch(model, self.settings, steps[0] if steps else None)
+        if steps:
             self._mass_ramp = steps[1:]
             self._ramp_countdown = MODEL_RAMP_SPACING
 
-    def _switch(self, model, settings) -> None:
+    @staticmethod
+    def _law_mass(model, settings):
+        """The cascade's Mc: the full mass matrix (32) in the decoupled mode, else its
+        diagonal (18)."""
+        return model.mass_matrix if settings.mode == "decoupled" else model.mass_matrix_diagonal
+
+    def _switch(self, model, settings, mass_matrix=None) -> None:
         old = self.settings
         self._leave_kernel()
         self._mass_ramp = []           # a ramp under way ends at the new law (`set_model`)
@@ -542,7 +567,7 @@ class Controller:
         if getattr(old_law, "law", None) != "sign":
             f_law = f_ref - d_hat if old_feedforward else f_ref
             out_mean = old_law.output(e, z, q_hat, v_hat, v_ref, f_law)[0]
-        self._configure(model, settings)
+        self._configure(model, settings, mass_matrix)
         # the incoming law reproduces the outgoing output (running means, see module docstring)
         f_law = f_ref - d_hat if self._disturbance_feedforward else f_ref
         self._z = self._law.integrator_for(out_mean, e, q_hat, v_hat, v_ref, f_law).tolist()

@@ -490,39 +490,54 @@ class Supervisor:
         self._cnc.reset(np.zeros(N_DOF))
 
     # -- configuration ---------------------------------------------------------------------------
+    def prepare_model(self, model) -> None:
+        """Build `model`'s limits now (a workpiece announced: in the parameter callback), so that
+        `set_model` in the sample that takes it only swaps them in (0.1-0.2 ms here)."""
+        self._prepared = (model, self._limits_for(model))
+
     def set_model(self, model) -> None:
-        """Use another model (workpiece change) from now on; the CNC limits are rebuilt."""
+        """Use another model (workpiece change) from now on; the CNC limits are rebuilt (or
+        taken from `prepare_model`)."""
+        prepared, self._prepared = getattr(self, "_prepared", None), None
+        limits = (prepared[1] if prepared is not None and prepared[0] is model
+                  else self._limits_for(model))
+        old = getattr(self, "_cnc", None)
+        self.__dict__.update(limits)
+        if old is not None:
+            self._cnc.reset(np.clip(old.q, self._cnc.q_min, self._cnc.q_max))
+
+    def _limits_for(self, model) -> dict:
+        """The attributes that follow from `model` and the settings (a new `_cnc` generator)."""
         s = self.settings
-        self.model = model
-        self.sample_time_s = float(model.sample_time_s)
-        self.clearance_q_m = np.array(model.clearance_q_m, dtype=float)
-        self.mass_matrix = np.array(model.mass_matrix, dtype=float)
-        c = self.clearance_q_m
+        c = np.array(model.clearance_q_m, dtype=float)
+        sample_time_s = float(model.sample_time_s)
         v = np.array([s.cnc_velocity_m_s] * 3 + [s.cnc_angular_velocity_rad_s] * 2)
         a = np.array([s.cnc_acceleration_m_s2] * 3 + [s.cnc_angular_acceleration_rad_s2] * 2)
         r = s.target_clearance_fraction
-        old = getattr(self, "_cnc", None)
-        self._cnc = TrajectoryGenerator(self.sample_time_s, v, a, -r * c, r * c)
-        if old is not None:
-            self._cnc.reset(np.clip(old.q, -r * c, r * c))
         rest = np.array(model.landed_q_m, dtype=float)
         if s.radial_landing:
             rest[:2] = -c[:2]
-        self.rest_q_m = rest
-        self.landing_end_q_m = (1.0 + s.landing_overtravel_fraction) * rest
-        self._a_act = np.array(model.A_actuators, dtype=float)
-        # the fastest pair's gap distance from the landed pose to the end of the approach (m)
-        self._overtravel_gap = float(np.max(np.abs(self._a_act @ (self.landing_end_q_m - rest))))
-        # per pair: the estimate counts as touching within this distance of the bearing, and
-        # the release waits until no pair is further than the seat tolerance
-        self._touch_tolerance = s.touch_tolerance_fraction * float(np.min(c[:3]))
-        self._seat_tolerance = s.seat_tolerance_fraction * float(np.min(c[:3]))
-        self._settle_tolerance = s.approach_settle_fraction * float(np.min(c[:3]))
-        # the per-sample checks' limits as floats (lists of the 5 DOF)
-        self._trip_limit_list = (s.trip_clearance_fraction * c).tolist()
-        self._ready_tolerance_list = (s.ready_tolerance_fraction * c).tolist()
-        self._ready_drop_list = (s.ready_drop_fraction * c).tolist()
-        self._zero_f_ref = self.mass_matrix @ np.zeros(N_DOF)      # M a_ref at a_ref = 0
+        landing_end = (1.0 + s.landing_overtravel_fraction) * rest
+        a_act = np.array(model.A_actuators, dtype=float)
+        mass_matrix = np.array(model.mass_matrix, dtype=float)
+        return {
+            "model": model, "sample_time_s": sample_time_s, "clearance_q_m": c,
+            "mass_matrix": mass_matrix,
+            "_cnc": TrajectoryGenerator(sample_time_s, v, a, -r * c, r * c),
+            "rest_q_m": rest, "landing_end_q_m": landing_end, "_a_act": a_act,
+            # the fastest pair's gap distance from the landed pose to the end of the approach (m)
+            "_overtravel_gap": float(np.max(np.abs(a_act @ (landing_end - rest)))),
+            # per pair: the estimate counts as touching within this distance of the bearing,
+            # and the release waits until no pair is further than the seat tolerance
+            "_touch_tolerance": s.touch_tolerance_fraction * float(np.min(c[:3])),
+            "_seat_tolerance": s.seat_tolerance_fraction * float(np.min(c[:3])),
+            "_settle_tolerance": s.approach_settle_fraction * float(np.min(c[:3])),
+            # the per-sample checks' limits as floats (lists of the 5 DOF)
+            "_trip_limit_list": (s.trip_clearance_fraction * c).tolist(),
+            "_ready_tolerance_list": (s.ready_tolerance_fraction * c).tolist(),
+            "_ready_drop_list": (s.ready_drop_fraction * c).tolist(),
+            "_zero_f_ref": mass_matrix @ np.zeros(N_DOF),       # M a_ref at a_ref = 0
+        }
 
     @property
     def state(self) -> MachineState:
