@@ -308,6 +308,52 @@ def test_a_switch_given_ahead_solves_no_design_in_the_sample(model, monkeypatch,
     np.testing.assert_array_equal(solve(running, new_model, running.tuning).gain, running.gain)
 
 
+@pytest.mark.parametrize("ran", [True, False])
+def test_a_workpiece_s_f_s_and_limits_are_built_ahead_in_the_deferred_work(model, monkeypatch,
+                                                                           ran):
+    """A workpiece given with a `defer` (a realtime node's deferred work): its f_s
+    (`MagnetStiffness`) and the supervisor's limits are built in the deferred work, neither
+    where it is given nor in the sample that takes it; deferred work that did not run yet
+    leaves them to that sample, with the same commands."""
+    from amb_controller import core, supervisor
+    from amb_controller.composition import ControllerSide
+
+    def commands(defer):
+        side = ControllerSide(model, ControllerSettings(t_sigma_s=0.005),
+                              initial_state="levitating", defer=defer)
+        rng = np.random.default_rng(5)
+        out = [side.step(k, rng.normal(0.0, 1e-6, 5), np.zeros(5)).command for k in range(20)]
+        new_model = model.with_payload(*WORKPIECE)
+        built.clear()
+        side.set_model(new_model)
+        given = list(built)
+        if ran:
+            for work in deferred:
+                work()
+        ahead = list(built)
+        out += [side.step(k, rng.normal(0.0, 1e-6, 5), np.zeros(5)).command
+                for k in range(20, 60)]
+        assert side.model is new_model
+        return np.array(out), given, ahead, list(built)
+
+    built = []
+    stiffness, limits = core.MagnetStiffness, supervisor.Supervisor._limits_for
+    monkeypatch.setattr(core, "MagnetStiffness",
+                        lambda *args: built.append("f_s") or stiffness(*args))
+    monkeypatch.setattr(supervisor.Supervisor, "_limits_for",
+                        lambda self, m: built.append("limits") or limits(self, m))
+    deferred = []
+    later, given, ahead, after = commands(deferred.append)
+    assert given == [] and len(deferred) == 1
+    if ran:
+        assert ahead == after == ["f_s", "limits"]      # none in the sample that took it
+    else:
+        assert after == ["f_s", "limits"]               # that sample built them
+    at_once, given, _, after = commands(None)
+    assert given == after == ["f_s", "limits"]          # where it is given
+    np.testing.assert_array_equal(later, at_once)
+
+
 @pytest.mark.parametrize("what", ["settings", "workpiece", "both"])
 def test_realtime_switches_wait_for_their_designs_from_the_solver_process(model, monkeypatch,
                                                                           what):

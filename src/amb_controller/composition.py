@@ -156,6 +156,11 @@ class ControllerSide:
         estimated) are solved in its process, and the settings or model taken at the first
         sample after they came (`amb_controller.design_solver`); None (lockstep, offline):
         solved where they are given, taken at the next sample.
+    defer : callable, optional
+        Where the build-ahead of a model given goes (its f_s and the supervisor's limits,
+        0.3-0.6 ms), a callable taking a callable: a realtime node's `DeferredWork.call`, so
+        that neither the parameter callback nor the sample that takes the model does it; None:
+        done where the model is given.
     """
 
     def __init__(self, model: TableModel, settings: ControllerSettings | None = None,
@@ -167,7 +172,7 @@ class ControllerSide:
                  harmonic_settings: HarmonicSettings | None = None,
                  harmonic_deferred: bool = False, workpiece_estimation: bool = False,
                  commissioning: bool = False, max_excitation_fraction: float = 0.2,
-                 design_solver=None):
+                 design_solver=None, defer=None):
         if initial_state not in INITIAL_STATES:
             raise ValueError(f"initial_state: expected one of {', '.join(INITIAL_STATES)}, "
                              f"got {initial_state!r}")
@@ -187,6 +192,7 @@ class ControllerSide:
         #: a `DesignSolver` (realtime: new settings' and models' designs solved in its
         #: process), or None
         self.design_solver = design_solver
+        self._defer = defer or (lambda work: work())
         self.supervisor = Supervisor(model, supervisor_settings, trips=trips)
         self.harmonic = HarmonicFeedforward(model, self.settings, harmonic_settings,
                                             deferred=harmonic_deferred)
@@ -265,14 +271,21 @@ class ControllerSide:
     def _prepare_pending(self) -> None:
         """The designs of what the next samples will use (`pending_settings` on
         `pending_model`, and the running settings on a pending model, which the controller
-        meets first), and a pending model's supervisor limits: asked for at each settings or
-        model given, so that whatever of the two is pending finds them there."""
+        meets first), and a pending model's f_s and limits (`_build_ahead`): asked for at each
+        settings or model given, so that whatever of the two is pending finds them there."""
         model, solver = self.pending_model, self.design_solver
         self._prepare(self.pending_settings, model, solver)
         if model is not self.model:
-            self.supervisor.prepare_model(model)
+            self._defer(lambda: self._build_ahead(model))
             if self._pending_settings is not None:
                 self._prepare(self.settings, model, solver)
+
+    def _build_ahead(self, model: TableModel) -> None:
+        """What the sample that takes `model` would build besides its designs, if it is still
+        the one pending: its f_s and the supervisor's limits."""
+        if model is self._pending_model:
+            self.controller.prepare_model(model, self.pending_settings)
+            self.supervisor.prepare_model(model)
 
     def _designs_ready(self) -> bool:
         """Without a design solver, with one that ended or failed: True (the switch solves what

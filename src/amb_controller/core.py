@@ -272,8 +272,8 @@ class Controller:
         self._force_limit_list = self._force_limit.tolist()
 
     def _stiffness(self, model, kind: str) -> MagnetStiffness:
-        """f_s of `model` (0.1-0.3 ms to build here), kept for the newest few (a model, or a
-        compensation, switched to is built ahead by `prepare`, not in the switching sample)."""
+        """f_s of `model` (0.1-0.3 ms to build here), kept for the newest few (a model given is
+        built ahead by `prepare_model`, not in the switching sample)."""
         key = (id(model), kind)
         found = self._stiffnesses.get(key)
         if found is None or found[0] is not model:
@@ -501,15 +501,18 @@ class Controller:
         """Solve the observer's design for `settings` (and `model`, default the present one)
         ahead, so that switching to them in the per-sample path (`apply`, `set_model`) does
         not solve it there; with a `DesignSolver`, have it solved there (`DesignSolver.waiting`
-        says until when). Its f_s is built here too. Nothing else changes."""
-        model = model or self.model
-        self._stiffness(model, settings.stiffness_compensation)
+        says until when). Nothing else changes."""
         if isinstance(self._estimator, KalmanObserver) and settings.estimator == "observer":
-            tuning = self._tuning_for(settings)
+            model, tuning = model or self.model, self._tuning_for(settings)
             if solver is None:
                 self._estimator.prepare(model, tuning)
             else:
                 solver.request(self._estimator, model, tuning)
+
+    def prepare_model(self, model, settings: ControllerSettings) -> None:
+        """Build `model`'s f_s for `settings` ahead (`set_model` then takes it, 0.1-0.3 ms
+        less in the sample that switches)."""
+        self._stiffness(model, settings.stiffness_compensation)
 
     def set_model(self, model) -> None:
         """Use a new nominal model (e.g. a workpiece loaded: mass matrix, gravity), bumpless.

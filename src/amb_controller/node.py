@@ -183,6 +183,9 @@ class ControllerNode(params.RefusalsLogged, Node):
         realtime = not self.get_parameter("use_sim_time").value
         # realtime: the observer designs of new settings solved in a process of their own
         self._designs = DesignSolver() if realtime else None
+        # realtime: a state change's log lines and event records after the sample, not in it,
+        # and the build-ahead of a workpiece given after the parameter callback
+        self._deferred = DeferredWork(self, realtime=realtime)
         self._side = ControllerSide(
             model, ControllerSettings.from_parameters(values),
             SupervisorSettings(**{k.split(".", 1)[1]: v for k, v in supervision.items()}),
@@ -197,14 +200,12 @@ class ControllerNode(params.RefusalsLogged, Node):
             workpiece_estimation=bool(values["workpiece_estimation"]),
             commissioning=bool(values["commissioning"]),
             max_excitation_fraction=float(values["max_excitation_fraction"]),
-            design_solver=self._designs)
+            design_solver=self._designs, defer=self._deferred.call)
         self._state_decimation = int(values["state_decimation"])
         self._vibration_decimation = int(values["vibration_decimation"])
         self._recorder = FaultRecorder(values["record_dir"], model.sample_time_s,
                                        values["pre_fault_s"], _RECORD_COLUMNS)
         self._stats = LoopStatistics()
-        # realtime: a state change's log lines and event records after the sample, not in it
-        self._deferred = DeferredWork(self, realtime=realtime)
         self._design_errors_logged = 0
         self._last_command = None
         self._command_payload = np.zeros(COMMAND.size)

@@ -491,8 +491,8 @@ class Supervisor:
 
     # -- configuration ---------------------------------------------------------------------------
     def prepare_model(self, model) -> None:
-        """Build `model`'s limits now (a workpiece announced: in the parameter callback), so that
-        `set_model` in the sample that takes it only swaps them in (0.1-0.2 ms here)."""
+        """Build `model`'s limits ahead (a workpiece given), so that `set_model` in the sample
+        that takes it only swaps them in (0.1-0.2 ms less there)."""
         self._prepared = (model, self._limits_for(model))
 
     def set_model(self, model) -> None:
