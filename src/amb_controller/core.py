@@ -192,7 +192,7 @@ class Controller:
         self._history = None           # `ObserverHistory` for the handover, or None
         self._mass_ramp: list = []     # the law's mass matrices still to come (`set_model`)
         self._ramp_countdown = 0
-        #: (id(model), kind) -> (model, MagnetStiffness), built ahead by `prepare`
+        #: (id(model), kind) -> (model, MagnetStiffness), built ahead by `prepare_model`
         self._stiffnesses: dict = {}
         self._configure(model, settings)
         self._keep_history()

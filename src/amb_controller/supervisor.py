@@ -462,6 +462,7 @@ class Supervisor:
     def __init__(self, model, settings: SupervisorSettings | None = None, *, trips: bool = True):
         self.settings = settings or SupervisorSettings()
         self.trips = bool(trips)
+        self._prepared = None          # (model, its limits) built ahead (`prepare_model`)
         self.set_model(model)
         self._state = MachineState.LANDED
         self._events: list[str] = []
@@ -498,7 +499,7 @@ class Supervisor:
     def set_model(self, model) -> None:
         """Use another model (workpiece change) from now on; the CNC limits are rebuilt (or
         taken from `prepare_model`)."""
-        prepared, self._prepared = getattr(self, "_prepared", None), None
+        prepared, self._prepared = self._prepared, None
         limits = (prepared[1] if prepared is not None and prepared[0] is model
                   else self._limits_for(model))
         old = getattr(self, "_cnc", None)
