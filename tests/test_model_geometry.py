@@ -180,6 +180,29 @@ def test_clearance_and_force_limits(model):
         assert_allclose(worst, 1.0, rtol=1e-9)
 
 
+def test_with_payload_is_the_model_built_with_that_payload(model):
+    """`with_payload` shares what does not depend on the body instead of building the model
+    anew: every attribute is the one of the model built from the config with that payload (as
+    a pickled model is built, `TableModel.__reduce__`), to the bit, also for a payload on a
+    payload."""
+    import pickle
+
+    once = model.with_payload(300.0, (0.05, -0.02, 0.1), (20.0, 30.0, 1.0))
+    twice = once.with_payload(200.0, (-0.1, 0.0, 0.2))
+    for loaded in (once, twice):
+        built = pickle.loads(pickle.dumps(loaded))         # TableModel(config, its payload)
+        assert built is not loaded and sorted(vars(loaded)) == sorted(vars(built))
+        for name, value in vars(built).items():
+            if isinstance(value, np.ndarray):
+                np.testing.assert_array_equal(getattr(loaded, name), value, err_msg=name)
+                assert not getattr(loaded, name).flags.writeable, name
+            elif name != "config":
+                np.testing.assert_equal(getattr(loaded, name), value, err_msg=name)
+        with pytest.raises(AttributeError, match="immutable"):
+            loaded.mass_kg = 1.0
+    assert model.payload_mass_kg == 0.0 and once.payload_mass_kg == 300.0
+
+
 def test_lift_off_with_the_heaviest_payload_needs_at_most_70_percent(model):
     """Assumption (a) of docs/model.md: from the lower bearings with the heaviest allowed
     (centred) workpiece, within 70 % of the current limit."""
