@@ -578,8 +578,12 @@ class ControllerNode(params.RefusalsLogged, Node):
             self._side.apply_harmonic(self._candidate_harmonic(parameters))
         values = params.values_of(parameters)  # plain JSON values, not array('d', ...)
         text = ", ".join(f"{name}={value}" for name, value in values.items())
-        self._deferred.call(lambda: self.get_logger().info(f"parameters accepted: {text}"))
-        self._deferred.call(lambda: self._recorder.event("parameters set", parameters=values))
+        # here, not in the deferred work: deferred from this callback, they left the loop's
+        # other timers (the status line's) without a turn for 2-4 s after a change, in 4 of 6
+        # runs of tests/test_realtime_run.py (cause not found; the state changes' deferred
+        # lines, from the per-sample callback, do not)
+        self.get_logger().info(f"parameters accepted: {text}")
+        self._recorder.event("parameters set", parameters=values)
 
     def _parameter_refused(self, parameter_list, reason: str) -> None:
         super()._parameter_refused(parameter_list, reason)
