@@ -520,7 +520,8 @@ class ControllerNode(params.RefusalsLogged, Node):
 
     def _candidate_model(self, parameters: list[Parameter]) -> TableModel:
         """The model with the workpiece of the parameters (validated); the one validated last
-        again for the same values (a model takes about 1 ms to build, in the loop's turn)."""
+        again for the same values (validation and acceptance both ask: built once, in the
+        loop's turn)."""
         values = self._current(_WORKPIECE_NAMES, parameters)
         for name in ("workpiece.cog_m", "workpiece.inertia_kgm2"):
             if len(values[name]) != 3:
