@@ -15,6 +15,7 @@ import pytest
 import rclpy
 from rcl_interfaces.srv import SetParameters
 from rclpy.parameter import Parameter
+from std_msgs.msg import Float64MultiArray
 
 from amb_ros import rclpy_private
 from amb_ros.common import STEADY, LoopStatistics
@@ -81,10 +82,50 @@ def test_an_overrunning_loop_still_answers_parameters_and_serves_timers(context)
 
 
 
-def test_a_bounded_turn_starts_one_entity_further_on_so_none_starves(context):
+def test_timers_are_served_when_every_idle_time_is_shorter_than_the_poll(context):
+    """Each period leaves an idle time of 0.45 periods (the other entities' turn runs there),
+    and the poll of the other entities costs more than that (300 services here: about 0.4 ms;
+    the realtime composed process's 43 services cost 0.2 ms against its 0.15 ms of idle
+    time). A 10 Hz timer is still served at least 5 times a second: the timers come before
+    the poll. The timer publishes a message to a subscription of the loop, which a turn can
+    take only after the poll: it gets at least 5 a second too, as a turn that leaves work
+    makes a later one a forced turn. (With the timers after the poll, and a turn counted as
+    taken whatever it left, neither was served at all, and the realtime status line came
+    seconds late.)"""
+    server, client_node, _ = _nodes(context)
+    for i in range(300):
+        server.create_service(SetParameters, f"extra_{i}", lambda request, response: response)
+    fired, received = [], []
+    publisher = server.create_publisher(Float64MultiArray, "ticks", 10)
+
+    def fire():
+        fired.append(time.monotonic())
+        publisher.publish(Float64MultiArray(data=[fired[-1]]))
+
+    server.create_timer(0.1, fire, clock=STEADY)
+    client_node.create_subscription(Float64MultiArray, "ticks",
+                                    lambda msg: received.append(time.monotonic()), 10)
+    loop = ControlLoop([server, client_node], context, backend="fast")
+    loop.set_periodic(PERIOD_S, lambda deadline: _busy(0.55 * PERIOD_S))
+    try:
+        t0 = time.monotonic()
+        loop.spin(until=lambda: time.monotonic() > t0 + 0.5)
+        t1 = time.monotonic()
+        loop.spin(until=lambda: time.monotonic() > t1 + 2.0)
+        timer_rate = sum(1 for t in fired if t > t1) / 2.0
+        assert timer_rate >= 5.0, f"10 Hz timer served {timer_rate:.1f} times a second"
+        taken_rate = sum(1 for t in received if t > t1) / 2.0
+        assert taken_rate >= 5.0, f"{taken_rate:.1f} messages a second taken of 10"
+    finally:
+        loop.destroy()
+        server.destroy_node()
+        client_node.destroy_node()
+
+
+def test_a_bounded_turn_runs_the_timer_due_longest_first_so_none_starves(context):
     """Each timer here outlasts the turn's deadline, so a bounded turn runs one of them: the
-    next turns start further on, and within as many turns as there are timers each has run
-    (a fixed order ran the first one only, turn after turn)."""
+    next turns run the one due longest, and within as many turns as there are timers each has
+    run (a fixed order ran the first one only, turn after turn)."""
     server, client_node, _ = _nodes(context)
     fired = []
 
@@ -108,9 +149,9 @@ def test_a_bounded_turn_starts_one_entity_further_on_so_none_starves(context):
 
 
 def test_the_other_entities_turn_ends_at_its_deadline_and_leaves_the_rest_ready(context):
-    """`_service_slow(deadline)`: between two entities, a passed deadline ends the turn; the
-    timers not yet run are still ready at the next turn, which runs them (no time measured:
-    the deadline is already past, or there is none)."""
+    """`_service_slow(deadline)`: between two entities, a passed deadline ends the turn, which
+    says it left work; the timers not yet run are still ready at the next turn, which runs
+    them (no time measured: the deadline is already past, or there is none)."""
     server, client_node, _ = _nodes(context)
     fired = []
     for i in range(3):
@@ -119,9 +160,9 @@ def test_the_other_entities_turn_ends_at_its_deadline_and_leaves_the_rest_ready(
     try:
         loop._build()
         time.sleep(0.01)                          # every timer is due
-        loop._service_slow(deadline=time.monotonic())
+        assert loop._service_slow(deadline=time.monotonic()), "no work left, it says"
         assert fired == [], "a turn whose deadline had passed ran a timer"
-        loop._service_slow(deadline=None)
+        assert not loop._service_slow(deadline=None), "work left, it says"
         assert sorted(fired) == [0, 1, 2], fired
     finally:
         loop.destroy()

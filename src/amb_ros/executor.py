@@ -330,7 +330,8 @@ class ControlLoop:
         self._stopping = False
         self._signature = None
         self._direct: dict = {}
-        self._direct_timers: dict = {}
+        self._direct_timers: list = []
+        self._undone_since: float | None = None   # a turn left ready work since (monotonic s)
         self._direct_services: dict = {}
         self._fast: list = []
         self._executor_waitables = False   # a waitable only the executor runs (`_build`)
@@ -390,8 +391,14 @@ class ControlLoop:
         events = [w for w in waitables if isinstance(w, EventHandler)
                   and not inspect.iscoroutinefunction(w.callback)]
         self._executor_waitables = len(events) < len(waitables)
-        self._fast = self._waits.build(fast, slow_subs, guards, timers, clients, services,
-                                       events)
+        # The timers with plain callbacks are run here as the executor would (its wait-set
+        # rebuild per spin cost about 0.45 ms on the 2-core machines: 13 % of a core for the
+        # silence watches' 2 ms timers in realtime), checked without a wait, before the poll
+        # (`_service_slow`); the executor's are in the poll.
+        self._direct_timers = [t for t in timers if not inspect.iscoroutinefunction(t.callback)]
+        executor_timers = [t for t in timers if inspect.iscoroutinefunction(t.callback)]
+        self._fast = self._waits.build(fast, slow_subs, guards, executor_timers, clients,
+                                       services, events)
         self._dds_pointers[:] = [rclpy_private.pointer(sub) for sub in fast]
         publishers = collections.defaultdict(list)
         for node in self._nodes:
@@ -403,16 +410,12 @@ class ControlLoop:
         # pass; the others (CNC references, excitation, ...) only come from other processes:
         # they are taken on the first pass of each turn (after its wait, if it waited).
         self._ring = [entry for entry in self._fast if entry[4].topic_name in publishers]
-        # The other subscriptions and the timers with plain callbacks (every node's /clock in
-        # lockstep, operator and CNC inputs; the silence watches' 2 ms timers in realtime) are
-        # run here as the executor would, without its wait-set rebuild per spin (about 0.45 ms
-        # each on the 2-core machines: 26 us per lockstep sample for /clock alone, 13 % of a
-        # core for the realtime timers); coroutine callbacks are left to the executor.
+        # The other subscriptions with plain callbacks (every node's /clock in lockstep,
+        # operator and CNC inputs) too: 26 us per lockstep sample for /clock alone through the
+        # executor; coroutine callbacks are left to it.
         direct = [s for s in slow_subs if not inspect.iscoroutinefunction(s.callback)]
         self._direct = {rclpy_private.pointer(s): entry
                         for s, entry in zip(direct, rclpy_private.takers(direct))}
-        self._direct_timers = {rclpy_private.pointer(t): t for t in timers
-                               if not inspect.iscoroutinefunction(t.callback)}
         # ... and the services (parameters, the nodes' commands): an executor spin costs 1-1.7
         # ms here (its wait set rebuilt, one entity run per spin, its own timers first), a
         # request took two of them, and the realtime graph missed that many periods (a
@@ -455,38 +458,37 @@ class ControlLoop:
                         else tap.marker(take))
             self._fast[i] = (take, msg_type, raw, callback, sub, with_info)
 
-    def _service_slow(self, deadline: float | None = None) -> None:
-        """The other entities' turn: a poll, each ready service's request, each ready timer and
-        each ready subscription's messages (at most `SLOW_TAKES` each), then, if a client or
-        guard condition is ready, an entity the loop does not run itself (a coroutine callback), or
-        the executor has a task of its own (a service answer's done callback), one executor
-        spin and the next poll, at most `SLOW_POLLS` times. Bounded, so a flood cannot hold the
-        control path up. With a `deadline` (monotonic s: the next period's, or a forced turn's
-        `FORCED_TURN_PERIODS` on) the timers and subscriptions end there, between two of them,
-        each turn starting one entity further on (what is left is still ready at the next
-        turn); the executor's work does not wait for the next turn: a parameter or service
-        request is answered at once whatever the timers cost."""
-        direct, direct_timers = self._direct, self._direct_timers
-        direct_services = self._direct_services
+    def _service_slow(self, deadline: float | None = None) -> bool:
+        """The other entities' turn: the due timers, most overdue first, then a poll, each ready
+        service's request and each ready subscription's messages (at most `SLOW_TAKES` each),
+        then, if a client, guard condition or executor's timer is ready, an entity the loop
+        does not run itself (a coroutine callback), or the executor has a task of its own (a
+        service answer's done callback), one executor spin and the next poll, at most
+        `SLOW_POLLS` times. Bounded, so a flood cannot hold the control path up.
+
+        With a `deadline` (monotonic s: the next period's, or a forced turn's
+        `FORCED_TURN_PERIODS` on) the timers and subscriptions end there, between two of them;
+        what is left is still ready at the next turn, where the timers left longest come first
+        and the subscriptions start one further on, so none starves. The timers come before the
+        poll: the poll alone cost more than a short idle time (0.2 ms against 0.15 ms in the
+        realtime composed process), which left the timers no turn for seconds. The executor's
+        work does not wait for the next turn: a parameter or service request is answered at
+        once whatever the timers cost. Returns whether it left ready work (a timer or
+        subscription) for a later turn."""
         clock = time.monotonic
         self._slow_turns += 1
+        undone = self._run_timers(deadline)
+        direct, direct_services = self._direct, self._direct_services
         for _ in range(SLOW_POLLS):
-            ready_subs, ready_timers, ready_services, others = self._waits.others_ready()
+            ready_subs, ready_services, others = self._waits.others_ready()
             for ptr in ready_services:    # answered at once, whatever the deadline
                 srv = direct_services.get(ptr)
                 if srv is None:
                     others = True
                 else:
                     rclpy_private.call_service(srv)
-            if deadline is not None:      # bounded: each turn starts one entity further on,
-                ready_subs = _rotated(ready_subs, self._slow_turns)     # so none starves
-                ready_timers = _rotated(ready_timers, self._slow_turns)
-            for ptr in ready_timers:
-                timer = direct_timers.get(ptr)
-                if timer is None:
-                    others = True
-                elif deadline is None or clock() < deadline:
-                    rclpy_private.call_timer(timer)
+            if deadline is not None:      # each turn starts one further on
+                ready_subs = _rotated(ready_subs, self._slow_turns)
             for ptr in ready_subs:
                 entry = direct.get(ptr)
                 if entry is None:
@@ -495,6 +497,7 @@ class ControlLoop:
                 take, msg_type, raw, callback, _, with_info = entry
                 for _ in range(SLOW_TAKES):
                     if deadline is not None and clock() >= deadline:
+                        undone = True
                         break
                     info = take(msg_type, raw)
                     if info is None:
@@ -504,9 +507,25 @@ class ControlLoop:
                     else:
                         callback(info[0])
             if not (others or rclpy_private.executor_has_tasks(self._slow)):
-                return
+                return undone
             self._slow.spin_once(timeout_sec=0.0)
             self.slow_spins += 1
+        return undone
+
+    def _run_timers(self, deadline: float | None) -> bool:
+        """The due timers the loop runs itself, most overdue first, until the `deadline`
+        (between two of them); whether it left one due."""
+        due = []
+        for timer in self._direct_timers:
+            overdue = rclpy_private.timer_overdue_ns(timer)
+            if overdue is not None:
+                due.append((overdue, timer))
+        due.sort(key=lambda item: item[0], reverse=True)
+        for _, timer in due:
+            if deadline is not None and time.monotonic() >= deadline:
+                return True
+            rclpy_private.call_timer(timer)
+        return False
 
     def spin(self, until: Callable[[], bool] | None = None,
              rebuild_check_period_s: float = 0.5) -> None:
@@ -597,21 +616,28 @@ class ControlLoop:
             # held that sample's answer up by the turn (up to 1 ms, every 50 ms, realtime
             # across UDP: a burst of late references each time); only a loop that ticks in
             # every turn (overrunning) gets one after a tick, at twice the wait.
+            # ... and a turn that left ready work (a timer, a subscription's messages: an idle
+            # time shorter than they take) counts as not taken: a forced turn comes
+            # `max_slow_wait_s` after the first such turn, however many idle ones came since.
             idle = not ticked and self._idle(now, next_tick)
-            forced = now - next_slow >= self.max_slow_wait_s * (2.0 if ticked else 1.0)
+            due = next_slow if self._undone_since is None else min(next_slow, self._undone_since)
+            forced = now - due >= self.max_slow_wait_s * (2.0 if ticked else 1.0)
             if now >= next_slow and (idle or forced):
-                self.slow_forced += forced and not idle
+                self.slow_forced += forced
                 next_slow = now + self._slow_period
                 # in the idle time only; a forced turn for at most FORCED_TURN_PERIODS (a
                 # turn run whole, the tick being late anyway, took a status monitor's backlog
                 # of 64 state messages, 4 ms, and made the late loop later still)
                 if not self._periodic:
                     deadline = None
-                elif idle:
-                    deadline = next_tick - PACING_LEAD_S
-                else:                 # from now: the tick since `now` may have taken long
+                elif forced:          # from now: the tick since `now` may have taken long
                     deadline = time.monotonic() + FORCED_TURN_PERIODS * self._periodic[0]
-                self._service_slow(deadline)
+                else:
+                    deadline = next_tick - PACING_LEAD_S
+                if not self._service_slow(deadline):
+                    self._undone_since = None
+                elif self._undone_since is None or forced:   # the next forced turn is
+                    self._undone_since = now                  # `max_slow_wait_s` on
                 for tap in self._local:
                     tap.recount()
                 if now >= next_check:

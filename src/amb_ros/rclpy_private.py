@@ -16,7 +16,8 @@ What is private here (none of it is in rclpy's documented API):
 - ``Subscription.handle.take_message`` (take a message without an executor) and
   ``Subscription._callback_type`` (whether the callback takes the message info too);
 - ``Timer.handle.call_timer`` and ``is_timer_canceled`` (run a ready timer without an executor,
-  as the executor's ``_take_timer`` does);
+  as the executor's ``_take_timer`` does) and ``time_until_next_call`` (whether, and for how
+  long, a timer has been due, without a wait);
 - the Waitable methods an executor calls on a QoS event handler (``add_to_wait_set``,
   ``is_ready``, ``take_data``: documented for executors, not for users) on that ``WaitSet``;
 - ``Executor._tasks`` (the tasks an executor has to run: a future's done callback, a coroutine
@@ -24,8 +25,8 @@ What is private here (none of it is in rclpy's documented API):
 - ``rclpy.signals.SignalHandlerGuardCondition`` (undocumented; wakes the wait on rclpy's SIGINT).
 
 The API the control loop uses: :func:`available`, :func:`check_version`, :func:`rclpy_version`,
-:class:`FastWaitSets`, :func:`takers`, :func:`pointer`, :func:`call_timer` and
-:func:`executor_has_tasks`.
+:class:`FastWaitSets`, :func:`takers`, :func:`pointer`, :func:`timer_overdue_ns`,
+:func:`call_timer` and :func:`executor_has_tasks`.
 """
 
 from __future__ import annotations
@@ -132,7 +133,8 @@ def _missing_attributes() -> list[str]:
     if wait_set is not None:
         missing += [f"_rclpy.WaitSet.{m}" for m in _WAIT_SET_METHODS if not hasattr(wait_set, m)]
     timer = getattr(_rclpy, "Timer", None)
-    missing += [f"_rclpy.Timer.{m}" for m in ("call_timer", "is_timer_canceled", "pointer")
+    missing += [f"_rclpy.Timer.{m}" for m in ("call_timer", "is_timer_canceled",
+                                              "time_until_next_call", "pointer")
                 if not hasattr(timer, m)]
     subscription = getattr(_rclpy, "Subscription", None)
     if subscription is not None:
@@ -193,6 +195,18 @@ def executor_has_tasks(executor) -> bool:
     return any(not task.done() for task, _, _ in list(getattr(executor, "_tasks", ())))
 
 
+def timer_overdue_ns(timer) -> int | None:
+    """How long `timer` has been due, in ns of its clock (0 or more), or None: not due yet,
+    cancelled or destroyed. What a wait set would find ready, without a wait (0.5 us a timer
+    here; a wait set's poll cost 0.2 ms in the realtime composed process)."""
+    try:
+        with timer.handle:
+            left = timer.handle.time_until_next_call()
+    except InvalidHandle:
+        return None
+    return None if left is None or left > 0 else -left
+
+
 def call_timer(timer) -> None:
     """Run a ready `timer` as an executor does: mark it called (its next period starts), then
     its callback; nothing if it was cancelled or destroyed since the wait saw it ready."""
@@ -226,8 +240,8 @@ class FastWaitSets:
     - the control wait set: the control-path subscriptions plus a stop guard condition and rclpy's
       SIGINT guard condition; the loop waits on it and takes messages itself;
     - the probe wait set: everything else the nodes wait on (other subscriptions, guard
-      conditions, timers, clients, services), only polled (timeout 0) to tell whether an ordinary
-      executor has work.
+      conditions, clients, services, and the timers the loop leaves to an executor), only
+      polled (timeout 0) to tell what is ready.
 
     rcl_wait clears the entries of entities that were not ready, so both sets are refilled before
     every wait (cheap: a few pointer copies).
@@ -247,7 +261,8 @@ class FastWaitSets:
               timers: Sequence, clients: Sequence, services: Sequence, events: Sequence = ()
               ) -> list[tuple[Callable, type, bool, Callable, object]]:
         """(Re)build the sets; returns one ``(take, msg_type, raw, callback, subscription,
-        with_info)`` per control subscription (:func:`takers`). `events`: the QoS event
+        with_info)`` per control subscription (:func:`takers`). `timers`: those an executor
+        runs (the loop checks its own with :func:`timer_overdue_ns`). `events`: the QoS event
         handlers (`rclpy.event_handler.EventHandler`) that :meth:`poll_events` polls."""
         with self._context.handle:
             self._control_ws = _rclpy.WaitSet(len(control), len(self._guard_handles), 0, 0, 0, 0,
@@ -279,9 +294,9 @@ class FastWaitSets:
         :meth:`wait_control` found with a message."""
         return self._control_ws.get_ready_entities("subscription")
 
-    def others_ready(self) -> tuple[set, set, set, bool]:
+    def others_ready(self) -> tuple[set, set, bool]:
         """Poll the other entities: ``(pointers of the ready other subscriptions, of the ready
-        timers, of the ready services, whether a client or guard condition is ready)``.
+        services, whether a client, guard condition or timer is ready)``.
 
         A guard condition is consumed by the wait that saw it, so a ready one is triggered again
         for the executor.
@@ -304,9 +319,9 @@ class FastWaitSets:
         for guard in guards:
             if guard.handle.pointer in ready_guards:
                 guard.trigger()
-        return (set(ws.get_ready_entities("subscription")), set(ws.get_ready_entities("timer")),
-                set(ws.get_ready_entities("service")),
-                bool(ready_guards or ws.get_ready_entities("client")))
+        return (set(ws.get_ready_entities("subscription")), set(ws.get_ready_entities("service")),
+                bool(ready_guards or ws.get_ready_entities("client")
+                     or ws.get_ready_entities("timer")))
 
     def poll_events(self) -> list[tuple[object, object]]:
         """Poll the next `EVENT_CHUNK` QoS event handlers (in turn: each is polled once every
