@@ -4,10 +4,10 @@ within one second; nodes started one by one in a random order end levitating wit
 
 Real rclpy nodes and processes, no mocks. No test asserts how fast anything runs; the bounds are
 the issue's behaviour requirements, made robust for a 2-core machine that may be busy with two
-CPU hogs: "a status line every second" is at least 25 lines in the 30 s held and no gap between
-two of them longer than 2.5 s (one second timer, waiting at most a few tens of ms for the control
-loop's forced turn, plus the scheduler's delay for this process on a busy machine); "answered
-within one second" is the round trip of one SetParameters call from this process, 1.0 s.
+CPU hogs: "a status line every second" is at least 25 lines in the 30 s held, each at a later
+instant of the table's clock (no bound on a single gap: that would be a wall-clock time);
+"answered within one second" is the round trip of one SetParameters call from this process,
+1.0 s.
 """
 
 import contextlib
@@ -42,8 +42,8 @@ from amb_ros.executor import ControlLoop
 
 HOLD_S = 30.0            # the issue's 30 s in ready
 #: of the 30 expected in HOLD_S (one a second): a steady status, whose lines may still come
-#: late in a slow moment of the machine (no bound on a single gap: a wall-clock time; 2.6-3.9
-#: s were seen here in full-suite runs, the loop's other timers without a turn meanwhile)
+#: late in a slow moment of the machine (16 came in CI of 2026-12-25, 2-6 s gaps: the loop's
+#: other timers without a turn while its poll used up each idle time, fixed since)
 STATUS_MIN_LINES = 25
 ANSWER_S = 1.0           # the issue's "within one second"
 #: realtime on a 2-core machine that others load: the graph's processes at niceness -20 (as
