@@ -332,6 +332,7 @@ class ControlLoop:
         self._direct: dict = {}
         self._direct_timers: list = []
         self._undone_since: float | None = None   # a turn left ready work since (monotonic s)
+        self._poll_s = 0.0       # what a poll of the other entities costs (s, `_service_slow`)
         self._direct_services: dict = {}
         self._fast: list = []
         self._executor_waitables = False   # a waitable only the executor runs (`_build`)
@@ -458,7 +459,7 @@ class ControlLoop:
                         else tap.marker(take))
             self._fast[i] = (take, msg_type, raw, callback, sub, with_info)
 
-    def _service_slow(self, deadline: float | None = None) -> bool:
+    def _service_slow(self, deadline: float | None = None, forced: bool = False) -> bool:
         """The other entities' turn: the due timers, most overdue first, then a poll, each ready
         service's request and each ready subscription's messages (at most `SLOW_TAKES` each),
         then, if a client, guard condition or executor's timer is ready, an entity the loop
@@ -471,16 +472,27 @@ class ControlLoop:
         what is left is still ready at the next turn, where the timers left longest come first
         and the subscriptions start one further on, so none starves. The timers come before the
         poll: the poll alone cost more than a short idle time (0.2 ms against 0.15 ms in the
-        realtime composed process), which left the timers no turn for seconds. The executor's
-        work does not wait for the next turn: a parameter or service request is answered at
-        once whatever the timers cost. Returns whether it left ready work (a timer or
-        subscription) for a later turn."""
+        realtime composed process), which left the timers no turn for seconds. The poll itself
+        waits for a turn whose time left holds what it costs (an average of the last ones),
+        else for the `forced` turn, which polls whatever it costs, so that an idle time is not
+        overrun by it; once polled, the
+        executor's work does not wait for the next turn: a parameter or service request is
+        answered at once whatever the timers cost. Returns whether it left ready work (a timer,
+        the poll, a subscription) for a later turn."""
         clock = time.monotonic
         self._slow_turns += 1
         undone = self._run_timers(deadline)
         direct, direct_services = self._direct, self._direct_services
-        for _ in range(SLOW_POLLS):
+        if deadline is not None and not forced and clock() + self._poll_s > deadline:
+            return True           # the poll does not fit: a later turn's (the forced one's)
+        for polls in range(SLOW_POLLS):
+            start = clock()
             ready_subs, ready_services, others = self._waits.others_ready()
+            if polls == 0:        # what the poll costs: an exponential average
+                cost = clock() - start
+                self._poll_s += 0.1 * (cost - self._poll_s)
+                if forced and deadline is not None:
+                    deadline += cost  # a forced turn's time is the timers' and messages
             for ptr in ready_services:    # answered at once, whatever the deadline
                 srv = direct_services.get(ptr)
                 if srv is None:
@@ -634,7 +646,7 @@ class ControlLoop:
                     deadline = time.monotonic() + FORCED_TURN_PERIODS * self._periodic[0]
                 else:
                     deadline = next_tick - PACING_LEAD_S
-                if not self._service_slow(deadline):
+                if not self._service_slow(deadline, forced):
                     self._undone_since = None
                 elif self._undone_since is None or forced:   # the next forced turn is
                     self._undone_since = now                  # `max_slow_wait_s` on
