@@ -475,10 +475,9 @@ class ControlLoop:
         realtime composed process), which left the timers no turn for seconds. The poll itself
         waits for a turn whose time left holds what it costs (an average of the last ones),
         else for the `forced` turn, which polls whatever it costs, so that an idle time is not
-        overrun by it; once polled, the
-        executor's work does not wait for the next turn: a parameter or service request is
-        answered at once whatever the timers cost. Returns whether it left ready work (a timer,
-        the poll, a subscription) for a later turn."""
+        overrun by it; once polled, the executor's work does not wait for the next turn: a
+        parameter or service request is answered at once whatever the timers cost. Returns
+        whether it left ready work (a timer, the poll, a subscription) for a later turn."""
         clock = time.monotonic
         self._slow_turns += 1
         undone = self._run_timers(deadline)
@@ -628,8 +627,8 @@ class ControlLoop:
             # held that sample's answer up by the turn (up to 1 ms, every 50 ms, realtime
             # across UDP: a burst of late references each time); only a loop that ticks in
             # every turn (overrunning) gets one after a tick, at twice the wait.
-            # ... and a turn that left ready work (a timer, a subscription's messages: an idle
-            # time shorter than they take) counts as not taken: a forced turn comes
+            # ... and a turn that left ready work (a timer, the poll, a subscription's messages:
+            # an idle time shorter than they take) counts as not taken: a forced turn comes
             # `max_slow_wait_s` after the first such turn, however many idle ones came since.
             idle = not ticked and self._idle(now, next_tick)
             due = next_slow if self._undone_since is None else min(next_slow, self._undone_since)
