@@ -579,10 +579,10 @@ class ControllerNode(params.RefusalsLogged, Node):
             self._side.apply_harmonic(self._candidate_harmonic(parameters))
         values = params.values_of(parameters)  # plain JSON values, not array('d', ...)
         text = ", ".join(f"{name}={value}" for name, value in values.items())
-        # here, not in the deferred work: deferred from this callback, they left the loop's
-        # other timers (the status line's) without a turn for 2-4 s after a change, in 4 of 6
-        # runs of tests/test_realtime_run.py (cause not found; the state changes' deferred
-        # lines, from the per-sample callback, do not)
+        # here, not in the deferred work: deferred from this callback, the status line of
+        # tests/test_realtime_run.py came 2-4 s late after a change in 4 of 6 runs: one more
+        # timer for the loop's turns, whose idle time its poll then used up before any timer
+        # ran (ControlLoop._service_slow has run the timers first since)
         self.get_logger().info(f"parameters accepted: {text}")
         self._recorder.event("parameters set", parameters=values)
 

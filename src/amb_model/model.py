@@ -253,8 +253,8 @@ class TableModel:
         if np.linalg.eigvalsh(mass_matrix(mass, r_bc, j_b)).min() <= 0.0:
             raise ConfigError("payload inertia_kgm2", "a positive definite mass matrix (32)",
                               inertia.tolist())
-        # the same as TableModel(self.config, payload=...), in a tenth of its time (0.1 ms
-        # against 1-1.4: a workpiece set live is built in the controller's parameter callback):
+        # the same as TableModel(self.config, payload=...), in a sixth of its time (0.2 ms
+        # against 1.3: a workpiece set live is built in the controller's parameter callback):
         # what does not depend on the body (read-only arrays) shared, the body's part computed
         new = object.__new__(TableModel)
         new.__dict__.update(self.__dict__, _init_done=False)
