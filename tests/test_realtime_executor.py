@@ -122,6 +122,36 @@ def test_timers_are_served_when_every_idle_time_is_shorter_than_the_poll(context
         client_node.destroy_node()
 
 
+def test_a_poll_longer_than_the_idle_time_is_taken_in_chunks_without_forced_turns(context):
+    """The idle time is 0.7 periods (about 0.29 ms to the deadline), a poll of all 600 services
+    costs far more (2.4 ms here), one chunk of `rclpy_private.POLL_CHUNK` far less (0.05 ms):
+    the idle turns poll the chunks in turn, so the other entities need almost no forced turn
+    (0 a second here; a whole poll that waits for the forced turn made 16 a second), and a
+    service request is still answered."""
+    server, client_node, _ = _nodes(context)
+    for i in range(600):
+        server.create_service(SetParameters, f"extra_{i}", lambda request, response: response)
+    client = client_node.create_client(SetParameters, f"{server.get_namespace()}/extra_0")
+    loop = ControlLoop([server, client_node], context, backend="fast")
+    try:
+        deadline = time.monotonic() + 30.0
+        loop.spin(until=lambda: client.service_is_ready() or time.monotonic() > deadline)
+        assert client.service_is_ready(), "no service within 30 s (discovery)"
+        loop.set_periodic(PERIOD_S, lambda deadline: _busy(0.3 * PERIOD_S))
+        t0 = time.monotonic()
+        loop.spin(until=lambda: time.monotonic() > t0 + 0.5)   # the poll costs averaged
+        forced, t1 = loop.slow_forced, time.monotonic()
+        future = client.call_async(SetParameters.Request())
+        loop.spin(until=lambda: time.monotonic() > t1 + 2.0)
+        assert future.done(), "the service request was not answered in 2 s"
+        forced_rate = (loop.slow_forced - forced) / 2.0
+        assert forced_rate < 5.0, f"{forced_rate:.1f} forced turns a second"
+    finally:
+        loop.destroy()
+        server.destroy_node()
+        client_node.destroy_node()
+
+
 def test_a_bounded_turn_runs_the_timer_due_longest_first_so_none_starves(context):
     """Each timer here outlasts the turn's deadline, so a bounded turn runs one of them: the
     next turns run the one due longest, and within as many turns as there are timers each has

@@ -332,7 +332,9 @@ class ControlLoop:
         self._direct: dict = {}
         self._direct_timers: list = []
         self._undone_since: float | None = None   # a turn left ready work since (monotonic s)
-        self._poll_s = 0.0       # what a poll of the other entities costs (s, `_service_slow`)
+        self._poll_s: list[float] = []   # what each chunk's poll costs (s, `_service_slow`)
+        self._next_chunk = 0     # the chunk the next turn's poll starts with
+        self._ready_subs: set[int] = set()   # other subscriptions a poll found with messages
         self._direct_services: dict = {}
         self._fast: list = []
         self._executor_waitables = False   # a waitable only the executor runs (`_build`)
@@ -400,6 +402,9 @@ class ControlLoop:
         executor_timers = [t for t in timers if inspect.iscoroutinefunction(t.callback)]
         self._fast = self._waits.build(fast, slow_subs, guards, executor_timers, clients,
                                        services, events)
+        self._poll_s = [0.0] * self._waits.others_chunks
+        self._next_chunk = 0
+        self._ready_subs.clear()
         self._dds_pointers[:] = [rclpy_private.pointer(sub) for sub in fast]
         publishers = collections.defaultdict(list)
         for node in self._nodes:
@@ -460,68 +465,96 @@ class ControlLoop:
             self._fast[i] = (take, msg_type, raw, callback, sub, with_info)
 
     def _service_slow(self, deadline: float | None = None, forced: bool = False) -> bool:
-        """The other entities' turn: the due timers, most overdue first, then a poll, each ready
-        service's request and each ready subscription's messages (at most `SLOW_TAKES` each),
-        then, if a client, guard condition or executor's timer is ready, an entity the loop
-        does not run itself (a coroutine callback), or the executor has a task of its own (a
-        service answer's done callback), one executor spin and the next poll, at most
+        """The other entities' turn: the due timers, most overdue first, then a poll of the
+        rest, a chunk (`rclpy_private.POLL_CHUNK` entities) at a time: each ready service's
+        request and each ready subscription's messages (at most `SLOW_TAKES` each), then, if a
+        client, guard condition or executor's timer is ready, an entity the loop does not run
+        itself (a coroutine callback), or the executor has a task of its own (a service
+        answer's done callback), one executor spin and the chunk's next poll, at most
         `SLOW_POLLS` times. Bounded, so a flood cannot hold the control path up.
 
         With a `deadline` (monotonic s: the next period's, or a forced turn's
         `FORCED_TURN_PERIODS` on) the timers and subscriptions end there, between two of them;
-        what is left is still ready at the next turn, where the timers left longest come first
-        and the subscriptions start one further on, so none starves. The timers come before the
-        poll: the poll alone cost more than a short idle time (0.2 ms against 0.15 ms in the
-        realtime composed process), which left the timers no turn for seconds. The poll itself
-        waits for a turn whose time left holds what it costs (an average of the last ones),
-        else for the `forced` turn, which polls whatever it costs, so that an idle time is not
-        overrun by it; once polled, the executor's work does not wait for the next turn: a
-        parameter or service request is answered at once whatever the timers cost. Returns
-        whether it left ready work (a timer, the poll, a subscription) for a later turn."""
+        what is left is the next turn's, where the timers left longest come first and the
+        subscriptions a poll found ready are taken before any poll, one further on, so none
+        starves (a subscription whose messages waited for its chunk's next poll got 3 of
+        10 a second at a 0.45-period idle time and 300 services). The timers come before the
+        poll: a poll of all the rest cost more than a short idle time (0.2 ms against 0.15 ms in
+        the realtime composed process), which left the timers no turn for seconds. A chunk is
+        polled only if the time left holds what its poll costs (an average of the last ones),
+        else it waits for the next turn, which starts with it, or for the `forced` turn, which
+        polls every chunk whatever it costs, so that an idle time is not overrun by a poll; once
+        polled, the executor's work does not wait: a parameter or service request is answered
+        at once whatever the timers cost. Returns whether it left ready work for a later turn:
+        a timer, a subscription's messages, or the poll (no chunk polled at all; the chunks a
+        turn had no time for are the next turn's)."""
         clock = time.monotonic
         self._slow_turns += 1
-        undone = self._run_timers(deadline)
+        undone = self._run_timers(deadline) | self._take_ready(deadline)
+        chunks, first = self._waits.others_chunks, self._next_chunk
+        for polled in range(chunks):
+            chunk = (first + polled) % chunks
+            if deadline is not None and not forced and clock() + self._poll_s[chunk] > deadline:
+                self._next_chunk = chunk
+                return undone or polled == 0    # the poll does not fit: a later turn's
+            if self._poll_chunk(chunk, deadline):
+                undone = True
+            if forced and deadline is not None:   # a forced turn's time is the timers' and
+                deadline += self._poll_s[chunk]   # messages'
+        return undone
+
+    def _poll_chunk(self, chunk: int, deadline: float | None) -> bool:
+        """One chunk of the other entities' poll (`_service_slow`): what is ready in it, run;
+        whether it left a subscription's messages for a later turn."""
+        clock = time.monotonic
         direct, direct_services = self._direct, self._direct_services
-        if deadline is not None and not forced and clock() + self._poll_s > deadline:
-            return True           # the poll does not fit: a later turn's (the forced one's)
+        undone = False
         for polls in range(SLOW_POLLS):
             start = clock()
-            ready_subs, ready_services, others = self._waits.others_ready()
-            if polls == 0:        # what the poll costs: an exponential average
-                cost = clock() - start
-                self._poll_s += 0.1 * (cost - self._poll_s)
-                if forced and deadline is not None:
-                    deadline += cost  # a forced turn's time is the timers' and messages
+            ready_subs, ready_services, others = self._waits.others_ready(chunk)
+            if polls == 0:        # what the chunk's poll costs: an exponential average
+                self._poll_s[chunk] += 0.1 * (clock() - start - self._poll_s[chunk])
             for ptr in ready_services:    # answered at once, whatever the deadline
                 srv = direct_services.get(ptr)
                 if srv is None:
                     others = True
                 else:
                     rclpy_private.call_service(srv)
-            if deadline is not None:      # each turn starts one further on
-                ready_subs = _rotated(ready_subs, self._slow_turns)
             for ptr in ready_subs:
-                entry = direct.get(ptr)
-                if entry is None:
+                if ptr in direct:
+                    self._ready_subs.add(ptr)
+                else:
                     others = True
-                    continue
-                take, msg_type, raw, callback, _, with_info = entry
-                for _ in range(SLOW_TAKES):
-                    if deadline is not None and clock() >= deadline:
-                        undone = True
-                        break
-                    info = take(msg_type, raw)
-                    if info is None:
-                        break
-                    if with_info:
-                        callback(info[0], info[1])
-                    else:
-                        callback(info[0])
+            undone = self._take_ready(deadline)
             if not (others or rclpy_private.executor_has_tasks(self._slow)):
-                return undone
+                break
             self._slow.spin_once(timeout_sec=0.0)
             self.slow_spins += 1
         return undone
+
+    def _take_ready(self, deadline: float | None) -> bool:
+        """The messages of the subscriptions a poll found ready (`_ready_subs`, kept from
+        turn to turn until a take finds one empty), at most `SLOW_TAKES` each, until the
+        `deadline` (between two messages; each turn starts one subscription further on);
+        whether it left some for a later turn."""
+        ready = self._ready_subs
+        if not ready:
+            return False
+        clock = time.monotonic
+        for ptr in (_rotated(ready, self._slow_turns) if deadline is not None else list(ready)):
+            take, msg_type, raw, callback, _, with_info = self._direct[ptr]
+            for _ in range(SLOW_TAKES):
+                if deadline is not None and clock() >= deadline:
+                    return True
+                info = take(msg_type, raw)
+                if info is None:
+                    ready.discard(ptr)
+                    break
+                if with_info:
+                    callback(info[0], info[1])
+                else:
+                    callback(info[0])
+        return False
 
     def _run_timers(self, deadline: float | None) -> bool:
         """The due timers the loop runs itself, most overdue first, until the `deadline`

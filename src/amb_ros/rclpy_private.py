@@ -62,6 +62,11 @@ _WAIT_SET_METHODS = ("clear_entities", "add_subscription", "add_guard_condition"
 #: QoS event handlers polled per `FastWaitSets.poll_events` (RTP1's composed graph has 76,
 #: two per publisher and subscription, rclpy's default incompatible-QoS and -type warnings)
 EVENT_CHUNK = 16
+#: Other entities (subscriptions, guard conditions, timers, clients, services) polled by one
+#: `FastWaitSets.others_ready`: a poll costs about 10 us plus 1 us an entity here (3 us in the
+#: realtime composed process, whose 70 cost 0.2 ms together, more than its idle times), so the
+#: loop polls them a chunk at a time, as many chunks as a turn's idle time holds.
+POLL_CHUNK = 16
 
 
 def _range_text() -> str:
@@ -235,15 +240,16 @@ def call_service(service) -> None:
 
 
 class FastWaitSets:
-    """The fast backend's two static wait sets.
+    """The fast backend's static wait sets.
 
     - the control wait set: the control-path subscriptions plus a stop guard condition and rclpy's
       SIGINT guard condition; the loop waits on it and takes messages itself;
-    - the probe wait set: everything else the nodes wait on (other subscriptions, guard
-      conditions, clients, services, and the timers the loop leaves to an executor), only
-      polled (timeout 0) to tell what is ready.
+    - the probe wait sets: everything else the nodes wait on (other subscriptions, guard
+      conditions, clients, services, and the timers the loop leaves to an executor), in chunks
+      of at most `POLL_CHUNK`, each only polled (timeout 0) to tell what is ready;
+    - the events wait set: a chunk of the QoS event handlers at a time (:meth:`poll_events`).
 
-    rcl_wait clears the entries of entities that were not ready, so both sets are refilled before
+    rcl_wait clears the entries of entities that were not ready, so each set is refilled before
     every wait (cheap: a few pointer copies).
     """
 
@@ -255,7 +261,7 @@ class FastWaitSets:
         self._sigint = SignalHandlerGuardCondition(context)
         self._guard_handles = (stop_guard.handle, self._sigint.handle)
         self._control_handles: tuple = ()
-        self._others: tuple = ((), (), (), (), ())
+        self._others: list[tuple] = []
 
     def build(self, control: Sequence, slow_subs: Sequence, guards: Sequence,
               timers: Sequence, clients: Sequence, services: Sequence, events: Sequence = ()
@@ -264,20 +270,29 @@ class FastWaitSets:
         with_info)`` per control subscription (:func:`takers`). `timers`: those an executor
         runs (the loop checks its own with :func:`timer_overdue_ns`). `events`: the QoS event
         handlers (`rclpy.event_handler.EventHandler`) that :meth:`poll_events` polls."""
+        kinds = ([(0, s.handle) for s in slow_subs] + [(1, g) for g in guards]
+                 + [(2, t.handle) for t in timers] + [(3, c.handle) for c in clients]
+                 + [(4, s.handle) for s in services])
         with self._context.handle:
             self._control_ws = _rclpy.WaitSet(len(control), len(self._guard_handles), 0, 0, 0, 0,
                                               self._context.handle)
-            self._others_ws = _rclpy.WaitSet(len(slow_subs), len(guards), len(timers),
-                                             len(clients), len(services), 0, self._context.handle)
+            self._others = []
+            for first in range(0, len(kinds), POLL_CHUNK):
+                chunk = [tuple(e for kind, e in kinds[first:first + POLL_CHUNK] if kind == k)
+                         for k in range(5)]
+                self._others.append((_rclpy.WaitSet(*map(len, chunk), 0, self._context.handle),
+                                     *chunk))
             self._events_ws = _rclpy.WaitSet(0, 0, 0, 0, 0, min(len(events), EVENT_CHUNK),
                                              self._context.handle)
         self._events = tuple(events)
         self._next_event = 0
         self._control_handles = tuple(s.handle for s in control)
-        self._others = (tuple(s.handle for s in slow_subs), tuple(guards),
-                        tuple(t.handle for t in timers), tuple(c.handle for c in clients),
-                        tuple(s.handle for s in services))
         return takers(control)
+
+    @property
+    def others_chunks(self) -> int:
+        """How many chunks :meth:`others_ready` polls the other entities in (0: none)."""
+        return len(self._others)
 
     def wait_control(self, timeout_ns: int) -> None:
         """Wait until a control subscription has a message, stop/SIGINT, or the timeout."""
@@ -294,15 +309,15 @@ class FastWaitSets:
         :meth:`wait_control` found with a message."""
         return self._control_ws.get_ready_entities("subscription")
 
-    def others_ready(self) -> tuple[set, set, bool]:
-        """Poll the other entities: ``(pointers of the ready other subscriptions, of the ready
-        services, whether a client, guard condition or timer is ready)``.
+    def others_ready(self, chunk: int) -> tuple[set, set, bool]:
+        """Poll chunk `chunk` (below :attr:`others_chunks`) of the other entities: ``(pointers
+        of its ready subscriptions, of its ready services, whether a client, guard condition or
+        timer of it is ready)``.
 
         A guard condition is consumed by the wait that saw it, so a ready one is triggered again
         for the executor.
         """
-        subs, guards, timers, clients, services = self._others
-        ws = self._others_ws
+        ws, subs, guards, timers, clients, services = self._others[chunk]
         ws.clear_entities()
         for handle in subs:
             ws.add_subscription(handle)
@@ -315,13 +330,14 @@ class FastWaitSets:
         for handle in services:
             ws.add_service(handle)
         ws.wait(0)
-        ready_guards = ws.get_ready_entities("guard_condition")
+        ready_guards = ws.get_ready_entities("guard_condition") if guards else ()
         for guard in guards:
             if guard.handle.pointer in ready_guards:
                 guard.trigger()
-        return (set(ws.get_ready_entities("subscription")), set(ws.get_ready_entities("service")),
-                bool(ready_guards or ws.get_ready_entities("client")
-                     or ws.get_ready_entities("timer")))
+        return (set(ws.get_ready_entities("subscription")) if subs else set(),
+                set(ws.get_ready_entities("service")) if services else set(),
+                bool(ready_guards or (clients and ws.get_ready_entities("client"))
+                     or (timers and ws.get_ready_entities("timer"))))
 
     def poll_events(self) -> list[tuple[object, object]]:
         """Poll the next `EVENT_CHUNK` QoS event handlers (in turn: each is polled once every
