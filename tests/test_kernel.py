@@ -22,6 +22,7 @@ import pytest
 import amb_kernel
 from amb_actuators.coil_fault import CURRENT_LOOP_MODELS, CoilFaultSettings, CoilMonitor
 from amb_actuators.core import ActuatorAllocator
+from amb_controller.composition import ControllerSide
 from amb_controller.core import Controller
 from amb_controller.laws import MagnetStiffness
 from amb_controller.observer import KalmanObserver
@@ -333,6 +334,29 @@ def test_vibration_monitor_agrees_bit_for_bit_across_both_paths(model, monkeypat
             for name, a, b in zip(ref.state._fields, comp.state, ref.state):
                 assert np.array_equal(np.asarray(a), np.asarray(b)), (k, name)
             assert comp.worst_zone() == ref.worst_zone()
+
+
+def test_coil_saturation_check_agrees_near_and_beyond_the_coils_capacity(model, monkeypatch):
+    """`ControllerSide`'s check of which DOF the coils cannot carry at the estimated pose, in
+    C against its numpy lines: commands whose largest pair force is 0.3-4 times the threshold
+    of the check (half a pair's capacity at the operating point), poses across the clearance:
+    the same DOF, or no check (None), in each of 2,000 cases, of which both kinds are many."""
+    ref, comp = both(monkeypatch, lambda: ControllerSide(model, ControllerSettings(),
+                                                         initial_state="levitating"))
+    j_baf = np.asarray(model.J_BAF, dtype=float)
+    clearance = np.asarray(model.clearance_q_m, dtype=float)
+    rng = np.random.default_rng(11)
+    kinds = {"none": 0, "clear": 0, "saturated": 0}
+    for _ in range(2000):
+        u = rng.normal(size=5)
+        u *= rng.uniform(0.3, 4.0) / np.max(np.abs(j_baf @ u) / ref._near)
+        q = rng.uniform(-0.9, 0.9, size=5) * clearance
+        expected, got = ref._coil_saturated(u, q), comp._coil_saturated(u, q)
+        assert (expected is None) == (got is None), (u, q)
+        if expected is not None:
+            assert np.array_equal(expected, got), (u, q, expected, got)
+        kinds["none" if got is None else "saturated" if got.any() else "clear"] += 1
+    assert min(kinds.values()) >= 100, kinds
 
 
 @pytest.mark.parametrize("seed", range(3))

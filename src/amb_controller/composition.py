@@ -48,9 +48,10 @@ from typing import NamedTuple
 
 import numpy as np
 
+import amb_kernel
 from amb_model import TableModel, holding_force_q
 from amb_model.allocation import reduced_allocation
-from amb_model.force_law import force_increment_range
+from amb_model.force_law import MIN_GAP_M, force_increment_range
 from amb_msgs_py.sequence import Arrival, SequenceMonitor
 
 from .core import Controller
@@ -68,6 +69,10 @@ INITIAL_STATES = ("levitating", "landed")
 _DOF = ("dx", "dy", "dz", "phi_x", "phi_y")
 INPUT_LOG_LENGTH = 20_000
 _AIRBORNE = (MachineState.LEVITATING, MachineState.READY)
+#: DOF (5,) bool of each bit mask 0-31 (`amb_coil_saturated`'s result), read-only
+_DOF_MASKS = tuple(np.array([(m >> j) & 1 for j in range(5)], dtype=bool) for m in range(32))
+for _mask in _DOF_MASKS:
+    _mask.setflags(write=False)
 #: an excitation for a sample further ahead than this is refused
 EXCITATION_AHEAD_SAMPLES = 100
 #: samples an excitation acts for, from the one it names, unless another replaces it
@@ -705,11 +710,34 @@ class ControllerSide:
         self._near_list = self._near.tolist()
         self._gap = (np.array(model.d_op_m), np.array(model.A_actuators), np.array(model.d_lower_m),
                      np.array(model.d_upper_m))
+        # the same check in one call of the C kernel (amb_kernel), where it is used: the numpy
+        # lines of a sample near a coil's capacity cost about 45 us (10 % of the samples of
+        # bench/per_sample.py's scenario), the kernel's about 2
+        lib = amb_kernel.library()
+        self._coil_check = None
+        if lib is not None:
+            n = self._j_baf.shape[0]
+            self._coil_io = (np.zeros(5), np.zeros(5))
+            d_op, a_act, d_lo, d_hi = self._gap
+            self._coil_check = lib.bind(
+                "amb_coil_saturated", jt=amb_kernel.column_major(self._j_baf), near=self._near,
+                d_op=d_op, at=amb_kernel.column_major(a_act), d_lo=d_lo, d_hi=d_hi,
+                limit=self._limit, **{k: np.array(v, dtype=float) for k, v in
+                                      zip(("a", "h0", "k1", "k2"), self._law)},
+                pattern=self._sat_pattern.astype(float), u=self._coil_io[0],
+                q=self._coil_io[1], f_pair=np.zeros(n), d=np.zeros(n), min_gap=MIN_GAP_M, n=n)
 
     def _coil_saturated(self, command, q) -> np.ndarray | None:
         """DOF (5,) bool whose coils cannot make `command` at the estimated pose q; None when
         no pair force comes within half of its capacity (the usual case, decided on floats:
         a numpy reduction on 10 values costs more than the comparisons)."""
+        check = self._coil_check
+        if check is not None:              # the lines below in C (amb_coil_saturated)
+            u, q_buf = self._coil_io
+            u[:] = command
+            q_buf[:] = q
+            over = check()
+            return None if over < 0 else _DOF_MASKS[over]
         f_pair = self._j_baf.dot(command)                                       # (3)
         for f, near in zip(f_pair.tolist(), self._near_list):
             if f > near or f < -near:

@@ -116,6 +116,13 @@ class _Coil(ctypes.Structure):
                (name, ctypes.c_long) for name in ("m", "n_delays", "head", "exact")]
 
 
+class _CoilLimit(ctypes.Structure):
+    _fields_ = [(name, ctypes.c_void_p) for name in
+                ("jt", "near", "d_op", "at", "d_lo", "d_hi", "limit", "a", "h0", "k1", "k2",
+                 "pattern", "u", "q", "f_pair", "d")] + [
+               ("min_gap", ctypes.c_double), ("n", ctypes.c_long)]
+
+
 class Library:
     """The loaded kernel: ``bind(name, **fields)`` gives a call of one function on one struct."""
 
@@ -127,7 +134,8 @@ class Library:
                "amb_controller_update": (_Controller, ctypes.c_int),
                "amb_sensors_update": (_Sensors, ctypes.c_int),
                "amb_vibration_push": (_Vibration, ctypes.c_int),
-               "amb_coil_residual": (_Coil, ctypes.c_int)}
+               "amb_coil_residual": (_Coil, ctypes.c_int),
+               "amb_coil_saturated": (_CoilLimit, ctypes.c_int)}
 
     def __init__(self, path: Path) -> None:
         self.path = path

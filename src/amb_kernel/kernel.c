@@ -627,3 +627,52 @@ int amb_coil_residual(const amb_coil *s)
     }
     return over;
 }
+
+/* ---- ControllerSide._coil_saturated (amb_controller/composition.py) -----------------------
+ * f_pair = J_BAF u (3); if no pair force is beyond +-near, -1 (the usual case); else the gaps
+ * d = clip(d_op + A q, d_lo, d_hi), the range of force increments that |i| <= limit makes at
+ * them ((8): alpha i^2 + beta i at i = -+limit, force_law.force_increment_range), and the DOF
+ * whose coils (pattern, pair -> DOF) cannot make their pair force: bit j of the result. */
+typedef struct {
+    const double *jt, *near, *d_op, *at, *d_lo, *d_hi, *limit, *a, *h0, *k1, *k2, *pattern;
+    const double *u, *q;
+    double *f_pair, *d;
+    double min_gap;
+    long n;
+} amb_coil_limit;
+
+int amb_coil_saturated(const amb_coil_limit *s)
+{
+    const long n = s->n;
+    matvec(s->jt, s->u, s->f_pair, n, 5);
+    long p = 0;
+    while (p < n && !(s->f_pair[p] > s->near[p] || s->f_pair[p] < -s->near[p]))
+        p++;
+    if (p == n)
+        return -1;
+    matvec(s->at, s->q, s->d, n, 5);
+    int over = 0;
+    for (p = 0; p < n; p++) {
+        double d = s->d_op[p] + s->d[p];
+        if (d < s->d_lo[p])            /* np.clip: np.maximum, then np.minimum */
+            d = s->d_lo[p];
+        if (d > s->d_hi[p])
+            d = s->d_hi[p];
+        double g_up = s->k1[p] - d, g_lo = s->k2[p] + d;
+        if (g_up < s->min_gap)
+            g_up = s->min_gap;
+        if (g_lo < s->min_gap)
+            g_lo = s->min_gap;
+        const double inv_up = 1.0 / (g_up * g_up), inv_lo = 1.0 / (g_lo * g_lo);
+        const double alpha = s->a[p] * (inv_up - inv_lo);
+        const double beta = 2.0 * s->a[p] * s->h0[p] * (inv_up + inv_lo);
+        const double lim = s->limit[p], square = alpha * lim * lim;
+        const double e1 = square - beta * lim, e2 = square + beta * lim;
+        const double lo = e1 < e2 ? e1 : e2, hi = e1 < e2 ? e2 : e1;
+        if (s->f_pair[p] < lo || s->f_pair[p] > hi)
+            for (long j = 0; j < 5; j++)
+                if (s->pattern[p * 5 + j] != 0.0)
+                    over |= 1 << j;
+    }
+    return over;
+}
