@@ -137,7 +137,7 @@ def test_a_design_the_solver_process_cannot_solve_is_logged_once_and_counted(tmp
                 time.sleep(0.01)
             assert len(solver.errors) == 1 and "AttributeError" in solver.errors[0]
             for _ in range(3):
-                extra = {kv.key: kv.value for kv in node._diagnostic_status()[2]}
+                extra = dict(node._diagnostic_status()[2])
                 assert extra["design_errors"] == "1"
             node._deferred.run_all()
             events = [json.loads(line) for line in (tmp_path / "events.jsonl").read_text()

@@ -19,7 +19,7 @@ from __future__ import annotations
 import time
 
 import numpy as np
-from diagnostic_msgs.msg import DiagnosticStatus, KeyValue
+from diagnostic_msgs.msg import DiagnosticStatus
 from rclpy.node import Node
 from std_msgs.msg import Float64MultiArray
 
@@ -241,12 +241,11 @@ class ActuatorsNode(params.RefusalsLogged, Node):
 
     def _diagnostic_status(self):
         health = self._side.coil_health
-        extra = [KeyValue(key="coils_failed",
-                          value=" ".join(f"{ACTUATORS[j]}:{kind}" for j, kind in health.failed)),
-                 KeyValue(key="degraded", value=str(health.degraded).lower()),
-                 KeyValue(key="levitation_possible",
-                          value=str(health.levitation_possible).lower()),
-                 KeyValue(key="current_residual_a", value=" ".join(
+        extra = [("coils_failed",
+                  " ".join(f"{ACTUATORS[j]}:{kind}" for j, kind in health.failed)),
+                 ("degraded", str(health.degraded).lower()),
+                 ("levitation_possible", str(health.levitation_possible).lower()),
+                 ("current_residual_a", " ".join(
                      f"{r:.2f}" for r in self._side.coil_monitor.residual_a))]
         if not health.levitation_possible:
             return DiagnosticStatus.ERROR, f"cannot levitate: {health.reason}", extra

@@ -19,7 +19,7 @@ import time
 from concurrent.futures import ProcessPoolExecutor
 
 import numpy as np
-from diagnostic_msgs.msg import DiagnosticStatus, KeyValue
+from diagnostic_msgs.msg import DiagnosticStatus
 from rcl_interfaces.msg import SetParametersResult
 from rclpy.node import Node
 from rclpy.parameter import Parameter
@@ -625,14 +625,14 @@ class ControllerNode(params.RefusalsLogged, Node):
     def _diagnostic_status(self):
         side = self._side
         sup, settings, monitor = side.supervisor, side.settings, side.sequence
-        extra = [KeyValue(key="mode", value=settings.mode),
-                 KeyValue(key="machine_state", value=sup.state.value),
-                 KeyValue(key="t_sigma_ms", value=" ".join(
+        extra = [("mode", settings.mode),
+                 ("machine_state", sup.state.value),
+                 ("t_sigma_ms", " ".join(
                      f"{t * 1e3:.2f}" for t in settings.t_sigma_s)),
-                 KeyValue(key="position_missed", value=str(monitor.missed)),
-                 KeyValue(key="position_repeated", value=str(monitor.repeated)),
-                 KeyValue(key="degraded", value="; ".join(side.degraded.values())),
-                 KeyValue(key="design_errors", value=self._report_design_errors())]
+                 ("position_missed", str(monitor.missed)),
+                 ("position_repeated", str(monitor.repeated)),
+                 ("degraded", "; ".join(side.degraded.values())),
+                 ("design_errors", self._report_design_errors())]
         if sup.state is MachineState.FAULT:
             return (DiagnosticStatus.ERROR, "fault: " + "; ".join(sup.fault_reasons), extra)
         if side.degraded:

@@ -53,7 +53,7 @@ import time
 from pathlib import Path
 
 import yaml
-from diagnostic_msgs.msg import DiagnosticStatus, KeyValue
+from diagnostic_msgs.msg import DiagnosticStatus
 from rclpy.lifecycle import LifecycleNode, LifecycleState, TransitionCallbackReturn
 
 from amb_actuators.landing import landing_currents
@@ -481,13 +481,13 @@ class HardwareNode(params.RefusalsLogged, TableTopics, LifecycleNode):
         self.input_log.append((self.plant.k, "workpiece", model))
 
     # -- diagnostics ----------------------------------------------------------------------------
-    def _status(self) -> tuple[int, str, list[KeyValue]]:
+    def _status(self) -> tuple[bytes, str, list[tuple[str, str]]]:
         if self.hardware is None:
             return DiagnosticStatus.WARN, "unconfigured: I/O closed", []
         report = self.hardware.fault_report()
-        values = [KeyValue(key=k, value=str(v)) for k, v in report.counters().items()]
-        values += [KeyValue(key="watchdog", value=report.watchdog),
-                   KeyValue(key="enabled", value=str(report.enabled))]
+        values = [(k, str(v)) for k, v in report.counters().items()]
+        values += [("watchdog", report.watchdog),
+                   ("enabled", str(report.enabled))]
         if report.watchdog != "ok" and self._active:
             return DiagnosticStatus.ERROR, f"watchdog: {report.watchdog}", values
         if report.sensor_faults:

@@ -6,13 +6,14 @@ from __future__ import annotations
 import collections
 import contextlib
 import signal
+import struct
 import sys
 import time
 from collections.abc import Callable, Iterator
 
 import numpy as np
 import rclpy
-from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from rclpy.clock import Clock, ClockType
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
@@ -147,35 +148,67 @@ class LoopStatistics:
         self._rate_t0, self._rate_n0 = now, self.samples
         return self.rate_hz
 
-    def key_values(self) -> list[KeyValue]:
+    def key_values(self) -> list[tuple[str, str]]:
+        """(key, value) of a diagnostic status: rate, samples, compute p50 / p99, counters."""
         p50, p99 = self.compute_percentiles_us()
-        kv = {"rate_hz": f"{self.update_rate():.1f}", "samples": str(self.samples),
-              "compute_p50_us": f"{p50:.1f}", "compute_p99_us": f"{p99:.1f}"}
-        kv.update({k: str(v) for k, v in sorted(self.counters.items())})
-        return [KeyValue(key=k, value=v) for k, v in kv.items()]
+        return [("rate_hz", f"{self.update_rate():.1f}"), ("samples", str(self.samples)),
+                ("compute_p50_us", f"{p50:.1f}"), ("compute_p99_us", f"{p99:.1f}"),
+                *((k, str(v)) for k, v in sorted(self.counters.items()))]
+
+
+def _cdr_string(out: bytearray, text: str) -> None:
+    data = text.encode()
+    out += bytes(-len(out) % 4)               # uint32 length, 4-aligned after the header
+    out += struct.pack("<I", len(data) + 1)
+    out += data
+    out += b"\0"
+
+
+def diagnostic_array_cdr(stamp_ns: int, statuses) -> bytes:
+    """A ``diagnostic_msgs/DiagnosticArray`` as rclpy serialises it (CDR, little endian), built
+    from `statuses`: ``(level, name, message, hardware_id, [(key, value), ...])`` each, level
+    a DiagnosticStatus constant (bytes) or an int; the header's stamp from `stamp_ns`, its
+    frame_id empty. (The message objects and their serialisation cost 0.3-0.5 ms per node in
+    the realtime composed process, where they run once a second with cold caches, longer than
+    a period's idle time; these bytes cost about a tenth.)"""
+    sec, nanosec = divmod(int(stamp_ns), 1_000_000_000)
+    out = bytearray(b"\0\x01\0\0")             # encapsulation: CDR, little endian
+    out += struct.pack("<iI", sec, nanosec)
+    _cdr_string(out, "")                      # header.frame_id
+    out += bytes(-len(out) % 4)
+    out += struct.pack("<I", len(statuses))
+    for level, name, message, hardware_id, values in statuses:
+        out += level if isinstance(level, bytes) else bytes((level,))
+        for text in (name, message, hardware_id):
+            _cdr_string(out, text)
+        out += bytes(-len(out) % 4)
+        out += struct.pack("<I", len(values))
+        for key, value in values:
+            _cdr_string(out, key)
+            _cdr_string(out, value)
+    return bytes(out)
 
 
 class Diagnostics:
-    """Publishes ``/diagnostics`` once per wall-clock second for one node."""
+    """Publishes ``/diagnostics`` once per wall-clock second for one node; `status`, if given,
+    returns ``(level, message, [(key, value), ...])`` (level: a DiagnosticStatus constant)."""
 
     def __init__(self, node: Node, stats: LoopStatistics,
-                 status: Callable[[], tuple[int, str, list[KeyValue]]] | None = None,
+                 status: Callable[[], tuple[bytes, str, list[tuple[str, str]]]] | None = None,
                  period_s: float = 1.0):
         self._node = node
         self._stats = stats
         self._status = status
+        self._name = node.get_fully_qualified_name()
         self._pub = node.create_publisher(DiagnosticArray, "/diagnostics", 10)
         self._timer = node.create_timer(period_s, self.publish, clock=STEADY)
 
     def publish(self) -> None:
         level, message, extra = (self._status() if self._status
                                  else (DiagnosticStatus.OK, "running", []))
-        status = DiagnosticStatus(level=level, name=self._node.get_fully_qualified_name(),
-                                  message=message, hardware_id="amb_rotary_table",
-                                  values=self._stats.key_values() + extra)
-        msg = DiagnosticArray(status=[status])
-        msg.header.stamp = self._node.get_clock().now().to_msg()
-        self._pub.publish(msg)
+        self._pub.publish(diagnostic_array_cdr(
+            self._node.get_clock().now().nanoseconds,
+            [(level, self._name, message, "amb_rotary_table", self._stats.key_values() + extra)]))
 
 
 class PublisherPin:

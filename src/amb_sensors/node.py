@@ -13,7 +13,7 @@ from __future__ import annotations
 import time
 
 import numpy as np
-from diagnostic_msgs.msg import DiagnosticStatus, KeyValue
+from diagnostic_msgs.msg import DiagnosticStatus
 from rclpy.node import Node
 from std_msgs.msg import Float64MultiArray
 from std_srvs.srv import Trigger
@@ -167,13 +167,12 @@ class SensorsNode(params.RefusalsLogged, Node):
     def _diagnostic_status(self):
         health = self._core.health
         detector = self._core.detector
-        extra = [KeyValue(key="sensors_excluded",
-                          value=" ".join(SENSOR_NAMES[i] for i in health.excluded)),
-                 KeyValue(key="degraded", value=str(health.degraded).lower()),
-                 KeyValue(key="pose_observable", value=str(health.observable).lower())]
+        extra = [("sensors_excluded",
+                  " ".join(SENSOR_NAMES[i] for i in health.excluded)),
+                 ("degraded", str(health.degraded).lower()),
+                 ("pose_observable", str(health.observable).lower())]
         if detector is not None:
-            extra.append(KeyValue(key="parity_residual_um",
-                                  value=f"{detector.residual_m * 1e6:.3f}"))
+            extra.append(("parity_residual_um", f"{detector.residual_m * 1e6:.3f}"))
         if not health.observable:
             return DiagnosticStatus.ERROR, f"pose unobservable: {health.reason}", extra
         if health.degraded:
