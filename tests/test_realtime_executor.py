@@ -42,30 +42,41 @@ def _nodes(context):
     return server, client_node, client
 
 
-def test_an_overrunning_loop_still_answers_parameters_and_serves_timers(context):
+@pytest.mark.parametrize("extra_services", [0, 600])
+def test_an_overrunning_loop_still_answers_parameters_and_serves_timers(context, extra_services):
+    """No idle time at all: the other entities get forced turns only, each of which polls the
+    chunk of them polled longest ago and those not polled for 0.2 s. With 600 services more
+    (38 chunks: one a forced turn would take 4 s to come round) the answer is still within
+    the second."""
     server, client_node, client = _nodes(context)
+    for i in range(extra_services):
+        server.create_service(SetParameters, f"extra_{i}", lambda request, response: response)
     fired = []
     server.create_timer(0.1, lambda: fired.append(time.monotonic()), clock=STEADY)
     loop = ControlLoop([server, client_node], context, backend="fast")
     ticks = []
 
-    def overrun(deadline):      # each period's work takes 1.5 periods: the loop never idles
-        ticks.append(deadline)
-        _busy(1.5 * PERIOD_S)
+    def overrun(deadline):      # each period's work takes 1.9 periods: the loop never idles
+        ticks.append(deadline)  # (the next deadline is 0.1 periods on, less than an idle turn)
+        _busy(1.9 * PERIOD_S)
 
     try:
         deadline = time.monotonic() + 30.0
         loop.spin(until=lambda: client.service_is_ready() or time.monotonic() > deadline)
         assert client.service_is_ready(), "no parameter service within 30 s (discovery)"
         loop.set_periodic(PERIOD_S, overrun)
-        t0 = time.monotonic()
-        loop.spin(until=lambda: time.monotonic() > t0 + 1.0)   # overrunning for 1 s first
         request = SetParameters.Request(
             parameters=[Parameter("gain", value=2.0).to_parameter_msg()])
-        sent = time.monotonic()
-        future = client.call_async(request)
-        loop.spin(until=lambda: future.done() or time.monotonic() > sent + 10.0)
-        answered = time.monotonic() - sent
+        t0, sent = time.monotonic(), []
+
+        def until():   # overrunning for 1 s first, then the request, in one spin (a new spin
+            now = time.monotonic()    # rebuilds the loop's sets, its first turn polls all)
+            if not sent and now > t0 + 1.0:
+                sent.append((now, client.call_async(request)))
+            return bool(sent) and (sent[0][1].done() or now > sent[0][0] + 10.0)
+
+        loop.spin(until=until)
+        answered, future = time.monotonic() - sent[0][0], sent[0][1]
         t1 = time.monotonic()
         loop.spin(until=lambda: time.monotonic() > t1 + 2.0)
         assert future.done() and future.result().results[0].successful
@@ -232,16 +243,18 @@ def test_the_executor_is_spun_for_its_tasks_not_for_its_own_wake_up(context):
 
 
 def test_loop_statistics_percentiles_are_numpys_linear_percentiles():
-    """`LoopStatistics.compute_percentiles_us` (one partition) against np.percentile, windows
-    of 1 to 4,000 values and a window that has wrapped."""
+    """`LoopStatistics.compute_percentiles_us` (one partition) against np.percentile (within
+    1e-12: its interpolation rounds differently): windows of 1 to 4,000 values (300 of 1-39),
+    a window that has wrapped, and many ties (values on a grid of 8)."""
     rng = np.random.default_rng(0)
-    for n in (1, 2, 3, 7, 100, 3999, 4000, 9000):
-        stats = LoopStatistics(window=4000)
-        for v in rng.exponential(1e-5, size=n):
-            stats.record_compute(v)
-        window = stats._compute[:min(n, 4000)]
-        assert np.allclose(stats.compute_percentiles_us(), 1e6 * np.percentile(window, [50, 99]),
-                           rtol=1e-12, atol=0.0), n
+    for n in (1, 2, 3, 7, 100, 3999, 4000, 9000, *rng.integers(1, 40, size=300)):
+        for values in (rng.exponential(1e-5, size=n), 1e-6 * rng.integers(0, 8, size=n)):
+            stats = LoopStatistics(window=4000)
+            for v in values:
+                stats.record_compute(v)
+            window = stats._compute[:min(n, 4000)]
+            assert np.allclose(stats.compute_percentiles_us(),
+                               1e6 * np.percentile(window, [50, 99]), rtol=1e-12, atol=0.0), n
 
 
 def test_a_periodic_callback_moves_its_next_deadline_by_the_shift_it_returns(context):

@@ -40,6 +40,7 @@ import collections
 import ctypes
 import gc
 import inspect
+import math
 import os
 import time
 import traceback
@@ -79,6 +80,10 @@ UNWAITED_POLL = 4
 SLOW_TAKES = 64
 #: Executor spins (each followed by a poll) in one turn of the other entities at most.
 SLOW_POLLS = 16
+#: A forced turn of the other entities polls the chunk of them polled longest ago, and the
+#: others not polled for this long (s): a request waits at most about this plus the forced
+#: turns' interval for its answer while no idle time holds a poll.
+POLL_MAX_AGE_S = 0.2
 #: A forced turn of the other entities (the control path overran `max_slow_wait_s`) ends its
 #: timers and subscriptions after this many periods, between two of them.
 FORCED_TURN_PERIODS = 2.0
@@ -333,6 +338,7 @@ class ControlLoop:
         self._direct_timers: list = []
         self._undone_since: float | None = None   # a turn left ready work since (monotonic s)
         self._poll_s: list[float] = []   # what each chunk's poll costs (s, `_service_slow`)
+        self._polled_at: list[float] = []   # when each chunk was polled last (monotonic s)
         self._next_chunk = 0     # the chunk the next turn's poll starts with
         self._ready_subs: set[int] = set()   # other subscriptions a poll found with messages
         self._direct_services: dict = {}
@@ -403,6 +409,7 @@ class ControlLoop:
         self._fast = self._waits.build(fast, slow_subs, guards, executor_timers, clients,
                                        services, events)
         self._poll_s = [0.0] * self._waits.others_chunks
+        self._polled_at = [-math.inf] * self._waits.others_chunks
         self._next_chunk = 0
         self._ready_subs.clear()
         self._dds_pointers[:] = [rclpy_private.pointer(sub) for sub in fast]
@@ -483,7 +490,9 @@ class ControlLoop:
         the realtime composed process), which left the timers no turn for seconds. A chunk is
         polled only if the time left holds what its poll costs (an average of the last ones),
         else it waits for the next turn, which starts with it, or for the `forced` turn, which
-        polls every chunk whatever it costs, so that an idle time is not overrun by a poll; once
+        polls the chunk polled longest ago and every other one not polled for `POLL_MAX_AGE_S`,
+        whatever they cost (all of them cost 0.2 ms after a period's control path: a late
+        sample every forced turn), so that an idle time is not overrun by a poll; once
         polled, the executor's work does not wait: a parameter or service request is answered
         at once whatever the timers cost. Returns whether it left ready work for a later turn:
         a timer, a subscription's messages, or the poll (no chunk polled at all; the chunks a
@@ -493,12 +502,15 @@ class ControlLoop:
         undone = self._run_timers(deadline) | self._take_ready(deadline)
         chunks, first = self._waits.others_chunks, self._next_chunk
         for polled in range(chunks):
-            chunk = (first + polled) % chunks
-            if deadline is not None and not forced and clock() + self._poll_s[chunk] > deadline:
+            chunk = (first + polled) % chunks     # the one polled longest ago
+            if deadline is not None and (
+                    clock() - self._polled_at[chunk] < POLL_MAX_AGE_S if forced
+                    else clock() + self._poll_s[chunk] > deadline) and (polled or not forced):
                 self._next_chunk = chunk
-                return undone or polled == 0    # the poll does not fit: a later turn's
+                return undone or forced or polled == 0   # the rest: a later turn's
             if self._poll_chunk(chunk, deadline):
                 undone = True
+            self._polled_at[chunk] = clock()
             if forced and deadline is not None:   # a forced turn's time is the timers' and
                 deadline += self._poll_s[chunk]   # messages'
         return undone
