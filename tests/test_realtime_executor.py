@@ -46,7 +46,7 @@ def _nodes(context):
 def test_an_overrunning_loop_still_answers_parameters_and_serves_timers(context, extra_services):
     """No idle time at all: the other entities get forced turns only, each of which polls the
     chunk of them polled longest ago and those not polled for 0.2 s. With 600 services more
-    (38 chunks: one a forced turn would take 4 s to come round) the answer is still within
+    (39 chunks: one a forced turn would take 4 s to come round) the answer is still within
     the second."""
     server, client_node, client = _nodes(context)
     for i in range(extra_services):
