@@ -168,9 +168,9 @@ def diagnostic_array_cdr(stamp_ns: int, statuses) -> bytes:
     """A ``diagnostic_msgs/DiagnosticArray`` as rclpy serialises it (CDR, little endian), built
     from `statuses`: ``(level, name, message, hardware_id, [(key, value), ...])`` each, level
     a DiagnosticStatus constant (bytes) or an int; the header's stamp from `stamp_ns`, its
-    frame_id empty. (The message objects and their serialisation cost 0.3-0.5 ms per node in
-    the realtime composed process, where they run once a second with cold caches, longer than
-    a period's idle time; these bytes cost about a tenth.)"""
+    frame_id empty. (The message objects and rclpy's serialisation of them took 0.14-0.18 ms
+    per node in the realtime composed process, where they run once a second with cold caches;
+    these bytes about 0.05.)"""
     sec, nanosec = divmod(int(stamp_ns), 1_000_000_000)
     out = bytearray(b"\0\x01\0\0")             # encapsulation: CDR, little endian
     out += struct.pack("<iI", sec, nanosec)

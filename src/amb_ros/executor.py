@@ -546,9 +546,9 @@ class ControlLoop:
 
     def _take_ready(self, deadline: float | None) -> bool:
         """The messages of the subscriptions a poll found ready (`_ready_subs`, kept from
-        turn to turn until a take finds one empty), at most `SLOW_TAKES` each, until the
-        `deadline` (between two messages; each turn starts one subscription further on);
-        whether it left some for a later turn."""
+        turn to turn until a take finds one empty or destroyed), at most `SLOW_TAKES` each,
+        until the `deadline` (between two messages; each turn starts one subscription further
+        on); whether it left some for a later turn."""
         ready = self._ready_subs
         if not ready:
             return False
@@ -558,7 +558,10 @@ class ControlLoop:
             for _ in range(SLOW_TAKES):
                 if deadline is not None and clock() >= deadline:
                     return True
-                info = take(msg_type, raw)
+                try:
+                    info = take(msg_type, raw)
+                except InvalidHandle:     # destroyed since its poll (the next rebuild drops it)
+                    info = None
                 if info is None:
                     ready.discard(ptr)
                     break
