@@ -503,9 +503,13 @@ class ControlLoop:
         chunks, first = self._waits.others_chunks, self._next_chunk
         for polled in range(chunks):
             chunk = (first + polled) % chunks     # the one polled longest ago
-            if deadline is not None and (
-                    clock() - self._polled_at[chunk] < POLL_MAX_AGE_S if forced
-                    else clock() + self._poll_s[chunk] > deadline) and (polled or not forced):
+            if deadline is None:
+                later = False
+            elif forced:                          # the oldest, and those not polled lately
+                later = polled > 0 and clock() - self._polled_at[chunk] < POLL_MAX_AGE_S
+            else:                                 # those whose poll fits before the deadline
+                later = clock() + self._poll_s[chunk] > deadline
+            if later:
                 self._next_chunk = chunk
                 return undone or forced or polled == 0   # the rest: a later turn's
             if self._poll_chunk(chunk, deadline):

@@ -63,9 +63,10 @@ _WAIT_SET_METHODS = ("clear_entities", "add_subscription", "add_guard_condition"
 #: two per publisher and subscription, rclpy's default incompatible-QoS and -type warnings)
 EVENT_CHUNK = 16
 #: Other entities (subscriptions, guard conditions, timers, clients, services) polled by one
-#: `FastWaitSets.others_ready`: a poll costs about 10 us plus 1 us an entity here (3 us in the
-#: realtime composed process, whose 70 cost 0.2 ms together, more than its idle times), so the
-#: loop polls them a chunk at a time, as many chunks as a turn's idle time holds.
+#: `FastWaitSets.others_ready`: a poll costs about 10 us plus 1 us an entity here (about 3 us
+#: in the realtime composed process, whose 50 cost 0.15 ms together, more than most of its idle
+#: times; a chunk there 29-35 us), so the loop polls them a chunk at a time, as many chunks as
+#: a turn's idle time holds.
 POLL_CHUNK = 16
 
 
