@@ -189,6 +189,46 @@ def test_a_bounded_turn_runs_the_timer_due_longest_first_so_none_starves(context
         client_node.destroy_node()
 
 
+def test_a_timer_that_cost_more_than_the_time_left_waits_for_the_next_turn(context):
+    """After the turn's first timer, a timer starts only if what it cost before fits before the
+    deadline: two timers of 5 ms each and a turn of 7 ms run one, and say they left the other,
+    which the next turn runs. A forced turn runs its first timer, past the deadline, only if it
+    has been due for `max_slow_wait_s`."""
+    server, client_node, _ = _nodes(context)
+    fired = []
+
+    def slow(i):
+        fired.append(i)
+        _busy(0.005)
+
+    for i in range(2):
+        server.create_timer(0.001, lambda i=i: slow(i), clock=STEADY)
+    loop = ControlLoop([server, client_node], context, backend="fast")
+    try:
+        loop._build()
+        time.sleep(0.01)
+        assert not loop._service_slow(deadline=None), "work left, it says"   # costs learnt
+        assert sorted(fired) == [0, 1], fired
+        fired.clear()
+        time.sleep(0.01)
+        assert loop._service_slow(deadline=time.monotonic() + 0.007), "no work left, it says"
+        assert len(fired) == 1, fired
+        assert not loop._service_slow(deadline=None)
+        assert len(fired) == 3 and sorted(fired[1:]) == [0, 1], fired
+        fired.clear()
+        loop.max_slow_wait_s = 10.0             # due for less than that: it waits
+        time.sleep(0.01)
+        assert loop._service_slow(deadline=time.monotonic() - 1.0, forced=True)
+        assert fired == [], fired
+        loop.max_slow_wait_s = 0.005            # due for longer: the first runs
+        assert loop._service_slow(deadline=time.monotonic() - 1.0, forced=True)
+        assert len(fired) == 1, fired
+    finally:
+        loop.destroy()
+        server.destroy_node()
+        client_node.destroy_node()
+
+
 def test_the_other_entities_turn_ends_at_its_deadline_and_leaves_the_rest_ready(context):
     """`_service_slow(deadline)`: between two entities, a passed deadline ends the turn, which
     says it left work; the timers not yet run are still ready at the next turn, which runs

@@ -338,8 +338,11 @@ class ControllerNode(params.RefusalsLogged, Node):
         if sample.seq % self._state_decimation == 0:
             self._publish_state(sample)
         # half a state period later: the two publications (about 100 us each here) not on
-        # one sample (at the defaults 10 and 20 they coincided every 20th)
-        if (sample.seq + self._state_decimation // 2) % self._vibration_decimation == 0:
+        # one sample (at the defaults 10 and 20 they coincided every 20th); the vibration only
+        # while someone subscribes (its statistics and publish were 0.12-0.18 ms of a
+        # realtime period, a count of the subscriptions costs 1-2 us)
+        if ((sample.seq + self._state_decimation // 2) % self._vibration_decimation == 0
+                and self._vibration_pub.get_subscription_count()):
             vibration = self._side.vibration.state
             zones = [ZONES.index(z) for z in vibration.zones]
             self._vibration_pub.publish(VIBRATION.serialize(

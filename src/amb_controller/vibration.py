@@ -186,21 +186,22 @@ class VibrationMonitor:
         self._state_cache = None
 
     def _state(self) -> VibrationState:
+        # on floats, as numpy's elementwise lines would round them (0.07 ms of a 2 kHz
+        # period in numpy calls on 5-vectors, once every `vibration_decimation` samples)
         count, total, total_sq, peaks = self._window()
         n_in = min(count, self.window_samples)
         if n_in == 0:
             zeros = np.zeros(self.n)
             return VibrationState(zeros, zeros, zeros, zeros, zeros, ("A",) * self.n, "A", False)
-        mean = np.array(total) / n_in
-        mean_sq = np.maximum(np.array(total_sq) / n_in, 0.0)
-        rms = np.sqrt(mean_sq)
-        rms_ac = np.sqrt(np.maximum(mean_sq - mean * mean, 0.0))
-        peak = np.array(peaks)
-        ratio = peak / self.clearance_q_m
+        mean = [s / n_in for s in total]
+        mean_sq = [max(s / n_in, 0.0) for s in total_sq]
+        rms = [math.sqrt(s) for s in mean_sq]
+        rms_ac = [math.sqrt(max(s - m * m, 0.0)) for s, m in zip(mean_sq, mean)]
+        ratio = [p / c for p, c in zip(peaks, self._clearance_list)]
         zones = tuple(zone_of(r) for r in ratio)
         worst = max(zones)               # "A" < "B" < "C" < "D"
-        return VibrationState(mean, rms, rms_ac, peak, ratio, zones, worst,
-                              count >= self.window_samples)
+        return VibrationState(np.array(mean), np.array(rms), np.array(rms_ac), np.array(peaks),
+                              np.array(ratio), zones, worst, count >= self.window_samples)
 
     # -- the C kernel -----------------------------------------------------------------------------
     def _enter_kernel(self) -> _KernelPush:

@@ -190,8 +190,17 @@ def diagnostic_array_cdr(stamp_ns: int, statuses) -> bytes:
 
 
 class Diagnostics:
-    """Publishes ``/diagnostics`` once per wall-clock second for one node; `status`, if given,
-    returns ``(level, message, [(key, value), ...])`` (level: a DiagnosticStatus constant)."""
+    """Publishes ``/diagnostics`` once per `period_s` of steady time for one node; `status`, if
+    given, returns ``(level, message, [(key, value), ...])`` (level: a DiagnosticStatus
+    constant).
+
+    In three steps a third of the period apart, each a turn of the loop's timers of its own:
+    the node's statistics (and the stamp), then its status and the message's bytes, then the
+    publish. In the realtime composed process each step took 0.1-0.17 ms, the whole 0.3-0.46
+    ms (code run once a second is cold there: 3-8x what it costs in a loop), and such a job
+    started late in a period's idle time made a late sample."""
+
+    STEPS = 3
 
     def __init__(self, node: Node, stats: LoopStatistics,
                  status: Callable[[], tuple[bytes, str, list[tuple[str, str]]]] | None = None,
@@ -201,14 +210,26 @@ class Diagnostics:
         self._status = status
         self._name = node.get_fully_qualified_name()
         self._pub = node.create_publisher(DiagnosticArray, "/diagnostics", 10)
-        self._timer = node.create_timer(period_s, self.publish, clock=STEADY)
+        self._step = 0
+        self._stamp_ns = 0
+        self._values: list[tuple[str, str]] = []
+        self._data = b""
+        self._timer = node.create_timer(period_s / self.STEPS, self.step, clock=STEADY)
 
-    def publish(self) -> None:
-        level, message, extra = (self._status() if self._status
-                                 else (DiagnosticStatus.OK, "running", []))
-        self._pub.publish(diagnostic_array_cdr(
-            self._node.get_clock().now().nanoseconds,
-            [(level, self._name, message, "amb_rotary_table", self._stats.key_values() + extra)]))
+    def step(self) -> None:
+        """The next of the three steps (the class docstring)."""
+        step, self._step = self._step, (self._step + 1) % self.STEPS
+        if step == 0:
+            self._stamp_ns = self._node.get_clock().now().nanoseconds
+            self._values = self._stats.key_values()
+        elif step == 1:
+            level, message, extra = (self._status() if self._status
+                                     else (DiagnosticStatus.OK, "running", []))
+            self._data = diagnostic_array_cdr(
+                self._stamp_ns,
+                [(level, self._name, message, "amb_rotary_table", self._values + extra)])
+        else:
+            self._pub.publish(self._data)
 
 
 class PublisherPin:

@@ -84,9 +84,14 @@ SLOW_POLLS = 16
 #: others not polled for this long (s): a request waits at most about this plus the forced
 #: turns' interval for its answer while no idle time holds a poll.
 POLL_MAX_AGE_S = 0.2
-#: A forced turn of the other entities (the control path overran `max_slow_wait_s`) ends its
-#: timers and subscriptions after this many periods, between two of them.
-FORCED_TURN_PERIODS = 2.0
+#: A forced turn of the other entities (no idle time for `max_slow_wait_s`) ends its timers and
+#: subscriptions, between two of them, this long (s) before the next tick would be late (T_S / 2
+#: after it), and runs at least its first timer and for `FORCED_TURN_MIN_S`. It comes after a
+#: period's control path (0.3 ms of the 0.5 here, more at the machine's slow speed); a forced
+#: turn of up to 2 periods ended over T_S / 2 past the next tick 6-83 times in 20 s runs of
+#: realtime composed.
+FORCED_TURN_MARGIN_S = 2 * PACING_LEAD_S
+FORCED_TURN_MIN_S = 1e-4
 #: prctl(2) option: the calling thread's timer slack in ns.
 _PR_SET_TIMERSLACK = 29
 #: Backend names of :class:`ControlLoop` (``--executor`` of ``amb run``, ``AMB_EXECUTOR``).
@@ -341,6 +346,7 @@ class ControlLoop:
         self._polled_at: list[float] = []   # when each chunk was polled last (monotonic s)
         self._next_chunk = 0     # the chunk the next turn's poll starts with
         self._ready_subs: set[int] = set()   # other subscriptions a poll found with messages
+        self._timer_s: dict = {}   # what each timer's callback costs (s, `_run_timers`)
         self._direct_services: dict = {}
         self._fast: list = []
         self._executor_waitables = False   # a waitable only the executor runs (`_build`)
@@ -405,6 +411,7 @@ class ControlLoop:
         # silence watches' 2 ms timers in realtime), checked without a wait, before the poll
         # (`_service_slow`); the executor's are in the poll.
         self._direct_timers = [t for t in timers if not inspect.iscoroutinefunction(t.callback)]
+        self._timer_s = {t: self._timer_s[t] for t in self._direct_timers if t in self._timer_s}
         executor_timers = [t for t in timers if inspect.iscoroutinefunction(t.callback)]
         self._fast = self._waits.build(fast, slow_subs, guards, executor_timers, clients,
                                        services, events)
@@ -480,8 +487,9 @@ class ControlLoop:
         answer's done callback), one executor spin and the chunk's next poll, at most
         `SLOW_POLLS` times. Bounded, so a flood cannot hold the control path up.
 
-        With a `deadline` (monotonic s: the next period's, or a forced turn's
-        `FORCED_TURN_PERIODS` on) the timers and subscriptions end there, between two of them;
+        With a `deadline` (monotonic s: the next period's, or a forced turn's, before the next
+        tick would be late: `FORCED_TURN_MARGIN_S`) the timers and subscriptions end there,
+        between two of them (a timer also where what it cost before does not fit: `_run_timers`);
         what is left is the next turn's, where the timers left longest come first and the
         subscriptions a poll found ready are taken before any poll, one further on, so none
         starves (a subscription whose messages waited for its chunk's next poll got 3 of
@@ -499,7 +507,7 @@ class ControlLoop:
         turn had no time for are the next turn's)."""
         clock = time.monotonic
         self._slow_turns += 1
-        undone = self._run_timers(deadline) | self._take_ready(deadline)
+        undone = self._run_timers(deadline, forced) | self._take_ready(deadline)
         chunks, first = self._waits.others_chunks, self._next_chunk
         for polled in range(chunks):
             chunk = (first + polled) % chunks     # the one polled longest ago
@@ -575,19 +583,32 @@ class ControlLoop:
                     callback(info[0])
         return False
 
-    def _run_timers(self, deadline: float | None) -> bool:
-        """The due timers the loop runs itself, most overdue first, until the `deadline`
-        (between two of them); whether it left one due."""
+    def _run_timers(self, deadline: float | None, forced: bool = False) -> bool:
+        """The due timers the loop runs itself, most overdue first, until the `deadline`;
+        whether it left one due. A timer starts only if what it cost before (an exponential
+        average, `_timer_s`) fits before the deadline, except the first of an idle turn (while
+        the deadline is ahead) and, in a `forced` turn, the first if it has been due for
+        `max_slow_wait_s` already. A node's /diagnostics (0.3-0.4 ms in one callback) started
+        with little of the idle time left was the longest piece before 31 of 70 late samples
+        in a 20 s realtime composed run. One left is more overdue in the next turn."""
         due = []
         for timer in self._direct_timers:
             overdue = rclpy_private.timer_overdue_ns(timer)
             if overdue is not None:
                 due.append((overdue, timer))
         due.sort(key=lambda item: item[0], reverse=True)
-        for _, timer in due:
-            if deadline is not None and time.monotonic() >= deadline:
-                return True
+        clock, costs = time.monotonic, self._timer_s
+        overdue_ns = self.max_slow_wait_s * 1e9
+        for n, (overdue, timer) in enumerate(due):
+            start = clock()
+            if deadline is not None:
+                first = n == 0 and (overdue >= overdue_ns if forced else start < deadline)
+                if not first and (start >= deadline or start + costs.get(timer, 0.0) > deadline):
+                    return True
             rclpy_private.call_timer(timer)
+            cost = costs.get(timer)
+            took = clock() - start
+            costs[timer] = took if cost is None else cost + 0.25 * (took - cost)
         return False
 
     def spin(self, until: Callable[[], bool] | None = None,
@@ -688,13 +709,14 @@ class ControlLoop:
             if now >= next_slow and (idle or forced):
                 self.slow_forced += forced
                 next_slow = now + self._slow_period
-                # in the idle time only; a forced turn for at most FORCED_TURN_PERIODS (a
+                # in the idle time only; a forced turn until the next tick would be late (a
                 # turn run whole, the tick being late anyway, took a status monitor's backlog
                 # of 64 state messages, 4 ms, and made the late loop later still)
                 if not self._periodic:
                     deadline = None
                 elif forced:          # from now: the tick since `now` may have taken long
-                    deadline = time.monotonic() + FORCED_TURN_PERIODS * self._periodic[0]
+                    deadline = max(next_tick + 0.5 * self._periodic[0] - FORCED_TURN_MARGIN_S,
+                                   time.monotonic() + FORCED_TURN_MIN_S)
                 else:
                     deadline = next_tick - PACING_LEAD_S
                 if not self._service_slow(deadline, forced):
