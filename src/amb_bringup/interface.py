@@ -76,7 +76,7 @@ TOPICS = (
         "on change (latched): a failed coil pair left out of the allocation, whether the "
         "others still hold the table (the controller lands if not)")),
     ("controller/vibration", VIBRATION, "controller", "CNC", "every `vibration_decimation` "
-     "samples"),
+     "samples, while someone subscribes"),
     ("plant_sim/disturbance", DISTURBANCE, "user / CNC demo", "plant_sim", "on change (held): "
      "machining forces"),
     ("plant_sim/workpiece", WORKPIECE, "user / CNC demo", "plant_sim", "on change (latched): "
