@@ -163,19 +163,26 @@ def test_a_poll_longer_than_the_idle_time_is_taken_in_chunks_without_forced_turn
         client_node.destroy_node()
 
 
+def _slow_timers(node, n: int, busy_s: float) -> list[int]:
+    """`n` timers of 1 ms on `node`, timer i appending i to the list returned, then busy for
+    `busy_s`."""
+    fired: list[int] = []
+
+    def slow(i):
+        fired.append(i)
+        _busy(busy_s)
+
+    for i in range(n):
+        node.create_timer(0.001, lambda i=i: slow(i), clock=STEADY)
+    return fired
+
+
 def test_a_bounded_turn_runs_the_timer_due_longest_first_so_none_starves(context):
     """Each timer here outlasts the turn's deadline, so a bounded turn runs one of them: the
     next turns run the one due longest, and within as many turns as there are timers each has
     run (a fixed order ran the first one only, turn after turn)."""
     server, client_node, _ = _nodes(context)
-    fired = []
-
-    def slow(i):
-        fired.append(i)
-        _busy(0.01)
-
-    for i in range(3):
-        server.create_timer(0.001, lambda i=i: slow(i), clock=STEADY)
+    fired = _slow_timers(server, 3, 0.01)
     loop = ControlLoop([server, client_node], context, backend="fast")
     try:
         loop._build()
@@ -195,14 +202,7 @@ def test_a_timer_that_cost_more_than_the_time_left_waits_for_the_next_turn(conte
     which the next turn runs. A forced turn runs its first timer, past the deadline, only if it
     has been due for `max_slow_wait_s`."""
     server, client_node, _ = _nodes(context)
-    fired = []
-
-    def slow(i):
-        fired.append(i)
-        _busy(0.005)
-
-    for i in range(2):
-        server.create_timer(0.001, lambda i=i: slow(i), clock=STEADY)
+    fired = _slow_timers(server, 2, 0.005)
     loop = ControlLoop([server, client_node], context, backend="fast")
     try:
         loop._build()

@@ -196,7 +196,7 @@ class Diagnostics:
 
     In three steps a third of the period apart, each a turn of the loop's timers of its own:
     the node's statistics (and the stamp), then its status and the message's bytes, then the
-    publish. In the realtime composed process each step took 0.1-0.17 ms, the whole 0.3-0.46
+    publish. In the realtime composed process each step took 0.1-0.2 ms, the whole 0.3-0.46
     ms (code run once a second is cold there: 3-8x what it costs in a loop), and such a job
     started late in a period's idle time made a late sample."""
 

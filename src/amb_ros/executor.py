@@ -89,7 +89,8 @@ POLL_MAX_AGE_S = 0.2
 #: after it), and runs at least its first timer and for `FORCED_TURN_MIN_S`. It comes after a
 #: period's control path (0.3 ms of the 0.5 here, more at the machine's slow speed); a forced
 #: turn of up to 2 periods ended over T_S / 2 past the next tick 6-83 times in 20 s runs of
-#: realtime composed.
+#: realtime composed, this one 8-71 (the machine's spread; docs/performance.md, eleventh
+#: round).
 FORCED_TURN_MARGIN_S = 2 * PACING_LEAD_S
 FORCED_TURN_MIN_S = 1e-4
 #: prctl(2) option: the calling thread's timer slack in ns.
