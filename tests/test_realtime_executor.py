@@ -136,7 +136,7 @@ def test_timers_are_served_when_every_idle_time_is_shorter_than_the_poll(context
 def test_a_poll_longer_than_the_idle_time_is_taken_in_chunks_without_forced_turns(context):
     """The idle time is 0.7 periods (about 0.29 ms to the deadline), a poll of all 600 services
     costs far more (2.4 ms here), one chunk of `rclpy_private.POLL_CHUNK` far less (0.05 ms):
-    the idle turns poll the chunks in turn, so the other entities need almost no forced turn
+    the idle turns poll the chunks in turn, so the other entities need few forced turns
     (0 a second here; a whole poll that waits for the forced turn made 16 a second), and a
     service request is still answered."""
     server, client_node, _ = _nodes(context)
@@ -156,7 +156,10 @@ def test_a_poll_longer_than_the_idle_time_is_taken_in_chunks_without_forced_turn
         loop.spin(until=lambda: time.monotonic() > t1 + 2.0)
         assert future.done(), "the service request was not answered in 2 s"
         forced_rate = (loop.slow_forced - forced) / 2.0
-        assert forced_rate < 5.0, f"{forced_rate:.1f} forced turns a second"
+        # at most 20 a second can come (one every `max_slow_wait_s`): 0 here quiet and beside
+        # two CPU hogs, 6 once in a whole suite beside them; a whole poll that waits for the
+        # forced turn made 16
+        assert forced_rate < 10.0, f"{forced_rate:.1f} forced turns a second"
     finally:
         loop.destroy()
         server.destroy_node()
