@@ -84,13 +84,16 @@ SLOW_POLLS = 16
 #: others not polled for this long (s): a request waits at most about this plus the forced
 #: turns' interval for its answer while no idle time holds a poll.
 POLL_MAX_AGE_S = 0.2
+#: A sample instant this many periods after its deadline is late (`amb_ros.table_topics`
+#: counts it); a forced turn ends before the next one would be.
+LATE_AFTER_PERIODS = 0.5
 #: A forced turn of the other entities (no idle time for `max_slow_wait_s`) ends its timers and
-#: subscriptions, between two of them, this long (s) before the next tick would be late (T_S / 2
-#: after it), and runs at least its first timer and for `FORCED_TURN_MIN_S`. It comes after a
-#: period's control path (0.3 ms of the 0.5 here, more at the machine's slow speed); a forced
-#: turn of up to 2 periods ended over T_S / 2 past the next tick 6-83 times in 20 s runs of
-#: realtime composed, this one 8-71 (the machine's spread; docs/performance.md, eleventh
-#: round).
+#: subscriptions, between two of them, this long (s) before the next tick would be late
+#: (`LATE_AFTER_PERIODS`), and runs at least its first timer and for `FORCED_TURN_MIN_S`. It
+#: comes after a period's control path (0.3 ms of the 0.5 here, more at the machine's slow
+#: speed); a forced turn of up to 2 periods ended over T_S / 2 past the next tick 6-83 times in
+#: 20 s runs of realtime composed, this one 8-71 (the machine's spread; docs/performance.md,
+#: eleventh round).
 FORCED_TURN_MARGIN_S = 2 * PACING_LEAD_S
 FORCED_TURN_MIN_S = 1e-4
 #: prctl(2) option: the calling thread's timer slack in ns.
@@ -715,9 +718,9 @@ class ControlLoop:
                 # of 64 state messages, 4 ms, and made the late loop later still)
                 if not self._periodic:
                     deadline = None
-                elif forced:          # from now: the tick since `now` may have taken long
-                    deadline = max(next_tick + 0.5 * self._periodic[0] - FORCED_TURN_MARGIN_S,
-                                   time.monotonic() + FORCED_TURN_MIN_S)
+                elif forced:          # the least from now: the tick may have taken long
+                    deadline = max(next_tick + LATE_AFTER_PERIODS * self._periodic[0]
+                                   - FORCED_TURN_MARGIN_S, time.monotonic() + FORCED_TURN_MIN_S)
                 else:
                     deadline = next_tick - PACING_LEAD_S
                 if not self._service_slow(deadline, forced):

@@ -36,6 +36,7 @@ from .common import (
     LoopStatistics,
     PublisherPin,
 )
+from .executor import LATE_AFTER_PERIODS
 
 __all__ = ["REALTIME_COUNTERS", "TableTopics", "attach"]
 
@@ -192,7 +193,7 @@ class TableTopics:
             if skipped > 0:
                 self._stats.count("overruns", skipped)
         late = time.monotonic() - deadline
-        if late > 0.5 * self.sample_time_s:
+        if late > LATE_AFTER_PERIODS * self.sample_time_s:
             self._stats.count("late_samples")
         return late
 
